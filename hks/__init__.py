@@ -1,0 +1,57 @@
+"""hks: Heat Kernel Signatures of raw point clouds.
+
+A leaf library (numpy, scipy, numba; Open3D only for optional I/O), usable on its
+own::
+
+    from hks import (read_point_cloud, point_cloud_laplacian, laplacian_spectrum,
+                     default_times, heat_kernel_signature)
+
+    cloud = read_point_cloud("part.ply")
+    L, M = point_cloud_laplacian(cloud.points, method="spcl")
+    spec = laplacian_spectrum(L, M, n_eigenpairs=100, seed=0)
+    times = default_times(spec, n_scales=100)
+    H = heat_kernel_signature(spec, times)        # (n_points, n_times)
+"""
+
+from .cleaning import PointCloud, clean_points
+from .errors import (
+    DegenerateGeometryError,
+    HKSError,
+    InvalidCloudError,
+    SolverError,
+    TooFewPointsError,
+    UnsupportedFormatError,
+)
+from .features import one_ring_maxima
+from .io import read_point_cloud
+from .laplacian import LaplacianOperator, estimate_operator, point_cloud_laplacian
+from .pipeline import AnalysisParams, AnalysisResult, analyze_cloud, analyze_file, analyze_points
+from .signature import default_times, heat_kernel_signature, scale_invariant_signature
+from .spectrum import Spectrum, SpectrumDiagnostics, laplacian_spectrum
+
+__all__ = [
+    "AnalysisParams",
+    "AnalysisResult",
+    "DegenerateGeometryError",
+    "HKSError",
+    "InvalidCloudError",
+    "LaplacianOperator",
+    "PointCloud",
+    "SolverError",
+    "Spectrum",
+    "SpectrumDiagnostics",
+    "TooFewPointsError",
+    "UnsupportedFormatError",
+    "analyze_cloud",
+    "analyze_file",
+    "analyze_points",
+    "clean_points",
+    "default_times",
+    "estimate_operator",
+    "heat_kernel_signature",
+    "laplacian_spectrum",
+    "one_ring_maxima",
+    "point_cloud_laplacian",
+    "read_point_cloud",
+    "scale_invariant_signature",
+]

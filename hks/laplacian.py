@@ -1,0 +1,303 @@
+"""Laplace–Beltrami operators estimated directly from points.
+
+Conventions: ``L`` is positive semi-definite (the *negative* Laplace–Beltrami,
+as in the seed paper's eq. (2): off-diagonals <= 0, diagonal >= 0), ``M`` is a
+diagonal mass matrix, and eigenpairs solve ``L phi = lambda M phi``.
+
+Methods
+-------
+``"pcl"``
+    Belkin, Sun & Wang (2009): row p is
+    ``(Lf)(p) = 1/(4 pi t^2) sum_q A_q^(p) exp(-|p-q|^2/4t) (f(p)-f(q))``
+    with ``A_q^(p)`` one third of q's star area in *p's own* local Delaunay of
+    the neighbours projected onto p's PCA tangent plane.  Asymmetric.
+    Returned as ``L`` with ``M = I`` (the operator is already "per unit area").
+``"spcl"`` (default)
+    The weak (Galerkin) form of the same kernel: stiffness
+    ``W_pq = A_p A_q G_t(p, q)``, diagonal reset to minus the row sum, mass
+    ``M = diag(A)``.  Symmetric, rows sum to zero, off-diagonals <= 0, PSD
+    (it is a weighted graph Laplacian), and ``M^-1 L`` is exactly the PCL with
+    consistent areas.  Averaging the PCL across the diagonal without
+    re-deriving the diagonal breaks the zero row sums (see DESIGN.md).
+``"spcl_average"``
+    The literal cross-diagonal average ``(P + P^T) / 2`` of the PCL with the
+    diagonal kept from P, for comparison only.  Not a true Laplacian.
+``"robust"``
+    robust-laplacian's point-cloud Laplacian (Sharp & Crane 2020), the
+    reference to compare against.  Needs the optional ``robust`` extra.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from scipy import sparse
+
+from . import _local_delaunay
+from .errors import DegenerateGeometryError, HKSError, TooFewPointsError
+from scipy.spatial import cKDTree
+
+from .neighbors import LocalFrames, build_tree, local_frames, radius_graph
+
+Method = Literal["pcl", "spcl", "spcl_average", "robust"]
+TimeRule = Literal["factor", "absolute", "theory"]
+Normalization = Literal["moment", "analytic"]
+METHODS: tuple[str, ...] = ("pcl", "spcl", "spcl_average", "robust")
+
+# Defaults chosen by measurement on the sphere (see README, "Accuracy").
+DEFAULT_AREA_NEIGHBORS = 24
+DEFAULT_T_FACTOR = 1.0
+DEFAULT_KERNEL_RADIUS = 4.0  # in units of sigma = sqrt(2 t); DESIGN.md: ~4 sigma needed
+MIN_POINTS = 30
+
+
+@dataclass(frozen=True)
+class LaplacianOperator:
+    """A point-cloud Laplacian with everything measured while building it.
+
+    Attributes
+    ----------
+    L : scipy.sparse.csr_matrix of shape (n, n)
+    M : scipy.sparse.dia_matrix of shape (n, n)
+        Diagonal mass (point areas); identity for ``"pcl"``/``"spcl_average"``.
+    areas : ndarray of shape (n,)
+        Per-point area A_p (its share of its local Delaunay star).
+    spacing : float
+        Sampling size epsilon = sqrt(mean area): the side of the average
+        point's cell, independent of how regular the sampling is.
+    t : float
+        Heat time of the Gaussian kernel.
+    method : str
+    n_boundary : int
+        Points whose local star is open (on a scan boundary or a thin part).
+    mean_degree : float
+        Average neighbours per row.
+    """
+
+    L: sparse.csr_matrix
+    M: sparse.dia_matrix
+    areas: np.ndarray
+    spacing: float
+    t: float
+    method: str
+    n_boundary: int
+    mean_degree: float
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def total_area(self) -> float:
+        return float(self.areas.sum())
+
+
+def resolve_time(spacing: float, *, t: float | None, t_factor: float, t_rule: TimeRule) -> float:
+    """Heat time of the kernel from the rule.
+
+    ``"factor"``: ``t = t_factor * eps^2`` (practical default).  ``"theory"``: the
+    seed's ``t = eps^(2/5)``, the rate of the convergence proof; huge for fine
+    samplings, so only meaningful in normalised units.  ``"absolute"``: ``t``.
+    """
+    if t_rule == "absolute":
+        if t is None or not t > 0:
+            raise HKSError("t_rule='absolute' needs a positive t", t=t)
+        return float(t)
+    if t_rule == "theory":
+        return float(spacing ** 0.4)
+    if t_rule == "factor":
+        if not t_factor > 0:
+            raise HKSError("t_factor must be positive", t_factor=t_factor)
+        return float(t_factor * spacing**2)
+    raise HKSError(f"unknown t_rule {t_rule!r}; use factor, absolute or theory", t_rule=t_rule)
+
+
+def estimate_operator(
+    points: np.ndarray,
+    *,
+    method: Method = "spcl",
+    n_neighbors: int = DEFAULT_AREA_NEIGHBORS,
+    t: float | None = None,
+    t_factor: float = DEFAULT_T_FACTOR,
+    t_rule: TimeRule | None = None,
+    kernel_radius: float = DEFAULT_KERNEL_RADIUS,
+    normalization: Normalization | None = None,
+) -> LaplacianOperator:
+    """Build the point-cloud Laplacian of ``points``.
+
+    Parameters
+    ----------
+    points : ndarray of shape (n, 3)
+        Cleaned, centred points (see :func:`hks.clean_points`).
+    method : {"spcl", "pcl", "spcl_average", "robust"}
+    n_neighbors : int
+        Neighbours of the local Delaunay that gives each point's area and PCA
+        frame.  About 20-24 recover the area; 12 misses some of the star.
+    t : float, optional
+        Absolute heat time.  Giving it implies ``t_rule="absolute"``.
+    t_factor : float
+        ``t = t_factor * eps^2`` when ``t_rule="factor"`` (the default rule).
+    t_rule : {"factor", "absolute", "theory"}, optional
+    kernel_radius : float
+        Gaussian truncation radius in units of sigma = sqrt(2 t).
+    normalization : {"moment", "analytic"}, optional
+        The factor S(eps) of the seed's eq. (2).  ``"analytic"`` is the
+        flat-space 1/(4 pi t^2).  ``"moment"`` (default for ``"spcl"``) scales each
+        point's kernel so that its discrete second tangential moment equals the
+        continuum one: then the operator is exact on quadratics at every point,
+        which removes the low bias that a kernel only a few spacings wide shows
+        with random sampling (measured on the sphere, N=20k, t=eps^2: -3.3 % mean
+        eigenvalue error with the analytic factor).
+
+    Returns
+    -------
+    LaplacianOperator
+    """
+    pts = _as_points(points)
+    if method not in METHODS:
+        raise HKSError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}",
+                       method=method)
+    if n_neighbors < 6:
+        raise HKSError("n_neighbors must be at least 6", n_neighbors=n_neighbors)
+    rule: TimeRule = t_rule or ("absolute" if t is not None else "factor")
+    n = pts.shape[0]
+    if n < max(MIN_POINTS, n_neighbors + 1):
+        raise TooFewPointsError(
+            f"the cloud has {n} points; at least {max(MIN_POINTS, n_neighbors + 1)} are needed",
+            n_points=n, required=max(MIN_POINTS, n_neighbors + 1),
+        )
+    tree = build_tree(pts)
+    frames = local_frames(pts, n_neighbors, tree)
+    areas, boundary = _vertex_areas(pts, frames, tree)
+    warnings: list[str] = []
+    if not np.all(np.isfinite(areas)) or areas.sum() <= 0:
+        raise DegenerateGeometryError("the points span no area: they are collinear or identical")
+    spacing = float(math.sqrt(areas.mean()))
+    if method == "robust":
+        return _robust(pts, n_neighbors, areas, spacing, int(boundary.sum()))
+    tt = resolve_time(spacing, t=t, t_factor=t_factor, t_rule=rule)
+    radius = kernel_radius * math.sqrt(2.0 * tt)
+    k_guess = int(math.ceil(1.3 * math.pi * radius**2 / max(np.median(areas), 1e-300))) + 8
+    if k_guess > 5000:
+        raise HKSError(
+            f"the heat time t={tt:.3g} is too large for the sampling (eps={spacing:.3g}): "
+            f"about {k_guess} neighbours per point would be needed",
+            t=tt, spacing=spacing,
+        )
+    d2 = radius_graph(pts, radius, tree=tree, k_guess=k_guess)
+    gauss = np.exp(-d2.data / (4.0 * tt)) / (4.0 * math.pi * tt * tt)
+    rows = np.repeat(np.arange(n), np.diff(d2.indptr))
+    mean_degree = float(d2.nnz / n)
+    norm = normalization or ("moment" if method == "spcl" else "analytic")
+    if norm not in ("moment", "analytic"):
+        raise HKSError(f"unknown normalization {norm!r}; use moment or analytic")
+    if method == "spcl":
+        w = areas[rows] * areas[d2.indices] * gauss
+        if norm == "moment":
+            w *= _moment_scale(pts, frames.normals, rows, d2, w / areas[rows])
+        W = sparse.csr_matrix((w, d2.indices, d2.indptr), shape=(n, n))
+        # the pattern is symmetric and so are the weights, up to rounding of the
+        # product order; symmetrise exactly so that L == L.T bit for bit
+        W = (W + W.T) * 0.5
+        L = _laplacian_from_weights(W)
+        M = sparse.diags(areas)
+    else:
+        # PCL: areas of neighbours in p's own local triangulation
+        a_local = _local_delaunay.patch_areas(pts, d2.indptr, d2.indices.astype(np.int64),
+                                              frames.e1, frames.e2)
+        P = sparse.csr_matrix((a_local * gauss, d2.indices, d2.indptr), shape=(n, n))
+        if method == "pcl":
+            L = _laplacian_from_weights(P)
+        else:  # spcl_average: literal average, diagonal of the PCL kept
+            diag = np.asarray(P.sum(axis=1)).ravel()
+            off = (P + P.T) * 0.5
+            L = (sparse.diags(diag) - off).tocsr()
+        M = sparse.diags(np.ones(n))
+    if boundary.any():
+        warnings.append(f"{int(boundary.sum())} points lie on an open boundary of their patch")
+    return LaplacianOperator(L=L.tocsr(), M=M.todia(), areas=areas, spacing=spacing, t=tt,
+                             method=method, n_boundary=int(boundary.sum()),
+                             mean_degree=mean_degree, warnings=warnings)
+
+
+def point_cloud_laplacian(points: np.ndarray, *, method: Method = "spcl",
+                          **kwargs: object) -> tuple[sparse.csr_matrix, sparse.dia_matrix]:
+    """``(L, M)`` of ``points``; see :func:`estimate_operator` for the parameters."""
+    op = estimate_operator(points, method=method, **kwargs)  # type: ignore[arg-type]
+    return op.L, op.M
+
+
+def _moment_scale(pts: np.ndarray, normals: np.ndarray, rows: np.ndarray,
+                  d2: sparse.csr_matrix, kernel_mass: np.ndarray) -> np.ndarray:
+    """Per-edge factor (s_p + s_q)/2 with s_p = 4 / sum_q A_q G_pq |P_p(q - p)|^2.
+
+    In the plane, the integral of G_t(r) r^2 is 4 exactly; P_p projects onto
+    p's tangent plane.  ``kernel_mass`` holds A_q G_pq for every stored edge.
+    """
+    diff = pts[d2.indices] - pts[rows]
+    normal_part = np.einsum("ij,ij->i", diff, normals[rows])
+    tangential2 = d2.data - normal_part**2
+    m2 = np.bincount(rows, weights=kernel_mass * tangential2, minlength=pts.shape[0])
+    s = 4.0 / np.where(m2 > 0, m2, np.inf)
+    s[~np.isfinite(s) | (s == 0)] = 1.0  # isolated points keep the analytic factor
+    return 0.5 * (s[rows] + s[d2.indices])
+
+
+def _vertex_areas(pts: np.ndarray, frames: LocalFrames,
+                  tree: cKDTree) -> tuple[np.ndarray, np.ndarray]:
+    """Star area / 3 of every point in its local Delaunay, grown until certain.
+
+    With random sampling about 1 % of the Delaunay stars reach beyond the 24
+    nearest neighbours (long thin triangles) and an incomplete star loses area
+    (measured: -0.9 % total area on the sphere at k=24).  A star is certain once
+    all its circumcircles lie inside the patch; the uncertain ones are redone with
+    a patch four times as large (same PCA frame), then eight times.
+    """
+    n, k = frames.neighbors.shape
+    centers = np.arange(n)
+    areas, boundary, certain = _local_delaunay.star_areas(pts, centers, frames.neighbors,
+                                                          frames.e1, frames.e2)
+    for grow in (4, 8):
+        redo = np.flatnonzero(~certain)
+        kk = min(grow * k, n - 1)
+        if redo.size == 0 or kk <= k:
+            break
+        _, idx = tree.query(pts[redo], k=kk + 1, workers=-1)
+        a2, b2, c2 = _local_delaunay.star_areas(pts, redo, idx[:, 1:].astype(np.int64),
+                                                frames.e1[redo], frames.e2[redo])
+        areas[redo], boundary[redo] = a2, b2
+        certain[redo] = c2
+        k = kk
+    return areas, boundary
+
+
+def _laplacian_from_weights(W: sparse.csr_matrix) -> sparse.csr_matrix:
+    deg = np.asarray(W.sum(axis=1)).ravel()
+    L = (sparse.diags(deg) - W).tocsr()
+    L.sort_indices()
+    return L
+
+
+def _robust(pts: np.ndarray, n_neighbors: int, areas: np.ndarray, spacing: float,
+            n_boundary: int) -> LaplacianOperator:
+    try:
+        import robust_laplacian
+    except ImportError as exc:  # pragma: no cover - depends on the extra
+        raise HKSError("method='robust' needs the optional robust-laplacian package "
+                       "(pip install 'hks-service[robust]')") from exc
+    L, M = robust_laplacian.point_cloud_laplacian(pts, n_neighbors=max(n_neighbors, 30))
+    L = sparse.csr_matrix(L)
+    L.sort_indices()
+    m = np.asarray(M.diagonal()).ravel()
+    return LaplacianOperator(L=L, M=sparse.diags(m).todia(), areas=m, spacing=spacing,
+                             t=float("nan"), method="robust", n_boundary=n_boundary,
+                             mean_degree=float(L.nnz / pts.shape[0] - 1))
+
+
+def _as_points(points: np.ndarray) -> np.ndarray:
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise HKSError(f"points must have shape (n, 3), got {pts.shape}", shape=pts.shape)
+    if not np.all(np.isfinite(pts)):
+        raise HKSError("points contain NaN or Inf")
+    return pts

@@ -1,0 +1,108 @@
+"""Neighbour search, local frames and sampling size.
+
+Everything here is deterministic: ``scipy.spatial.cKDTree`` returns neighbours
+sorted by distance with ties broken by index, whatever the thread count.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+from scipy.spatial import cKDTree
+
+from .errors import DegenerateGeometryError, TooFewPointsError
+
+
+@dataclass(frozen=True)
+class LocalFrames:
+    """kNN neighbourhood and PCA frame of every point.
+
+    Attributes
+    ----------
+    neighbors : ndarray of shape (n, k)
+        Indices of the k nearest other points, nearest first.
+    distances : ndarray of shape (n, k)
+    normals, e1, e2 : ndarray of shape (n, 3)
+        PCA normal (smallest variance) and tangent basis (largest, middle).
+    planarity : ndarray of shape (n,)
+        Smallest over middle covariance eigenvalue: 0 on a plane, 1 for isotropic
+        noise; large values flag points where no tangent plane exists.
+    """
+
+    neighbors: np.ndarray
+    distances: np.ndarray
+    normals: np.ndarray
+    e1: np.ndarray
+    e2: np.ndarray
+    planarity: np.ndarray
+
+
+def build_tree(points: np.ndarray) -> cKDTree:
+    # balanced_tree/compact_nodes are the defaults; copy_data keeps the tree valid
+    # even if the caller mutates its array later.
+    return cKDTree(points, copy_data=True)
+
+
+def local_frames(points: np.ndarray, k: int, tree: cKDTree | None = None) -> LocalFrames:
+    """kNN and PCA tangent frames for every point."""
+    n = points.shape[0]
+    if n < k + 1:
+        raise TooFewPointsError(
+            f"the cloud has {n} points; the neighbourhood needs at least {k + 1}",
+            n_points=n, required=k + 1,
+        )
+    tree = tree or build_tree(points)
+    dist, idx = tree.query(points, k=k + 1, workers=-1)
+    # column 0 is the point itself (distance 0, duplicates were removed upstream)
+    dist, idx = dist[:, 1:], idx[:, 1:].astype(np.int64)
+    nb = points[idx] - points[:, None, :]
+    centred = nb - nb.mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", centred, centred) / k
+    w, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
+    normals = np.ascontiguousarray(vecs[:, :, 0])
+    e2 = np.ascontiguousarray(vecs[:, :, 1])
+    e1 = np.ascontiguousarray(vecs[:, :, 2])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        planarity = np.where(w[:, 1] > 0, w[:, 0] / w[:, 1], np.inf)
+    if not np.any(w[:, 1] > 1e-14 * np.maximum(w[:, 2], 1e-300)):
+        raise DegenerateGeometryError(
+            "the points are collinear or identical: no neighbourhood spans a surface",
+        )
+    return LocalFrames(idx, dist, normals, e1, e2, planarity)
+
+
+def radius_graph(points: np.ndarray, radius: float, *, tree: cKDTree | None = None,
+                 k_guess: int = 64) -> sparse.csr_matrix:
+    """Squared distances to all other points within ``radius``, as CSR.
+
+    Uses batched kNN queries with an upper distance bound (fast and threaded) and
+    re-queries only the rows whose neighbourhood overflowed ``k``.
+    """
+    tree = tree or build_tree(points)
+    n = points.shape[0]
+    rows_left = np.arange(n)
+    k = max(int(k_guess), 8)
+    chunks_rows, chunks_cols, chunks_d = [], [], []
+    while rows_left.size:
+        kk = min(k + 1, n)
+        d, j = tree.query(points[rows_left], k=kk, distance_upper_bound=radius, workers=-1)
+        full = np.isfinite(d[:, -1]) & (kk < n)
+        done = ~full
+        dd, jj = d[done], j[done]
+        rr = np.repeat(rows_left[done], kk)
+        keep = np.isfinite(dd.ravel())
+        rr, cc, dv = rr[keep], jj.ravel()[keep], dd.ravel()[keep]
+        off = rr != cc
+        chunks_rows.append(rr[off])
+        chunks_cols.append(cc[off])
+        chunks_d.append(dv[off] ** 2)
+        rows_left = rows_left[full]
+        k *= 2
+    rows = np.concatenate(chunks_rows)
+    cols = np.concatenate(chunks_cols)
+    d2 = np.concatenate(chunks_d)
+    g = sparse.csr_matrix((d2, (rows, cols)), shape=(n, n))
+    g.sort_indices()
+    return g

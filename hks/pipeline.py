@@ -1,0 +1,175 @@
+"""The whole analysis of one cloud: points -> Laplacian -> spectrum -> HKS.
+
+This is what the worker runs, and what a notebook user calls to get everything
+the service would store.  ``progress(stage, fraction)`` is called at each stage
+boundary; stages are, in order, ``STAGES``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .cleaning import PointCloud, clean_points
+from .features import one_ring_maxima
+from .laplacian import (
+    DEFAULT_AREA_NEIGHBORS,
+    DEFAULT_KERNEL_RADIUS,
+    DEFAULT_T_FACTOR,
+    estimate_operator,
+)
+from .neighbors import local_frames
+from .signature import default_times, heat_kernel_signature
+from .spectrum import laplacian_spectrum
+
+STAGES = ("reading", "cleaning", "laplacian", "eigensolve", "signature", "features", "storing")
+# fraction of the job's time each stage typically takes (measured at 20k points),
+# so that progress moves roughly linearly in time
+_STAGE_START = {"reading": 0.0, "cleaning": 0.03, "laplacian": 0.06, "eigensolve": 0.25,
+                "signature": 0.85, "features": 0.9, "storing": 0.95}
+
+Progress = Callable[[str, float], None]
+
+
+@dataclass(frozen=True)
+class AnalysisParams:
+    """Tunables of the pipeline; every field has a default that works untuned."""
+
+    method: str = "spcl"
+    n_eigenpairs: int = 100
+    n_scales: int = 100
+    times: tuple[float, ...] | None = None
+    n_neighbors: int = DEFAULT_AREA_NEIGHBORS
+    t: float | None = None
+    t_factor: float = DEFAULT_T_FACTOR
+    t_rule: str | None = None
+    kernel_radius: float = DEFAULT_KERNEL_RADIUS
+    normalization: str | None = None
+    hks_normalize: str | None = None
+    seed: int = 0
+    dedup_tolerance: float = 1e-6
+    remove_outliers: bool = False
+    voxel_size: float | None = None
+    max_points: int | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        if d["times"] is not None:
+            d["times"] = list(d["times"])
+        return d
+
+
+@dataclass
+class AnalysisResult:
+    """Everything the analysis produced.
+
+    Attributes
+    ----------
+    cloud : PointCloud
+        Cleaned, centred points and their input indices.
+    eigenvalues : ndarray of shape (k,)
+    eigenvectors : ndarray of shape (n, k)
+    mass : ndarray of shape (n,)
+    times : ndarray of shape (n_times,)
+    signature : ndarray of shape (n, n_times)
+    neighbors : ndarray of shape (n, k_nn)
+        The kNN graph that one-ring maxima are taken over.
+    maxima : ndarray of shape (m,)
+        One-ring maxima at the middle scale, by decreasing value.
+    diagnostics : dict
+        JSON-ready: spacing, t, area, components, residuals, warnings, timings.
+    """
+
+    cloud: PointCloud
+    eigenvalues: np.ndarray
+    eigenvectors: np.ndarray
+    mass: np.ndarray
+    times: np.ndarray
+    signature: np.ndarray
+    neighbors: np.ndarray
+    diagnostics: dict[str, Any] = field(default_factory=dict)
+
+
+def _noop(stage: str, fraction: float) -> None:
+    return None
+
+
+def analyze_cloud(cloud: PointCloud, params: AnalysisParams | None = None, *,
+                  progress: Progress = _noop) -> AnalysisResult:
+    """Run Laplacian, eigensolve and HKS on a cleaned cloud."""
+    p = params or AnalysisParams()
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    progress("laplacian", _STAGE_START["laplacian"])
+    op = estimate_operator(cloud.points, method=p.method,  # type: ignore[arg-type]
+                           n_neighbors=p.n_neighbors, t=p.t, t_factor=p.t_factor,
+                           t_rule=p.t_rule,  # type: ignore[arg-type]
+                           kernel_radius=p.kernel_radius,
+                           normalization=p.normalization)  # type: ignore[arg-type]
+    timings["laplacian"] = time.perf_counter() - t0
+    progress("eigensolve", _STAGE_START["eigensolve"])
+    t1 = time.perf_counter()
+    spec = laplacian_spectrum(op.L, op.M, n_eigenpairs=p.n_eigenpairs, seed=p.seed)
+    timings["eigensolve"] = time.perf_counter() - t1
+    progress("signature", _STAGE_START["signature"])
+    t2 = time.perf_counter()
+    times = (np.asarray(p.times, dtype=np.float64) if p.times is not None
+             else default_times(spec, p.n_scales))
+    sig = heat_kernel_signature(spec, times, normalize=p.hks_normalize)
+    timings["signature"] = time.perf_counter() - t2
+    progress("features", _STAGE_START["features"])
+    frames = local_frames(cloud.points, min(p.n_neighbors, 12))
+    warnings = [*cloud.warnings, *op.warnings, *spec.diagnostics.warnings]
+    diagnostics: dict[str, Any] = {
+        "spacing": op.spacing,
+        "t": op.t,
+        "method": op.method,
+        "area": op.total_area,
+        "components": spec.diagnostics.n_zero,
+        "max_residual": spec.diagnostics.max_residual,
+        "min_eigenvalue": spec.diagnostics.min_eigenvalue,
+        "solver": spec.diagnostics.solver,
+        "mean_degree": op.mean_degree,
+        "n_boundary_points": op.n_boundary,
+        "n_points_input": cloud.n_input,
+        "n_points": int(cloud.points.shape[0]),
+        "n_duplicates": cloud.n_duplicates,
+        "timings": timings,
+        "warnings": warnings,
+    }
+    return AnalysisResult(cloud=cloud, eigenvalues=spec.eigenvalues,
+                          eigenvectors=spec.eigenvectors, mass=spec.mass, times=times,
+                          signature=sig, neighbors=frames.neighbors, diagnostics=diagnostics)
+
+
+def analyze_points(points: np.ndarray, params: AnalysisParams | None = None, *,
+                   progress: Progress = _noop) -> AnalysisResult:
+    """Clean raw points, then :func:`analyze_cloud`."""
+    p = params or AnalysisParams()
+    progress("cleaning", _STAGE_START["cleaning"])
+    cloud = clean_points(points, dedup_tolerance=p.dedup_tolerance,
+                         remove_outliers=p.remove_outliers, voxel_size=p.voxel_size,
+                         min_points=max(30, p.n_neighbors + 1), max_points=p.max_points)
+    return analyze_cloud(cloud, p, progress=progress)
+
+
+def analyze_file(path: str, params: AnalysisParams | None = None, *,
+                 format: str | None = None, progress: Progress = _noop) -> AnalysisResult:
+    """Read a point-cloud file, then :func:`analyze_points` (input indices kept)."""
+    from .io import load_points
+
+    p = params or AnalysisParams()
+    progress("reading", _STAGE_START["reading"])
+    raw = load_points(path, format=format, max_points=p.max_points)
+    result = analyze_points(raw, p, progress=progress)
+    return result
+
+
+def middle_scale_maxima(result: AnalysisResult) -> np.ndarray:
+    """One-ring maxima at the middle default scale."""
+    col = result.signature.shape[1] // 2
+    return one_ring_maxima(result.signature[:, col], result.neighbors)

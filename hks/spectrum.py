@@ -1,0 +1,231 @@
+"""Eigenpairs of ``L phi = lambda M phi`` for a point-cloud Laplacian.
+
+The solver is shift-invert Lanczos (ARPACK through ``scipy.sparse.linalg.eigsh``)
+on the symmetric standard form ``S = M^-1/2 L M^-1/2`` (M is diagonal), with a
+shift slightly below zero so that ``L - sigma M`` is positive definite and can be
+factored by a sparse Cholesky (CHOLMOD) — much faster than SuperLU on these
+wide-stencil matrices.  Fallbacks, each tested: SuperLU shift-invert when
+CHOLMOD is unavailable or the matrix is not numerically PD, then LOBPCG.
+
+Determinism: the Lanczos start vector comes from a seeded generator, and each
+eigenvector's sign is fixed so that its largest-magnitude entry is positive.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse import linalg as sla
+
+from .errors import HKSError, SolverError
+
+try:  # CHOLMOD is optional at import time; the fallback is SuperLU
+    from sksparse.cholmod import CholmodError, CholmodNotPositiveDefiniteError
+    from sksparse.cholmod import cholesky as _cholmod_cholesky
+
+    HAVE_CHOLMOD = True
+except ImportError:  # pragma: no cover - exercised only without scikit-sparse
+    HAVE_CHOLMOD = False
+
+ZERO_TOL = 1e-6  # relative to lambda_max of the computed set: "near-zero" eigenvalue
+
+
+@dataclass(frozen=True)
+class SpectrumDiagnostics:
+    """Checks of a computed spectrum, reported with every job.
+
+    Attributes
+    ----------
+    max_residual : float
+        max_i ||L phi_i - lambda_i M phi_i||_M^-1 / max(lambda_i, 1), relative.
+    n_zero : int
+        Eigenvalues within ``ZERO_TOL * lambda_k`` of zero: one per connected component.
+    total_mass : float
+        Trace of M (the estimated surface area).
+    solver : str
+        Which solver produced the result.
+    seconds : float
+    warnings : list of str
+    """
+
+    max_residual: float
+    n_zero: int
+    total_mass: float
+    solver: str
+    seconds: float
+    min_eigenvalue: float
+    warnings: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "max_residual": self.max_residual,
+            "n_zero_eigenvalues": self.n_zero,
+            "total_mass": self.total_mass,
+            "solver": self.solver,
+            "seconds": self.seconds,
+            "min_eigenvalue": self.min_eigenvalue,
+            "warnings": list(self.warnings),
+        }
+
+
+@dataclass(frozen=True)
+class Spectrum:
+    """The k smallest eigenpairs.
+
+    Attributes
+    ----------
+    eigenvalues : ndarray of shape (k,)
+        Ascending, the near-zero ones clipped to exactly 0.
+    eigenvectors : ndarray of shape (n, k)
+        M-orthonormal: ``phi.T @ M @ phi = I``.
+    mass : ndarray of shape (n,)
+        Diagonal of M.
+    diagnostics : SpectrumDiagnostics
+    """
+
+    eigenvalues: np.ndarray
+    eigenvectors: np.ndarray
+    mass: np.ndarray
+    diagnostics: SpectrumDiagnostics
+
+
+def laplacian_spectrum(L: sparse.spmatrix, M: sparse.spmatrix | None = None, *,
+                       n_eigenpairs: int = 100, seed: int = 0,
+                       solver: str = "auto", tol: float = 0.0) -> Spectrum:
+    """Smallest ``n_eigenpairs`` eigenpairs of ``L phi = lambda M phi``.
+
+    Parameters
+    ----------
+    L : sparse matrix of shape (n, n)
+        Symmetric positive semi-definite.
+    M : sparse diagonal matrix of shape (n, n), optional
+        Mass matrix; identity if omitted.
+    n_eigenpairs : int
+        Number of eigenpairs k (capped at n - 1).
+    seed : int
+        Seeds the Lanczos start vector.
+    solver : {"auto", "cholmod", "superlu", "lobpcg"}
+    tol : float
+        ARPACK relative tolerance (0 = machine precision).
+    """
+    t0 = time.perf_counter()
+    L = sparse.csr_matrix(L, dtype=np.float64)
+    n = L.shape[0]
+    if L.shape != (n, n):
+        raise HKSError(f"L must be square, got {L.shape}")
+    m = np.ones(n) if M is None else np.asarray(sparse.csr_matrix(M).diagonal(), dtype=np.float64)
+    if np.any(~np.isfinite(m)) or np.any(m <= 0):
+        raise HKSError("the mass matrix must be diagonal with positive entries")
+    if np.any(~np.isfinite(L.data)):
+        raise HKSError("L contains NaN or Inf")
+    k = int(min(n_eigenpairs, n - 2))
+    if k < 1:
+        raise HKSError(f"cannot compute eigenpairs of a {n}x{n} matrix")
+    # symmetric standard form S = M^-1/2 L M^-1/2
+    dinv = 1.0 / np.sqrt(m)
+    S = sparse.diags(dinv) @ L @ sparse.diags(dinv)
+    S = ((S + S.T) * 0.5).tocsc()
+    # shift: below zero by a small fraction of the scale of the lowest modes;
+    # the Gershgorin bound sets the units (1/t for a Gaussian kernel).
+    scale = float(abs(S.diagonal()).max()) or 1.0
+    sigma = -1e-6 * scale
+    v0 = np.random.default_rng(seed).standard_normal(n)
+    order = {"auto": ["cholmod", "superlu", "lobpcg"], "cholmod": ["cholmod"],
+             "superlu": ["superlu"], "lobpcg": ["lobpcg"]}
+    if solver not in order:
+        raise HKSError(f"unknown solver {solver!r}")
+    attempts = [s for s in order[solver] if s != "cholmod" or HAVE_CHOLMOD]
+    errors: list[str] = []
+    for name in attempts:
+        try:
+            if name == "lobpcg":
+                vals, vecs = _lobpcg(S, k, seed)
+            else:
+                opinv = _shift_invert_operator(S, sigma, name)
+                vals, vecs = sla.eigsh(S, k=k, sigma=sigma, which="LM", OPinv=opinv, v0=v0,
+                                       tol=tol, maxiter=max(1000, 20 * k))
+            break
+        except (sla.ArpackNoConvergence, sla.ArpackError, RuntimeError, ValueError,
+                np.linalg.LinAlgError, *(_cholmod_errors())) as exc:
+            errors.append(f"{name}: {exc}")
+    else:
+        raise SolverError("the eigensolver failed: " + "; ".join(errors), errors=errors)
+    idx = np.argsort(vals, kind="stable")
+    vals = vals[idx]
+    phi = vecs[:, idx] * dinv[:, None]  # back to the generalised problem
+    # M-orthonormalise (ARPACK's vectors are orthonormal to ~1e-12 already)
+    norms = np.sqrt(np.einsum("ij,ij,i->j", phi, phi, m))
+    phi /= norms
+    _fix_signs(phi)
+    diag = _diagnostics(L, m, vals, phi, name, time.perf_counter() - t0, errors)
+    vals = np.where(np.abs(vals) <= ZERO_TOL * max(abs(vals[-1]), 1e-300), 0.0, vals)
+    return Spectrum(eigenvalues=vals, eigenvectors=phi, mass=m, diagnostics=diag)
+
+
+def _cholmod_errors() -> tuple[type[BaseException], ...]:
+    return (CholmodError, CholmodNotPositiveDefiniteError) if HAVE_CHOLMOD else ()
+
+
+def _shift_invert_operator(S: sparse.csc_matrix, sigma: float, name: str) -> sla.LinearOperator:
+    n = S.shape[0]
+    A = (S - sigma * sparse.identity(n, format="csc")).tocsc()
+    if name == "cholmod":
+        factor = _cholmod_cholesky(A)
+        solve = factor
+    else:
+        lu = sla.splu(A, permc_spec="COLAMD")
+        solve = lu.solve
+    return sla.LinearOperator((n, n), matvec=lambda x: solve(np.asarray(x, dtype=np.float64)),
+                              dtype=np.float64)
+
+
+def _lobpcg(S: sparse.csc_matrix, k: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """LOBPCG with a Jacobi preconditioner: slow but needs no factorisation."""
+    n = S.shape[0]
+    rng = np.random.default_rng(seed)
+    X = rng.standard_normal((n, k + max(5, k // 5)))
+    d = S.diagonal()
+    Minv = sparse.diags(1.0 / np.where(d > 0, d, 1.0))
+    vals, vecs = sla.lobpcg(S, X, M=Minv, largest=False, tol=1e-9, maxiter=2000)
+    idx = np.argsort(vals)[:k]
+    return vals[idx], vecs[:, idx]
+
+
+def _fix_signs(phi: np.ndarray) -> None:
+    """Make the largest-magnitude entry of each column positive (in place)."""
+    rows = np.argmax(np.abs(phi), axis=0)
+    signs = np.sign(phi[rows, np.arange(phi.shape[1])])
+    signs[signs == 0] = 1.0
+    phi *= signs
+
+
+def _diagnostics(L: sparse.csr_matrix, m: np.ndarray, vals: np.ndarray, phi: np.ndarray,
+                 solver: str, seconds: float, errors: list[str]) -> SpectrumDiagnostics:
+    R = L @ phi - phi * (m[:, None] * vals[None, :])
+    # residual in the M^-1 norm, relative to max(lambda, 1)
+    res = np.sqrt(np.einsum("ij,ij,i->j", R, R, 1.0 / m)) / np.maximum(np.abs(vals), 1.0)
+    lam_k = max(abs(vals[-1]), 1e-300)
+    n_zero = int(np.sum(np.abs(vals) <= ZERO_TOL * lam_k))
+    warnings = [f"fallback after {e}" for e in errors]
+    max_res = float(res.max()) if res.size else 0.0
+    if not np.all(np.isfinite(phi)):
+        raise SolverError("the eigenvectors contain NaN", partial=vals)
+    if max_res > 1e-6:
+        warnings.append(f"large eigen-residual {max_res:.2e}")
+    if vals[0] < -ZERO_TOL * lam_k:
+        warnings.append(f"negative eigenvalue {vals[0]:.3e}: the operator is not PSD")
+    if n_zero > 1:
+        warnings.append(f"{n_zero} near-zero eigenvalues: the cloud has {n_zero} "
+                        "connected components at this kernel width")
+    if n_zero == 0:
+        warnings.append("no zero eigenvalue: rows of L do not sum to zero")
+    return SpectrumDiagnostics(max_residual=max_res, n_zero=n_zero, total_mass=float(m.sum()),
+                               solver=solver, seconds=seconds, min_eigenvalue=float(vals[0]),
+                               warnings=warnings)
+
+
