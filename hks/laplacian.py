@@ -49,8 +49,13 @@ METHODS: tuple[str, ...] = ("pcl", "spcl", "spcl_average", "robust")
 
 # Defaults chosen by measurement on the sphere (see README, "Accuracy").
 DEFAULT_AREA_NEIGHBORS = 24
-DEFAULT_T_FACTOR = 1.0
-DEFAULT_KERNEL_RADIUS = 4.0  # in units of sigma = sqrt(2 t); DESIGN.md: ~4 sigma needed
+DEFAULT_T_FACTOR = 2.0
+# Gaussian truncation in units of sigma = sqrt(2 t).  With the flat-space
+# normalisation the kernel must reach ~4 sigma or every eigenvalue is biased low
+# (DESIGN.md); the moment normalisation is computed from the truncated kernel
+# itself, so 2 sigma suffices (sphere, 20k points, t = 2 eps^2: 0.54 % mean error
+# at 2 sigma / 50 neighbours a row, 0.43 % at 2.5 sigma / 79 a row).
+DEFAULT_KERNEL_RADIUS = {"moment": 2.0, "analytic": 4.0}
 MIN_POINTS = 30
 
 
@@ -120,7 +125,7 @@ def estimate_operator(
     t: float | None = None,
     t_factor: float = DEFAULT_T_FACTOR,
     t_rule: TimeRule | None = None,
-    kernel_radius: float = DEFAULT_KERNEL_RADIUS,
+    kernel_radius: float | None = None,
     normalization: Normalization | None = None,
 ) -> LaplacianOperator:
     """Build the point-cloud Laplacian of ``points``.
@@ -138,8 +143,9 @@ def estimate_operator(
     t_factor : float
         ``t = t_factor * eps^2`` when ``t_rule="factor"`` (the default rule).
     t_rule : {"factor", "absolute", "theory"}, optional
-    kernel_radius : float
-        Gaussian truncation radius in units of sigma = sqrt(2 t).
+    kernel_radius : float, optional
+        Gaussian truncation radius in units of sigma = sqrt(2 t); default 2 with
+        the moment normalisation, 4 with the analytic one.
     normalization : {"moment", "analytic"}, optional
         The factor S(eps) of the seed's eq. (2).  ``"analytic"`` is the
         flat-space 1/(4 pi t^2).  ``"moment"`` (default for ``"spcl"``) scales each
@@ -176,7 +182,13 @@ def estimate_operator(
     if method == "robust":
         return _robust(pts, n_neighbors, areas, spacing, int(boundary.sum()))
     tt = resolve_time(spacing, t=t, t_factor=t_factor, t_rule=rule)
-    radius = kernel_radius * math.sqrt(2.0 * tt)
+    norm = normalization or ("moment" if method == "spcl" else "analytic")
+    if norm not in ("moment", "analytic"):
+        raise HKSError(f"unknown normalization {norm!r}; use moment or analytic")
+    reach = DEFAULT_KERNEL_RADIUS[norm] if kernel_radius is None else float(kernel_radius)
+    if not reach > 0:
+        raise HKSError("kernel_radius must be positive", kernel_radius=kernel_radius)
+    radius = reach * math.sqrt(2.0 * tt)
     k_guess = int(math.ceil(1.3 * math.pi * radius**2 / max(np.median(areas), 1e-300))) + 8
     if k_guess > 5000:
         raise HKSError(
@@ -188,9 +200,6 @@ def estimate_operator(
     gauss = np.exp(-d2.data / (4.0 * tt)) / (4.0 * math.pi * tt * tt)
     rows = np.repeat(np.arange(n), np.diff(d2.indptr))
     mean_degree = float(d2.nnz / n)
-    norm = normalization or ("moment" if method == "spcl" else "analytic")
-    if norm not in ("moment", "analytic"):
-        raise HKSError(f"unknown normalization {norm!r}; use moment or analytic")
     if method == "spcl":
         w = areas[rows] * areas[d2.indices] * gauss
         if norm == "moment":

@@ -18,11 +18,12 @@ from .cleaning import PointCloud, clean_points
 from .features import one_ring_maxima
 from .laplacian import (
     DEFAULT_AREA_NEIGHBORS,
-    DEFAULT_KERNEL_RADIUS,
     DEFAULT_T_FACTOR,
     estimate_operator,
 )
+from .errors import HKSError
 from .neighbors import local_frames
+from .reduced_basis import partition_of_unity_basis
 from .signature import default_times, heat_kernel_signature
 from .spectrum import laplacian_spectrum
 
@@ -47,8 +48,10 @@ class AnalysisParams:
     t: float | None = None
     t_factor: float = DEFAULT_T_FACTOR
     t_rule: str | None = None
-    kernel_radius: float = DEFAULT_KERNEL_RADIUS
+    kernel_radius: float | None = None
     normalization: str | None = None
+    eigensolver: str = "auto"
+    n_centres: int | None = None
     hks_normalize: str | None = None
     seed: int = 0
     dedup_tolerance: float = 1e-6
@@ -94,6 +97,25 @@ class AnalysisResult:
     diagnostics: dict[str, Any] = field(default_factory=dict)
 
 
+# Reduced-basis eigensolve (hks.reduced_basis) above this many points per centre:
+# at 100k points, 2000 centres gave 0.11 % mean / 0.22 % max error on the sphere's
+# first 24 eigenvalues in 12.6 s, against 43 s for shift-invert on the full SPCL.
+CENTRES_PER_EIGENPAIR = 20
+REDUCED_MIN_POINTS_PER_CENTRE = 8
+
+
+def use_reduced_basis(n_points: int, params: AnalysisParams) -> bool:
+    """Whether the pipeline solves in the reduced basis (``eigensolver="auto"``)."""
+    if params.eigensolver == "exact":
+        return False
+    if params.eigensolver == "reduced":
+        return True
+    if params.eigensolver != "auto":
+        raise HKSError(f"unknown eigensolver {params.eigensolver!r}; use auto, exact or reduced")
+    n_centres = params.n_centres or CENTRES_PER_EIGENPAIR * params.n_eigenpairs
+    return n_points >= REDUCED_MIN_POINTS_PER_CENTRE * n_centres
+
+
 def _noop(stage: str, fraction: float) -> None:
     return None
 
@@ -113,7 +135,11 @@ def analyze_cloud(cloud: PointCloud, params: AnalysisParams | None = None, *,
     timings["laplacian"] = time.perf_counter() - t0
     progress("eigensolve", _STAGE_START["eigensolve"])
     t1 = time.perf_counter()
-    spec = laplacian_spectrum(op.L, op.M, n_eigenpairs=p.n_eigenpairs, seed=p.seed)
+    basis = None
+    if use_reduced_basis(cloud.points.shape[0], p):
+        n_centres = p.n_centres or CENTRES_PER_EIGENPAIR * p.n_eigenpairs
+        basis = partition_of_unity_basis(cloud.points, op.areas, n_centres=n_centres)
+    spec = laplacian_spectrum(op.L, op.M, n_eigenpairs=p.n_eigenpairs, seed=p.seed, basis=basis)
     timings["eigensolve"] = time.perf_counter() - t1
     progress("signature", _STAGE_START["signature"])
     t2 = time.perf_counter()

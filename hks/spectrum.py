@@ -13,7 +13,6 @@ eigenvector's sign is fixed so that its largest-magnitude entry is positive.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -42,7 +41,10 @@ class SpectrumDiagnostics:
     Attributes
     ----------
     max_residual : float
-        max_i ||L phi_i - lambda_i M phi_i||_M^-1 / max(lambda_i, 1), relative.
+        max_i ||A x_i - lambda_i B x_i|| / (max(lambda_i, 1) ||B x_i||) of the problem
+        solved (the reduced one when a basis is used).
+    full_residual : float
+        The same against the full operator (equals max_residual without a basis).
     n_zero : int
         Eigenvalues within ``ZERO_TOL * lambda_k`` of zero: one per connected component.
     total_mass : float
@@ -59,6 +61,7 @@ class SpectrumDiagnostics:
     solver: str
     seconds: float
     min_eigenvalue: float
+    full_residual: float = 0.0
     warnings: list[str] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
@@ -69,6 +72,7 @@ class SpectrumDiagnostics:
             "solver": self.solver,
             "seconds": self.seconds,
             "min_eigenvalue": self.min_eigenvalue,
+            "full_residual": self.full_residual,
             "warnings": list(self.warnings),
         }
 
@@ -95,8 +99,8 @@ class Spectrum:
 
 
 def laplacian_spectrum(L: sparse.spmatrix, M: sparse.spmatrix | None = None, *,
-                       n_eigenpairs: int = 100, seed: int = 0,
-                       solver: str = "auto", tol: float = 0.0) -> Spectrum:
+                       n_eigenpairs: int = 100, seed: int = 0, solver: str = "auto",
+                       tol: float = 0.0, basis: sparse.spmatrix | None = None) -> Spectrum:
     """Smallest ``n_eigenpairs`` eigenpairs of ``L phi = lambda M phi``.
 
     Parameters
@@ -106,12 +110,18 @@ def laplacian_spectrum(L: sparse.spmatrix, M: sparse.spmatrix | None = None, *,
     M : sparse diagonal matrix of shape (n, n), optional
         Mass matrix; identity if omitted.
     n_eigenpairs : int
-        Number of eigenpairs k (capped at n - 1).
+        Number of eigenpairs k (capped below the problem size).
     seed : int
         Seeds the Lanczos start vector.
     solver : {"auto", "cholmod", "superlu", "lobpcg"}
+        ``"auto"`` tries CHOLMOD, then SuperLU, then LOBPCG.
     tol : float
         ARPACK relative tolerance (0 = machine precision).
+    basis : sparse matrix of shape (n, r), optional
+        Solve in the span of its columns (Rayleigh-Ritz): eigenpairs of
+        ``U^T L U y = lambda U^T M U y``, returned as ``phi = U y``.  See
+        :mod:`hks.reduced_basis`.  The residuals in the diagnostics are then those
+        of the reduced problem; ``full_residual`` measures the approximation.
     """
     t0 = time.perf_counter()
     L = sparse.csr_matrix(L, dtype=np.float64)
@@ -123,75 +133,105 @@ def laplacian_spectrum(L: sparse.spmatrix, M: sparse.spmatrix | None = None, *,
         raise HKSError("the mass matrix must be diagonal with positive entries")
     if np.any(~np.isfinite(L.data)):
         raise HKSError("L contains NaN or Inf")
-    k = int(min(n_eigenpairs, n - 2))
-    if k < 1:
-        raise HKSError(f"cannot compute eigenpairs of a {n}x{n} matrix")
-    # symmetric standard form S = M^-1/2 L M^-1/2
-    dinv = 1.0 / np.sqrt(m)
-    S = sparse.diags(dinv) @ L @ sparse.diags(dinv)
-    S = ((S + S.T) * 0.5).tocsc()
-    # shift: below zero by a small fraction of the scale of the lowest modes;
-    # the Gershgorin bound sets the units (1/t for a Gaussian kernel).
-    scale = float(abs(S.diagonal()).max()) or 1.0
+    if solver not in _SOLVER_ORDER:
+        raise HKSError(f"unknown solver {solver!r}; use one of {', '.join(_SOLVER_ORDER)}")
+    if basis is None:
+        # symmetric standard form S = M^-1/2 L M^-1/2 (M is diagonal)
+        dinv = 1.0 / np.sqrt(m)
+        S = sparse.diags(dinv) @ L @ sparse.diags(dinv)
+        S = ((S + S.T) * 0.5).tocsc()
+        k = _cap_k(n_eigenpairs, n)
+        vals, vecs, name, errors = _solve(S, None, k, seed, solver, tol)
+        phi = vecs * dinv[:, None]
+    else:
+        U = sparse.csr_matrix(basis, dtype=np.float64)
+        if U.shape[0] != n:
+            raise HKSError(f"basis has {U.shape[0]} rows, the operator {n}")
+        Lr = (U.T @ (L @ U)).tocsc()
+        Mr = (U.T @ (sparse.diags(m) @ U)).tocsc()
+        Lr = ((Lr + Lr.T) * 0.5).tocsc()
+        Mr = ((Mr + Mr.T) * 0.5).tocsc()
+        k = _cap_k(n_eigenpairs, U.shape[1])
+        vals, y, name, errors = _solve(Lr, Mr, k, seed, solver, tol)
+        name = f"reduced[{U.shape[1]}]+{name}"
+        phi = U @ y
+        reduced_res = _residuals(Lr, Mr, vals, y)
+    idx = np.argsort(vals, kind="stable")
+    vals = vals[idx]
+    phi = np.ascontiguousarray(phi[:, idx])
+    # M-orthonormalise (the solver's vectors are orthonormal to ~1e-12 already)
+    norms = np.sqrt(np.einsum("ij,ij,i->j", phi, phi, m))
+    phi /= norms
+    _fix_signs(phi)
+    full_res = _residuals(L, sparse.diags(m), vals, phi)
+    res = full_res if basis is None else reduced_res[idx]
+    diag = _diagnostics(m, vals, phi, res, full_res, name, time.perf_counter() - t0, errors)
+    vals = np.where(np.abs(vals) <= ZERO_TOL * max(abs(vals[-1]), 1e-300), 0.0, vals)
+    return Spectrum(eigenvalues=vals, eigenvectors=phi, mass=m, diagnostics=diag)
+
+
+_SOLVER_ORDER = {"auto": ["cholmod", "superlu", "lobpcg"], "cholmod": ["cholmod"],
+                 "superlu": ["superlu"], "lobpcg": ["lobpcg"]}
+
+
+def _cap_k(k: int, size: int) -> int:
+    kk = int(min(k, size - 2))
+    if kk < 1:
+        raise HKSError(f"cannot compute eigenpairs of a problem of size {size}")
+    return kk
+
+
+def _solve(A: sparse.csc_matrix, B: sparse.csc_matrix | None, k: int, seed: int, solver: str,
+           tol: float) -> tuple[np.ndarray, np.ndarray, str, list[str]]:
+    """k smallest eigenpairs of A x = lambda B x (B = I if None), with fallbacks."""
+    n = A.shape[0]
+    Bm = sparse.identity(n, format="csc") if B is None else B
+    # shift just below zero so that A - sigma B is positive definite; the
+    # diagonal sets the units (1/t for a Gaussian kernel)
+    scale = float(np.max(np.abs(A.diagonal()) / np.maximum(Bm.diagonal(), 1e-300))) or 1.0
     sigma = -1e-6 * scale
     v0 = np.random.default_rng(seed).standard_normal(n)
-    order = {"auto": ["cholmod", "superlu", "lobpcg"], "cholmod": ["cholmod"],
-             "superlu": ["superlu"], "lobpcg": ["lobpcg"]}
-    if solver not in order:
-        raise HKSError(f"unknown solver {solver!r}")
-    attempts = [s for s in order[solver] if s != "cholmod" or HAVE_CHOLMOD]
+    attempts = [s for s in _SOLVER_ORDER[solver] if s != "cholmod" or HAVE_CHOLMOD]
     errors: list[str] = []
     for name in attempts:
         try:
             if name == "lobpcg":
-                vals, vecs = _lobpcg(S, k, seed)
+                vals, vecs = _lobpcg(A, B, k, seed)
             else:
-                opinv = _shift_invert_operator(S, sigma, name)
-                vals, vecs = sla.eigsh(S, k=k, sigma=sigma, which="LM", OPinv=opinv, v0=v0,
-                                       tol=tol, maxiter=max(1000, 20 * k))
-            break
+                opinv = _shift_invert_operator((A - sigma * Bm).tocsc(), name)
+                vals, vecs = sla.eigsh(A, k=k, M=B, sigma=sigma, which="LM", OPinv=opinv,
+                                       v0=v0, tol=tol, maxiter=max(1000, 20 * k))
+            return vals, vecs, name, errors
         except (sla.ArpackNoConvergence, sla.ArpackError, RuntimeError, ValueError,
                 np.linalg.LinAlgError, *(_cholmod_errors())) as exc:
             errors.append(f"{name}: {exc}")
-    else:
-        raise SolverError("the eigensolver failed: " + "; ".join(errors), errors=errors)
-    idx = np.argsort(vals, kind="stable")
-    vals = vals[idx]
-    phi = vecs[:, idx] * dinv[:, None]  # back to the generalised problem
-    # M-orthonormalise (ARPACK's vectors are orthonormal to ~1e-12 already)
-    norms = np.sqrt(np.einsum("ij,ij,i->j", phi, phi, m))
-    phi /= norms
-    _fix_signs(phi)
-    diag = _diagnostics(L, m, vals, phi, name, time.perf_counter() - t0, errors)
-    vals = np.where(np.abs(vals) <= ZERO_TOL * max(abs(vals[-1]), 1e-300), 0.0, vals)
-    return Spectrum(eigenvalues=vals, eigenvectors=phi, mass=m, diagnostics=diag)
+    raise SolverError("the eigensolver failed: " + "; ".join(errors), errors=errors)
 
 
 def _cholmod_errors() -> tuple[type[BaseException], ...]:
     return (CholmodError, CholmodNotPositiveDefiniteError) if HAVE_CHOLMOD else ()
 
 
-def _shift_invert_operator(S: sparse.csc_matrix, sigma: float, name: str) -> sla.LinearOperator:
-    n = S.shape[0]
-    A = (S - sigma * sparse.identity(n, format="csc")).tocsc()
+def _shift_invert_operator(A: sparse.csc_matrix, name: str) -> sla.LinearOperator:
+    """``x -> A^-1 x`` for the shifted, positive definite ``A``."""
+    n = A.shape[0]
     if name == "cholmod":
-        factor = _cholmod_cholesky(A)
-        solve = factor
+        solve = _cholmod_cholesky(A)
     else:
-        lu = sla.splu(A, permc_spec="COLAMD")
-        solve = lu.solve
+        solve = sla.splu(A, permc_spec="COLAMD").solve
     return sla.LinearOperator((n, n), matvec=lambda x: solve(np.asarray(x, dtype=np.float64)),
                               dtype=np.float64)
 
 
-def _lobpcg(S: sparse.csc_matrix, k: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """LOBPCG with a Jacobi preconditioner: slow but needs no factorisation."""
-    n = S.shape[0]
+def _lobpcg(A: sparse.csc_matrix, B: sparse.csc_matrix | None, k: int,
+            seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """LOBPCG with a Jacobi preconditioner: slow, but needs no factorisation."""
+    n = A.shape[0]
     rng = np.random.default_rng(seed)
-    X = rng.standard_normal((n, k + max(5, k // 5)))
-    d = S.diagonal()
+    X = rng.standard_normal((n, min(n - 1, k + max(5, k // 5))))
+    d = A.diagonal()
     Minv = sparse.diags(1.0 / np.where(d > 0, d, 1.0))
-    vals, vecs = sla.lobpcg(S, X, M=Minv, largest=False, tol=1e-9, maxiter=2000)
+    vals, vecs = sla.lobpcg(A, X, B=B, M=Minv, largest=False, tol=1e-9, maxiter=2000)
     idx = np.argsort(vals)[:k]
     return vals[idx], vecs[:, idx]
 
@@ -204,17 +244,23 @@ def _fix_signs(phi: np.ndarray) -> None:
     phi *= signs
 
 
-def _diagnostics(L: sparse.csr_matrix, m: np.ndarray, vals: np.ndarray, phi: np.ndarray,
-                 solver: str, seconds: float, errors: list[str]) -> SpectrumDiagnostics:
-    R = L @ phi - phi * (m[:, None] * vals[None, :])
-    # residual in the M^-1 norm, relative to max(lambda, 1)
-    res = np.sqrt(np.einsum("ij,ij,i->j", R, R, 1.0 / m)) / np.maximum(np.abs(vals), 1.0)
+def _residuals(A: sparse.spmatrix, B: sparse.spmatrix, vals: np.ndarray,
+               vecs: np.ndarray) -> np.ndarray:
+    """||A x - lambda B x|| / (max(lambda, 1) ||B x||) for every pair."""
+    R = A @ vecs - (B @ vecs) * vals[None, :]
+    bx = np.linalg.norm(B @ vecs, axis=0)
+    return np.linalg.norm(R, axis=0) / (np.maximum(np.abs(vals), 1.0) * np.maximum(bx, 1e-300))
+
+
+def _diagnostics(m: np.ndarray, vals: np.ndarray, phi: np.ndarray, res: np.ndarray,
+                 full_res: np.ndarray, solver: str, seconds: float,
+                 errors: list[str]) -> SpectrumDiagnostics:
     lam_k = max(abs(vals[-1]), 1e-300)
     n_zero = int(np.sum(np.abs(vals) <= ZERO_TOL * lam_k))
     warnings = [f"fallback after {e}" for e in errors]
     max_res = float(res.max()) if res.size else 0.0
-    if not np.all(np.isfinite(phi)):
-        raise SolverError("the eigenvectors contain NaN", partial=vals)
+    if not np.all(np.isfinite(phi)) or not np.all(np.isfinite(vals)):
+        raise SolverError("the eigenpairs contain NaN", partial=vals)
     if max_res > 1e-6:
         warnings.append(f"large eigen-residual {max_res:.2e}")
     if vals[0] < -ZERO_TOL * lam_k:
@@ -226,6 +272,5 @@ def _diagnostics(L: sparse.csr_matrix, m: np.ndarray, vals: np.ndarray, phi: np.
         warnings.append("no zero eigenvalue: rows of L do not sum to zero")
     return SpectrumDiagnostics(max_residual=max_res, n_zero=n_zero, total_mass=float(m.sum()),
                                solver=solver, seconds=seconds, min_eigenvalue=float(vals[0]),
+                               full_residual=float(full_res.max()) if full_res.size else 0.0,
                                warnings=warnings)
-
-

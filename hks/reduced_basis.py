@@ -1,0 +1,122 @@
+"""A small, smooth basis for the low eigenpairs of large clouds.
+
+Shift-invert Lanczos on the full SPCL needs a Cholesky factor of an n x n
+matrix with ~50 non-zeros a row: 9 s and 31 M factor entries at 100k points,
+and ~300 solves for 100 eigenpairs.  The low eigenfunctions are smooth, so we
+solve instead in the span of a partition-of-unity basis with linear
+enrichment (after Nasikun, Brandt & Hildebrandt 2018, "Fast approximation of
+Laplace-Beltrami eigenproblems"): m centres chosen by farthest-point sampling,
+each with a compactly supported weight ``(1 - (d/rho)^2)^3`` normalised to a
+partition of unity, times the functions ``1, u, v`` of the centre's tangent
+coordinates.  The Galerkin (Rayleigh-Ritz) projection ``U^T L U``,
+``U^T M U`` of the *same* operator is then solved exactly; its eigenvalues are
+upper bounds of the operator's, and the lifted eigenvectors ``U y`` are
+exactly M-orthonormal.
+
+Farthest-point sampling from the point farthest from the centroid depends only
+on distances, so the basis (and the result) does not depend on the pose or on
+the order of the points, except at exact distance ties.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from scipy import sparse
+from scipy.spatial import cKDTree
+
+from .errors import HKSError
+from .neighbors import local_frames
+
+DEFAULT_SUPPORT = 2.0  # support radius in units of the centre spacing: ~12 centres per point
+
+
+@njit(cache=True)
+def farthest_point_sampling(points: np.ndarray, m: int, start: int) -> np.ndarray:
+    """Indices of ``m`` points chosen greedily, each farthest from those before.
+
+    Ties go to the lowest index, so the result is deterministic.
+    """
+    n = points.shape[0]
+    dmin = np.full(n, np.inf)
+    out = np.empty(m, dtype=np.int64)
+    cur = start
+    for i in range(m):
+        out[i] = cur
+        best = -1.0
+        bi = 0
+        px = points[cur, 0]
+        py = points[cur, 1]
+        pz = points[cur, 2]
+        for j in range(n):
+            dx = points[j, 0] - px
+            dy = points[j, 1] - py
+            dz = points[j, 2] - pz
+            dd = dx * dx + dy * dy + dz * dz
+            if dd < dmin[j]:
+                dmin[j] = dd
+            if dmin[j] > best:
+                best = dmin[j]
+                bi = j
+        cur = bi
+    return out
+
+
+def partition_of_unity_basis(points: np.ndarray, areas: np.ndarray, *, n_centres: int,
+                             support: float = DEFAULT_SUPPORT) -> sparse.csr_matrix:
+    """Sparse basis ``U`` of shape (n, 3 m) for Rayleigh-Ritz.
+
+    Parameters
+    ----------
+    points : ndarray of shape (n, 3)
+    areas : ndarray of shape (n,)
+        Point areas (their sum sets the centre spacing).
+    n_centres : int
+        m, the number of centres.
+    support : float
+        Support radius of each centre's weight, in units of the centre spacing
+        ``sqrt(area / m)``.
+
+    Returns
+    -------
+    U : scipy.sparse.csr_matrix of shape (n, 3 * m)
+    """
+    n = points.shape[0]
+    m = int(min(n_centres, n))
+    if m < 4:
+        raise HKSError("the reduced basis needs at least 4 centres")
+    start = int(np.argmax(np.einsum("ij,ij->i", points - points.mean(axis=0),
+                                    points - points.mean(axis=0))))
+    centres = farthest_point_sampling(np.ascontiguousarray(points), m, start)
+    cpts = points[centres]
+    frames = local_frames(cpts, min(12, m - 1))
+    rho = support * math.sqrt(float(areas.sum()) / m)
+    k = min(m, int(math.ceil(4.0 * support * support)) + 12)
+    tree = cKDTree(cpts)
+    # grow the support where a point is covered by fewer than 3 centres (thin
+    # parts, sparse regions): linear reproduction needs 3
+    dist, idx = tree.query(points, k=k, distance_upper_bound=rho, workers=-1)
+    covered = np.isfinite(dist).sum(axis=1)
+    scale = np.ones(n)
+    low = covered < 3
+    if low.any():
+        d3, _ = tree.query(points[low], k=min(3, m), workers=-1)
+        scale[low] = 1.5 * d3[:, -1] / rho
+        dist[low], idx[low] = tree.query(points[low], k=k, workers=-1)
+    ok = np.isfinite(dist) & (dist < rho * scale[:, None])
+    r = np.where(ok, dist, 0.0) / (rho * scale[:, None])
+    w = np.where(ok, (1.0 - r * r) ** 3, 0.0)
+    psi = w / w.sum(axis=1, keepdims=True)
+    ic = np.where(ok, idx, 0)
+    diff = points[:, None, :] - cpts[ic]
+    u = np.einsum("nkj,nkj->nk", diff, frames.e1[ic]) / rho
+    v = np.einsum("nkj,nkj->nk", diff, frames.e2[ic]) / rho
+    rows = np.broadcast_to(np.arange(n)[:, None, None], (n, k, 3))
+    cols = np.stack([3 * ic, 3 * ic + 1, 3 * ic + 2], axis=-1)
+    vals = np.stack([psi, psi * u, psi * v], axis=-1)
+    mask = np.broadcast_to(ok[:, :, None], (n, k, 3))
+    U = sparse.csr_matrix((vals[mask], (rows[mask], cols[mask])), shape=(n, 3 * m))
+    U.sort_indices()
+    return U

@@ -1,0 +1,107 @@
+"""Spectrum of the SPCL against the unit sphere's l(l+1) and other ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import sparse
+
+from hks import (
+    AnalysisParams,
+    analyze_points,
+    estimate_operator,
+    laplacian_spectrum,
+    shapes,
+)
+from hks.reduced_basis import partition_of_unity_basis
+from hks.shapes import SPHERE_EIGENVALUES
+
+FIRST_24 = SPHERE_EIGENVALUES[1:25]  # l = 1..4
+
+
+def _errors(eigenvalues: np.ndarray) -> np.ndarray:
+    nonzero = eigenvalues[eigenvalues > 0][:24]
+    return np.abs(nonzero - FIRST_24) / FIRST_24
+
+
+@pytest.mark.parametrize(
+    "n", [20000, pytest.param(100000, marks=pytest.mark.slow)], ids=["20k", "100k"]
+)
+def test_sphere_eigenvalues(sphere_analysis, n):
+    res = sphere_analysis(n)
+    err = _errors(res.eigenvalues)
+    assert err.size == 24
+    assert err.mean() < 0.01, f"mean error {err.mean():.4f}"
+    assert err.max() < 0.02, f"max error {err.max():.4f}"
+    assert res.diagnostics["components"] == 1
+    assert res.eigenvalues[0] == 0.0
+
+
+def test_eigenvectors_are_m_orthonormal(sphere_analysis):
+    res = sphere_analysis(20000)
+    phi, m = res.eigenvectors, res.mass
+    gram = phi.T @ (phi * m[:, None])
+    assert np.abs(gram - np.eye(gram.shape[0])).max() < 1e-8
+
+
+def test_exact_solver_residuals_and_signs():
+    op = estimate_operator(shapes.sphere(3000, seed=5))
+    spec = laplacian_spectrum(op.L, op.M, n_eigenpairs=40, seed=0)
+    assert spec.diagnostics.max_residual < 1e-8
+    assert spec.diagnostics.solver == "cholmod"
+    # sign convention: the largest-magnitude entry of every eigenvector is positive
+    phi = spec.eigenvectors
+    assert np.all(phi[np.argmax(np.abs(phi), axis=0), np.arange(phi.shape[1])] > 0)
+    assert spec.diagnostics.total_mass == pytest.approx(op.total_area)
+
+
+@pytest.mark.parametrize("solver", ["superlu", "lobpcg"])
+def test_fallback_solvers_agree_with_cholmod(solver):
+    op = estimate_operator(shapes.sphere(1500, seed=6))
+    ref = laplacian_spectrum(op.L, op.M, n_eigenpairs=16, solver="cholmod")
+    alt = laplacian_spectrum(op.L, op.M, n_eigenpairs=16, solver=solver)
+    assert alt.diagnostics.solver == solver
+    np.testing.assert_allclose(alt.eigenvalues[1:], ref.eigenvalues[1:], rtol=1e-6)
+
+
+def test_reduced_basis_close_to_exact():
+    pts = shapes.sphere(8000, seed=7)
+    op = estimate_operator(pts)
+    exact = laplacian_spectrum(op.L, op.M, n_eigenpairs=30)
+    U = partition_of_unity_basis(pts, op.areas, n_centres=600)
+    red = laplacian_spectrum(op.L, op.M, n_eigenpairs=30, basis=U)
+    # Ritz values are upper bounds of the operator's eigenvalues
+    assert np.all(red.eigenvalues[1:] >= exact.eigenvalues[1:] * (1 - 1e-9))
+    rel = (red.eigenvalues[1:25] - exact.eigenvalues[1:25]) / exact.eigenvalues[1:25]
+    assert rel.max() < 0.01
+    gram = red.eigenvectors.T @ (red.eigenvectors * red.mass[:, None])
+    assert np.abs(gram - np.eye(30)).max() < 1e-8
+    assert red.diagnostics.solver.startswith("reduced[1800]")
+
+
+def test_two_disjoint_spheres_have_two_zero_eigenvalues():
+    a = shapes.sphere(2000, seed=8)
+    b = shapes.sphere(2000, seed=9) + np.array([5.0, 0.0, 0.0])
+    res = analyze_points(np.vstack([a, b]), AnalysisParams(n_eigenpairs=20))
+    assert res.diagnostics["components"] == 2
+    assert np.count_nonzero(res.eigenvalues == 0.0) == 2
+    assert res.eigenvalues[2] > 0.5
+    assert any("2 near-zero eigenvalues" in w for w in res.diagnostics["warnings"])
+
+
+def test_scaling_scales_eigenvalues():
+    pts = shapes.sphere(3000, seed=10)
+    base = analyze_points(pts, AnalysisParams(n_eigenpairs=30))
+    s = 7.5
+    scaled = analyze_points(pts * s, AnalysisParams(n_eigenpairs=30))
+    np.testing.assert_allclose(scaled.eigenvalues[1:] * s**2, base.eigenvalues[1:], rtol=1e-7)
+
+
+def test_identity_mass_and_bad_mass():
+    L = sparse.csr_matrix(np.array([[1.0, -1.0, 0, 0], [-1.0, 2.0, -1.0, 0],
+                                    [0, -1.0, 2.0, -1.0], [0, 0, -1.0, 1.0]]))
+    spec = laplacian_spectrum(L, None, n_eigenpairs=2)
+    path = 2 - 2 * np.cos(np.pi * np.arange(4) / 4)  # path graph eigenvalues
+    np.testing.assert_allclose(spec.eigenvalues, path[:2], atol=1e-12)
+    with pytest.raises(Exception, match="mass"):
+        laplacian_spectrum(L, sparse.diags([1.0, 0.0, 1.0, 1.0]), n_eigenpairs=2)
