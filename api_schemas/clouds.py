@@ -1,0 +1,79 @@
+"""Clouds: an uploaded point cloud and the summary of its analysis."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from .jobs import JobStatus
+from .params import AnalysisParams
+
+
+class CloudCreated(BaseModel):
+    """Answer to an upload: where to poll (also in the ``Location`` header)."""
+
+    cloud_id: str
+    job_id: str
+    status: JobStatus
+
+
+class BBox(BaseModel):
+    """Axis-aligned bounds of the cleaned points, in the client's coordinates."""
+
+    min: tuple[float, float, float]
+    max: tuple[float, float, float]
+
+
+class Diagnostics(BaseModel):
+    """Run-time checks of the analysis (the core may add fields; they pass through)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    area: float | None = Field(default=None, description="Total mass: should be the surface area.")
+    components: int | None = Field(default=None, description="Near-zero eigenvalues = components.")
+    max_residual: float | None = Field(default=None, description="max ||L phi - lambda M phi||.")
+    warnings: list[str] = Field(default_factory=list)
+
+
+class CloudSummary(BaseModel):
+    """One row of the cloud list."""
+
+    cloud_id: str
+    name: str | None
+    status: JobStatus
+    job_id: str
+    created_at: datetime
+    n_points: int | None = None
+
+
+class CloudList(BaseModel):
+    data: list[CloudSummary]
+    next_cursor: str | None = Field(default=None, description="Pass as ?cursor= for the next page.")
+
+
+class Cloud(BaseModel):
+    """Metadata of one cloud; the analysis fields are null until its job succeeded."""
+
+    cloud_id: str
+    name: str | None
+    status: JobStatus
+    job_id: str
+    created_at: datetime
+    format: str
+    size_bytes: int
+    params: AnalysisParams
+    n_points_input: int | None = None
+    n_points: int | None = None
+    bbox: BBox | None = None
+    offset: tuple[float, float, float] | None = Field(
+        default=None, description="Centre subtracted before the analysis (points + offset = input)."
+    )
+    spacing: float | None = Field(default=None, description="Sampling size epsilon.")
+    eigenvalues: list[float] | None = None
+    times: list[float] | None = None
+    diagnostics: Diagnostics | None = None
+    extra: dict[str, Any] = Field(
+        default_factory=dict, description="Further summaries (e.g. maxima counts)."
+    )

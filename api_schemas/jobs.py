@@ -1,0 +1,53 @@
+"""Jobs: one analysis of one uploaded cloud."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from enum import StrEnum
+
+from pydantic import BaseModel, Field
+
+
+class JobStatus(StrEnum):
+    """Life of a job: queued -> running -> succeeded | failed | canceled.
+
+    A retried job goes from running back to queued; ``attempts`` counts runs.
+    """
+
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELED = "canceled"
+
+
+TERMINAL_STATUSES = frozenset({JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELED})
+
+#: stages a running job reports, in order (the pipeline's, plus the worker's storing)
+STAGES = ("reading", "cleaning", "laplacian", "eigensolve", "signature", "features", "storing")
+
+
+class JobError(BaseModel):
+    """Why a job failed: a machine-readable ``code`` and a sentence for people."""
+
+    code: str = Field(examples=["too_few_points"])
+    detail: str
+
+
+class Job(BaseModel):
+    job_id: str
+    cloud_id: str
+    status: JobStatus
+    stage: str | None = Field(default=None, description="One of the stages while running.")
+    progress: float = Field(default=0.0, ge=0.0, le=1.0)
+    error: JobError | None = Field(
+        default=None,
+        description="Set when failed; while a retry is queued, the error of the last attempt.",
+    )
+    attempts: int = Field(default=0, ge=0, description="Runs started so far (retries included).")
+    created_at: datetime
+    started_at: datetime | None = None
+    finished_at: datetime | None = None
+    worker: str | None = Field(
+        default=None, description="Name of the worker that ran the last attempt."
+    )

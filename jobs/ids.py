@@ -1,0 +1,31 @@
+"""Identifiers: a kind prefix, 12 hex digits of milliseconds, 10 random hex digits.
+
+Time first, fixed width, so that sorting ids sorts by creation (the cloud index
+and its cursors rely on it) and ids made in the same millisecond still differ.
+"""
+
+from __future__ import annotations
+
+import re
+import secrets
+import time
+
+_ID = re.compile(r"^(cld|job)_[0-9a-f]{22}$")
+
+
+def new_id(kind: str) -> str:
+    return f"{kind}_{int(time.time() * 1000):012x}{secrets.token_hex(5)}"
+
+
+def new_cloud_id() -> str:
+    return new_id("cld")
+
+
+def new_job_id() -> str:
+    return new_id("job")
+
+
+def is_valid(value: str, kind: str) -> bool:
+    """True when ``value`` is an id of ``kind`` ("cld" or "job")."""
+    m = _ID.match(value)
+    return m is not None and m.group(1) == kind

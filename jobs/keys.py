@@ -1,0 +1,36 @@
+"""Every Redis key hks-service writes, in one place.
+
+RQ keeps its own keys under ``rq:`` (queue, registries, job hashes); we only
+name the queue.  Everything of ours lives under ``hks:``.
+"""
+
+from __future__ import annotations
+
+PREFIX = "hks"
+
+#: the RQ queue analysis jobs go through
+QUEUE = "hks-analysis"
+
+#: sorted set of all cloud ids, every score 0: ids are time-ordered, so the
+#: lexicographic order is the creation order and a cursor is just the last id
+CLOUD_INDEX = f"{PREFIX}:clouds"
+
+
+def job(job_id: str) -> str:
+    """Hash: the job record (status, stage, progress, attempts, error, times)."""
+    return f"{PREFIX}:job:{job_id}"
+
+
+def cloud(cloud_id: str) -> str:
+    """Hash: the cloud record (name, upload, params, summary of the analysis)."""
+    return f"{PREFIX}:cloud:{cloud_id}"
+
+
+def idempotency(digest: str) -> str:
+    """String: JSON {cloud_id, job_id, sha256} of the first request with that key."""
+    return f"{PREFIX}:idem:{digest}"
+
+
+#: key probed by /readyz to prove Redis accepts writes (noeviction + maxmemory
+#: can make a reachable Redis refuse them)
+READY_PROBE = f"{PREFIX}:ready-probe"

@@ -1,0 +1,260 @@
+"""Job and cloud records in Redis.
+
+A job record is a hash of plain strings (``""`` stands for null); every change
+of ``status`` goes through one Lua script that checks the current status first,
+so that the service (cancel), the work-horse (progress, result) and the
+worker's failure hooks can race without ever moving a job out of a terminal
+state or recreating a record that a delete removed.
+
+The cloud index is a sorted set with all scores 0 over time-ordered ids: a page
+is one ``ZRANGE ... BYLEX REV LIMIT``, and the cursor is the last id returned,
+so pages stay stable while clouds are added or deleted.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+from redis import Redis
+from redis.client import Pipeline
+
+from api_schemas.jobs import JobStatus
+
+from . import keys
+
+# KEYS[1] job hash, KEYS[2] (optional) another hash written in the same step.
+# ARGV[1] allowed current statuses, comma-separated; ARGV[2] a field to HINCRBY
+# by one ("" for none); ARGV[3] n = number of job field/value pairs that follow;
+# then n pairs for KEYS[1], then pairs for KEYS[2] (only if it exists).
+_TRANSITION = """
+local cur = redis.call('HGET', KEYS[1], 'status')
+if not cur then return 0 end
+local ok = false
+for s in string.gmatch(ARGV[1], '[^,]+') do
+  if s == cur then ok = true end
+end
+if not ok then return 0 end
+if ARGV[2] ~= '' then redis.call('HINCRBY', KEYS[1], ARGV[2], 1) end
+local n = tonumber(ARGV[3])
+if n > 0 then redis.call('HSET', KEYS[1], unpack(ARGV, 4, 3 + 2 * n)) end
+if #KEYS > 1 and #ARGV > 3 + 2 * n and redis.call('EXISTS', KEYS[2]) == 1 then
+  redis.call('HSET', KEYS[2], unpack(ARGV, 4 + 2 * n))
+end
+return 1
+"""
+
+
+def now_iso() -> str:
+    return datetime.now(UTC).isoformat(timespec="milliseconds")
+
+
+def _s(v: bytes | str | None) -> str:
+    if v is None:
+        return ""
+    return v.decode() if isinstance(v, bytes) else v
+
+
+def _encode(fields: Mapping[str, Any]) -> list[str]:
+    out: list[str] = []
+    for k, v in fields.items():
+        out += [k, "" if v is None else str(v)]
+    return out
+
+
+@dataclass(frozen=True)
+class JobRecord:
+    job_id: str
+    cloud_id: str
+    status: JobStatus
+    stage: str | None
+    progress: float
+    error_code: str | None
+    error_detail: str | None
+    attempts: int
+    created_at: str
+    started_at: str | None
+    finished_at: str | None
+    worker: str | None
+
+    @property
+    def terminal(self) -> bool:
+        return self.status in (JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELED)
+
+    @classmethod
+    def from_hash(cls, h: Mapping[str, str]) -> JobRecord:
+        def opt(k: str) -> str | None:
+            return h.get(k) or None
+
+        return cls(
+            job_id=h["job_id"],
+            cloud_id=h["cloud_id"],
+            status=JobStatus(h["status"]),
+            stage=opt("stage"),
+            progress=float(h.get("progress") or 0.0),
+            error_code=opt("error_code"),
+            error_detail=opt("error_detail"),
+            attempts=int(h.get("attempts") or 0),
+            created_at=h["created_at"],
+            started_at=opt("started_at"),
+            finished_at=opt("finished_at"),
+            worker=opt("worker"),
+        )
+
+
+@dataclass(frozen=True)
+class CloudRecord:
+    cloud_id: str
+    job_id: str
+    name: str | None
+    created_at: str
+    filename: str | None
+    format: str
+    size_bytes: int
+    sha256: str
+    params: dict[str, Any]
+    summary: dict[str, Any] | None = None
+    idempotency_key: str | None = None
+
+    @classmethod
+    def from_hash(cls, h: Mapping[str, str]) -> CloudRecord:
+        return cls(
+            cloud_id=h["cloud_id"],
+            job_id=h["job_id"],
+            name=h.get("name") or None,
+            created_at=h["created_at"],
+            filename=h.get("filename") or None,
+            format=h["format"],
+            size_bytes=int(h["size_bytes"]),
+            sha256=h["sha256"],
+            params=json.loads(h["params"]),
+            summary=json.loads(h["summary"]) if h.get("summary") else None,
+            idempotency_key=h.get("idempotency_key") or None,
+        )
+
+    def to_hash(self) -> dict[str, str]:
+        d: dict[str, Any] = {
+            "cloud_id": self.cloud_id,
+            "job_id": self.job_id,
+            "name": self.name,
+            "created_at": self.created_at,
+            "filename": self.filename,
+            "format": self.format,
+            "size_bytes": self.size_bytes,
+            "sha256": self.sha256,
+            "params": json.dumps(self.params),
+            "summary": json.dumps(self.summary) if self.summary is not None else None,
+            "idempotency_key": self.idempotency_key,
+        }
+        return {k: "" if v is None else str(v) for k, v in d.items()}
+
+
+class Records:
+    """Reads and writes job and cloud records; one instance per Redis client."""
+
+    def __init__(self, redis: Redis) -> None:
+        self.redis = redis
+        self._transition = redis.register_script(_TRANSITION)
+
+    # -- creation and reads -------------------------------------------------
+    def add(self, cloud: CloudRecord, pipe: Pipeline) -> None:
+        """Queue the commands creating a cloud, its job (queued) and its index entry."""
+        pipe.hset(keys.cloud(cloud.cloud_id), mapping=cloud.to_hash())  # type: ignore[arg-type]
+        job = {
+            "job_id": cloud.job_id,
+            "cloud_id": cloud.cloud_id,
+            "status": JobStatus.QUEUED.value,
+            "progress": "0",
+            "attempts": "0",
+            "created_at": cloud.created_at,
+        }
+        pipe.hset(keys.job(cloud.job_id), mapping=job)  # type: ignore[arg-type]
+        pipe.zadd(keys.CLOUD_INDEX, {cloud.cloud_id: 0})
+
+    def get_job(self, job_id: str) -> JobRecord | None:
+        h = self.redis.hgetall(keys.job(job_id))
+        return JobRecord.from_hash({_s(k): _s(v) for k, v in h.items()}) if h else None
+
+    def get_cloud(self, cloud_id: str) -> CloudRecord | None:
+        h = self.redis.hgetall(keys.cloud(cloud_id))
+        return CloudRecord.from_hash({_s(k): _s(v) for k, v in h.items()}) if h else None
+
+    def get_many(self, cloud_ids: Iterable[str]) -> list[tuple[CloudRecord, JobRecord | None]]:
+        """Clouds and their jobs in two round trips (deleted ones are skipped)."""
+        ids = list(cloud_ids)
+        with self.redis.pipeline(transaction=False) as p:
+            for cid in ids:
+                p.hgetall(keys.cloud(cid))
+            clouds = [
+                CloudRecord.from_hash({_s(k): _s(v) for k, v in h.items()})
+                for h in p.execute()
+                if h
+            ]
+        with self.redis.pipeline(transaction=False) as p:
+            for c in clouds:
+                p.hgetall(keys.job(c.job_id))
+            jobs = [
+                JobRecord.from_hash({_s(k): _s(v) for k, v in h.items()}) if h else None
+                for h in p.execute()
+            ]
+        return list(zip(clouds, jobs, strict=True))
+
+    def page(self, limit: int, cursor: str | None) -> tuple[list[str], str | None]:
+        """Cloud ids, newest first, after ``cursor``; and the cursor of the next page."""
+        top = f"({cursor}" if cursor else "+"
+        raw = self.redis.zrange(
+            keys.CLOUD_INDEX, top, "-", bylex=True, desc=True, offset=0, num=limit + 1
+        )
+        ids = [_s(x) for x in raw]  # type: ignore[arg-type]
+        more = len(ids) > limit
+        ids = ids[:limit]
+        return ids, (ids[-1] if more and ids else None)
+
+    # -- state changes ------------------------------------------------------
+    def transition(
+        self,
+        job_id: str,
+        to: JobStatus | None,
+        *,
+        allowed: Iterable[JobStatus],
+        incr_attempts: bool = False,
+        cloud: Mapping[str, Any] | None = None,
+        cloud_id: str | None = None,
+        **fields: Any,
+    ) -> bool:
+        """Set ``fields`` (and ``status=to``) only if the job's status is in ``allowed``.
+
+        ``cloud`` fields are written to the cloud hash in the same atomic step
+        (only if that hash still exists).  Returns whether the change happened.
+        """
+        if to is not None:
+            fields["status"] = to.value
+        job_pairs = _encode(fields)
+        argv = [
+            ",".join(s.value for s in allowed),
+            "attempts" if incr_attempts else "",
+            str(len(job_pairs) // 2),
+            *job_pairs,
+        ]
+        keys_ = [keys.job(job_id)]
+        if cloud:
+            assert cloud_id is not None
+            keys_.append(keys.cloud(cloud_id))
+            argv += _encode(cloud)
+        return bool(self._transition(keys=keys_, args=argv))
+
+    def set_progress(self, job_id: str, stage: str, progress: float) -> bool:
+        return self.transition(
+            job_id, None, allowed=[JobStatus.RUNNING], stage=stage, progress=f"{progress:.4f}"
+        )
+
+    def delete(self, cloud: CloudRecord) -> None:
+        with self.redis.pipeline() as p:
+            p.delete(keys.cloud(cloud.cloud_id), keys.job(cloud.job_id))
+            if cloud.idempotency_key:
+                p.delete(cloud.idempotency_key)
+            p.zrem(keys.CLOUD_INDEX, cloud.cloud_id)
+            p.execute()

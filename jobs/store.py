@@ -1,0 +1,167 @@
+"""The artifact store: per-point arrays of each cloud as ``.npy`` files.
+
+Layout under ``DATA_DIR``::
+
+    uploads/<random>.part          an upload being received (same filesystem as
+                                   clouds/, so adopting it is a rename)
+    clouds/<cloud_id>/input.<fmt>  the file as uploaded
+    clouds/<cloud_id>/results/     one .npy per artifact, see ``Artifact``
+
+Results are written as a set: every file goes into a fresh staging directory,
+is fsynced, and the directory is renamed to ``results`` in one step, so a
+reader sees all of one run's arrays or none (a retried job that crashed while
+storing leaves only a staging directory, removed by the next attempt).  Reads
+are memory maps: a query touches only the pages it needs, and the OS page
+cache is shared by every service process.
+
+``ArtifactStore`` is the interface the service and the worker use;
+``DirectoryStore`` is the shared-volume implementation.  An object-store
+implementation would keep the same methods (``input_path`` becoming a local
+cache of the upload).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import uuid
+from collections.abc import Mapping
+from enum import StrEnum
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from .errors import ArtifactMissing
+
+
+class Artifact(StrEnum):
+    """Names of the stored arrays (file stem = value)."""
+
+    POINTS = "points"  # (n, 3) float64, centred (add offset for input coordinates)
+    INPUT_INDEX = "input_index"  # (n,) int64, row of each point in the uploaded file
+    EIGENVALUES = "eigenvalues"  # (k,) float64
+    EIGENVECTORS = "eigenvectors"  # (n, k) float64, M-orthonormal
+    MASS = "mass"  # (n,) float64, per-point area
+    TIMES = "times"  # (T,) float64
+    # (n, T) float64 stored in Fortran order: one scale (a column) is contiguous,
+    # which is what every per-scale query and maxima lookup reads
+    SIGNATURE = "signature"
+    NEIGHBORS = "neighbors"  # (n, k_nn) int64, the graph one-ring maxima are taken over
+    # one-ring maxima at every stored scale, ragged: indices of scale j are
+    # ONE_RING_INDEX[ONE_RING_OFFSETS[j]:ONE_RING_OFFSETS[j+1]], by decreasing value
+    ONE_RING_INDEX = "maxima_one_ring_index"
+    ONE_RING_OFFSETS = "maxima_one_ring_offsets"
+
+
+class ArtifactStore(Protocol):
+    def new_upload_path(self) -> Path: ...
+    def adopt_upload(self, cloud_id: str, part: Path, fmt: str) -> Path: ...
+    def input_path(self, cloud_id: str) -> Path: ...
+    def write_results(self, cloud_id: str, arrays: Mapping[str, np.ndarray]) -> None: ...
+    def open_array(self, cloud_id: str, name: str) -> np.ndarray: ...
+    def array_path(self, cloud_id: str, name: str) -> Path: ...
+    def delete(self, cloud_id: str) -> None: ...
+    def check_writable(self) -> None: ...
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class DirectoryStore:
+    """Artifacts as files under one directory (a shared volume in compose)."""
+
+    def __init__(self, root: Path | str) -> None:
+        self.root = Path(root).resolve()
+        self.uploads = self.root / "uploads"
+        self.clouds = self.root / "clouds"
+        self.uploads.mkdir(parents=True, exist_ok=True)
+        self.clouds.mkdir(parents=True, exist_ok=True)
+
+    def _dir(self, cloud_id: str) -> Path:
+        # ids are validated at the edge; this guards the filesystem anyway
+        if not cloud_id or "/" in cloud_id or cloud_id.startswith("."):
+            raise ValueError(f"bad cloud id {cloud_id!r}")
+        return self.clouds / cloud_id
+
+    # -- uploads ------------------------------------------------------------
+    def new_upload_path(self) -> Path:
+        return self.uploads / f"{uuid.uuid4().hex}.part"
+
+    def adopt_upload(self, cloud_id: str, part: Path, fmt: str) -> Path:
+        d = self._dir(cloud_id)
+        d.mkdir(parents=True, exist_ok=True)
+        dest = d / f"input.{fmt}"
+        os.replace(part, dest)
+        _fsync_dir(d)
+        return dest
+
+    def input_path(self, cloud_id: str) -> Path:
+        d = self._dir(cloud_id)
+        found = sorted(d.glob("input.*"))
+        if not found:
+            raise ArtifactMissing(cloud_id, "input")
+        return found[0]
+
+    # -- results ------------------------------------------------------------
+    def write_results(self, cloud_id: str, arrays: Mapping[str, np.ndarray]) -> None:
+        d = self._dir(cloud_id)
+        d.mkdir(parents=True, exist_ok=True)
+        for stale in d.glob(".results-*"):  # left by an attempt that died while storing
+            shutil.rmtree(stale, ignore_errors=True)
+        staging = d / f".results-{uuid.uuid4().hex}"
+        staging.mkdir()
+        for name, arr in arrays.items():
+            with open(staging / f"{name}.npy", "wb") as f:
+                # np.save keeps Fortran order when given an F-contiguous array
+                np.save(f, arr, allow_pickle=False)
+                f.flush()
+                os.fsync(f.fileno())
+        _fsync_dir(staging)
+        final = d / "results"
+        if final.exists():
+            # rename() cannot replace a non-empty directory: move the old set
+            # aside first; readers see the old set or the new one (or, for the
+            # instant between the renames, none, answered as not found)
+            old = d / f".results-old-{uuid.uuid4().hex}"
+            os.replace(final, old)
+            os.replace(staging, final)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(staging, final)
+        _fsync_dir(d)
+
+    def array_path(self, cloud_id: str, name: str) -> Path:
+        p = self._dir(cloud_id) / "results" / f"{name}.npy"
+        if not p.is_file():
+            raise ArtifactMissing(cloud_id, name)
+        return p
+
+    def open_array(self, cloud_id: str, name: str) -> np.ndarray:
+        """Read-only memory map of one stored array."""
+        try:
+            return np.load(
+                self._dir(cloud_id) / "results" / f"{name}.npy", mmap_mode="r", allow_pickle=False
+            )
+        except FileNotFoundError:
+            raise ArtifactMissing(cloud_id, name) from None
+
+    def delete(self, cloud_id: str) -> None:
+        d = self._dir(cloud_id)
+        if d.exists():
+            # rename first so a concurrent reader never sees a half-deleted set
+            trash = self.clouds / f".deleted-{cloud_id}-{uuid.uuid4().hex}"
+            with contextlib.suppress(FileNotFoundError):
+                os.replace(d, trash)
+                shutil.rmtree(trash, ignore_errors=True)
+
+    def check_writable(self) -> None:
+        probe = self.uploads / f".probe-{uuid.uuid4().hex}"
+        probe.write_bytes(b"ok")
+        probe.unlink()

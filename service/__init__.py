@@ -1,0 +1,1 @@
+"""The HTTP edge of hks-service (FastAPI): ``create_app(settings)``."""

@@ -1,0 +1,76 @@
+"""``create_app(settings)``: the FastAPI application, everything passed explicitly."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from redis import Redis
+
+from jobs.queue import JobQueue, QueuePolicy
+from jobs.records import Records
+from jobs.store import DirectoryStore
+
+from . import errors
+from .metrics import Metrics, MetricsMiddleware
+from .routes import ROUTERS
+from .settings import Settings
+from .state import AppState
+from .upload import Sniffer
+
+log = logging.getLogger(__name__)
+
+
+def create_app(settings: Settings, *, sniff: Sniffer | None = None) -> FastAPI:
+    """Build the app.  ``sniff`` decides upload formats (default: the core's sniffer)."""
+    if sniff is None:
+        from .formats import sniff as core_sniff
+
+        sniff = core_sniff
+    # RQ needs undecoded responses; records decode what they read
+    redis = Redis.from_url(
+        settings.require_redis_url(),
+        socket_timeout=10,
+        socket_connect_timeout=5,
+        health_check_interval=30,
+    )
+    records = Records(redis)
+    metrics = Metrics()
+    queue = JobQueue(
+        redis, records, QueuePolicy(timeout_s=settings.JOB_TIMEOUT_S, retries=settings.JOB_RETRIES)
+    )
+    metrics.watch_queue(queue.depth)
+    state = AppState(
+        settings=settings,
+        redis=redis,
+        records=records,
+        store=DirectoryStore(settings.DATA_DIR),
+        queue=queue,
+        metrics=metrics,
+    )
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        yield
+        redis.close()
+
+    app = FastAPI(
+        title="hks-service",
+        summary="Heat Kernel Signatures of point clouds of engineering parts.",
+        version="1",
+        lifespan=lifespan,
+    )
+    app.state.hks = state
+    app.state.sniff = sniff
+    errors.install(app)
+    for r in ROUTERS:
+        app.include_router(r)
+    app.add_middleware(MetricsMiddleware, metrics=metrics)
+    return app
+
+
+def app_from_env() -> FastAPI:
+    """Factory for ``uvicorn --factory service.app:app_from_env`` (settings from the env)."""
+    return create_app(Settings())

@@ -1,0 +1,190 @@
+"""Errors of the HTTP layer and the one table that maps every layer's errors to HTTP.
+
+::
+
+    ServiceError                  base of what the HTTP layer raises itself
+    ├── PayloadTooLarge           the upload is over MAX_UPLOAD_BYTES (carries limit)
+    ├── UnsupportedMediaType      not multipart, or a file format we do not read
+    ├── InvalidInput              a request that cannot mean anything (carries errors)
+    ├── ResultNotReady            the cloud's job has not succeeded (carries job status)
+    ├── JobAlreadyEnded           cancel of a job that ended (carries job status)
+    └── NotImplementedYet         a feature of the contract this server does not have yet
+
+Deeper layers raise their own errors (``jobs.errors``) and never ``HTTPException``;
+``PROBLEMS`` below decides the status of each, and the handlers answer
+``application/problem+json`` (RFC 9457) for them, for request validation, for
+routing's 404/405, for an unreachable Redis (503) and for anything unexpected (500).
+"""
+
+from __future__ import annotations
+
+import logging
+from http import HTTPStatus
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from redis.exceptions import ConnectionError as RedisConnectionError
+from redis.exceptions import TimeoutError as RedisTimeoutError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from api_schemas.problems import PROBLEM_MEDIA_TYPE, Problem
+from jobs import errors as jobs_errors
+
+log = logging.getLogger(__name__)
+
+
+class ServiceError(Exception):
+    def __init__(self, detail: str, **extensions: Any) -> None:
+        super().__init__(detail)
+        self.detail = detail
+        self.extensions = extensions
+
+
+class PayloadTooLarge(ServiceError):
+    def __init__(self, limit: int) -> None:
+        super().__init__(f"The upload exceeds the limit of {limit} bytes.", limit_bytes=limit)
+
+
+class UnsupportedMediaType(ServiceError):
+    pass
+
+
+class InvalidInput(ServiceError):
+    pass
+
+
+class ResultNotReady(ServiceError):
+    def __init__(self, cloud_id: str, job_id: str, status: str) -> None:
+        super().__init__(
+            f"The analysis of cloud {cloud_id!r} has not succeeded (its job is {status}).",
+            job_id=job_id,
+            job_status=status,
+        )
+
+
+class JobAlreadyEnded(ServiceError):
+    def __init__(self, job_id: str, status: str) -> None:
+        super().__init__(f"Job {job_id!r} has already ended ({status}).", job_status=status)
+
+
+class NotImplementedYet(ServiceError):
+    pass
+
+
+#: error class -> (HTTP status, problem type slug); looked up along the MRO
+PROBLEMS: dict[type[Exception], tuple[int, str]] = {
+    PayloadTooLarge: (413, "payload-too-large"),
+    UnsupportedMediaType: (415, "unsupported-media-type"),
+    InvalidInput: (422, "invalid-input"),
+    ResultNotReady: (409, "result-not-ready"),
+    JobAlreadyEnded: (409, "job-already-ended"),
+    NotImplementedYet: (501, "not-implemented"),
+    jobs_errors.NotFound: (404, "not-found"),
+    jobs_errors.InvalidTransition: (409, "invalid-transition"),
+    # a result file vanished under a succeeded job: ours to fix, not the client's
+    jobs_errors.ArtifactMissing: (500, "artifact-missing"),
+    # https://datatracker.ietf.org/doc/draft-ietf-httpapi-idempotency-key-header/
+    jobs_errors.IdempotencyConflict: (422, "idempotency-key-reused"),
+}
+
+TYPE_PREFIX = "urn:hks:problem:"
+
+
+def problem(
+    status: int,
+    detail: str | None,
+    *,
+    slug: str | None = None,
+    headers: dict[str, str] | None = None,
+    **extensions: Any,
+) -> JSONResponse:
+    body: dict[str, Any] = {
+        "type": TYPE_PREFIX + slug if slug else "about:blank",
+        "title": HTTPStatus(status).phrase,
+        "status": status,
+        "detail": detail,
+        **extensions,
+    }
+    return JSONResponse(body, status_code=status, media_type=PROBLEM_MEDIA_TYPE, headers=headers)
+
+
+def _lookup(exc: Exception) -> tuple[int, str] | None:
+    for cls in type(exc).__mro__:
+        if cls in PROBLEMS:
+            return PROBLEMS[cls]
+    return None
+
+
+async def _layer_error(request: Request, exc: Exception) -> JSONResponse:
+    found = _lookup(exc)
+    assert found is not None
+    status, slug = found
+    if status >= 500:
+        log.error("%s on %s %s: %s", type(exc).__name__, request.method, request.url.path, exc)
+    ext = exc.extensions if isinstance(exc, ServiceError) else {}
+    return problem(status, getattr(exc, "detail", str(exc)), slug=slug, **ext)
+
+
+async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
+    errors = [
+        {"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")}
+        for e in exc.errors()
+    ]
+    first = errors[0] if errors else None
+    detail = (
+        f"{'.'.join(map(str, first['loc']))}: {first['msg']}"
+        if first
+        else "The request is invalid."
+    )
+    return problem(422, detail, slug="invalid-input", errors=errors)
+
+
+async def _http_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, StarletteHTTPException)
+    detail = exc.detail if isinstance(exc.detail, str) else None
+    if exc.status_code == 404 and detail == "Not Found":
+        detail = f"No route {request.url.path!r}."
+    elif exc.status_code == 405:
+        detail = f"Method {request.method} is not allowed on {request.url.path!r}."
+    return problem(exc.status_code, detail, headers=dict(exc.headers or {}))
+
+
+async def _redis_down(request: Request, exc: Exception) -> JSONResponse:
+    log.error("redis unavailable on %s %s: %s", request.method, request.url.path, exc)
+    return problem(
+        503,
+        "The job store (Redis) is unavailable; try again shortly.",
+        slug="unavailable",
+        headers={"Retry-After": "5"},
+    )
+
+
+async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+    log.exception("unhandled error on %s %s", request.method, request.url.path)
+    return problem(500, "An unexpected error occurred.", slug="internal")
+
+
+def install(app: FastAPI) -> None:
+    for cls in PROBLEMS:
+        app.add_exception_handler(cls, _layer_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
+    app.add_exception_handler(RedisConnectionError, _redis_down)
+    app.add_exception_handler(RedisTimeoutError, _redis_down)
+    app.add_exception_handler(Exception, _unexpected)
+
+
+#: for route declarations: documents problem responses in the OpenAPI schema
+def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    ref = {"schema": {"$ref": "#/components/schemas/Problem"}}
+    return {
+        c: {
+            "model": Problem,
+            "description": HTTPStatus(c).phrase,
+            "content": {PROBLEM_MEDIA_TYPE: ref},
+        }
+        for c in codes
+    }

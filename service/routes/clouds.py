@@ -1,0 +1,198 @@
+"""Clouds: upload (-> job), list, metadata, delete."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Header, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse
+from pydantic import ValidationError
+
+from api_schemas.clouds import Cloud, CloudCreated, CloudList
+from api_schemas.jobs import JobStatus
+from api_schemas.params import AnalysisParams
+from jobs import ids, keys
+from jobs.errors import IdempotencyConflict
+from jobs.records import CloudRecord, now_iso
+
+from ..errors import InvalidInput, responses
+from ..state import AppState, State
+from ..upload import ReceivedUpload, receive_upload
+from ..views import cloud_view, get_cloud, summary_view
+
+router = APIRouter(prefix="/v1/clouds", tags=["clouds"])
+
+MAX_NAME = 200
+MAX_IDEMPOTENCY_KEY = 255
+
+_UPLOAD_BODY: dict[str, Any] = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["file"],
+                    "properties": {
+                        "file": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "PLY, PCD, XYZ, PTS, CSV, TXT or NPY point cloud.",
+                        },
+                        "name": {"type": "string", "maxLength": MAX_NAME},
+                        "params": {
+                            "type": "string",
+                            "description": "AnalysisParams as a JSON object (see schemas).",
+                        },
+                    },
+                }
+            }
+        },
+    }
+}
+
+
+def _params(raw: str | None, max_points: int) -> AnalysisParams:
+    try:
+        p = AnalysisParams() if raw in (None, "") else AnalysisParams.model_validate_json(raw)
+    except ValidationError as e:
+        errors = [
+            {"loc": ["params", *e_["loc"]], "msg": e_["msg"], "type": e_["type"]}
+            for e_ in e.errors()
+        ]
+        first = errors[0]
+        raise InvalidInput(
+            f"{'.'.join(map(str, first['loc']))}: {first['msg']}", errors=errors
+        ) from None
+    # the server's cap on points applies whatever the client asked for
+    return p.model_copy(update={"max_points": min(p.max_points or max_points, max_points)})
+
+
+def _submit(
+    state: AppState,
+    up: ReceivedUpload,
+    params: AnalysisParams,
+    name: str | None,
+    idem_key: str | None,
+) -> tuple[CloudCreated, bool]:
+    """Store and enqueue; or, for a repeated Idempotency-Key, the first request's answer."""
+    cloud_id, job_id = ids.new_cloud_id(), ids.new_job_id()
+    idem = None
+    if idem_key is not None:
+        idem = keys.idempotency(hashlib.sha256(f"POST /v1/clouds\n{idem_key}".encode()).hexdigest())
+        mine = json.dumps({"cloud_id": cloud_id, "job_id": job_id, "sha256": up.sha256})
+        for _ in range(3):  # the first holder may vanish (failed, deleted) between our calls
+            if state.redis.set(idem, mine, nx=True, ex=state.settings.IDEMPOTENCY_TTL_S):
+                break
+            raw = state.redis.get(idem)
+            if raw is None:
+                continue
+            first = json.loads(raw)
+            if first["sha256"] != up.sha256:
+                raise IdempotencyConflict()
+            up.discard()
+            job = state.records.get_job(first["job_id"])
+            # no record yet: the first request is still between its two writes
+            status = job.status if job else JobStatus.QUEUED
+            return CloudCreated(
+                cloud_id=first["cloud_id"], job_id=first["job_id"], status=status
+            ), True
+        else:
+            raise InvalidInput("Could not settle the Idempotency-Key; retry the request.")
+
+    cloud = CloudRecord(
+        cloud_id=cloud_id,
+        job_id=job_id,
+        name=name,
+        created_at=now_iso(),
+        filename=up.filename,
+        format=up.format,
+        size_bytes=up.size,
+        sha256=up.sha256,
+        params=params.model_dump(mode="json"),
+        idempotency_key=idem,
+    )
+    try:
+        state.store.adopt_upload(cloud_id, up.path, up.format)
+        state.queue.submit(cloud, up.format)
+    except BaseException:
+        state.store.delete(cloud_id)
+        if idem is not None:
+            state.redis.delete(idem)
+        raise
+    state.metrics.upload_bytes.inc(up.size)
+    state.metrics.jobs_submitted.inc()
+    return CloudCreated(cloud_id=cloud_id, job_id=job_id, status=JobStatus.QUEUED), False
+
+
+@router.post(
+    "",
+    status_code=202,
+    response_model=CloudCreated,
+    openapi_extra=_UPLOAD_BODY,
+    responses=responses(409, 413, 415, 422),
+    summary="Upload a point cloud and queue its analysis",
+)
+async def upload_cloud(
+    request: Request,
+    state: State,
+    idempotency_key: Annotated[
+        str | None, Header(alias="Idempotency-Key", max_length=MAX_IDEMPOTENCY_KEY)
+    ] = None,
+) -> JSONResponse:
+    """Multipart ``file`` (+ ``name``, ``params`` as JSON).  The same Idempotency-Key
+    with the same file answers the first request's ids instead of queueing again."""
+    up = await receive_upload(
+        request,
+        state.store.new_upload_path(),
+        max_bytes=state.settings.MAX_UPLOAD_BYTES,
+        sniff=request.app.state.sniff,
+    )
+    try:
+        params = _params(up.fields.get("params"), state.settings.MAX_POINTS)
+        name = up.fields.get("name") or up.filename
+        if name is not None and len(name) > MAX_NAME:
+            raise InvalidInput(f"name is longer than {MAX_NAME} characters.")
+        created, replayed = await run_in_threadpool(
+            _submit, state, up, params, name, idempotency_key
+        )
+    except BaseException:
+        up.discard()
+        raise
+    headers = {"Location": f"/v1/jobs/{created.job_id}"}
+    if replayed:
+        headers["Idempotent-Replayed"] = "true"
+    return JSONResponse(created.model_dump(mode="json"), status_code=202, headers=headers)
+
+
+@router.get("", response_model=CloudList, responses=responses(422))
+def list_clouds(
+    state: State, limit: Annotated[int, Query(ge=1, le=500)] = 50, cursor: str | None = None
+) -> CloudList:
+    """Newest first.  ``next_cursor`` is null on the last page."""
+    if cursor is not None and not ids.is_valid(cursor, "cld"):
+        raise InvalidInput("cursor is not one this server returned.")
+    page, next_cursor = state.records.page(limit, cursor)
+    rows = [summary_view(c, j) for c, j in state.records.get_many(page)]
+    return CloudList(data=rows, next_cursor=next_cursor)
+
+
+@router.get("/{cloud_id}", response_model=Cloud, responses=responses(404))
+def get_cloud_metadata(cloud_id: str, state: State) -> Cloud:
+    rec, job = get_cloud(state, cloud_id)
+    return cloud_view(rec, job)
+
+
+@router.delete("/{cloud_id}", status_code=204, responses=responses(404))
+def delete_cloud(cloud_id: str, state: State) -> Response:
+    """Cancels its job if still active, then removes its records and every stored file."""
+    rec, job = get_cloud(state, cloud_id)
+    if not job.terminal:
+        state.queue.cancel(job)
+    # records first: a worker finishing now is then refused and cleans up after itself
+    state.records.delete(rec)
+    state.store.delete(cloud_id)
+    return Response(status_code=204)

@@ -1,0 +1,87 @@
+"""Maxima of the signature at one scale.
+
+Each kind is a provider reading what the worker stored for it; ``one_ring`` is
+here, ``persistent`` arrives with the persistence analysis (it registers a
+provider in ``PROVIDERS``, backed by the arrays its worker step stores).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Annotated
+
+import numpy as np
+from fastapi import APIRouter, Query
+
+from api_schemas.results import Maxima, MaximaKind, Maximum
+from jobs.store import Artifact, ArtifactStore
+
+from ..errors import InvalidInput, NotImplementedYet, responses
+from ..state import State
+from ..views import ready_cloud
+from .results import nearest_scales
+
+router = APIRouter(prefix="/v1/clouds", tags=["results"])
+
+#: (store, cloud_id, scale, limit) -> (point indices, persistence or None), best first
+Provider = Callable[[ArtifactStore, str, int, int], tuple[np.ndarray, np.ndarray | None]]
+
+
+def one_ring(
+    store: ArtifactStore, cloud_id: str, scale: int, limit: int
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Precomputed by the worker (worker/features.py): a slice, no graph pass here."""
+    offsets = store.open_array(cloud_id, Artifact.ONE_RING_OFFSETS)
+    index = store.open_array(cloud_id, Artifact.ONE_RING_INDEX)
+    start = int(offsets[scale])
+    stop = min(int(offsets[scale + 1]), start + limit)
+    return np.asarray(index[start:stop]), None
+
+
+PROVIDERS: dict[MaximaKind, Provider] = {MaximaKind.ONE_RING: one_ring}
+
+
+@router.get("/{cloud_id}/maxima", response_model=Maxima, responses=responses(404, 409, 422, 501))
+def get_maxima(
+    cloud_id: str,
+    state: State,
+    scale: Annotated[int | None, Query(ge=0, description="Scale index (default: middle).")] = None,
+    t: Annotated[float | None, Query(gt=0, description="Time; the nearest stored scale.")] = None,
+    kind: MaximaKind = MaximaKind.ONE_RING,
+    limit: Annotated[int, Query(ge=1, le=10000)] = 100,
+) -> Maxima:
+    """Local maxima of the HKS at one scale, largest first, in the client's coordinates."""
+    rec = ready_cloud(state, cloud_id)
+    provider = PROVIDERS.get(kind)
+    if provider is None:
+        raise NotImplementedYet(
+            f"Maxima of kind {kind.value!r} are not available on this server yet."
+        )
+    times = state.store.open_array(cloud_id, Artifact.TIMES)
+    if scale is not None and t is not None:
+        raise InvalidInput("Give ?scale= or ?t=, not both.")
+    if scale is None:
+        scale = nearest_scales(times, [t])[0] if t is not None else len(times) // 2
+    if scale >= len(times):
+        raise InvalidInput(f"scale {scale} out of range 0..{len(times) - 1}.")
+    idx, persistence = provider(state.store, cloud_id, scale, limit)
+    sig = state.store.open_array(cloud_id, Artifact.SIGNATURE)
+    values = sig[idx, scale]  # F-ordered: one column is contiguous, few pages touched
+    xyz = np.asarray(state.store.open_array(cloud_id, Artifact.POINTS)[idx])
+    xyz = xyz + np.asarray(rec.summary["offset"] if rec.summary else [0.0, 0.0, 0.0])
+    inputs = np.asarray(state.store.open_array(cloud_id, Artifact.INPUT_INDEX)[idx])
+    return Maxima(
+        t=float(times[scale]),
+        scale=scale,
+        kind=kind,
+        maxima=[
+            Maximum(
+                point_index=int(i),
+                input_index=int(inputs[k]),
+                xyz=tuple(xyz[k].tolist()),
+                value=float(values[k]),
+                persistence=None if persistence is None else float(persistence[k]),
+            )
+            for k, i in enumerate(idx)
+        ],
+    )

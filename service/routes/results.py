@@ -1,0 +1,147 @@
+"""Per-point results: cleaned points and the heat kernel signature."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Annotated
+
+import numpy as np
+from fastapi import APIRouter, Query
+from fastapi.responses import FileResponse, StreamingResponse
+
+from api_schemas.results import Points, Signature
+from jobs.store import Artifact
+
+from ..errors import InvalidInput, responses
+from ..state import State
+from ..streaming import json_object, json_rows, npy_columns, npy_records
+from ..views import ready_cloud
+
+router = APIRouter(prefix="/v1/clouds", tags=["results"])
+
+NPY = "application/x-npy"
+POINT_RECORD = np.dtype([("xyz", "<f8", (3,)), ("input_index", "<i8")])
+
+
+class Format(StrEnum):
+    JSON = "json"
+    NPY = "npy"
+
+
+def _ints(raw: str, what: str) -> list[int]:
+    try:
+        return [int(x) for x in raw.split(",") if x.strip()]
+    except ValueError:
+        raise InvalidInput(f"{what} must be comma-separated integers.") from None
+
+
+def _floats(raw: str, what: str) -> list[float]:
+    try:
+        vals = [float(x) for x in raw.split(",") if x.strip()]
+    except ValueError:
+        raise InvalidInput(f"{what} must be comma-separated numbers.") from None
+    if not all(np.isfinite(v) and v > 0 for v in vals):
+        raise InvalidInput(f"{what} must be positive.")
+    return vals
+
+
+def nearest_scales(times: np.ndarray, wanted: list[float]) -> list[int]:
+    """Index of the stored time nearest each wanted one, on a log scale (the
+    times are log-spaced, so this is the perceptually nearest scale)."""
+    logt = np.log(np.asarray(times))
+    return [int(np.argmin(np.abs(logt - np.log(t)))) for t in wanted]
+
+
+def select_scales(times: np.ndarray, scales: str | None, t: str | None) -> list[int]:
+    if scales is not None and t is not None:
+        raise InvalidInput("Give ?scales= or ?times=, not both.")
+    if scales is not None:
+        sel = _ints(scales, "scales")
+        bad = [s for s in sel if not 0 <= s < len(times)]
+        if bad:
+            raise InvalidInput(f"scales {bad} out of range 0..{len(times) - 1}.")
+    elif t is not None:
+        sel = nearest_scales(times, _floats(t, "times"))
+    else:
+        sel = list(range(len(times)))
+    if not sel:
+        raise InvalidInput("The selection is empty.")
+    return sel
+
+
+@router.get(
+    "/{cloud_id}/points",
+    response_model=Points,
+    responses={**responses(404, 409, 422), 200: {"content": {NPY: {}}}},
+)
+def get_points(cloud_id: str, state: State, format: Format = Format.JSON) -> StreamingResponse:
+    """Cleaned points in the client's coordinates with their input rows.
+
+    ``format=npy``: one structured array, fields ``xyz`` (3 x f8) and ``input_index`` (i8).
+    """
+    rec = ready_cloud(state, cloud_id)
+    pts = state.store.open_array(cloud_id, Artifact.POINTS)
+    idx = state.store.open_array(cloud_id, Artifact.INPUT_INDEX)
+    offset = np.asarray(rec.summary["offset"] if rec.summary else [0.0, 0.0, 0.0])
+    n = pts.shape[0]
+    if format == Format.NPY:
+
+        def slab(i: int, j: int) -> np.ndarray:
+            out = np.empty(j - i, dtype=POINT_RECORD)
+            out["xyz"] = pts[i:j] + offset
+            out["input_index"] = idx[i:j]
+            return out
+
+        return StreamingResponse(npy_records(POINT_RECORD, n, slab), media_type=NPY)
+    body = json_object(
+        {"offset": offset.tolist()},
+        [
+            ("points", json_rows(n, lambda i, j: pts[i:j] + offset)),
+            ("input_index", json_rows(n, lambda i, j: np.asarray(idx[i:j]))),
+        ],
+    )
+    return StreamingResponse(body, media_type="application/json")
+
+
+@router.get(
+    "/{cloud_id}/signature",
+    response_model=Signature,
+    responses={**responses(404, 409, 422), 200: {"content": {NPY: {}}}},
+)
+def get_signature(
+    cloud_id: str,
+    state: State,
+    scales: Annotated[
+        str | None, Query(description="Comma-separated scale indices.", examples=["0,5"])
+    ] = None,
+    times: Annotated[
+        str | None, Query(description="Comma-separated times; nearest stored scale each.")
+    ] = None,
+    format: Format = Format.JSON,
+) -> StreamingResponse | FileResponse:
+    """HKS values of shape (n_points, n_times) at the selected scales (default: all).
+
+    ``format=npy`` streams a float64 .npy of that shape (Fortran order).
+    """
+    ready_cloud(state, cloud_id)
+    all_times = state.store.open_array(cloud_id, Artifact.TIMES)
+    cols = select_scales(all_times, scales, times)
+    if format == Format.NPY and scales is None and times is None:
+        return FileResponse(state.store.array_path(cloud_id, Artifact.SIGNATURE), media_type=NPY)
+    sig = state.store.open_array(cloud_id, Artifact.SIGNATURE)
+    if format == Format.NPY:
+        return StreamingResponse(npy_columns(sig, cols), media_type=NPY)
+    if cols == list(range(sig.shape[1])):
+
+        def slab(i: int, j: int) -> np.ndarray:
+            return np.asarray(sig[i:j])
+    else:
+
+        def slab(i: int, j: int) -> np.ndarray:
+            return np.stack([sig[i:j, c] for c in cols], axis=1)
+
+    head = {"times": [float(all_times[c]) for c in cols], "scales": cols}
+    return StreamingResponse(
+        json_object(head, [("values", json_rows(sig.shape[0], slab))]),
+        media_type="application/json",
+    )

@@ -1,0 +1,68 @@
+"""Streaming big arrays out of memory maps, as JSON or as .npy, a slab at a time.
+
+A (1e5, 100) signature is 80 MB as float64 and ~190 MB as JSON: building either
+whole in a handler would hold it all in memory at once.  These generators read
+``ROWS`` rows at a time from the memory map and encode each slab on its own.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import Callable, Iterator, Sequence
+
+import numpy as np
+
+ROWS = 8192
+
+
+def json_rows(n_rows: int, slab: Callable[[int, int], np.ndarray]) -> Iterator[bytes]:
+    """The rows ``slab(i, j)`` for consecutive ranges, as the body of a JSON list."""
+    for i in range(0, n_rows, ROWS):
+        text = json.dumps(slab(i, min(i + ROWS, n_rows)).tolist())[1:-1]
+        yield (("," if i else "") + text).encode()
+
+
+def json_object(
+    prefix: dict[str, object], streams: Sequence[tuple[str, Iterator[bytes]]]
+) -> Iterator[bytes]:
+    """``{...prefix, key: [rows], ...}`` with each key's rows streamed."""
+    head = json.dumps(prefix)[:-1]
+    for n, (key, rows) in enumerate(streams):
+        yield (head + ("," if prefix or n else "") + json.dumps(key) + ":[").encode()
+        head = ""
+        yield from rows
+        yield b"]"
+    yield b"}"
+
+
+def npy_header(dtype: np.dtype, shape: Sequence[int], *, fortran_order: bool) -> bytes:
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_2_0(
+        buf,
+        {
+            "descr": np.lib.format.dtype_to_descr(dtype),
+            "fortran_order": fortran_order,
+            "shape": tuple(shape),
+        },
+    )
+    return buf.getvalue()
+
+
+def npy_columns(a: np.ndarray, cols: Sequence[int]) -> Iterator[bytes]:
+    """``a[:, cols]`` as an .npy in Fortran order: each column is a contiguous
+    run of the F-ordered memory map, so this copies nothing but the output."""
+    yield npy_header(a.dtype, (a.shape[0], len(cols)), fortran_order=True)
+    for j in cols:
+        col = a[:, j]
+        for i in range(0, a.shape[0], ROWS * 16):
+            yield np.ascontiguousarray(col[i : i + ROWS * 16]).tobytes()
+
+
+def npy_records(
+    dtype: np.dtype, n_rows: int, slab: Callable[[int, int], np.ndarray]
+) -> Iterator[bytes]:
+    """A 1-d structured .npy of ``n_rows`` built slab by slab."""
+    yield npy_header(dtype, (n_rows,), fortran_order=False)
+    for i in range(0, n_rows, ROWS):
+        yield slab(i, min(i + ROWS, n_rows)).tobytes()

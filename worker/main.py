@@ -1,0 +1,202 @@
+"""``python -m worker.main``: a supervisor of N RQ workers.
+
+Process tree::
+
+    supervisor (this process)        restarts a worker that dies; forwards stop signals
+    └── worker i (RQ AnalysisWorker) claims a job, watches its work-horse, heartbeats
+        └── work-horse (forked per job) runs worker.tasks.run_analysis
+
+Threads: N workers on C cores each get ``C // N`` BLAS/OpenMP/numba threads
+(``WORKER_THREADS`` overrides), set in the environment *before* numpy is
+imported, since OpenBLAS and OpenMP size their pools once, at load.  Without
+this, N workers would each start C threads and fight over the cores.
+
+The supervisor imports the numerical stack once, before forking, so that each
+work-horse starts with numpy/scipy/numba/Open3D already loaded (a fork per job
+would otherwise pay seconds of imports every time).  No numerics run in the
+supervisor or the workers themselves: OpenMP runtimes are not fork-safe once
+their thread pools exist.
+
+Stopping: SIGINT/SIGTERM asks every worker for a warm shutdown (finish the
+current job, take no more); after ``--grace`` seconds a second signal makes it
+cold (the work-horse is killed and the job goes back to the queue through RQ's
+abandoned-job handling).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import socket
+import sys
+import time
+from multiprocessing.process import BaseProcess
+
+from worker.settings import WorkerSettings
+
+THREAD_VARS = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "NUMBA_NUM_THREADS",
+    "VECLIB_MAXIMUM_THREADS",
+    "NUMEXPR_NUM_THREADS",
+)
+
+log = logging.getLogger("worker.supervisor")
+
+
+def threads_per_worker(n_workers: int, override: int | None = None) -> int:
+    if override:
+        return override
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, (cores or 1) // max(1, n_workers))
+
+
+def set_thread_env(n_threads: int) -> None:
+    """Set the thread counts of every numerical runtime, unless the user set them."""
+    for var in THREAD_VARS:
+        os.environ.setdefault(var, str(n_threads))
+
+
+def run_worker(settings: WorkerSettings, name: str, burst: bool) -> None:
+    """Body of one worker process."""
+    # forked from the supervisor: drop its handlers until RQ installs its own
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    from redis import Redis
+
+    from jobs import keys
+    from jobs.store import DirectoryStore
+
+    from .hooks import AnalysisWorker, abandoned_job_handler
+    from .tasks import TaskContext, install_context
+
+    redis = Redis.from_url(settings.require_redis_url())
+    install_context(
+        TaskContext(
+            store=DirectoryStore(settings.DATA_DIR), store_eigenvectors=settings.STORE_EIGENVECTORS
+        )
+    )
+    w = AnalysisWorker(
+        [keys.QUEUE],
+        connection=redis,
+        name=name,
+        maintenance_interval=settings.WORKER_MAINTENANCE_S,
+        job_monitoring_interval=settings.WORKER_MONITOR_S,
+        exception_handlers=[abandoned_job_handler],
+    )
+    w.work(burst=burst, logging_level="INFO", with_scheduler=False)
+
+
+class Supervisor:
+    def __init__(self, settings: WorkerSettings, n: int, *, burst: bool, grace_s: float) -> None:
+        import multiprocessing as mp
+
+        self.settings = settings
+        self.n = n
+        self.burst = burst
+        self.grace_s = grace_s
+        self.ctx = mp.get_context("fork")
+        self.children: dict[int, BaseProcess] = {}
+        self.stopping_since: float | None = None
+        self.cold_sent = False
+
+    def _spawn(self, slot: int) -> None:
+        name = f"{socket.gethostname()}.{os.getpid()}.{slot}.{int(time.time())}"
+        p = self.ctx.Process(
+            target=run_worker,
+            args=(self.settings, name, self.burst),
+            name=f"worker-{slot}",
+            daemon=False,
+        )
+        p.start()
+        self.children[slot] = p
+        log.info("worker %d started: pid %s, name %s", slot, p.pid, name)
+
+    def _signal_all(self, sig: int) -> None:
+        for p in self.children.values():
+            if p.is_alive() and p.pid:
+                os.kill(p.pid, sig)
+
+    def _on_stop(self, signum: int, frame: object) -> None:
+        if self.stopping_since is None:
+            log.info(
+                "got %s: warm shutdown of %d worker(s) (grace %.0fs)",
+                signal.Signals(signum).name,
+                len(self.children),
+                self.grace_s,
+            )
+            self.stopping_since = time.monotonic()
+            self._signal_all(signal.SIGTERM)
+
+    def run(self) -> int:
+        signal.signal(signal.SIGINT, self._on_stop)
+        signal.signal(signal.SIGTERM, self._on_stop)
+        for slot in range(self.n):
+            self._spawn(slot)
+        backoff = 1.0
+        while self.children:
+            time.sleep(0.2)
+            for slot, p in list(self.children.items()):
+                if p.is_alive():
+                    continue
+                code = p.exitcode
+                del self.children[slot]
+                if self.stopping_since is not None or (self.burst and code == 0):
+                    log.info("worker %d exited (%s)", slot, code)
+                    continue
+                # a worker process should never die on its own; keep the pool full
+                log.error("worker %d died (exit %s): restarting in %.0fs", slot, code, backoff)
+                time.sleep(backoff)
+                backoff = min(backoff * 2, 30.0)
+                self._spawn(slot)
+            if (
+                self.stopping_since is not None
+                and not self.cold_sent
+                and time.monotonic() - self.stopping_since > self.grace_s
+            ):
+                log.warning("grace period over: cold shutdown (running jobs will be retried)")
+                self.cold_sent = True
+                self._signal_all(signal.SIGTERM)
+        log.info("all workers stopped")
+        return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m worker.main", description=__doc__.split("\n")[0])
+    ap.add_argument("--workers", type=int, default=None, help="worker processes (env WORKERS)")
+    ap.add_argument("--burst", action="store_true", help="exit once the queue is empty")
+    ap.add_argument(
+        "--grace",
+        type=float,
+        default=30.0,
+        help="seconds a running job may finish after a stop signal",
+    )
+    args = ap.parse_args(argv)
+    settings = WorkerSettings()
+    n = args.workers or settings.WORKERS
+    threads = threads_per_worker(n, settings.WORKER_THREADS)
+    set_thread_env(threads)
+    logging.basicConfig(
+        level=logging.INFO,
+        stream=sys.stdout,
+        format="%(asctime)s worker[%(process)d] %(levelname)s %(message)s",
+    )
+    # the numerical stack, loaded once here and inherited by every fork (see above)
+    import worker.tasks  # noqa: F401
+
+    log.info(
+        "redis %s, data %s, %d worker(s) x %d thread(s)",
+        settings.REDIS_URL,
+        settings.DATA_DIR.resolve(),
+        n,
+        threads,
+    )
+    return Supervisor(settings, n, burst=args.burst, grace_s=args.grace).run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

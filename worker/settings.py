@@ -1,0 +1,28 @@
+"""Worker settings, read from the environment by ``worker.main`` only."""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from jobs.settings import CommonSettings
+
+
+class WorkerSettings(CommonSettings):
+    WORKERS: int = Field(
+        default=1, ge=1, le=256, description="Worker processes in this supervisor."
+    )
+    WORKER_THREADS: int | None = Field(
+        default=None,
+        ge=1,
+        description="BLAS/OpenMP/numba threads per job; default cores // WORKERS.",
+    )
+    WORKER_MAINTENANCE_S: int = Field(
+        default=60, ge=1, description="How often a worker looks for jobs abandoned by dead workers."
+    )
+    WORKER_MONITOR_S: int = Field(
+        default=10, ge=1, description="Heartbeat interval of a worker watching its work-horse."
+    )
+    STORE_EIGENVECTORS: bool = Field(
+        default=True,
+        description="Keep the (n, k) eigenvectors (for later analyses); else drop them.",
+    )

@@ -1,0 +1,176 @@
+"""The job function RQ runs in a forked work-horse: one analysis of one cloud.
+
+State changes of the job record, in order:
+
+* start: queued|running -> running, attempts + 1 (a canceled or deleted job is
+  skipped here, before any work);
+* each stage: stage and progress (only while running);
+* success: the arrays are written to the store first, then the summary and
+  ``succeeded`` in one atomic step, so "succeeded" always means "readable";
+* bad input (``HKSError``) or our own timeout: ``failed`` with the error's
+  code and detail, and the function *returns*: RQ must not retry a job that
+  would fail the same way again;
+* anything else propagates: RQ retries it (bounded) and ``worker.hooks``
+  writes the outcome to the record, as it does when the work-horse is killed.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from rq import get_current_job
+from rq.timeouts import JobTimeoutException
+
+from api_schemas.jobs import JobStatus
+from hks.errors import HKSError
+from hks.pipeline import AnalysisResult, analyze_file
+from jobs.records import Records, now_iso
+from jobs.store import Artifact, ArtifactStore
+
+from .features import one_ring_all_scales
+from .params import to_core
+
+log = logging.getLogger(__name__)
+
+# where our storing stage starts on the 0..1 progress scale (the pipeline
+# reports its own stages, "features" included, before it returns)
+_STORING_AT = 0.95
+
+
+@dataclass(frozen=True)
+class TaskContext:
+    store: ArtifactStore
+    store_eigenvectors: bool = True
+
+
+_context: TaskContext | None = None
+
+
+def install_context(ctx: TaskContext) -> None:
+    """Called by ``worker.main`` before it starts working (forked horses inherit it)."""
+    global _context
+    _context = ctx
+
+
+def _ctx() -> TaskContext:
+    if _context is None:
+        raise RuntimeError("worker.tasks used outside worker.main: install_context() first")
+    return _context
+
+
+def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | None) -> str:
+    """Analyse the uploaded file of ``cloud_id``; returns the final status."""
+    ctx = _ctx()
+    rq_job = get_current_job()
+    assert rq_job is not None, "run_analysis runs inside an RQ job"
+    records = Records(rq_job.connection)
+    worker = os.environ.get("RQ_WORKER_ID", "")
+    if not records.transition(
+        job_id,
+        JobStatus.RUNNING,
+        allowed=(JobStatus.QUEUED, JobStatus.RUNNING),
+        incr_attempts=True,
+        stage="reading",
+        progress="0",
+        started_at=now_iso(),
+        worker=worker,
+        error_code=None,
+        error_detail=None,
+    ):
+        log.info("job %s is no longer queued (canceled or deleted): skipped", job_id)
+        return "skipped"
+
+    def progress(stage: str, fraction: float) -> None:
+        records.set_progress(job_id, stage, fraction)
+
+    try:
+        result = analyze_file(
+            str(ctx.store.input_path(cloud_id)), to_core(params), format=fmt, progress=progress
+        )
+        arrays = _arrays(result, keep_eigenvectors=ctx.store_eigenvectors)
+        progress("storing", _STORING_AT)
+        ctx.store.write_results(cloud_id, arrays)
+        summary = _summary(result, arrays)
+    except HKSError as e:
+        return _fail(records, job_id, e.code, e.detail)
+    except JobTimeoutException as e:
+        return _fail(records, job_id, "timeout", f"The analysis exceeded its time limit ({e}).")
+
+    if records.transition(
+        job_id,
+        JobStatus.SUCCEEDED,
+        allowed=(JobStatus.RUNNING,),
+        stage="storing",
+        progress="1",
+        finished_at=now_iso(),
+        cloud_id=cloud_id,
+        cloud={"summary": _json(summary)},
+    ):
+        return JobStatus.SUCCEEDED.value
+    # canceled while we computed, or the cloud was deleted: in the latter case
+    # nothing may stay behind on disk
+    if records.get_cloud(cloud_id) is None:
+        ctx.store.delete(cloud_id)
+    return "discarded"
+
+
+def _fail(records: Records, job_id: str, code: str, detail: str) -> str:
+    log.warning("job %s failed: %s: %s", job_id, code, detail)
+    records.transition(
+        job_id,
+        JobStatus.FAILED,
+        allowed=(JobStatus.RUNNING,),
+        error_code=code,
+        error_detail=detail,
+        finished_at=now_iso(),
+    )
+    return JobStatus.FAILED.value
+
+
+def _arrays(r: AnalysisResult, *, keep_eigenvectors: bool) -> dict[str, np.ndarray]:
+    arrays: dict[str, np.ndarray] = {
+        Artifact.POINTS: np.ascontiguousarray(r.cloud.points, dtype=np.float64),
+        Artifact.INPUT_INDEX: np.asarray(r.cloud.input_index, dtype=np.int64),
+        Artifact.EIGENVALUES: np.asarray(r.eigenvalues, dtype=np.float64),
+        Artifact.MASS: np.asarray(r.mass, dtype=np.float64),
+        Artifact.TIMES: np.asarray(r.times, dtype=np.float64),
+        Artifact.SIGNATURE: np.asfortranarray(r.signature, dtype=np.float64),
+        Artifact.NEIGHBORS: np.asarray(r.neighbors, dtype=np.int64),
+        **one_ring_all_scales(r.signature, r.neighbors),
+    }
+    if keep_eigenvectors:
+        arrays[Artifact.EIGENVECTORS] = np.asarray(r.eigenvectors, dtype=np.float64)
+    return arrays
+
+
+def _summary(r: AnalysisResult, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
+    offset = np.asarray(r.cloud.offset, dtype=np.float64)
+    pts = r.cloud.points
+    counts = np.diff(arrays[Artifact.ONE_RING_OFFSETS])
+    return {
+        "n_points_input": int(r.cloud.n_input),
+        "n_points": int(pts.shape[0]),
+        "bbox": {
+            "min": (pts.min(axis=0) + offset).tolist(),
+            "max": (pts.max(axis=0) + offset).tolist(),
+        },
+        "offset": offset.tolist(),
+        "spacing": r.diagnostics.get("spacing"),
+        "eigenvalues": np.asarray(r.eigenvalues).tolist(),
+        "times": np.asarray(r.times).tolist(),
+        "diagnostics": r.diagnostics,
+        "extra": {
+            "one_ring_maxima_per_scale": counts.tolist(),
+            "eigenvectors_stored": Artifact.EIGENVECTORS in arrays,
+        },
+    }
+
+
+def _json(obj: Any) -> str:
+    # diagnostics come from the core and may hold numpy scalars
+    return json.dumps(obj, default=lambda o: o.item() if hasattr(o, "item") else str(o))
