@@ -27,8 +27,9 @@ def _cross(ox: float, oy: float, ax: float, ay: float, bx: float, by: float) -> 
 
 
 @njit(cache=True)
-def star_area_2d(u: np.ndarray, v: np.ndarray, c: int,
-                 work: np.ndarray) -> tuple[float, bool, float]:
+def star_area_2d(
+    u: np.ndarray, v: np.ndarray, c: int, work: np.ndarray
+) -> tuple[float, bool, float]:
     """Area of the star of vertex ``c`` in the Delaunay triangulation of (u, v).
 
     Parameters
@@ -94,15 +95,25 @@ def star_area_2d(u: np.ndarray, v: np.ndarray, c: int,
     hull = np.empty(2 * n + 1, dtype=np.int64)
     h = 0
     for i in range(n):
-        while h >= 2 and _cross(xs[hull[h - 2]], ys[hull[h - 2]], xs[hull[h - 1]],
-                                ys[hull[h - 1]], xs[i], ys[i]) <= 0.0:
+        while (
+            h >= 2
+            and _cross(
+                xs[hull[h - 2]], ys[hull[h - 2]], xs[hull[h - 1]], ys[hull[h - 1]], xs[i], ys[i]
+            )
+            <= 0.0
+        ):
             h -= 1
         hull[h] = i
         h += 1
     lower = h + 1
     for i in range(n - 2, -1, -1):
-        while h >= lower and _cross(xs[hull[h - 2]], ys[hull[h - 2]], xs[hull[h - 1]],
-                                    ys[hull[h - 1]], xs[i], ys[i]) <= 0.0:
+        while (
+            h >= lower
+            and _cross(
+                xs[hull[h - 2]], ys[hull[h - 2]], xs[hull[h - 1]], ys[hull[h - 1]], xs[i], ys[i]
+            )
+            <= 0.0
+        ):
             h -= 1
         hull[h] = i
         h += 1
@@ -137,8 +148,9 @@ def star_area_2d(u: np.ndarray, v: np.ndarray, c: int,
 
 
 @njit(cache=True, parallel=True)
-def star_areas(points: np.ndarray, centers: np.ndarray, neighbors: np.ndarray, e1: np.ndarray,
-               e2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def star_areas(
+    points: np.ndarray, centers: np.ndarray, neighbors: np.ndarray, e1: np.ndarray, e2: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-point star area in the local Delaunay of its projected neighbours.
 
     Parameters
@@ -193,8 +205,9 @@ def star_areas(points: np.ndarray, centers: np.ndarray, neighbors: np.ndarray, e
 
 
 @njit(cache=True, parallel=True)
-def patch_areas(points: np.ndarray, indptr: np.ndarray, indices: np.ndarray,
-                e1: np.ndarray, e2: np.ndarray) -> np.ndarray:
+def patch_areas(
+    points: np.ndarray, indptr: np.ndarray, indices: np.ndarray, e1: np.ndarray, e2: np.ndarray
+) -> np.ndarray:
     """Areas A_q of every neighbour q *in p's own local triangulation* (the PCL).
 
     For row p of a CSR pattern (neighbours of p, p excluded), project the patch

@@ -35,11 +35,10 @@ from typing import Literal
 
 import numpy as np
 from scipy import sparse
+from scipy.spatial import cKDTree
 
 from . import _local_delaunay
 from .errors import DegenerateGeometryError, HKSError, TooFewPointsError
-from scipy.spatial import cKDTree
-
 from .neighbors import LocalFrames, build_tree, local_frames, radius_graph
 
 Method = Literal["pcl", "spcl", "spcl_average", "robust"]
@@ -109,7 +108,7 @@ def resolve_time(spacing: float, *, t: float | None, t_factor: float, t_rule: Ti
             raise HKSError("t_rule='absolute' needs a positive t", t=t)
         return float(t)
     if t_rule == "theory":
-        return float(spacing ** 0.4)
+        return float(spacing**0.4)
     if t_rule == "factor":
         if not t_factor > 0:
             raise HKSError("t_factor must be positive", t_factor=t_factor)
@@ -161,8 +160,9 @@ def estimate_operator(
     """
     pts = _as_points(points)
     if method not in METHODS:
-        raise HKSError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}",
-                       method=method)
+        raise HKSError(
+            f"unknown method {method!r}; choose one of {', '.join(METHODS)}", method=method
+        )
     if n_neighbors < 6:
         raise HKSError("n_neighbors must be at least 6", n_neighbors=n_neighbors)
     rule: TimeRule = t_rule or ("absolute" if t is not None else "factor")
@@ -170,7 +170,8 @@ def estimate_operator(
     if n < max(MIN_POINTS, n_neighbors + 1):
         raise TooFewPointsError(
             f"the cloud has {n} points; at least {max(MIN_POINTS, n_neighbors + 1)} are needed",
-            n_points=n, required=max(MIN_POINTS, n_neighbors + 1),
+            n_points=n,
+            required=max(MIN_POINTS, n_neighbors + 1),
         )
     tree = build_tree(pts)
     frames = local_frames(pts, n_neighbors, tree)
@@ -189,12 +190,13 @@ def estimate_operator(
     if not reach > 0:
         raise HKSError("kernel_radius must be positive", kernel_radius=kernel_radius)
     radius = reach * math.sqrt(2.0 * tt)
-    k_guess = int(math.ceil(1.3 * math.pi * radius**2 / max(np.median(areas), 1e-300))) + 8
+    k_guess = math.ceil(1.3 * math.pi * radius**2 / max(np.median(areas), 1e-300)) + 8
     if k_guess > 5000:
         raise HKSError(
             f"the heat time t={tt:.3g} is too large for the sampling (eps={spacing:.3g}): "
             f"about {k_guess} neighbours per point would be needed",
-            t=tt, spacing=spacing,
+            t=tt,
+            spacing=spacing,
         )
     d2 = radius_graph(pts, radius, tree=tree, k_guess=k_guess)
     gauss = np.exp(-d2.data / (4.0 * tt)) / (4.0 * math.pi * tt * tt)
@@ -212,8 +214,9 @@ def estimate_operator(
         M = sparse.diags(areas)
     else:
         # PCL: areas of neighbours in p's own local triangulation
-        a_local = _local_delaunay.patch_areas(pts, d2.indptr, d2.indices.astype(np.int64),
-                                              frames.e1, frames.e2)
+        a_local = _local_delaunay.patch_areas(
+            pts, d2.indptr, d2.indices.astype(np.int64), frames.e1, frames.e2
+        )
         P = sparse.csr_matrix((a_local * gauss, d2.indices, d2.indptr), shape=(n, n))
         if method == "pcl":
             L = _laplacian_from_weights(P)
@@ -224,20 +227,34 @@ def estimate_operator(
         M = sparse.diags(np.ones(n))
     if boundary.any():
         warnings.append(f"{int(boundary.sum())} points lie on an open boundary of their patch")
-    return LaplacianOperator(L=L.tocsr(), M=M.todia(), areas=areas, spacing=spacing, t=tt,
-                             method=method, n_boundary=int(boundary.sum()),
-                             mean_degree=mean_degree, warnings=warnings)
+    return LaplacianOperator(
+        L=L.tocsr(),
+        M=M.todia(),
+        areas=areas,
+        spacing=spacing,
+        t=tt,
+        method=method,
+        n_boundary=int(boundary.sum()),
+        mean_degree=mean_degree,
+        warnings=warnings,
+    )
 
 
-def point_cloud_laplacian(points: np.ndarray, *, method: Method = "spcl",
-                          **kwargs: object) -> tuple[sparse.csr_matrix, sparse.dia_matrix]:
+def point_cloud_laplacian(
+    points: np.ndarray, *, method: Method = "spcl", **kwargs: object
+) -> tuple[sparse.csr_matrix, sparse.dia_matrix]:
     """``(L, M)`` of ``points``; see :func:`estimate_operator` for the parameters."""
     op = estimate_operator(points, method=method, **kwargs)  # type: ignore[arg-type]
     return op.L, op.M
 
 
-def _moment_scale(pts: np.ndarray, normals: np.ndarray, rows: np.ndarray,
-                  d2: sparse.csr_matrix, kernel_mass: np.ndarray) -> np.ndarray:
+def _moment_scale(
+    pts: np.ndarray,
+    normals: np.ndarray,
+    rows: np.ndarray,
+    d2: sparse.csr_matrix,
+    kernel_mass: np.ndarray,
+) -> np.ndarray:
     """Per-edge factor (s_p + s_q)/2 with s_p = 4 / sum_q A_q G_pq |P_p(q - p)|^2.
 
     In the plane, the integral of G_t(r) r^2 is 4 exactly; P_p projects onto
@@ -252,8 +269,9 @@ def _moment_scale(pts: np.ndarray, normals: np.ndarray, rows: np.ndarray,
     return 0.5 * (s[rows] + s[d2.indices])
 
 
-def _vertex_areas(pts: np.ndarray, frames: LocalFrames,
-                  tree: cKDTree) -> tuple[np.ndarray, np.ndarray]:
+def _vertex_areas(
+    pts: np.ndarray, frames: LocalFrames, tree: cKDTree
+) -> tuple[np.ndarray, np.ndarray]:
     """Star area / 3 of every point in its local Delaunay, grown until certain.
 
     With random sampling about 1 % of the Delaunay stars reach beyond the 24
@@ -264,16 +282,18 @@ def _vertex_areas(pts: np.ndarray, frames: LocalFrames,
     """
     n, k = frames.neighbors.shape
     centers = np.arange(n)
-    areas, boundary, certain = _local_delaunay.star_areas(pts, centers, frames.neighbors,
-                                                          frames.e1, frames.e2)
+    areas, boundary, certain = _local_delaunay.star_areas(
+        pts, centers, frames.neighbors, frames.e1, frames.e2
+    )
     for grow in (4, 8):
         redo = np.flatnonzero(~certain)
         kk = min(grow * k, n - 1)
         if redo.size == 0 or kk <= k:
             break
         _, idx = tree.query(pts[redo], k=kk + 1, workers=-1)
-        a2, b2, c2 = _local_delaunay.star_areas(pts, redo, idx[:, 1:].astype(np.int64),
-                                                frames.e1[redo], frames.e2[redo])
+        a2, b2, c2 = _local_delaunay.star_areas(
+            pts, redo, idx[:, 1:].astype(np.int64), frames.e1[redo], frames.e2[redo]
+        )
         areas[redo], boundary[redo] = a2, b2
         certain[redo] = c2
         k = kk
@@ -287,20 +307,30 @@ def _laplacian_from_weights(W: sparse.csr_matrix) -> sparse.csr_matrix:
     return L
 
 
-def _robust(pts: np.ndarray, n_neighbors: int, areas: np.ndarray, spacing: float,
-            n_boundary: int) -> LaplacianOperator:
+def _robust(
+    pts: np.ndarray, n_neighbors: int, areas: np.ndarray, spacing: float, n_boundary: int
+) -> LaplacianOperator:
     try:
         import robust_laplacian
     except ImportError as exc:  # pragma: no cover - depends on the extra
-        raise HKSError("method='robust' needs the optional robust-laplacian package "
-                       "(pip install 'hks-service[robust]')") from exc
+        raise HKSError(
+            "method='robust' needs the optional robust-laplacian package "
+            "(pip install 'hks-service[robust]')"
+        ) from exc
     L, M = robust_laplacian.point_cloud_laplacian(pts, n_neighbors=max(n_neighbors, 30))
     L = sparse.csr_matrix(L)
     L.sort_indices()
     m = np.asarray(M.diagonal()).ravel()
-    return LaplacianOperator(L=L, M=sparse.diags(m).todia(), areas=m, spacing=spacing,
-                             t=float("nan"), method="robust", n_boundary=n_boundary,
-                             mean_degree=float(L.nnz / pts.shape[0] - 1))
+    return LaplacianOperator(
+        L=L,
+        M=sparse.diags(m).todia(),
+        areas=m,
+        spacing=spacing,
+        t=float("nan"),
+        method="robust",
+        n_boundary=n_boundary,
+        mean_degree=float(L.nnz / pts.shape[0] - 1),
+    )
 
 
 def _as_points(points: np.ndarray) -> np.ndarray:

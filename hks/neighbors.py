@@ -51,7 +51,8 @@ def local_frames(points: np.ndarray, k: int, tree: cKDTree | None = None) -> Loc
     if n < k + 1:
         raise TooFewPointsError(
             f"the cloud has {n} points; the neighbourhood needs at least {k + 1}",
-            n_points=n, required=k + 1,
+            n_points=n,
+            required=k + 1,
         )
     tree = tree or build_tree(points)
     dist, idx = tree.query(points, k=k + 1, workers=-1)
@@ -73,8 +74,9 @@ def local_frames(points: np.ndarray, k: int, tree: cKDTree | None = None) -> Loc
     return LocalFrames(idx, dist, normals, e1, e2, planarity)
 
 
-def radius_graph(points: np.ndarray, radius: float, *, tree: cKDTree | None = None,
-                 k_guess: int = 64) -> sparse.csr_matrix:
+def radius_graph(
+    points: np.ndarray, radius: float, *, tree: cKDTree | None = None, k_guess: int = 64
+) -> sparse.csr_matrix:
     """Squared distances to all other points within ``radius``, as CSR.
 
     Uses batched kNN queries with an upper distance bound (fast and threaded) and

@@ -15,13 +15,16 @@ from typing import Any
 import numpy as np
 
 from .cleaning import PointCloud, clean_points
+from .errors import HKSError
 from .features import one_ring_maxima
 from .laplacian import (
     DEFAULT_AREA_NEIGHBORS,
     DEFAULT_T_FACTOR,
+    Method,
+    Normalization,
+    TimeRule,
     estimate_operator,
 )
-from .errors import HKSError
 from .neighbors import local_frames
 from .reduced_basis import partition_of_unity_basis
 from .signature import default_times, heat_kernel_signature
@@ -30,8 +33,15 @@ from .spectrum import laplacian_spectrum
 STAGES = ("reading", "cleaning", "laplacian", "eigensolve", "signature", "features", "storing")
 # fraction of the job's time each stage typically takes (measured at 20k points),
 # so that progress moves roughly linearly in time
-_STAGE_START = {"reading": 0.0, "cleaning": 0.03, "laplacian": 0.06, "eigensolve": 0.25,
-                "signature": 0.85, "features": 0.9, "storing": 0.95}
+_STAGE_START = {
+    "reading": 0.0,
+    "cleaning": 0.03,
+    "laplacian": 0.06,
+    "eigensolve": 0.25,
+    "signature": 0.85,
+    "features": 0.9,
+    "storing": 0.95,
+}
 
 Progress = Callable[[str, float], None]
 
@@ -40,16 +50,16 @@ Progress = Callable[[str, float], None]
 class AnalysisParams:
     """Tunables of the pipeline; every field has a default that works untuned."""
 
-    method: str = "spcl"
+    method: Method = "spcl"
     n_eigenpairs: int = 100
     n_scales: int = 100
     times: tuple[float, ...] | None = None
     n_neighbors: int = DEFAULT_AREA_NEIGHBORS
     t: float | None = None
     t_factor: float = DEFAULT_T_FACTOR
-    t_rule: str | None = None
+    t_rule: TimeRule | None = None
     kernel_radius: float | None = None
-    normalization: str | None = None
+    normalization: Normalization | None = None
     eigensolver: str = "auto"
     n_centres: int | None = None
     hks_normalize: str | None = None
@@ -120,18 +130,24 @@ def _noop(stage: str, fraction: float) -> None:
     return None
 
 
-def analyze_cloud(cloud: PointCloud, params: AnalysisParams | None = None, *,
-                  progress: Progress = _noop) -> AnalysisResult:
+def analyze_cloud(
+    cloud: PointCloud, params: AnalysisParams | None = None, *, progress: Progress = _noop
+) -> AnalysisResult:
     """Run Laplacian, eigensolve and HKS on a cleaned cloud."""
     p = params or AnalysisParams()
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     progress("laplacian", _STAGE_START["laplacian"])
-    op = estimate_operator(cloud.points, method=p.method,  # type: ignore[arg-type]
-                           n_neighbors=p.n_neighbors, t=p.t, t_factor=p.t_factor,
-                           t_rule=p.t_rule,  # type: ignore[arg-type]
-                           kernel_radius=p.kernel_radius,
-                           normalization=p.normalization)  # type: ignore[arg-type]
+    op = estimate_operator(
+        cloud.points,
+        method=p.method,
+        n_neighbors=p.n_neighbors,
+        t=p.t,
+        t_factor=p.t_factor,
+        t_rule=p.t_rule,
+        kernel_radius=p.kernel_radius,
+        normalization=p.normalization,
+    )
     timings["laplacian"] = time.perf_counter() - t0
     progress("eigensolve", _STAGE_START["eigensolve"])
     t1 = time.perf_counter()
@@ -143,8 +159,11 @@ def analyze_cloud(cloud: PointCloud, params: AnalysisParams | None = None, *,
     timings["eigensolve"] = time.perf_counter() - t1
     progress("signature", _STAGE_START["signature"])
     t2 = time.perf_counter()
-    times = (np.asarray(p.times, dtype=np.float64) if p.times is not None
-             else default_times(spec, p.n_scales))
+    times = (
+        np.asarray(p.times, dtype=np.float64)
+        if p.times is not None
+        else default_times(spec, p.n_scales)
+    )
     sig = heat_kernel_signature(spec, times, normalize=p.hks_normalize)
     timings["signature"] = time.perf_counter() - t2
     progress("features", _STAGE_START["features"])
@@ -167,32 +186,58 @@ def analyze_cloud(cloud: PointCloud, params: AnalysisParams | None = None, *,
         "timings": timings,
         "warnings": warnings,
     }
-    return AnalysisResult(cloud=cloud, eigenvalues=spec.eigenvalues,
-                          eigenvectors=spec.eigenvectors, mass=spec.mass, times=times,
-                          signature=sig, neighbors=frames.neighbors, diagnostics=diagnostics)
+    return AnalysisResult(
+        cloud=cloud,
+        eigenvalues=spec.eigenvalues,
+        eigenvectors=spec.eigenvectors,
+        mass=spec.mass,
+        times=times,
+        signature=sig,
+        neighbors=frames.neighbors,
+        diagnostics=diagnostics,
+    )
 
 
-def analyze_points(points: np.ndarray, params: AnalysisParams | None = None, *,
-                   progress: Progress = _noop) -> AnalysisResult:
+def analyze_points(
+    points: np.ndarray, params: AnalysisParams | None = None, *, progress: Progress = _noop
+) -> AnalysisResult:
     """Clean raw points, then :func:`analyze_cloud`."""
     p = params or AnalysisParams()
     progress("cleaning", _STAGE_START["cleaning"])
-    cloud = clean_points(points, dedup_tolerance=p.dedup_tolerance,
-                         remove_outliers=p.remove_outliers, voxel_size=p.voxel_size,
-                         min_points=max(30, p.n_neighbors + 1), max_points=p.max_points)
+    cloud = clean_points(
+        points,
+        dedup_tolerance=p.dedup_tolerance,
+        remove_outliers=p.remove_outliers,
+        voxel_size=p.voxel_size,
+        min_points=max(30, p.n_neighbors + 1),
+        max_points=p.max_points,
+    )
     return analyze_cloud(cloud, p, progress=progress)
 
 
-def analyze_file(path: str, params: AnalysisParams | None = None, *,
-                 format: str | None = None, progress: Progress = _noop) -> AnalysisResult:
-    """Read a point-cloud file, then :func:`analyze_points` (input indices kept)."""
-    from .io import load_points
+def analyze_file(
+    path: str,
+    params: AnalysisParams | None = None,
+    *,
+    format: str | None = None,
+    progress: Progress = _noop,
+) -> AnalysisResult:
+    """Read and clean a point-cloud file, then :func:`analyze_cloud` (input indices kept)."""
+    from .io import read_point_cloud
 
     p = params or AnalysisParams()
     progress("reading", _STAGE_START["reading"])
-    raw = load_points(path, format=format, max_points=p.max_points)
-    result = analyze_points(raw, p, progress=progress)
-    return result
+    cloud = read_point_cloud(
+        path,
+        format=format,
+        max_points=p.max_points,
+        dedup_tolerance=p.dedup_tolerance,
+        remove_outliers=p.remove_outliers,
+        voxel_size=p.voxel_size,
+        min_points=max(30, p.n_neighbors + 1),
+    )
+    progress("cleaning", _STAGE_START["cleaning"])
+    return analyze_cloud(cloud, p, progress=progress)
 
 
 def middle_scale_maxima(result: AnalysisResult) -> np.ndarray:

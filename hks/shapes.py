@@ -15,8 +15,9 @@ def sphere(n: int, *, radius: float = 1.0, seed: int = 0) -> np.ndarray:
     return radius * x / np.linalg.norm(x, axis=1, keepdims=True)
 
 
-def box(n: int, *, size: tuple[float, float, float] = (2.0, 2.0, 2.0), noise: float = 0.0,
-        seed: int = 0) -> np.ndarray:
+def box(
+    n: int, *, size: tuple[float, float, float] = (2.0, 2.0, 2.0), noise: float = 0.0, seed: int = 0
+) -> np.ndarray:
     """Uniform points on the surface of an axis-aligned box centred at 0, sharp edges."""
     rng = np.random.default_rng(seed)
     a, b, c = (float(s) for s in size)
@@ -67,8 +68,9 @@ def cylinder(n: int, *, radius: float = 0.5, height: float = 2.0, seed: int = 0)
     pts = np.empty((n, 3))
     s = which == 0
     th = rng.random(s.sum()) * 2 * np.pi
-    pts[s] = np.stack([radius * np.cos(th), radius * np.sin(th),
-                       (rng.random(s.sum()) - 0.5) * height], axis=1)
+    pts[s] = np.stack(
+        [radius * np.cos(th), radius * np.sin(th), (rng.random(s.sum()) - 0.5) * height], axis=1
+    )
     for idx, z in ((1, -height / 2), (2, height / 2)):
         c = which == idx
         r = radius * np.sqrt(rng.random(c.sum()))

@@ -40,8 +40,9 @@ def default_times(spectrum: Spectrum | np.ndarray, n_scales: int = 100) -> np.nd
     return np.geomspace(t_min, t_max, n_scales)
 
 
-def heat_kernel_signature(spectrum: Spectrum, times: np.ndarray, *,
-                          normalize: str | None = None, chunk_size: int = 65536) -> np.ndarray:
+def heat_kernel_signature(
+    spectrum: Spectrum, times: np.ndarray, *, normalize: str | None = None, chunk_size: int = 65536
+) -> np.ndarray:
     """HKS of every point at every time.
 
     Parameters
@@ -68,8 +69,8 @@ def heat_kernel_signature(spectrum: Spectrum, times: np.ndarray, *,
     n = phi.shape[0]
     out = np.empty((n, t.size))
     for s in range(0, n, chunk_size):
-        block = phi[s:s + chunk_size]
-        out[s:s + chunk_size] = (block * block) @ decay
+        block = phi[s : s + chunk_size]
+        out[s : s + chunk_size] = (block * block) @ decay
     if normalize == "heat_trace":
         out /= decay.sum(axis=0)[None, :]
     elif normalize is not None:
@@ -77,9 +78,14 @@ def heat_kernel_signature(spectrum: Spectrum, times: np.ndarray, *,
     return out
 
 
-def scale_invariant_signature(spectrum: Spectrum, *, log2_t_min: float = -24.0,
-                              log2_t_max: float = 24.0, step: float = 0.125,
-                              n_frequencies: int = 32) -> np.ndarray:
+def scale_invariant_signature(
+    spectrum: Spectrum,
+    *,
+    log2_t_min: float = -24.0,
+    log2_t_max: float = 24.0,
+    step: float = 0.125,
+    n_frequencies: int = 32,
+) -> np.ndarray:
     """Scale-invariant HKS (Bronstein & Kokkinos 2010).
 
     Scaling a shape by ``b`` maps ``h_t`` to ``b^-2 h_(t / b^2)``: on the grid

@@ -98,9 +98,16 @@ class Spectrum:
     diagnostics: SpectrumDiagnostics
 
 
-def laplacian_spectrum(L: sparse.spmatrix, M: sparse.spmatrix | None = None, *,
-                       n_eigenpairs: int = 100, seed: int = 0, solver: str = "auto",
-                       tol: float = 0.0, basis: sparse.spmatrix | None = None) -> Spectrum:
+def laplacian_spectrum(
+    L: sparse.spmatrix,
+    M: sparse.spmatrix | None = None,
+    *,
+    n_eigenpairs: int = 100,
+    seed: int = 0,
+    solver: str = "auto",
+    tol: float = 0.0,
+    basis: sparse.spmatrix | None = None,
+) -> Spectrum:
     """Smallest ``n_eigenpairs`` eigenpairs of ``L phi = lambda M phi``.
 
     Parameters
@@ -170,8 +177,12 @@ def laplacian_spectrum(L: sparse.spmatrix, M: sparse.spmatrix | None = None, *,
     return Spectrum(eigenvalues=vals, eigenvectors=phi, mass=m, diagnostics=diag)
 
 
-_SOLVER_ORDER = {"auto": ["cholmod", "superlu", "lobpcg"], "cholmod": ["cholmod"],
-                 "superlu": ["superlu"], "lobpcg": ["lobpcg"]}
+_SOLVER_ORDER = {
+    "auto": ["cholmod", "superlu", "lobpcg"],
+    "cholmod": ["cholmod"],
+    "superlu": ["superlu"],
+    "lobpcg": ["lobpcg"],
+}
 
 
 def _cap_k(k: int, size: int) -> int:
@@ -181,8 +192,9 @@ def _cap_k(k: int, size: int) -> int:
     return kk
 
 
-def _solve(A: sparse.csc_matrix, B: sparse.csc_matrix | None, k: int, seed: int, solver: str,
-           tol: float) -> tuple[np.ndarray, np.ndarray, str, list[str]]:
+def _solve(
+    A: sparse.csc_matrix, B: sparse.csc_matrix | None, k: int, seed: int, solver: str, tol: float
+) -> tuple[np.ndarray, np.ndarray, str, list[str]]:
     """k smallest eigenpairs of A x = lambda B x (B = I if None), with fallbacks."""
     n = A.shape[0]
     Bm = sparse.identity(n, format="csc") if B is None else B
@@ -199,11 +211,26 @@ def _solve(A: sparse.csc_matrix, B: sparse.csc_matrix | None, k: int, seed: int,
                 vals, vecs = _lobpcg(A, B, k, seed)
             else:
                 opinv = _shift_invert_operator((A - sigma * Bm).tocsc(), name)
-                vals, vecs = sla.eigsh(A, k=k, M=B, sigma=sigma, which="LM", OPinv=opinv,
-                                       v0=v0, tol=tol, maxiter=max(1000, 20 * k))
+                vals, vecs = sla.eigsh(
+                    A,
+                    k=k,
+                    M=B,
+                    sigma=sigma,
+                    which="LM",
+                    OPinv=opinv,
+                    v0=v0,
+                    tol=tol,
+                    maxiter=max(1000, 20 * k),
+                )
             return vals, vecs, name, errors
-        except (sla.ArpackNoConvergence, sla.ArpackError, RuntimeError, ValueError,
-                np.linalg.LinAlgError, *(_cholmod_errors())) as exc:
+        except (
+            sla.ArpackNoConvergence,
+            sla.ArpackError,
+            RuntimeError,
+            ValueError,
+            np.linalg.LinAlgError,
+            *(_cholmod_errors()),
+        ) as exc:
             errors.append(f"{name}: {exc}")
     raise SolverError("the eigensolver failed: " + "; ".join(errors), errors=errors)
 
@@ -215,16 +242,15 @@ def _cholmod_errors() -> tuple[type[BaseException], ...]:
 def _shift_invert_operator(A: sparse.csc_matrix, name: str) -> sla.LinearOperator:
     """``x -> A^-1 x`` for the shifted, positive definite ``A``."""
     n = A.shape[0]
-    if name == "cholmod":
-        solve = _cholmod_cholesky(A)
-    else:
-        solve = sla.splu(A, permc_spec="COLAMD").solve
-    return sla.LinearOperator((n, n), matvec=lambda x: solve(np.asarray(x, dtype=np.float64)),
-                              dtype=np.float64)
+    solve = _cholmod_cholesky(A) if name == "cholmod" else sla.splu(A, permc_spec="COLAMD").solve
+    return sla.LinearOperator(
+        (n, n), matvec=lambda x: solve(np.asarray(x, dtype=np.float64)), dtype=np.float64
+    )
 
 
-def _lobpcg(A: sparse.csc_matrix, B: sparse.csc_matrix | None, k: int,
-            seed: int) -> tuple[np.ndarray, np.ndarray]:
+def _lobpcg(
+    A: sparse.csc_matrix, B: sparse.csc_matrix | None, k: int, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
     """LOBPCG with a Jacobi preconditioner: slow, but needs no factorisation."""
     n = A.shape[0]
     rng = np.random.default_rng(seed)
@@ -244,17 +270,25 @@ def _fix_signs(phi: np.ndarray) -> None:
     phi *= signs
 
 
-def _residuals(A: sparse.spmatrix, B: sparse.spmatrix, vals: np.ndarray,
-               vecs: np.ndarray) -> np.ndarray:
+def _residuals(
+    A: sparse.spmatrix, B: sparse.spmatrix, vals: np.ndarray, vecs: np.ndarray
+) -> np.ndarray:
     """||A x - lambda B x|| / (max(lambda, 1) ||B x||) for every pair."""
     R = A @ vecs - (B @ vecs) * vals[None, :]
     bx = np.linalg.norm(B @ vecs, axis=0)
     return np.linalg.norm(R, axis=0) / (np.maximum(np.abs(vals), 1.0) * np.maximum(bx, 1e-300))
 
 
-def _diagnostics(m: np.ndarray, vals: np.ndarray, phi: np.ndarray, res: np.ndarray,
-                 full_res: np.ndarray, solver: str, seconds: float,
-                 errors: list[str]) -> SpectrumDiagnostics:
+def _diagnostics(
+    m: np.ndarray,
+    vals: np.ndarray,
+    phi: np.ndarray,
+    res: np.ndarray,
+    full_res: np.ndarray,
+    solver: str,
+    seconds: float,
+    errors: list[str],
+) -> SpectrumDiagnostics:
     lam_k = max(abs(vals[-1]), 1e-300)
     n_zero = int(np.sum(np.abs(vals) <= ZERO_TOL * lam_k))
     warnings = [f"fallback after {e}" for e in errors]
@@ -266,11 +300,19 @@ def _diagnostics(m: np.ndarray, vals: np.ndarray, phi: np.ndarray, res: np.ndarr
     if vals[0] < -ZERO_TOL * lam_k:
         warnings.append(f"negative eigenvalue {vals[0]:.3e}: the operator is not PSD")
     if n_zero > 1:
-        warnings.append(f"{n_zero} near-zero eigenvalues: the cloud has {n_zero} "
-                        "connected components at this kernel width")
+        warnings.append(
+            f"{n_zero} near-zero eigenvalues: the cloud has {n_zero} "
+            "connected components at this kernel width"
+        )
     if n_zero == 0:
         warnings.append("no zero eigenvalue: rows of L do not sum to zero")
-    return SpectrumDiagnostics(max_residual=max_res, n_zero=n_zero, total_mass=float(m.sum()),
-                               solver=solver, seconds=seconds, min_eigenvalue=float(vals[0]),
-                               full_residual=float(full_res.max()) if full_res.size else 0.0,
-                               warnings=warnings)
+    return SpectrumDiagnostics(
+        max_residual=max_res,
+        n_zero=n_zero,
+        total_mass=float(m.sum()),
+        solver=solver,
+        seconds=seconds,
+        min_eigenvalue=float(vals[0]),
+        full_residual=float(full_res.max()) if full_res.size else 0.0,
+        warnings=warnings,
+    )

@@ -75,8 +75,12 @@ def test_heat_trace_normalisation(sphere_analysis):
     res = sphere_analysis(20000)
     from hks.spectrum import Spectrum, SpectrumDiagnostics
 
-    spec = Spectrum(res.eigenvalues, res.eigenvectors, res.mass,
-                    SpectrumDiagnostics(0.0, 1, float(res.mass.sum()), "x", 0.0, 0.0))
+    spec = Spectrum(
+        res.eigenvalues,
+        res.eigenvectors,
+        res.mass,
+        SpectrumDiagnostics(0.0, 1, float(res.mass.sum()), "x", 0.0, 0.0),
+    )
     Hn = heat_kernel_signature(spec, res.times, normalize="heat_trace")
     # the mass-weighted mean of a heat-trace-normalised HKS is 1 / area
     np.testing.assert_allclose((Hn * res.mass[:, None]).sum(axis=0), 1.0, rtol=1e-8)
@@ -91,8 +95,12 @@ def test_scale_invariant_signature_is_scale_invariant():
     from hks.spectrum import Spectrum, SpectrumDiagnostics
 
     def spec(r):
-        return Spectrum(r.eigenvalues, r.eigenvectors, r.mass,
-                        SpectrumDiagnostics(0.0, 1, float(r.mass.sum()), "x", 0.0, 0.0))
+        return Spectrum(
+            r.eigenvalues,
+            r.eigenvectors,
+            r.mass,
+            SpectrumDiagnostics(0.0, 1, float(r.mass.sum()), "x", 0.0, 0.0),
+        )
 
     sa, sb = scale_invariant_signature(spec(a)), scale_invariant_signature(spec(b))
     hks_a = a.signature

@@ -98,8 +98,9 @@ def test_scaling_scales_eigenvalues():
 
 
 def test_identity_mass_and_bad_mass():
-    L = sparse.csr_matrix(np.array([[1.0, -1.0, 0, 0], [-1.0, 2.0, -1.0, 0],
-                                    [0, -1.0, 2.0, -1.0], [0, 0, -1.0, 1.0]]))
+    L = sparse.csr_matrix(
+        np.array([[1.0, -1.0, 0, 0], [-1.0, 2.0, -1.0, 0], [0, -1.0, 2.0, -1.0], [0, 0, -1.0, 1.0]])
+    )
     spec = laplacian_spectrum(L, None, n_eigenpairs=2)
     path = 2 - 2 * np.cos(np.pi * np.arange(4) / 4)  # path graph eigenvalues
     np.testing.assert_allclose(spec.eigenvalues, path[:2], atol=1e-12)

@@ -1,0 +1,135 @@
+"""Spectrum bench: the SPCL pipeline beside robust-laplacian + eigsh, same points, same run.
+
+    python bench/spectrum.py [--sizes 5000,20000,100000,300000] [--k 100]
+
+For each N (uniform points on the unit sphere) it prints the Laplacian build
+time, the eigensolve time for k eigenpairs, the HKS time (100 default scales),
+the peak memory above the start of each pipeline, and the mean / max relative
+error of the 24 smallest non-zero eigenvalues against l(l+1), for both
+pipelines, and the ratio of their total times.  The two run interleaved in one
+process, so the ratio holds even on a noisy shared machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import numpy as np
+import scipy.sparse.linalg as sla
+
+from bench._measure import measure
+from hks import default_times, estimate_operator, heat_kernel_signature, shapes
+from hks.pipeline import AnalysisParams, use_reduced_basis
+from hks.reduced_basis import partition_of_unity_basis
+from hks.shapes import SPHERE_EIGENVALUES
+from hks.spectrum import Spectrum, SpectrumDiagnostics, laplacian_spectrum
+
+FIRST_24 = SPHERE_EIGENVALUES[1:25]
+
+
+def errors(vals: np.ndarray) -> tuple[float, float]:
+    v = np.sort(vals)
+    nz = v[v > 1e-6 * v[-1]][:24]
+    rel = np.abs(nz - FIRST_24[: nz.size]) / FIRST_24[: nz.size]
+    return float(rel.mean()), float(rel.max())
+
+
+def run_spcl(pts: np.ndarray, k: int) -> dict[str, float]:
+    out: dict[str, float] = {}
+    with measure() as total:
+        with measure() as m_build:
+            op = estimate_operator(pts)
+        with measure() as m_eig:
+            basis = None
+            if use_reduced_basis(pts.shape[0], AnalysisParams(n_eigenpairs=k)):
+                basis = partition_of_unity_basis(pts, op.areas, n_centres=20 * k)
+            spec = laplacian_spectrum(op.L, op.M, n_eigenpairs=k, basis=basis)
+        with measure() as m_hks:
+            heat_kernel_signature(spec, default_times(spec, 100))
+    out.update(
+        build=m_build.seconds,
+        eig=m_eig.seconds,
+        hks=m_hks.seconds,
+        total=total.seconds,
+        peak=total.peak_bytes,
+        area=op.total_area / (4 * np.pi),
+    )
+    out["mean"], out["max"] = errors(spec.eigenvalues)
+    return out
+
+
+def run_robust(pts: np.ndarray, k: int) -> dict[str, float]:
+    import robust_laplacian
+
+    out: dict[str, float] = {}
+    with measure() as total:
+        with measure() as m_build:
+            L, M = robust_laplacian.point_cloud_laplacian(pts)
+        with measure() as m_eig:
+            vals, vecs = sla.eigsh(L, k=k, M=M, sigma=-1e-8)
+        with measure() as m_hks:
+            m = M.diagonal()
+            spec = Spectrum(
+                np.sort(vals),
+                vecs,
+                m,
+                SpectrumDiagnostics(0.0, 1, float(m.sum()), "eigsh", 0.0, 0.0),
+            )
+            pos = np.sort(vals)
+            t = np.geomspace(4 * np.log(10) / pos[-1], 4 * np.log(10) / pos[1], 100)
+            heat_kernel_signature(spec, t)
+    out.update(
+        build=m_build.seconds,
+        eig=m_eig.seconds,
+        hks=m_hks.seconds,
+        total=total.seconds,
+        peak=total.peak_bytes,
+        area=float(M.sum()) / (4 * np.pi),
+    )
+    out["mean"], out["max"] = errors(vals)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="5000,20000,100000,300000")
+    ap.add_argument("--k", type=int, default=100)
+    ap.add_argument("--no-robust", action="store_true", help="skip the baseline")
+    args = ap.parse_args()
+    sizes = [int(s) for s in args.sizes.split(",")]
+    # warm numba's compiled kernels so that the first row is not a compile time
+    run_spcl(shapes.sphere(2000, seed=99), 20)
+    head = (
+        f"{'N':>7} {'pipeline':<8} {'build s':>8} {'eig s':>7} {'hks s':>6} {'total s':>8} "
+        f"{'peak MB':>8} {'area':>6} {'mean err':>9} {'max err':>8} {'time ratio':>10}"
+    )
+    print(head)
+    print("-" * len(head))
+    for n in sizes:
+        pts = shapes.sphere(n, seed=0)
+        rows = {"spcl": run_spcl(pts, args.k)}
+        gc.collect()
+        if not args.no_robust:
+            rows["robust"] = run_robust(pts, args.k)
+            gc.collect()
+        for name, r in rows.items():
+            ratio = (
+                f"{r['total'] / rows['robust']['total']:.2f}x"
+                if name == "spcl" and "robust" in rows
+                else ""
+            )
+            print(
+                f"{n:>7} {name:<8} {r['build']:>8.1f} {r['eig']:>7.1f} {r['hks']:>6.2f} "
+                f"{r['total']:>8.1f} {r['peak'] / 2**20:>8.0f} {r['area']:>6.3f} "
+                f"{100 * r['mean']:>8.2f}% {100 * r['max']:>7.2f}% {ratio:>10}",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()
