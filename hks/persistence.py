@@ -343,41 +343,42 @@ def persistence_diagram(values: np.ndarray, graph: np.ndarray | sparse.spmatrix
                               value_range=float(v.max() - v.min()))
 
 
-def largest_gap_count(persistence: np.ndarray, *, value_range: float | None = None,
-                      min_count: int = 1, max_count: int | None = None) -> int:
+def largest_gap_count(persistence: np.ndarray, *, min_count: int = 1,
+                      max_count: int | None = None) -> int:
     """How many maxima lie above the largest gap of the sorted persistences.
+
+    The essential maxima (``inf``) are always counted; the gap is searched
+    among the finite persistences, the last one dropping to 0.  (Letting an
+    essential maximum stand for the value range instead made the drop after
+    the global maximum win whenever the real features had less than half the
+    range, e.g. a cube's corners at ~0.45.)
 
     Parameters
     ----------
     persistence : ndarray of shape (m,)
-        Sorted decreasing (as in :class:`PersistenceDiagram`); ``inf`` allowed.
-    value_range : float, optional
-        Stands in for ``inf`` (an essential maximum is as prominent as the whole
-        range); defaults to the largest finite persistence.
+        Sorted decreasing (as in :class:`PersistenceDiagram`).
     min_count, max_count : int
-        Bounds on the answer (``max_count`` limits where the gap is searched).
+        Bounds on the answer.
 
     Returns
     -------
     count : int
-        The number of maxima before the largest drop ``p[i] - p[i+1]`` (the
-        last maximum counts as dropping to 0); ties go to the smaller count.
+        Ties go to the smaller count.
     """
     p = np.asarray(persistence, dtype=np.float64)
-    m = p.shape[0]
-    if m == 0:
+    if p.shape[0] == 0:
         return 0
-    finite = p[np.isfinite(p)]
-    top = finite.max() if finite.size else 0.0
-    cap = max(value_range if value_range is not None else top, top)
-    q = np.minimum(p, cap)
-    hi = m if max_count is None else max(min(int(max_count), m), 1)
-    lo = min(max(int(min_count), 1), hi)
-    # drop after each of the first hi maxima; the last of all drops to zero
-    after = np.append(q[1:], 0.0)[:hi]
-    drops = q[:hi] - after
-    i = lo - 1 + int(np.argmax(drops[lo - 1:]))
-    return i + 1
+    n_inf = int(np.count_nonzero(np.isinf(p)))
+    q = p[n_inf:]
+    count = n_inf
+    if q.size:
+        drops = q - np.append(q[1:], 0.0)
+        count = n_inf + 1 + int(np.argmax(drops))
+    lo = max(int(min_count), 1)
+    count = max(count, min(lo, p.shape[0]))
+    if max_count is not None:
+        count = min(count, max(int(max_count), n_inf, 1))
+    return count
 
 
 def persistent_maxima(diagram: PersistenceDiagram, *, min_persistence: float | None = None,
@@ -397,8 +398,7 @@ def persistent_maxima(diagram: PersistenceDiagram, *, min_persistence: float | N
         At most this many (the most persistent).
     cut : {"threshold", "gap"}
         ``"gap"`` keeps the maxima above the largest gap of the persistences
-        (essential maxima counting as the value range), ignoring
-        ``min_persistence``.
+        (see :func:`largest_gap_count`), ignoring ``min_persistence``.
 
     Returns
     -------
@@ -406,8 +406,7 @@ def persistent_maxima(diagram: PersistenceDiagram, *, min_persistence: float | N
         A prefix of ``diagram`` (it is sorted by persistence).
     """
     if cut == "gap":
-        count = largest_gap_count(diagram.persistence, value_range=diagram.value_range,
-                                  max_count=None)
+        count = largest_gap_count(diagram.persistence)
     elif cut == "threshold":
         if min_persistence is None:
             count = len(diagram)

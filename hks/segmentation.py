@@ -135,7 +135,7 @@ def segment(values: np.ndarray, graph: np.ndarray | sparse.spmatrix, *,
                 raise HKSError("n_segments must be at least 1", n_segments=n_segments)
             count = min(int(n_segments), len(dg))
         else:
-            count = largest_gap_count(p, value_range=dg.value_range)
+            count = largest_gap_count(p)
         tau = _threshold_between(p, count)
     roots, _, _ = merge_sweep(v, g, tau=tau)
     seeds = np.flatnonzero(roots == np.arange(v.shape[0]))
