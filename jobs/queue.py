@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Any
 
 from redis import Redis
 from rq import Queue, Retry
@@ -52,6 +51,7 @@ class JobQueue:
     def submit(self, cloud: CloudRecord, fmt: str | None) -> None:
         """Create the cloud and job records and enqueue the job, atomically."""
         with self.redis.pipeline() as pipe:
+            pipe.multi()  # explicit, so that RQ appends to our transaction
             self.records.add(cloud, pipe)
             self.queue.enqueue_call(
                 func=TASK,
@@ -97,7 +97,8 @@ class JobQueue:
 
         The worker's failure hooks normally update the record themselves; this
         covers the cases they cannot (a hook that failed, an RQ job that
-        expired), so that no job stays "running" for ever.
+        expired), so that no job stays "running" for ever.  It writes what the
+        hooks would (``record_failure``), so a race between the two is harmless.
         """
         if job.terminal:
             return job
@@ -105,30 +106,62 @@ class JobQueue:
             rq_job = RQJob.fetch(job.job_id, connection=self.redis)
             status = rq_job.get_status(refresh=False)
         except NoSuchJobError:
-            rq_job, status = None, None
-        fields: dict[str, Any]
-        if status is None:
-            fields = {
-                "error_code": "job_lost",
-                "error_detail": "The queue has no record of this job any more.",
-            }
-            to = JobStatus.FAILED
-        elif status == RQStatus.FAILED:
-            assert rq_job is not None
-            result = rq_job.latest_result()
-            reason = _last_line(result.exc_string if result else None) or "the job failed"
-            fields = {"error_code": "worker_error", "error_detail": reason}
-            to = JobStatus.FAILED
-        elif status in (RQStatus.STOPPED, RQStatus.CANCELED):
-            fields, to = {}, JobStatus.CANCELED
+            record_failure(
+                self.records,
+                job.job_id,
+                "job_lost",
+                "the queue has no record of it any more",
+                retrying=False,
+            )
         else:
-            return job
-        self.records.transition(job.job_id, to, allowed=_ACTIVE, finished_at=now_iso(), **fields)
+            if status == RQStatus.FAILED:
+                result = rq_job.latest_result()
+                code, detail = failure_reason(result.exc_string if result else None)
+                record_failure(self.records, job.job_id, code, detail, retrying=False)
+            elif status in (RQStatus.STOPPED, RQStatus.CANCELED):
+                self.records.transition(
+                    job.job_id, JobStatus.CANCELED, allowed=_ACTIVE, finished_at=now_iso()
+                )
+            else:
+                return job
         return self.records.get_job(job.job_id) or job
 
 
-def _last_line(text: str | None) -> str | None:
-    if not text:
-        return None
-    lines = [ln.strip() for ln in text.strip().splitlines() if ln.strip()]
-    return lines[-1][:500] if lines else None
+def failure_reason(exc_string: str | None) -> tuple[str, str]:
+    """``(code, detail)`` of a job RQ failed, from RQ's exception text."""
+    text = (exc_string or "").strip()
+    if "terminated unexpectedly" in text:  # the work-horse died (signal, OOM killer)
+        return "worker_crashed", text.split("\n")[0].rstrip("; ")
+    if "AbandonedJobError" in text:  # the whole worker died
+        return "worker_lost", "the worker running it stopped responding"
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    return "internal_error", (lines[-1][:500] if lines else "unknown error")
+
+
+def record_failure(
+    records: Records, job_id: str, code: str, detail: str, *, retrying: bool
+) -> bool:
+    """Record an attempt that failed outside the task: back to queued when RQ
+    retries it (keeping the attempt's error), else failed with the reason."""
+    rec = records.get_job(job_id)
+    n = rec.attempts if rec else "?"
+    if retrying:
+        log.warning("job %s attempt %s failed (%s), retrying", job_id, n, detail)
+        return records.transition(
+            job_id,
+            JobStatus.QUEUED,
+            allowed=_ACTIVE,
+            stage=None,
+            progress="0",
+            error_code=code,
+            error_detail=f"Attempt {n} failed: {detail}",
+        )
+    log.error("job %s failed after %s attempt(s): %s", job_id, n, detail)
+    return records.transition(
+        job_id,
+        JobStatus.FAILED,
+        allowed=_ACTIVE,
+        error_code=code,
+        error_detail=f"Failed after {n} attempt(s): {detail}",
+        finished_at=now_iso(),
+    )

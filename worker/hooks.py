@@ -29,53 +29,27 @@ from rq.job import Job as RQJob
 from rq.job import JobStatus as RQStatus
 
 from api_schemas.jobs import JobStatus
+from jobs.queue import failure_reason, record_failure
 from jobs.records import Records, now_iso
 
 log = logging.getLogger(__name__)
 
-_ACTIVE = (JobStatus.QUEUED, JobStatus.RUNNING)
-
-
-def _reason(exc_string: str) -> tuple[str, str]:
-    text = (exc_string or "").strip()
-    if "terminated unexpectedly" in text:
-        return "worker_crashed", text.rstrip("; ").split("\n")[0]
-    last = text.splitlines()[-1] if text else "unknown error"
-    return "internal_error", last[:500]
-
-
-def record_outcome(records: Records, job: RQJob, code: str, detail: str) -> None:
-    """Write what RQ decided for ``job`` (already persisted by RQ) to our record."""
-    status = job.get_status(refresh=True)
-    attempt = records.get_job(job.id)
-    n = attempt.attempts if attempt else "?"
-    if status in (RQStatus.QUEUED, RQStatus.SCHEDULED):
-        log.warning("job %s attempt %s failed (%s), retrying", job.id, n, detail)
-        records.transition(
-            job.id,
-            JobStatus.QUEUED,
-            allowed=_ACTIVE,
-            stage=None,
-            progress="0",
-            error_code=code,
-            error_detail=f"Attempt {n} failed: {detail}",
-        )
-    elif status == RQStatus.STOPPED:
-        records.transition(job.id, JobStatus.CANCELED, allowed=_ACTIVE, finished_at=now_iso())
-    else:
-        log.error("job %s failed after %s attempt(s): %s", job.id, n, detail)
-        records.transition(
-            job.id,
-            JobStatus.FAILED,
-            allowed=_ACTIVE,
-            error_code=code,
-            error_detail=f"Failed after {n} attempt(s): {detail}",
-            finished_at=now_iso(),
-        )
-
 
 class AnalysisWorker(Worker):
-    """An RQ worker that mirrors failures and retries into our job records."""
+    """An RQ worker that mirrors failures and retries into our job records.
+
+    ``heartbeat_slack_s`` replaces RQ's fixed 60 s of slack after each
+    heartbeat before a job counts as abandoned (the time a dead worker's job
+    waits before another worker retries it).
+    """
+
+    heartbeat_slack_s = 60
+
+    def get_heartbeat_ttl(self, job: RQJob, working_time: float = 0.0) -> int:
+        interval = float(self.job_monitoring_interval)
+        if job.timeout and job.timeout > 0:
+            interval = min(job.timeout - working_time, interval)
+        return int(max(interval, 1)) + self.heartbeat_slack_s
 
     def handle_job_failure(
         self,
@@ -92,8 +66,25 @@ class AnalysisWorker(Worker):
             exc_string=exc_string,
             execution=execution,
         )
-        try:
-            record_outcome(Records(self.connection), job, *_reason(exc_string))
+        try:  # RQ has persisted its decision: mirror it
+            records = Records(self.connection)
+            status = job.get_status(refresh=True)
+            if status == RQStatus.STOPPED:
+                records.transition(
+                    job.id,
+                    JobStatus.CANCELED,
+                    allowed=(JobStatus.QUEUED, JobStatus.RUNNING),
+                    finished_at=now_iso(),
+                )
+            else:
+                code, detail = failure_reason(exc_string)
+                record_failure(
+                    records,
+                    job.id,
+                    code,
+                    detail,
+                    retrying=status in (RQStatus.QUEUED, RQStatus.SCHEDULED),
+                )
         except Exception:  # never let bookkeeping crash the worker; reconcile() catches up
             log.exception("could not record the failure of job %s", job.id)
 
@@ -101,31 +92,18 @@ class AnalysisWorker(Worker):
 def abandoned_job_handler(
     job: RQJob, exc_type: type[BaseException], exc_value: BaseException, tb: Any
 ) -> bool:
-    """RQ exception handler: only acts on jobs whose worker died (case 3)."""
+    """RQ exception handler: only acts on jobs whose worker died (case 3).
+
+    Called by StartedJobRegistry.cleanup *before* RQ retries or fails the job,
+    so the decision is read from ``retries_left`` as RQ will read it.
+    """
     if isinstance(exc_type, type) and issubclass(exc_type, AbandonedJobError):
-        records = Records(job.connection)
-        rec = records.get_job(job.id)
-        n = rec.attempts if rec else "?"
-        detail = "the worker running it stopped responding"
-        if job.retries_left and job.retries_left > 0:
-            # RQ requeues it right after this handler returns
-            log.warning("job %s abandoned by its worker (attempt %s), retrying", job.id, n)
-            records.transition(
-                job.id,
-                JobStatus.QUEUED,
-                allowed=_ACTIVE,
-                stage=None,
-                progress="0",
-                error_code="worker_lost",
-                error_detail=f"Attempt {n} failed: {detail}",
-            )
-        else:
-            records.transition(
-                job.id,
-                JobStatus.FAILED,
-                allowed=_ACTIVE,
-                error_code="worker_lost",
-                error_detail=f"Failed after {n} attempt(s): {detail}",
-                finished_at=now_iso(),
-            )
+        code, detail = failure_reason("AbandonedJobError")
+        record_failure(
+            Records(job.connection),
+            job.id,
+            code,
+            detail,
+            retrying=bool(job.retries_left and job.retries_left > 0),
+        )
     return True  # let RQ's own handling go on

@@ -85,9 +85,14 @@ def run_worker(settings: WorkerSettings, name: str, burst: bool) -> None:
         connection=redis,
         name=name,
         maintenance_interval=settings.WORKER_MAINTENANCE_S,
+        # an idle worker blocks on the queue for worker_ttl - 15 s and runs
+        # maintenance (which finds abandoned jobs) only between blocks: make the
+        # block as long as the maintenance interval, not RQ's default 405 s
+        worker_ttl=settings.WORKER_MAINTENANCE_S + 15,
         job_monitoring_interval=settings.WORKER_MONITOR_S,
         exception_handlers=[abandoned_job_handler],
     )
+    w.heartbeat_slack_s = settings.WORKER_HEARTBEAT_SLACK_S
     w.work(burst=burst, logging_level="INFO", with_scheduler=False)
 
 

@@ -22,6 +22,12 @@ class WorkerSettings(CommonSettings):
     WORKER_MONITOR_S: int = Field(
         default=10, ge=1, description="Heartbeat interval of a worker watching its work-horse."
     )
+    WORKER_HEARTBEAT_SLACK_S: int = Field(
+        default=60,
+        ge=2,
+        description="A job whose worker sent no heartbeat for monitor + slack seconds is "
+        "abandoned (retried or failed by another worker).",
+    )
     STORE_EIGENVECTORS: bool = Field(
         default=True,
         description="Keep the (n, k) eigenvectors (for later analyses); else drop them.",

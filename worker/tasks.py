@@ -79,6 +79,7 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
         progress="0",
         started_at=now_iso(),
         worker=worker,
+        pid=os.getpid(),  # the work-horse, for operators (and the crash tests)
         error_code=None,
         error_detail=None,
     ):
