@@ -11,10 +11,12 @@ from .errors import HKSError
 
 
 def one_ring_maxima(values: np.ndarray, neighbors: np.ndarray) -> np.ndarray:
-    """Points whose value is strictly greater than every neighbour's.
+    """Points whose value beats every neighbour's on the symmetrised kNN graph.
 
-    Ties are broken by index (a point beats an equal neighbour with a larger
-    index), so a plateau yields exactly one maximum and the result is
+    p and q are neighbours when either is among the other's k nearest: on the
+    directed kNN two nearby points could each miss the other and both count as
+    maxima.  Ties are broken by index (a point beats an equal neighbour with a
+    larger index), so a plateau yields exactly one maximum and the result is
     deterministic.
 
     Parameters
@@ -32,10 +34,15 @@ def one_ring_maxima(values: np.ndarray, neighbors: np.ndarray) -> np.ndarray:
     nb = np.asarray(neighbors)
     if nb.ndim != 2 or nb.shape[0] != v.shape[0]:
         raise HKSError("neighbors must have shape (n, k) matching values")
-    idx = np.arange(v.shape[0])
-    nv = v[nb]
-    beats = (v[:, None] > nv) | ((v[:, None] == nv) & (idx[:, None] < nb))
-    is_max = beats.all(axis=1)
-    m = idx[is_max]
+    n = v.shape[0]
+    p = np.repeat(np.arange(n), nb.shape[1])
+    q = nb.ravel()
+    # "beats" is a strict total order (value, then lower index), so on every
+    # edge exactly one end fails to be a maximum
+    beats = (v[p] > v[q]) | ((v[p] == v[q]) & (p < q))
+    fails = np.zeros(n, dtype=bool)
+    fails[p[~beats]] = True
+    fails[q[beats]] = True
+    m = np.flatnonzero(~fails)
     order = np.lexsort((m, -v[m]))
     return m[order]

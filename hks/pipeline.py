@@ -16,13 +16,13 @@ import numpy as np
 
 from .cleaning import PointCloud, clean_points
 from .errors import HKSError
-from .features import one_ring_maxima
 from .laplacian import (
     DEFAULT_AREA_NEIGHBORS,
     DEFAULT_T_FACTOR,
     Method,
     Normalization,
     TimeRule,
+    LaplacianOperator,
     estimate_operator,
 )
 from .neighbors import local_frames
@@ -95,6 +95,8 @@ class AnalysisResult:
         One-ring maxima at the middle scale, by decreasing value.
     diagnostics : dict
         JSON-ready: spacing, t, area, components, residuals, warnings, timings.
+    operator : LaplacianOperator
+        The Laplacian itself (small-time heat diffusion for local features needs it).
     """
 
     cloud: PointCloud
@@ -105,6 +107,7 @@ class AnalysisResult:
     signature: np.ndarray
     neighbors: np.ndarray
     diagnostics: dict[str, Any] = field(default_factory=dict)
+    operator: LaplacianOperator | None = None
 
 
 # Reduced-basis eigensolve (hks.reduced_basis) above this many points per centre:
@@ -195,6 +198,7 @@ def analyze_cloud(
         signature=sig,
         neighbors=frames.neighbors,
         diagnostics=diagnostics,
+        operator=op,
     )
 
 
@@ -238,9 +242,3 @@ def analyze_file(
     )
     progress("cleaning", _STAGE_START["cleaning"])
     return analyze_cloud(cloud, p, progress=progress)
-
-
-def middle_scale_maxima(result: AnalysisResult) -> np.ndarray:
-    """One-ring maxima at the middle default scale."""
-    col = result.signature.shape[1] // 2
-    return one_ring_maxima(result.signature[:, col], result.neighbors)
