@@ -19,10 +19,10 @@ from .errors import HKSError
 from .laplacian import (
     DEFAULT_AREA_NEIGHBORS,
     DEFAULT_T_FACTOR,
+    LaplacianOperator,
     Method,
     Normalization,
     TimeRule,
-    LaplacianOperator,
     estimate_operator,
 )
 from .neighbors import local_frames
