@@ -50,7 +50,7 @@ class AnalysisParams(BaseModel):
         default=24, ge=8, le=64, description="Neighbours of each point's local Delaunay star."
     )
     t: float | None = Field(default=None, gt=0, description="Absolute heat time of the kernel.")
-    t_factor: float = Field(default=1.0, gt=0, le=1e3, description="t = t_factor * spacing^2.")
+    t_factor: float = Field(default=2.0, gt=0, le=1e3, description="t = t_factor * spacing^2.")
     t_rule: TimeRule | None = None
     kernel_radius: float | None = Field(
         default=None,

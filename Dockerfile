@@ -1,0 +1,39 @@
+# One image for the HTTP service and the workers (docker-compose.yml picks the command).
+FROM python:3.11-slim-bookworm
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+# Open3D needs libusb/libGL/libgomp at import; scikit-sparse builds against
+# SuiteSparse (CHOLMOD) with a C compiler.
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends \
+        libusb-1.0-0 libgl1 libgomp1 libsuitesparse-dev build-essential \
+ && rm -rf /var/lib/apt/lists/*
+
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY hks ./hks
+COPY api_schemas ./api_schemas
+COPY jobs ./jobs
+COPY service ./service
+COPY worker ./worker
+RUN pip install . \
+ # compile the numba kernels once, at build time: the cache lands next to the
+ # installed modules (read-only for the runtime user, which only loads it)
+ && python -c "from hks import shapes; from hks.pipeline import AnalysisParams, analyze_points; analyze_points(shapes.sphere(1500), AnalysisParams(n_eigenpairs=8, n_scales=4))"
+
+# non-root; /data is the artifact store (a named volume copies this ownership)
+RUN useradd --create-home --uid 10001 hks \
+ && mkdir -p /data \
+ && chown hks:hks /data
+USER hks
+ENV DATA_DIR=/data \
+    HOST=0.0.0.0 \
+    PORT=8000
+VOLUME ["/data"]
+EXPOSE 8000
+
+CMD ["python", "-m", "uvicorn", "--factory", "service.app:app_from_env", "--host", "0.0.0.0", "--port", "8000"]
