@@ -407,3 +407,36 @@ def _check_not_collinear(pts: np.ndarray) -> None:
         raise DegenerateGeometryError(
             f"the {n} points are collinear (they lie on one line, so they sample no surface)",
             n_points=n, singular_values=[float(v) for v in s])
+
+
+def representatives(raw_points: np.ndarray, cloud: PointCloud) -> np.ndarray:
+    """For every input point, the cleaned point that stands for it.
+
+    Kept points stand for themselves; a dropped duplicate, outlier or
+    voxel-thinned point is represented by the nearest cleaned point, so per-point
+    results (signatures, labels) can be returned for every point of the file.
+
+    Parameters
+    ----------
+    raw_points : ndarray of shape (n_input, 3)
+        The points given to :func:`clean_points`, in input order.
+    cloud : PointCloud
+        Its result.
+
+    Returns
+    -------
+    ndarray of shape (n_input,), int64
+        Indices into ``cloud.points``.
+    """
+    raw = np.asarray(raw_points, dtype=np.float64)
+    if raw.shape[0] != cloud.n_input:
+        raise InvalidCloudError(
+            f"raw_points has {raw.shape[0]} rows; the cloud was cleaned from {cloud.n_input}")
+    rep = np.full(cloud.n_input, -1, dtype=np.int64)
+    rep[cloud.input_index] = np.arange(cloud.points.shape[0], dtype=np.int64)
+    missing = np.flatnonzero(rep < 0)
+    if missing.size:
+        # NaN rows never reach here: clean_points rejects the whole cloud
+        _, nearest = cKDTree(cloud.points).query(raw[missing] - cloud.offset, workers=-1)
+        rep[missing] = nearest
+    return rep

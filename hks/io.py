@@ -163,6 +163,12 @@ def load_points(path_or_file: str | os.PathLike[str] | BinaryIO, *, format: str 
     return _load(path_or_file, format, max_points).points
 
 
+def load_file(path_or_file: str | os.PathLike[str] | BinaryIO, *, format: str | None = None,
+              max_points: int | None = None) -> LoadedPoints:
+    """Like :func:`load_points`, with the detected format and the reader's warnings."""
+    return _load(path_or_file, format, max_points)
+
+
 def read_point_cloud(path: str | os.PathLike[str] | BinaryIO, *, format: str | None = None,
                      max_points: int | None = None, **clean_kwargs: Any) -> PointCloud:
     """Read and clean a point-cloud file.
@@ -184,7 +190,7 @@ def read_point_cloud(path: str | os.PathLike[str] | BinaryIO, *, format: str | N
         With ``format`` set and the reader's warnings before the cleaner's.
         ``input_index`` indexes the points in file order.
     """
-    loaded = _load(path, format, max_points)
+    loaded = load_file(path, format=format, max_points=max_points)
     cloud = clean_points(loaded.points, max_points=max_points, **clean_kwargs)
     return dataclasses.replace(cloud, format=loaded.format,
                                warnings=(*loaded.warnings, *cloud.warnings))
@@ -262,7 +268,9 @@ def write_ply(path: str | os.PathLike[str] | BinaryIO, points: np.ndarray, *,
 # --------------------------------------------------------------------------- dispatch
 
 @dataclass
-class _Loaded:
+class LoadedPoints:
+    """Raw points as read (file order, uncleaned), the format, the reader's warnings."""
+
     points: np.ndarray
     format: str
     warnings: list[str]
@@ -307,7 +315,7 @@ class _Source:
 
 
 def _load(path_or_file: str | os.PathLike[str] | BinaryIO, format: str | None,
-          max_points: int | None) -> _Loaded:
+          max_points: int | None) -> LoadedPoints:
     src = _Source(path_or_file)
     try:
         if src.size == 0:
@@ -334,7 +342,7 @@ def _load(path_or_file: str | os.PathLike[str] | BinaryIO, format: str | None,
     if max_points is not None and pts.shape[0] > max_points:
         raise InvalidCloudError(f"the file has {pts.shape[0]} points; the limit is {max_points}",
                                 n_points=int(pts.shape[0]), max_points=max_points)
-    return _Loaded(np.ascontiguousarray(pts, dtype=np.float64), fmt, warn)
+    return LoadedPoints(np.ascontiguousarray(pts, dtype=np.float64), fmt, warn)
 
 
 def _check_declared(n: int, max_points: int | None) -> None:

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
-from .cleaning import PointCloud, clean_points
+from .cleaning import PointCloud, clean_points, representatives
 from .errors import HKSError
 from .laplacian import (
     DEFAULT_AREA_NEIGHBORS,
@@ -97,6 +97,10 @@ class AnalysisResult:
         JSON-ready: spacing, t, area, components, residuals, warnings, timings.
     operator : LaplacianOperator
         The Laplacian itself (small-time heat diffusion for local features needs it).
+    input_map : ndarray of shape (n_input,), optional
+        For every input point, the analysed point that represents it (itself, or
+        the nearest kept point when it was dropped as a duplicate or thinned by
+        ``voxel_size``): ``signature[input_map]`` is a signature per input point.
     """
 
     cloud: PointCloud
@@ -108,6 +112,7 @@ class AnalysisResult:
     neighbors: np.ndarray
     diagnostics: dict[str, Any] = field(default_factory=dict)
     operator: LaplacianOperator | None = None
+    input_map: np.ndarray | None = None
 
 
 # Reduced-basis eigensolve (hks.reduced_basis) above this many points per centre:
@@ -208,15 +213,10 @@ def analyze_points(
     """Clean raw points, then :func:`analyze_cloud`."""
     p = params or AnalysisParams()
     progress("cleaning", _STAGE_START["cleaning"])
-    cloud = clean_points(
-        points,
-        dedup_tolerance=p.dedup_tolerance,
-        remove_outliers=p.remove_outliers,
-        voxel_size=p.voxel_size,
-        min_points=max(30, p.n_neighbors + 1),
-        max_points=p.max_points,
-    )
-    return analyze_cloud(cloud, p, progress=progress)
+    cloud = _clean(points, p)
+    result = analyze_cloud(cloud, p, progress=progress)
+    result.input_map = representatives(points, cloud)
+    return result
 
 
 def analyze_file(
@@ -227,18 +227,25 @@ def analyze_file(
     progress: Progress = _noop,
 ) -> AnalysisResult:
     """Read and clean a point-cloud file, then :func:`analyze_cloud` (input indices kept)."""
-    from .io import read_point_cloud
+    from .io import load_file
 
     p = params or AnalysisParams()
     progress("reading", _STAGE_START["reading"])
-    cloud = read_point_cloud(
-        path,
-        format=format,
-        max_points=p.max_points,
+    loaded = load_file(path, format=format, max_points=p.max_points)
+    progress("cleaning", _STAGE_START["cleaning"])
+    cloud = _clean(loaded.points, p)
+    cloud = replace(cloud, format=loaded.format, warnings=(*loaded.warnings, *cloud.warnings))
+    result = analyze_cloud(cloud, p, progress=progress)
+    result.input_map = representatives(loaded.points, cloud)
+    return result
+
+
+def _clean(points: np.ndarray, p: AnalysisParams) -> PointCloud:
+    return clean_points(
+        points,
         dedup_tolerance=p.dedup_tolerance,
         remove_outliers=p.remove_outliers,
         voxel_size=p.voxel_size,
         min_points=max(30, p.n_neighbors + 1),
+        max_points=p.max_points,
     )
-    progress("cleaning", _STAGE_START["cleaning"])
-    return analyze_cloud(cloud, p, progress=progress)
