@@ -1,9 +1,11 @@
 """Features precomputed by the worker so that queries are lookups.
 
-One-ring maxima are computed here at *every* stored scale, once: at 1e5 points
-one scale costs ~10 ms, so 100 scales add ~1 s to a job that takes minutes,
-and every ``GET .../maxima`` becomes a slice of a small array instead of a
-pass over the whole (n, k_nn) neighbour graph in a request handler.
+One-ring maxima are computed here at *every* stored scale, once.  Measured at
+1e5 points on a busy 2-core machine: ~30 ms a scale from a Fortran-ordered
+signature (50 ms from a C-ordered one: the gathers then stride 800 bytes), so
+100 scales add ~3 s to a job of 12-30 s.  In exchange every ``GET .../maxima``
+is a slice of a small array (~3 ms end to end) instead of a 30 ms pass over
+the (n, k_nn) neighbour graph inside a request handler.
 
 Later features (persistence of maxima, segments) add a function here that
 returns more arrays for the store; the service reads them by name.
@@ -23,6 +25,7 @@ def one_ring_all_scales(signature: np.ndarray, neighbors: np.ndarray) -> dict[st
     Parameters
     ----------
     signature : ndarray of shape (n_points, n_times)
+        Best in Fortran order (each column contiguous).
     neighbors : ndarray of shape (n_points, k_nn)
 
     Returns

@@ -26,6 +26,7 @@ abandoned-job handling).
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import os
 import signal
@@ -66,6 +67,8 @@ def run_worker(settings: WorkerSettings, name: str, burst: bool) -> None:
     # forked from the supervisor: drop its handlers until RQ installs its own
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.signal(signal.SIGINT, signal.default_int_handler)
+    # `kill -USR1 <pid>` prints every thread's stack: how to see where a worker hangs
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     from redis import Redis
 
     from jobs import keys

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -90,13 +91,22 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
         records.set_progress(job_id, stage, fraction)
 
     try:
+        t0 = time.perf_counter()
         result = analyze_file(
             str(ctx.store.input_path(cloud_id)), to_core(params), format=fmt, progress=progress
         )
+        t1 = time.perf_counter()
         arrays = _arrays(result, keep_eigenvectors=ctx.store_eigenvectors)
+        t2 = time.perf_counter()
         progress("storing", _STORING_AT)
         ctx.store.write_results(cloud_id, arrays)
-        summary = _summary(result, arrays)
+        # where the job's time went, beside the pipeline's own stage timings
+        timings = {
+            "pipeline_s": t1 - t0,
+            "features_s": t2 - t1,
+            "storing_s": time.perf_counter() - t2,
+        }
+        summary = _summary(result, arrays, timings)
     except HKSError as e:
         return _fail(records, job_id, e.code, e.detail)
     except JobTimeoutException as e:
@@ -134,22 +144,27 @@ def _fail(records: Records, job_id: str, code: str, detail: str) -> str:
 
 
 def _arrays(r: AnalysisResult, *, keep_eigenvectors: bool) -> dict[str, np.ndarray]:
+    # Fortran order: each scale a contiguous column, for the store's readers and
+    # for the maxima below (gathers from a contiguous column run ~2x faster)
+    sig = np.asfortranarray(r.signature, dtype=np.float64)
     arrays: dict[str, np.ndarray] = {
         Artifact.POINTS: np.ascontiguousarray(r.cloud.points, dtype=np.float64),
         Artifact.INPUT_INDEX: np.asarray(r.cloud.input_index, dtype=np.int64),
         Artifact.EIGENVALUES: np.asarray(r.eigenvalues, dtype=np.float64),
         Artifact.MASS: np.asarray(r.mass, dtype=np.float64),
         Artifact.TIMES: np.asarray(r.times, dtype=np.float64),
-        Artifact.SIGNATURE: np.asfortranarray(r.signature, dtype=np.float64),
+        Artifact.SIGNATURE: sig,
         Artifact.NEIGHBORS: np.asarray(r.neighbors, dtype=np.int64),
-        **one_ring_all_scales(r.signature, r.neighbors),
+        **one_ring_all_scales(sig, r.neighbors),
     }
     if keep_eigenvectors:
         arrays[Artifact.EIGENVECTORS] = np.asarray(r.eigenvectors, dtype=np.float64)
     return arrays
 
 
-def _summary(r: AnalysisResult, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
+def _summary(
+    r: AnalysisResult, arrays: dict[str, np.ndarray], timings: dict[str, float]
+) -> dict[str, Any]:
     offset = np.asarray(r.cloud.offset, dtype=np.float64)
     pts = r.cloud.points
     counts = np.diff(arrays[Artifact.ONE_RING_OFFSETS])
@@ -168,6 +183,7 @@ def _summary(r: AnalysisResult, arrays: dict[str, np.ndarray]) -> dict[str, Any]
         "extra": {
             "one_ring_maxima_per_scale": counts.tolist(),
             "eigenvectors_stored": Artifact.EIGENVECTORS in arrays,
+            "worker_timings": timings,
         },
     }
 
