@@ -51,6 +51,21 @@ class AnalysisWorker(Worker):
             interval = min(job.timeout - working_time, interval)
         return int(max(interval, 1)) + self.heartbeat_slack_s
 
+    def subscribe(self) -> None:
+        """RQ's subscribe, with the pub/sub thread waking every second, not every 60 s.
+
+        redis-py 8's ``PubSubWorkerThread.stop()`` joins the thread, and after
+        RQ's ``unsubscribe()`` the thread sits in a ``sleep_time`` wait for a
+        subscription that will not come: a warm shutdown of an idle worker then
+        hung for up to RQ's 60 s (seen in about one stop in six).
+        """
+        self.log.info("Worker %s: subscribing to channel %s", self.name, self.pubsub_channel_name)
+        self.pubsub = self.connection.pubsub()
+        self.pubsub.subscribe(**{self.pubsub_channel_name: self.handle_payload})
+        self.pubsub_thread = self.pubsub.run_in_thread(  # type: ignore[assignment]
+            sleep_time=1.0, daemon=True, exception_handler=self._pubsub_exception_handler
+        )
+
     def handle_job_failure(
         self,
         job: RQJob,

@@ -8,7 +8,6 @@ messages.
 
 from __future__ import annotations
 
-import os
 import shutil
 import signal
 import subprocess
@@ -21,7 +20,7 @@ import pytest
 from fastapi.testclient import TestClient
 from redis import Redis
 from rq import Worker
-from service_testkit import MAX_UPLOAD, OFFSET, Env, Finished, analyse
+from service_testkit import MAX_UPLOAD, OFFSET, Env, Finished, analyse, worker_env
 
 from hks import shapes
 from jobs import redis_server
@@ -57,20 +56,6 @@ def env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Env]:
             proc.wait(10)
         except subprocess.TimeoutExpired:
             proc.kill()
-
-
-def worker_env(e: Env) -> dict[str, str]:
-    return {
-        **os.environ,
-        "REDIS_URL": e.redis_url,
-        "DATA_DIR": str(e.data_dir),
-        # quick maintenance and a short heartbeat slack, so that a job whose
-        # worker is killed is found abandoned in seconds rather than minutes
-        "WORKER_MAINTENANCE_S": "2",
-        "WORKER_MONITOR_S": "1",
-        "WORKER_HEARTBEAT_SLACK_S": "5",
-        "PYTHONUNBUFFERED": "1",
-    }
 
 
 @pytest.fixture(scope="session")

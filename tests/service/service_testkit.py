@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -35,6 +36,20 @@ class Env:
         if not self.log_path.exists():
             return "(no worker log)"
         return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+
+
+def worker_env(e: Env) -> dict[str, str]:
+    return {
+        **os.environ,
+        "REDIS_URL": e.redis_url,
+        "DATA_DIR": str(e.data_dir),
+        # quick maintenance and a short heartbeat slack, so that a job whose
+        # worker is killed is found abandoned in seconds rather than minutes
+        "WORKER_MAINTENANCE_S": "2",
+        "WORKER_MONITOR_S": "1",
+        "WORKER_HEARTBEAT_SLACK_S": "5",
+        "PYTHONUNBUFFERED": "1",
+    }
 
 
 def ply_bytes(points: np.ndarray) -> bytes:

@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import time
 
 import pytest
 from rq import Worker
-from service_testkit import Env, ply_bytes, upload, wait_job
+from service_testkit import Env, ply_bytes, upload, wait_job, worker_env
 
 from hks import shapes
 from jobs import keys
@@ -147,3 +149,24 @@ def test_pool_still_serves_after_all_that(client, env: Env) -> None:
     assert env.extra["workers"].poll() is None, "the worker supervisor exited"
     live = [w for w in Worker.all(connection=env.redis) if w.state in ("idle", "busy")]
     assert len(live) >= 2
+
+
+def test_idle_workers_stop_promptly_on_sigterm(env: Env) -> None:
+    """A warm shutdown of idle workers must not wait for the grace period
+    (it used to hang in RQ's pub/sub teardown, see AnalysisWorker.subscribe)."""
+    for _ in range(2):
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "worker.main", "--workers", "2", "--grace", "60"],
+            env=worker_env(env),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.STDOUT,
+        )
+        time.sleep(3)  # both workers up and subscribed
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            raise
+        assert proc.returncode == 0 and time.monotonic() - t0 < 8
