@@ -8,7 +8,6 @@ whole in a handler would hold it all in memory at once.  These generators read
 from __future__ import annotations
 
 import io
-import json
 from collections.abc import Callable, Iterator, Sequence
 
 import numpy as np
@@ -34,10 +33,10 @@ def json_object(
     prefix: dict[str, object], streams: Sequence[tuple[str, Iterator[bytes]]]
 ) -> Iterator[bytes]:
     """``{...prefix, key: [rows], ...}`` with each key's rows streamed."""
-    head = json.dumps(prefix)[:-1]
+    head = orjson.dumps(prefix)[:-1]
     for n, (key, rows) in enumerate(streams):
-        yield (head + ("," if prefix or n else "") + json.dumps(key) + ":[").encode()
-        head = ""
+        yield head + (b"," if prefix or n else b"") + orjson.dumps(key) + b":["
+        head = b""
         yield from rows
         yield b"]"
     yield b"}"

@@ -184,3 +184,10 @@ def test_validation_problem_lists_errors(client) -> None:
     body = assert_problem(client.get("/v1/clouds", params={"limit": "many"}), 422)
     assert body["errors"] and body["errors"][0]["loc"] == ["query", "limit"]
     json.dumps(body)
+
+
+def test_a_cloud_over_the_point_cap_fails_as_invalid(client, env) -> None:
+    r = upload(client, ply_bytes(shapes.sphere(500)), params={"max_points": 100})
+    job, _ = wait_job(client, r.json()["job_id"], env=env)
+    assert job["status"] == "failed" and job["attempts"] == 1
+    assert job["error"]["code"] == "invalid_cloud", job

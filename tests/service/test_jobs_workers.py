@@ -170,3 +170,15 @@ def test_idle_workers_stop_promptly_on_sigterm(env: Env) -> None:
             proc.kill()
             raise
         assert proc.returncode == 0 and time.monotonic() - t0 < 8
+
+
+def test_delete_of_a_cloud_whose_job_is_running(client, env: Env) -> None:
+    job_id = _submit_big(client, 5)
+    pid = _running_pid(client, env, job_id, attempt=1)
+    cloud_id = client.get(f"/v1/jobs/{job_id}").json()["cloud_id"]
+    assert client.delete(f"/v1/clouds/{cloud_id}").status_code == 204
+    assert _gone(pid), "the work-horse of a deleted cloud kept running"
+    time.sleep(1.0)
+    assert not (env.data_dir / "clouds" / cloud_id).exists()
+    assert client.get(f"/v1/jobs/{job_id}").status_code == 404
+    assert not env.redis.exists(keys.job(job_id), keys.cloud(cloud_id))
