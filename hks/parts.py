@@ -110,6 +110,19 @@ class PartSample:
         pts = self.surface if points is None else np.asarray(points, dtype=np.float64)
         return _segment_distance(pts, self.edges).min(axis=1)
 
+    def nearest_edge(self, points: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Distance to, and index into :attr:`edges` of, each point's nearest edge.
+
+        Returns
+        -------
+        distance : ndarray of shape (p,)
+        index : ndarray of shape (p,)
+        """
+        pts = self.surface if points is None else np.asarray(points, dtype=np.float64)
+        d = _segment_distance(pts, self.edges)
+        i = np.argmin(d, axis=1)
+        return d[np.arange(pts.shape[0]), i], i
+
     def corner_distance(self, points: np.ndarray | None = None) -> np.ndarray:
         """Distance of each point to the nearest vertex of the sharp part, shape (p,)."""
         pts = self.surface if points is None else np.asarray(points, dtype=np.float64)
@@ -600,8 +613,10 @@ def _axis_nodes(half: float, r: float, h: float) -> np.ndarray:
     make the mapped arc uniform too.
     """
     inner = half - r
-    n_in = max(2, math.ceil(2 * inner / h))
-    mid = np.linspace(-inner, inner, n_in + 1)
+    if inner <= 1e-12:  # r = half: no flat part, the nodes meet at the middle
+        mid = np.zeros(1)
+    else:
+        mid = np.linspace(-inner, inner, max(2, math.ceil(2 * inner / h)) + 1)
     if r <= 0:
         return mid
     n_band = max(1, math.ceil(0.25 * math.pi * r / h))
@@ -645,6 +660,8 @@ def rounded_box_mesh(
     edge_length: float = 0.02,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A fine triangle mesh of :func:`rounded_box`'s surface, vertices exactly on it.
+
+    With ``r`` equal to half the (cubic) size it is the equiangular cubed sphere.
 
     The box is gridded (uniform inner part, ``tan``-spaced bands of width r at
     the ends of each axis) and every vertex ``p`` mapped to
