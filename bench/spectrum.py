@@ -24,7 +24,7 @@ import scipy.sparse.linalg as sla
 
 from bench._measure import measure
 from hks import default_times, estimate_operator, heat_kernel_signature, shapes
-from hks.pipeline import AnalysisParams, use_reduced_basis
+from hks.pipeline import CENTRES_PER_EIGENPAIR, AnalysisParams, use_reduced_basis
 from hks.reduced_basis import partition_of_unity_basis
 from hks.shapes import SPHERE_EIGENVALUES
 from hks.spectrum import Spectrum, SpectrumDiagnostics, laplacian_spectrum
@@ -47,7 +47,7 @@ def run_spcl(pts: np.ndarray, k: int) -> dict[str, float]:
         with measure() as m_eig:
             basis = None
             if use_reduced_basis(pts.shape[0], AnalysisParams(n_eigenpairs=k)):
-                basis = partition_of_unity_basis(pts, op.areas, n_centres=20 * k)
+                basis = partition_of_unity_basis(pts, op.areas, n_centres=CENTRES_PER_EIGENPAIR * k)
             spec = laplacian_spectrum(op.L, op.M, n_eigenpairs=k, basis=basis)
         with measure() as m_hks:
             heat_kernel_signature(spec, default_times(spec, 100))

@@ -115,10 +115,12 @@ class AnalysisResult:
     input_map: np.ndarray | None = None
 
 
-# Reduced-basis eigensolve (hks.reduced_basis) above this many points per centre:
-# at 100k points, 2000 centres gave 0.11 % mean / 0.22 % max error on the sphere's
-# first 24 eigenvalues in 12.6 s, against 43 s for shift-invert on the full SPCL.
-CENTRES_PER_EIGENPAIR = 20
+# Reduced-basis eigensolve (hks.reduced_basis) above this many points per centre.
+# Sphere, 100 eigenpairs, same run: at 100k points 1000 centres gave 0.034 % mean /
+# 0.081 % max error on the first 24 eigenvalues with a 3.5 s solve, 2000 centres
+# 0.092 % / 0.184 % in 16 s, and shift-invert on the full SPCL 0.11 % in ~40 s; at
+# 1M points 1000 centres give 0.07 % / 0.14 %.
+CENTRES_PER_EIGENPAIR = 10
 REDUCED_MIN_POINTS_PER_CENTRE = 8
 
 

@@ -31,7 +31,7 @@ from .errors import HKSError
 from .neighbors import local_frames
 
 # support radius in units of the centre spacing: ~7 centres per point.  On the
-# sphere at 100k points, 2000 centres: 1.5 gives 0.09 % mean error on the first 24
+# sphere at 100k points, 2000 centres (same run): 1.5 gives 0.09 % mean error on the first 24
 # eigenvalues in 5.9 s, 2.0 gives 0.11 % in 10.8 s (wider supports couple more
 # centres, so the reduced matrix is denser).
 DEFAULT_SUPPORT = 1.5
