@@ -25,13 +25,20 @@ segmentation of :mod:`hks.segmentation`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numba import njit
 from scipy import sparse
+from scipy.spatial import cKDTree
 
 from .errors import HKSError
+
+if TYPE_CHECKING:  # the pipeline does not import this module; avoid the cycle at run time
+    from .cleaning import PointCloud
+    from .pipeline import AnalysisResult
 
 
 @dataclass(frozen=True)
@@ -531,3 +538,501 @@ def track_maxima(signature: np.ndarray, graph: np.ndarray | sparse.spmatrix, *,
     tracks.sort(key=lambda tr: (-tr.length, -float(np.max(tr.persistence)), tr.first_scale,
                                 int(tr.points[0])))
     return tracks
+
+
+# --- sub-sample positions of maxima -------------------------------------------------
+#
+# A maximum found on the graph is a *sample*: on a cube of edge 2 with 10k random
+# points and noise sigma = 0.02, the nearest sample to some corner is more than
+# 0.06 away in most draws, so no sample-level answer can be within 3 % of the edge
+# reliably.  The refined position combines two estimates whose errors are
+# independent (measured on that cube, 10 seeds, worst of the 8 corners per seed;
+# see bench/matching.py):
+#
+# 1. *HKS peak fit* ``c_h``: least squares of ``h = a + b.x + g |x|^2`` (an isotropic
+#    paraboloid in 3-D, whose apex is ``-b / 2g``) over the raw HKS of the basin's
+#    points within FIT_RADIUS spacings.  At large t the peak is extremely flat (the
+#    cube's HKS changes by 0.2 % within 0.4 of a corner) and the discrete
+#    Laplacian's sampling noise perturbs it smoothly, so the field's own maximum
+#    is off the corner by ~0.02-0.05: worst corner 0.036 on average, 0.047 at most.
+#    Graph smoothing before the fit made it worse (0.05-0.08: the averaging
+#    windows are lopsided near a corner); small-time exact HKS was far noisier.
+#    Euclidean distance is the right radius: on a cube's faces the geodesic
+#    distance to the corner is the Euclidean one.
+# 2. *Feature snap* ``x_q``: the point minimising the quadric error
+#    ``sum_i w_i (n_i . (x - p_i))^2`` of the tangent planes of the basin's
+#    points within SNAP_RADIUS spacings of ``c_h`` (the vertex placement of dual
+#    contouring, Ju et al. 2002, and of Kobbelt et al.'s extended marching cubes,
+#    which is exact at sharp corners and edges).  PCA normals of the flatter half
+#    of the points (the others straddle an edge and their planes chamfer it),
+#    Cauchy-reweighted by their plane residual.  The eigenvectors of
+#    ``sum w n n^T`` say what the geometry pins: three at a corner, two across an
+#    edge, one (the normal) on a smooth patch; directions with an eigenvalue below
+#    SNAP_RANK_RATIO of the largest are left to the HKS fit.  Alone: 0.028 mean,
+#    0.036 max.
+#
+# The position is ``c_h`` in the directions only the HKS resolves and the mean of
+# ``c_h`` and ``x_q`` in those the geometry pins as well (on a smooth patch the
+# normal component comes from ``x_q`` alone: the paraboloid does not resolve it):
+# 0.023 mean, 0.027 max.  A snap that moves more than FIT_RADIUS spacings from
+# ``c_h`` or lands far from every sample (the virtual sharp corner of a large
+# fillet, the centre of a small sphere) loses its weakest direction until it is
+# consistent; with none left the position is ``c_h``, and with a failed fit too
+# (a basin of a few points), the sample itself.
+
+FIT_RADIUS = 6.0
+SNAP_RADIUS = 10.0
+SNAP_NORMAL_NEIGHBORS = 24
+SNAP_RANK_RATIO = 0.3
+SNAP_MAX_GAP = 3.0
+SHARP_RESIDUAL = 4.0
+SHARP_QUANTILE = 0.9
+ISOTROPY_RATIO = 0.5
+SURFACE_NEIGHBORS = 40
+MIN_FIT_POINTS = 10
+
+SNAP_KINDS = ("sample", "fit", "surface", "edge", "corner")
+"""``kind`` of a refined maximum by its snap rank (0 = HKS fit only, ...).
+
+``"sample"``: not refined (too few points); ``"fit"``: the HKS peak fit alone;
+``"surface"``, ``"edge"``, ``"corner"``: the geometry pinned 1, 2 or 3 directions.
+"""
+
+
+def _peak_fit(X: np.ndarray, h: np.ndarray, x0: np.ndarray, radius: float
+              ) -> np.ndarray | None:
+    """Apex of a least-squares quadratic peak through ``(X, h)``, or None.
+
+    Coordinates are centred at ``x0`` and scaled by ``radius``, values
+    standardised, so the conditioning does not depend on units.  First the full
+    quadratic ``a + b.d + d^T Q d`` (10 coefficients); when its curvatures (the
+    eigenvalues of ``Q``) agree within ISOTROPY_RATIO, the isotropic
+    ``a + b.d + g |d|^2`` (5 coefficients, half the variance) is used instead: at
+    a cube's corner the peak is isotropic by symmetry and the full fit doubled
+    the worst error (0.087 against 0.047), while along the short edge of a plate
+    (2 x 2 x 0.3) the field is a ridge, the isotropic apex slid 0.15 along it and
+    the full fit's stayed within 0.011.  Directions of weak curvature (below
+    ISOTROPY_RATIO / 4 of the strongest) are not moved along.  ``None`` when
+    the fit is not a peak or its apex leaves the ball.
+    """
+    d = (X - x0) / radius
+    sd = float(h.std())
+    if not sd > 0 or d.shape[0] < MIN_FIT_POINTS:
+        return None
+    y = (h - h.mean()) / sd
+    u, v, w = d.T
+    A = np.column_stack([np.ones(d.shape[0]), u, v, w, u * u, v * v, w * w, u * v, u * w, v * w])
+    co = np.linalg.lstsq(A, y, rcond=1e-6)[0]
+    Q = np.array([[co[4], co[7] / 2, co[8] / 2], [co[7] / 2, co[5], co[9] / 2],
+                  [co[8] / 2, co[9] / 2, co[6]]])
+    q, E = np.linalg.eigh(Q)  # ascending: q[0] is the strongest downward curvature
+    if not q[0] < 0:
+        return None
+    if q[2] <= ISOTROPY_RATIO * q[0]:  # all three within the ratio: isotropic
+        Ai = np.column_stack([A[:, :4], np.einsum("ij,ij->i", d, d)])
+        ci = np.linalg.lstsq(Ai, y, rcond=None)[0]
+        if not ci[4] < 0:
+            return None
+        c = -ci[1:4] / (2.0 * ci[4])
+    else:
+        b = co[1:4]
+        strong = q < 0.25 * ISOTROPY_RATIO * q[0]
+        c = E[:, strong] @ (-(E[:, strong].T @ b) / (2.0 * q[strong]))
+    if not float(np.linalg.norm(c)) <= 1.0:
+        return None
+    return np.asarray(x0 + radius * c)
+
+
+def _patch_normals(points: np.ndarray, tree: cKDTree, idx: np.ndarray, k: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """PCA normal, planarity (smallest / middle eigenvalue) and normal spread of points."""
+    k = min(int(k), points.shape[0] - 1)
+    _, nb = tree.query(points[idx], k=k + 1)
+    Q = points[nb] - points[nb].mean(axis=1, keepdims=True)
+    ev, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", Q, Q) / (k + 1))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        planarity = np.where(ev[:, 1] > 0, ev[:, 0] / ev[:, 1], np.inf)
+    return vecs[:, :, 0], planarity, np.sqrt(np.maximum(ev[:, 0], 0.0))
+
+
+def _quadric_directions(X: np.ndarray, N: np.ndarray, w: np.ndarray, x0: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eigenpairs of ``sum w n n^T`` (descending) and ``sum w n n^T (p - x0)``."""
+    A = (N * w[:, None]).T @ N / w.sum()
+    b = (N * w[:, None]).T @ np.einsum("ij,ij->i", N, X - x0) / w.sum()
+    ev, V = np.linalg.eigh(A)
+    return ev[::-1], V[:, ::-1], b
+
+
+def _surface_point(points: np.ndarray, tree: cKDTree, x: np.ndarray, k: int) -> np.ndarray:
+    """``x`` moved along the local normal onto a quadratic fit of its ``k`` nearest samples.
+
+    The height ``w(u, v)`` over the PCA plane of the neighbours is fitted by least
+    squares (a plane when there are too few points for the quadratic) and ``x``
+    keeps its tangential coordinates.
+    """
+    k = min(int(k), points.shape[0])
+    _, nb = tree.query(x, k=k)
+    Q = points[np.atleast_1d(nb)]
+    mu = Q.mean(axis=0)
+    _, vecs = np.linalg.eigh((Q - mu).T @ (Q - mu))
+    frame = vecs[:, ::-1]  # u, v (tangent), w (normal)
+    uvw = (Q - mu) @ frame
+    u, v = uvw[:, 0], uvw[:, 1]
+    cols = [np.ones(k), u, v]
+    if k >= 12:
+        cols += [u * u, u * v, v * v]
+    A = np.column_stack(cols)
+    coef = np.linalg.lstsq(A, uvw[:, 2], rcond=None)[0]
+    xu, xv = (x - mu) @ frame[:, :2]
+    at = np.array([1.0, xu, xv, xu * xu, xu * xv, xv * xv])[: len(cols)]
+    return np.asarray(mu + frame @ np.array([xu, xv, float(at @ coef)]))
+
+
+def _snap(points: np.ndarray, tree: cKDTree, patch: np.ndarray, c_h: np.ndarray,
+          spacing: float, max_shift: float) -> tuple[np.ndarray, int]:
+    """Fuse the HKS apex ``c_h`` with the geometry of the patch around it.
+
+    Returns the position and the number of directions the geometry pinned:
+    3 or 2 where the patch's tangent planes meet in a point or a line (a sharp
+    corner or edge), else 1 (``c_h`` moved onto the local surface).
+    """
+    X = points[patch]
+    N, planarity, spread = _patch_normals(points, tree, patch, SNAP_NORMAL_NEIGHBORS)
+    flat = planarity <= np.median(planarity)
+    surface = _surface_point(points, tree, c_h, SURFACE_NEIGHBORS)
+    if np.count_nonzero(flat) < MIN_FIT_POINTS:
+        return surface, 1
+    Xf, Nf = X[flat], N[flat]
+    noise = float(np.median(spread[flat]))
+    w = np.ones(Xf.shape[0])
+    floor = 0.1 * spacing
+    for _ in range(5):  # iteratively reweighted: planes that miss the point count less
+        ev, V, b = _quadric_directions(Xf, Nf, w, c_h)
+        keep = ev >= SNAP_RANK_RATIO * ev[0]
+        x = c_h + V[:, keep] @ ((V[:, keep].T @ b) / ev[keep])
+        r = np.abs(np.einsum("ij,ij->i", Nf, x - Xf))
+        s = max(1.4826 * float(np.median(r)), floor)
+        w = 1.0 / (1.0 + (r / (2.0 * s)) ** 2)
+    ev, V, b = _quadric_directions(Xf, Nf, w, c_h)
+    for rank in (3, 2):
+        if ev[rank - 1] < SNAP_RANK_RATIO * ev[0]:
+            continue
+        U = V[:, :rank]
+        x_q = c_h + U @ ((U.T @ b) / ev[:rank])
+        # sharp only if the planes meet there to within the noise: on a smooth cap
+        # (a fillet, an ellipsoid's tip) they do not, and the point they nearly
+        # share is off the surface
+        residual = float(np.quantile(np.abs(np.einsum("ij,ij->i", Nf, x_q - Xf)),
+                                     SHARP_QUANTILE))
+        if residual > SHARP_RESIDUAL * noise + floor:
+            continue
+        if float(np.linalg.norm(x_q - c_h)) > max_shift:
+            continue
+        pos = c_h + 0.5 * (U @ (U.T @ (x_q - c_h)))
+        gap = float(np.mean(tree.query(x_q, k=8)[0]))
+        if gap <= SNAP_MAX_GAP * spacing + 2.0 * noise:
+            return np.asarray(pos), rank
+    return surface, 1
+
+
+def refine_maxima(points: np.ndarray, values: np.ndarray, maxima: np.ndarray, *,
+                  labels: np.ndarray | None = None, spacing: float | None = None,
+                  mass: np.ndarray | None = None, snap: bool = True
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-sample positions of maxima of a smooth function sampled on a cloud.
+
+    See the comment above :data:`FIT_RADIUS` for the method and its measured
+    accuracy: the HKS peak fit (an isotropic paraboloid over the basin's top)
+    fused with the quadric-error point of the tangent planes around it, which
+    is exact at sharp corners and edges and lies on the surface elsewhere.
+
+    Parameters
+    ----------
+    points : ndarray of shape (n, 3)
+    values : ndarray of shape (n,)
+        The function, *unsmoothed* (smoothing biases the fit near corners).
+    maxima : ndarray of shape (m,), int
+        Point indices of the maxima to refine.
+    labels : ndarray of shape (n,), int, optional
+        Basin of every point (e.g. ``merge_sweep(...)[0]``); each maximum uses
+        only points of its own basin, so two close maxima do not pull on each
+        other.  Default: every point.
+    spacing : float, optional
+        Sampling size; default ``sqrt(mean(mass))``, or the median distance to
+        the 6th nearest neighbour over 2 when no mass is given.
+    mass : ndarray of shape (n,), optional
+        Point areas (only for the default spacing).
+    snap : bool
+        Fuse with the geometric snap; ``False`` returns the HKS fit alone.
+
+    Returns
+    -------
+    positions : ndarray of shape (m, 3)
+    rank : ndarray of shape (m,), int64
+        How the position was made, an index into :data:`SNAP_KINDS`: ``-1`` the
+        sample itself (too few points to fit), 0 the HKS fit alone, 1-3 the
+        directions the geometry pinned (surface, edge, corner).
+    """
+    P = np.asarray(points, dtype=np.float64)
+    h = np.asarray(values, dtype=np.float64)
+    idx = np.asarray(maxima, dtype=np.int64).ravel()
+    if P.ndim != 2 or P.shape[1] != 3 or h.shape != (P.shape[0],):
+        raise HKSError("points must have shape (n, 3) and values shape (n,)")
+    out = P[idx].copy()
+    rank = np.full(idx.shape[0], -1, dtype=np.int64)
+    if idx.size == 0:
+        return out, rank
+    tree = cKDTree(P)
+    if spacing is None:
+        if mass is not None:
+            spacing = math.sqrt(float(np.mean(mass)))
+        else:
+            spacing = 0.5 * float(np.median(tree.query(P, k=min(7, P.shape[0]))[0][:, -1]))
+    if not (spacing > 0 and math.isfinite(spacing)):
+        raise HKSError("spacing must be positive", spacing=spacing)
+    lab = None if labels is None else np.asarray(labels, dtype=np.int64)
+    rho, big = FIT_RADIUS * spacing, SNAP_RADIUS * spacing
+    for i, m in enumerate(idx.tolist()):
+        x0 = P[m]
+        nb = np.asarray(tree.query_ball_point(x0, rho), dtype=np.int64)
+        if lab is not None:
+            nb = nb[lab[nb] == lab[m]]
+        if nb.size < MIN_FIT_POINTS:
+            continue
+        c = _peak_fit(P[nb], h[nb], x0, rho)
+        c_h = x0 if c is None else c
+        rank[i] = 0
+        out[i] = c_h
+        if not snap:
+            continue
+        nb = np.asarray(tree.query_ball_point(c_h, big), dtype=np.int64)
+        if lab is not None:
+            nb = nb[lab[nb] == lab[m]]
+        if nb.size < 2 * MIN_FIT_POINTS:
+            continue
+        nb.sort()
+        out[i], rank[i] = _snap(P, tree, nb, c_h, spacing, rho)
+    return out, rank
+
+
+# --- the maxima of one scale, as the service reports them --------------------------
+
+LARGE_T_FRACTION = 0.75
+"""Default scale of :func:`maxima_of`: three quarters of the way up the log-spaced
+times.  On a cube the corners are the persistent maxima from about a quarter of the
+default range to its end (the 8th/9th persistence ratio is ~100 over that span);
+three quarters sits well inside it and is what "large t" means in the tests."""
+
+TRACK_SCALES = 20
+"""Scales (log-evenly spaced columns) over which :func:`maxima_of` tracks maxima to
+give each its scale range."""
+
+MaximaKind = Literal["persistent", "one_ring"]
+Cut = Literal["threshold", "gap"]
+
+
+@dataclass(frozen=True)
+class Maxima:
+    """Maxima of the HKS at one scale: sample, refined position, persistence, scales.
+
+    Rows are sorted by decreasing persistence (``kind="persistent"``) or value
+    (``kind="one_ring"``); row 0 is the global maximum in both.
+
+    Attributes
+    ----------
+    point_index : ndarray of shape (m,), int64
+        The sample that is the graph maximum (an index into the analysed cloud),
+        for clients that speak in point indices.
+    position : ndarray of shape (m, 3)
+        Sub-sample position in the analysed (centred) cloud's frame; see
+        :func:`refine_maxima`.  Equal to the sample's coordinates when not refined.
+    value : ndarray of shape (m,)
+        The HKS at the sample (unsmoothed).
+    persistence : ndarray of shape (m,)
+        Persistence of the (smoothed) HKS, ``inf`` for the global maximum.
+    relative_persistence : ndarray of shape (m,)
+        ``persistence / value_range`` (``inf`` kept): comparable between clouds.
+    scale_range : ndarray of shape (m, 2)
+        First and last time of the maximum's track across scales (see
+        :func:`track_maxima`); ``nan`` when it was not tracked.
+    snap : ndarray of shape (m,), int64
+        How the position was made, ``SNAP_KINDS[snap + 1]``: -1 sample, 0 HKS
+        fit only, 1 on a smooth surface, 2 on a sharp edge, 3 a sharp corner.
+    scale : int
+        Column of the signature.
+    time : float
+        Its time ``t``.
+    """
+
+    point_index: np.ndarray
+    position: np.ndarray
+    value: np.ndarray
+    persistence: np.ndarray
+    relative_persistence: np.ndarray
+    scale_range: np.ndarray
+    snap: np.ndarray
+    scale: int
+    time: float
+
+    def __len__(self) -> int:
+        return int(self.point_index.shape[0])
+
+    @property
+    def kinds(self) -> list[str]:
+        """``SNAP_KINDS`` name of each row's position."""
+        return [SNAP_KINDS[int(s) + 1] for s in self.snap.tolist()]
+
+    def records(self, cloud: PointCloud | None = None) -> list[dict[str, Any]]:
+        """JSON-ready rows, with ``input_index`` and input-frame ``xyz`` given the cloud.
+
+        Parameters
+        ----------
+        cloud : PointCloud, optional
+            The analysed cloud (``AnalysisResult.cloud``): adds ``input_index``
+            (the point's row in the uploaded file) and turns ``xyz`` into input
+            coordinates (``position + offset``).  Without it ``xyz`` is in the
+            analysed frame.
+
+        Returns
+        -------
+        list of dict
+            ``point_index, input_index (with cloud), xyz, value, persistence,
+            relative_persistence (None for inf), scale_range ([t_first, t_last] or
+            None), kind``; ``persistence`` is ``None`` for the global maximum
+            (JSON has no infinity).
+        """
+        offset = np.zeros(3) if cloud is None else np.asarray(cloud.offset, dtype=np.float64)
+        out: list[dict[str, Any]] = []
+        for i in range(len(self)):
+            p, rp = float(self.persistence[i]), float(self.relative_persistence[i])
+            sr = self.scale_range[i]
+            row: dict[str, Any] = {"point_index": int(self.point_index[i])}
+            if cloud is not None:
+                row["input_index"] = int(cloud.input_index[self.point_index[i]])
+            row.update({
+                "xyz": (self.position[i] + offset).tolist(),
+                "value": float(self.value[i]),
+                "persistence": p if math.isfinite(p) else None,
+                "relative_persistence": rp if math.isfinite(rp) else None,
+                "scale_range": sr.tolist() if np.all(np.isfinite(sr)) else None,
+                "kind": SNAP_KINDS[int(self.snap[i]) + 1],
+            })
+            out.append(row)
+        return out
+
+
+def scale_of(times: np.ndarray, *, scale: int | None = None, t: float | None = None) -> int:
+    """The signature column for a scale index or a time (nearest in log), default large t.
+
+    Raises
+    ------
+    HKSError
+        Both given, an index out of range, or a non-positive ``t``.
+    """
+    T = np.asarray(times, dtype=np.float64)
+    if scale is not None and t is not None:
+        raise HKSError("give scale or t, not both")
+    if scale is not None:
+        if not 0 <= int(scale) < T.shape[0]:
+            raise HKSError(f"scale must be in [0, {T.shape[0]})", scale=scale)
+        return int(scale)
+    if t is not None:
+        if not t > 0:
+            raise HKSError("t must be positive", t=t)
+        return int(np.argmin(np.abs(np.log(T) - math.log(t))))
+    return round(LARGE_T_FRACTION * (T.shape[0] - 1))
+
+
+def maxima_of(result: AnalysisResult, *, scale: int | None = None, t: float | None = None,
+              kind: MaximaKind = "persistent", min_persistence: float | None = None,
+              relative: bool = False, limit: int | None = None, cut: Cut = "threshold",
+              smoothing_steps: int = 1, refine: bool = True, track: bool = True,
+              track_min_persistence: float = 0.02) -> Maxima:
+    """Maxima of the HKS of an analysed cloud at one scale (what ``GET .../maxima`` serves).
+
+    Parameters
+    ----------
+    result : AnalysisResult
+    scale, t : int or float, optional
+        The column, or the time nearest in log; default :data:`LARGE_T_FRACTION`.
+    kind : {"persistent", "one_ring"}
+        ``"persistent"``: maxima of the HKS smoothed by ``smoothing_steps``
+        area-weighted neighbourhood averages, by decreasing persistence (on random
+        samples raw one-ring maxima are many and spurious; one step removes the
+        sample-level bias of the *detection* without moving the corners' basins).
+        ``"one_ring"``: every one-ring maximum of the raw HKS over the symmetric
+        graph, by decreasing value (persistence given too).
+    min_persistence, relative, limit, cut
+        As :func:`persistent_maxima` (``cut="gap"`` keeps the maxima above the
+        largest persistence gap); ``limit`` also applies to ``"one_ring"``.
+    smoothing_steps : int
+    refine : bool
+        Sub-sample positions (:func:`refine_maxima`, about 3 ms a maximum);
+        ``False`` reports the samples.
+    track : bool
+        Give each maximum its scale range by tracking over :data:`TRACK_SCALES`
+        scales (about 0.3 s at 10k points).
+    track_min_persistence : float
+        Relative persistence a maximum needs at a scale to be tracked there.
+
+    Returns
+    -------
+    Maxima
+    """
+    if kind not in ("persistent", "one_ring"):
+        raise HKSError(f"unknown kind {kind!r}; use persistent or one_ring", kind=kind)
+    col = scale_of(result.times, scale=scale, t=t)
+    g = symmetric_graph(result.neighbors)
+    raw = np.asarray(result.signature[:, col], dtype=np.float64)
+    mass = np.asarray(result.mass, dtype=np.float64)
+    steps = smoothing_steps if kind == "persistent" else 0
+    field = smooth_on_graph(raw, g, steps=steps, weights=mass)
+    dg = persistence_diagram(field, g)
+    if kind == "persistent":
+        kept = persistent_maxima(dg, min_persistence=min_persistence, relative=relative,
+                                 limit=limit, cut=cut)
+    else:
+        by_value = np.lexsort((dg.maxima, -dg.birth))
+        kept = dg._take(by_value)
+        if limit is not None:
+            kept = kept.top(int(limit))
+    idx = kept.maxima
+    pos = result.cloud.points[idx].copy()
+    snap = np.full(idx.shape[0], -1, dtype=np.int64)
+    if refine and idx.size:
+        finite = kept.persistence[np.isfinite(kept.persistence)]
+        tau = float(finite.min()) if finite.size else np.inf
+        tau = max(tau, np.finfo(np.float64).tiny) if kind == "persistent" else np.inf
+        roots, _, _ = merge_sweep(field, g, tau=tau)
+        pos, snap = refine_maxima(result.cloud.points, raw, idx, labels=roots, mass=mass)
+    ranges = np.full((idx.shape[0], 2), np.nan)
+    if track and idx.size:
+        ranges = _scale_ranges(result, g, idx, col, steps, mass, track_min_persistence)
+    rng = dg.value_range if dg.value_range > 0 else 1.0
+    return Maxima(point_index=idx, position=pos, value=raw[idx], persistence=kept.persistence,
+                  relative_persistence=kept.persistence / rng, scale_range=ranges, snap=snap,
+                  scale=col, time=float(result.times[col]))
+
+
+def _scale_ranges(result: AnalysisResult, g: sparse.csr_matrix, idx: np.ndarray, col: int,
+                  steps: int, mass: np.ndarray, min_persistence: float) -> np.ndarray:
+    """``[t_first, t_last]`` of the track through each maximum at column ``col``."""
+    T = result.times.shape[0]
+    cols = np.unique(np.concatenate([np.round(np.linspace(0, T - 1, TRACK_SCALES)),
+                                     [col]]).astype(np.int64))
+    H = smooth_on_graph(result.signature[:, cols], g, steps=steps, weights=mass)
+    tracks = track_maxima(H, g, min_persistence=min_persistence)
+    at = int(np.flatnonzero(cols == col)[0])
+    where: dict[int, MaximumTrack] = {}
+    for tr in tracks:
+        hit = np.flatnonzero(tr.scales == at)
+        if hit.size:
+            where.setdefault(int(tr.points[hit[0]]), tr)
+    out = np.full((idx.shape[0], 2), np.nan)
+    times = result.times[cols]
+    for i, x in enumerate(idx.tolist()):
+        found = where.get(int(x))
+        if found is not None:
+            out[i] = (times[found.first_scale], times[found.last_scale])
+    return out

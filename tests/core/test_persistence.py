@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import functools
 import itertools
+import json
 
 import numpy as np
 import pytest
@@ -15,9 +17,11 @@ from hks import AnalysisParams, analyze_points, shapes
 from hks.errors import HKSError
 from hks.persistence import (
     largest_gap_count,
+    maxima_of,
     merge_sweep,
     persistence_diagram,
     persistent_maxima,
+    refine_maxima,
     smooth_on_graph,
     symmetric_graph,
     track_maxima,
@@ -110,19 +114,25 @@ def test_smoothing_averages_and_keeps_constants():
     np.testing.assert_allclose(s, [0.0, 1.0, 1.0, 1.0, 0.0])
 
 
-@pytest.fixture(scope="module")
-def noisy_cube():
+CUBE_SEEDS = (0, 1, 2, 3, 4)
+
+
+@functools.lru_cache(maxsize=len(CUBE_SEEDS))
+def noisy_cube_analysis(seed: int):
     """Cube of edge 2, 10k random surface points, noise sigma = 1 % of the edge.
 
-    Seed 1.  Measured on seeds 7 and 2 the worst corner was 0.071 and 0.101 away
-    (the nearest *sample* to that corner: 0.059 and 0.018): the maxima are
-    samples, and the argmax of a smooth function over noisy samples favours
-    points pushed outwards, so the 3 % bound does not hold for every draw.
+    Before sub-sample refinement the worst corner was 0.05-0.10 away depending on
+    the seed (0.101 on seeds 0 and 2): the nearest *sample* to some corner is
+    more than 0.06 away in most draws.
     """
-    rng = np.random.default_rng(1)
-    pts = shapes.cube(10_000, edge=2.0, seed=1) + rng.normal(0.0, 0.02, (10_000, 3))
-    res = analyze_points(pts, AnalysisParams(n_eigenpairs=60))
-    return pts, res
+    rng = np.random.default_rng(seed)
+    pts = shapes.cube(10_000, edge=2.0, seed=seed) + rng.normal(0.0, 0.02, (10_000, 3))
+    return pts, analyze_points(pts, AnalysisParams(n_eigenpairs=60))
+
+
+@pytest.fixture(scope="module")
+def noisy_cube():
+    return noisy_cube_analysis(1)
 
 
 def large_t_index(times: np.ndarray) -> int:
@@ -135,19 +145,86 @@ def large_t_index(times: np.ndarray) -> int:
     return round(0.75 * (times.shape[0] - 1))
 
 
-def test_cube_corners_are_the_eight_persistent_maxima(noisy_cube):
-    pts, res = noisy_cube
-    g = symmetric_graph(res.neighbors)
-    col = large_t_index(res.times)
-    values = smooth_on_graph(res.signature[:, col], g, steps=1, weights=res.mass)
-    dg = persistence_diagram(values, g)
-    xyz = pts[res.cloud.input_index[dg.maxima[:8]]]  # back in input coordinates
+@pytest.mark.parametrize("seed", CUBE_SEEDS)
+def test_cube_corners_are_the_eight_persistent_maxima(seed):
+    _pts, res = noisy_cube_analysis(seed)
+    mx = maxima_of(res, track=False)
+    assert mx.scale == large_t_index(res.times)
+    xyz = mx.position[:8] + res.cloud.offset  # back in input coordinates
     dist = np.linalg.norm(xyz[:, None, :] - CORNERS[None], axis=2)
     assert len(set(dist.argmin(axis=1).tolist())) == 8  # one per corner
-    assert dist.min(axis=1).max() <= 0.06  # 3 % of the edge
-    p9 = dg.persistence[8] if len(dg) > 8 else 0.0
-    assert p9 < 0.05 * dg.persistence[7]
-    assert largest_gap_count(dg.persistence) == 8
+    worst = float(dist.min(axis=1).max())
+    print(f"seed {seed}: worst corner {worst:.3f}")  # measured 0.020-0.028 on seeds 0-9
+    assert worst <= 0.06  # 3 % of the edge
+    assert mx.kinds[:8] == ["corner"] * 8
+    p9 = mx.persistence[8] if len(mx) > 8 else 0.0
+    assert p9 < 0.05 * mx.persistence[7]
+    assert largest_gap_count(mx.persistence) == 8
+    assert len(maxima_of(res, cut="gap", refine=False, track=False)) == 8
+
+
+def test_refined_positions_beat_the_samples(noisy_cube):
+    _pts, res = noisy_cube
+    mx = maxima_of(res, limit=8, track=False)
+    unrefined = maxima_of(res, limit=8, refine=False, track=False)
+    np.testing.assert_array_equal(mx.point_index, unrefined.point_index)
+    np.testing.assert_array_equal(unrefined.position, res.cloud.points[mx.point_index])
+    assert np.all(unrefined.snap == -1)
+
+    def err(m):
+        d = np.linalg.norm(m.position[:, None] + res.cloud.offset - CORNERS[None], axis=2)
+        return d.min(axis=1)
+
+    assert err(mx).max() < err(unrefined).max()
+    assert err(mx).mean() < 0.6 * err(unrefined).mean()
+
+
+def test_maxima_records_and_scale_ranges(noisy_cube):
+    pts, res = noisy_cube
+    mx = maxima_of(res, limit=3)
+    rec = mx.records(res.cloud)
+    assert [r["point_index"] for r in rec] == mx.point_index.tolist()
+    assert rec[0]["persistence"] is None and rec[1]["persistence"] > 0
+    for r in rec:
+        assert r["input_index"] == res.cloud.input_index[r["point_index"]]
+        assert np.linalg.norm(np.asarray(r["xyz"]) - pts[r["input_index"]]) < 0.2
+        lo, hi = r["scale_range"]
+        assert lo <= mx.time <= hi  # the corners persist over most of the range
+        assert hi / lo > 10
+    json.dumps(rec)
+    one = maxima_of(res, kind="one_ring", limit=5, refine=False, track=False)
+    assert np.all(np.diff(one.value) <= 0) and len(one) == 5
+    with pytest.raises(HKSError):
+        maxima_of(res, scale=1, t=1.0)
+    with pytest.raises(HKSError):
+        maxima_of(res, kind="nope")  # type: ignore[arg-type]
+
+
+def test_refine_recovers_a_known_apex_on_a_plane():
+    # a paraboloid peak at an off-sample point of a noisy plane, no sharp feature
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-1, 1, (4000, 2))
+    pts = np.column_stack([xy, rng.normal(0.0, 0.002, 4000)])
+    apex = np.array([0.123, -0.071, 0.0])
+    h = 1.0 - ((pts[:, :2] - apex[:2]) ** 2).sum(axis=1)
+    top = np.array([int(np.argmax(h))])
+    pos, snap = refine_maxima(pts, h, top)
+    assert np.linalg.norm(pos[0] - apex) < 0.005
+    assert snap.tolist() == [1]  # a smooth surface: the normal from the geometry
+    pos0, snap0 = refine_maxima(pts, h, top, snap=False)
+    assert snap0.tolist() == [0] and np.linalg.norm(pos0[0, :2] - apex[:2]) < 0.005
+
+
+def test_smooth_tips_stay_on_the_surface():
+    # an ellipsoid's HKS maxima are its two tips; the corner snap must not fire
+    p = shapes.sphere(4000, seed=5) * np.array([2.0, 1.0, 1.0])
+    res = analyze_points(p, AnalysisParams(n_eigenpairs=40))
+    mx = maxima_of(res, limit=2, track=False)
+    xyz = mx.position + res.cloud.offset
+    tips = np.array([[2.0, 0.0, 0.0], [-2.0, 0.0, 0.0]])
+    assert np.linalg.norm(xyz[:, None] - tips[None], axis=2).min(axis=1).max() < 0.05
+    assert np.abs(((xyz / [2.0, 1.0, 1.0]) ** 2).sum(axis=1) - 1.0).max() < 0.02
+    assert mx.kinds == ["surface", "surface"]
 
 
 def test_cube_corner_tracks_span_most_scales(noisy_cube):
