@@ -53,4 +53,7 @@ class ArtifactMissing(JobsError):
 
 class IdempotencyConflict(JobsError):
     def __init__(self) -> None:
-        super().__init__("This Idempotency-Key was already used for a different upload.")
+        super().__init__(
+            "This Idempotency-Key was already used for a different upload "
+            "(another file, name or parameters)."
+        )

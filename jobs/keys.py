@@ -27,7 +27,7 @@ def cloud(cloud_id: str) -> str:
 
 
 def idempotency(digest: str) -> str:
-    """String: JSON {cloud_id, job_id, sha256} of the first request with that key."""
+    """String: JSON {cloud_id, job_id, fingerprint} of the first request with that key."""
     return f"{PREFIX}:idem:{digest}"
 
 

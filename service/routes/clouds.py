@@ -83,7 +83,12 @@ def _submit(
     idem = None
     if idem_key is not None:
         idem = keys.idempotency(hashlib.sha256(f"POST /v1/clouds\n{idem_key}".encode()).hexdigest())
-        mine = json.dumps({"cloud_id": cloud_id, "job_id": job_id, "sha256": up.sha256})
+        # the request's fingerprint: the same key with another file, name or
+        # parameters is a client error, not a replay
+        fingerprint = hashlib.sha256(
+            json.dumps([up.sha256, name, params.model_dump(mode="json")]).encode()
+        ).hexdigest()
+        mine = json.dumps({"cloud_id": cloud_id, "job_id": job_id, "fingerprint": fingerprint})
         for _ in range(3):  # the first holder may vanish (failed, deleted) between our calls
             if state.redis.set(idem, mine, nx=True, ex=state.settings.IDEMPOTENCY_TTL_S):
                 break
@@ -91,7 +96,7 @@ def _submit(
             if raw is None:
                 continue
             first = json.loads(raw)
-            if first["sha256"] != up.sha256:
+            if first["fingerprint"] != fingerprint:
                 raise IdempotencyConflict()
             up.discard()
             job = state.records.get_job(first["job_id"])

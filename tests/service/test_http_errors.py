@@ -177,6 +177,13 @@ def test_idempotency_key_reused_for_another_file_is_422(client) -> None:
     assert a.status_code == 202
     b = upload(client, ply_bytes(shapes.sphere(300, seed=2)), headers={"Idempotency-Key": "k-1"})
     assert_problem(b, 422)
+    same_file_other_params = upload(
+        client,
+        ply_bytes(shapes.sphere(300, seed=1)),
+        params={"n_eigenpairs": 12},
+        headers={"Idempotency-Key": "k-1"},
+    )
+    assert_problem(same_file_other_params, 422)
     wait_job(client, a.json()["job_id"])
 
 
