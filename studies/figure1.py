@@ -6,9 +6,10 @@ convex edges rounded, the concave junction filleted, see :mod:`hks.parts`),
 sampled uniformly with isotropic Gaussian noise.  Each cloud goes through the
 service's own analysis (:func:`hks.analyze_points`, default parameters: SPCL,
 100 eigenpairs); the HKS is then evaluated at three *large* times common to all
-models, ``t = (0.5, 1, 2) / lambda_1`` of the exact sharp part (the heat has
-spread over the whole part; the default HKS range ends at ``9.2 / lambda_1``
-where the signature is flat), and the points of high HKS are "highlighted".
+models, ``t = (0.5, 1, 2, 9.21) / lambda_1`` of the exact sharp part (the heat
+has spread over the whole part; ``9.21 / lambda_1 = 4 ln10 / lambda_1`` is the
+end of the default HKS range, where the signature is nearly flat), and the
+points of high HKS are "highlighted".
 
 Thresholds, all scale-free (the HKS tends to 1 / area at large t, and the
 fillets change the area):
@@ -16,7 +17,10 @@ fillets change the area):
 * ``mean x c``: HKS above c times the model's own mean, c in {1.1, 1.2, 1.3};
 * ``pooled qXX``: the HKS times the model's estimated area, above the XX %
   quantile of that quantity pooled over the sharp and the filleted cloud (so
-  both models are held to the same absolute bar).
+  both models are held to the same absolute bar);
+* ``top XX % of range``: above ``max - XX % (max - min)`` of the model's own
+  values, what a colour map stretched over each model shows in red (the
+  likeliest reading of the paper's figure).
 
 To tell geometry from numerics, the sharp part is also solved exactly: the
 cotangent Laplacian of its polycube mesh (:func:`hks.parts.union_of_cubes_mesh`)
@@ -68,8 +72,11 @@ class Config:
     # large times as multiples of 1 / lambda_1 of the exact sharp part: the heat has
     # spread over the whole part (diffusion length sqrt(4 t) >= 1.8, the big edge
     # is 2) but the HKS still varies by 20-45 % over the surface; later it is flat
-    time_factors: tuple[float, ...] = (0.5, 1.0, 2.0)
+    # 4 ln 10 = 9.21 is the largest default HKS scale, where the signature is nearly flat
+    time_factors: tuple[float, ...] = (0.5, 1.0, 2.0, 4 * math.log(10))
     multiples: tuple[float, ...] = (1.1, 1.2, 1.3)
+    # "red" on a colour map stretched over the model's own [min, max]: the top part
+    range_tops: tuple[float, ...] = (0.2, 0.1)
     quantiles: tuple[float, ...] = (0.9, 0.95, 0.99)
     plot_points: int = 7000
 
@@ -226,6 +233,16 @@ def highlight_table(
             for q in cfg.quantiles:
                 v = float(np.quantile(pooled, q))
                 thresholds.append((f"pooled q{round(100 * q)}", {"sharp": v, "filleted": v}))
+            for c in cfg.range_tops:
+                thresholds.append(
+                    (
+                        f"top {round(100 * c)} % of range",
+                        {
+                            k: float(m.hks[:, j].max() - c * np.ptp(m.hks[:, j]))
+                            for k, m in pair.items()
+                        },
+                    )
+                )
             for label, thr in thresholds:
                 row: dict[str, Any] = {"n": n, "noise": noise, "t": float(t), "threshold": label}
                 for k, m in pair.items():
@@ -233,9 +250,13 @@ def highlight_table(
                     row[f"{k}_count"] = int(sel.sum())
                     row[f"{k}_pct"] = 100.0 * float(sel.mean())
                 if ref is not None:
+                    hr = ref.hks[:, j]
                     if label.startswith("mean"):
                         c = float(label.split("x")[1])
-                        bar = c * float(np.average(ref.hks[:, j], weights=ref.mass))
+                        bar = c * float(np.average(hr, weights=ref.mass))
+                    elif label.startswith("top"):
+                        c = float(label.split()[1]) / 100
+                        bar = float(hr.max() - c * np.ptp(hr))
                     else:
                         bar = thr["sharp"]
                     row["sharp_exact_pct"] = 100.0 * float(
@@ -335,7 +356,7 @@ def plot_panels(models: list[Model], cfg: Config, times: np.ndarray, out: Path) 
     j = MAIN_T
     pooled = np.concatenate([main["sharp"].hks[:, j], main["filleted"].hks[:, j]])
     bar = float(np.quantile(pooled, 0.95))
-    fig = plt.figure(figsize=(8.4, 7.6))
+    fig = plt.figure(figsize=(7.2, 7.4))
     rng = np.random.default_rng(0)
     letters = iter("abcd")
     for row, name in enumerate(("sharp", "filleted")):
@@ -347,7 +368,7 @@ def plot_panels(models: list[Model], cfg: Config, times: np.ndarray, out: Path) 
             ax = fig.add_subplot(2, 2, 2 * row + col + 1, projection="3d")
             if col == 0:
                 ax.scatter(
-                    p[:, 0], p[:, 1], p[:, 2], s=0.6, c="0.35", depthshade=False, linewidths=0
+                    p[:, 0], p[:, 1], p[:, 2], s=0.8, c="0.3", depthshade=False, linewidths=0
                 )
                 title = f"({next(letters)}) {name}, noisy cloud"
             else:
@@ -361,15 +382,19 @@ def plot_panels(models: list[Model], cfg: Config, times: np.ndarray, out: Path) 
                 title = f"({next(letters)}) {name}: {n_hi} points of high HKS"
             ax.set_title(title, fontsize=9)
             ax.view_init(elev=22, azim=-58)
-            ax.set_box_aspect((1, 1, 1.5))
+            lim = 0.5 * BIG + 0.05
+            ax.set_xlim(-lim, lim)
+            ax.set_ylim(-lim, lim)
+            ax.set_zlim(-lim, 0.5 * BIG + SMALL + 0.05)
+            ax.set_box_aspect((1, 1, 1.5), zoom=1.25)
             ax.set_axis_off()
     fig.suptitle(
         f"n = {cfg.main_n}, noise {cfg.main_noise}, fillet r = {cfg.fillet}; "
         f"red: HKS(t = {times[j]:.3g}) x area above the pooled 95 % quantile",
         fontsize=9,
     )
-    fig.tight_layout()
-    fig.savefig(out / "figure1.png", dpi=80)
+    fig.subplots_adjust(left=0, right=1, bottom=0, top=0.92, wspace=0, hspace=0.06)
+    fig.savefig(out / "figure1.png", dpi=85)
     plt.close(fig)
 
 
