@@ -20,19 +20,20 @@ COPY api_schemas ./api_schemas
 COPY jobs ./jobs
 COPY service ./service
 COPY worker ./worker
-RUN pip install . \
- # compile the numba kernels once, at build time: the cache lands next to the
- # installed modules (read-only for the runtime user, which only loads it)
- && python -c "from hks import shapes; from hks.pipeline import AnalysisParams, analyze_points; analyze_points(shapes.sphere(1500), AnalysisParams(n_eigenpairs=8, n_scales=4))"
+RUN pip install .
 
 # non-root; /data is the artifact store (a named volume copies this ownership)
 RUN useradd --create-home --uid 10001 hks \
- && mkdir -p /data \
- && chown hks:hks /data
+ && mkdir -p /data /app/numba-cache \
+ && chown hks:hks /data /app/numba-cache
 USER hks
-ENV DATA_DIR=/data \
+# numba only uses a cache directory it can write to: give the runtime user one,
+# and fill it now, so that no work-horse compiles the kernels again
+ENV NUMBA_CACHE_DIR=/app/numba-cache \
+    DATA_DIR=/data \
     HOST=0.0.0.0 \
     PORT=8000
+RUN python -c "from hks import shapes; from hks.pipeline import AnalysisParams, analyze_points; analyze_points(shapes.sphere(1500), AnalysisParams(n_eigenpairs=8, n_scales=4))"
 VOLUME ["/data"]
 EXPOSE 8000
 

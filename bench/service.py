@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -64,6 +65,7 @@ def _percentiles(ms: list[float]) -> tuple[float, float, float]:
 
 
 def main() -> int:
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # so `finally` stops the children
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", default="10000,100000")
     ap.add_argument("--requests", type=int, default=200)
@@ -127,6 +129,7 @@ def main() -> int:
                 if job["status"] != "succeeded":
                     raise RuntimeError(f"job {job}: see {tmp / 'worker.log'}")
 
+                wt = client.get(f"/v1/clouds/{cloud_id}").json()["extra"]["worker_timings"]
                 lat: dict[str, list[float]] = {"maxima": [], "signature?scales=0": []}
                 for what in lat:
                     for _ in range(args.requests):
@@ -138,6 +141,7 @@ def main() -> int:
                         "n": n,
                         "pipeline_s": pipeline_s,
                         "service_s": service_s,
+                        "in_job": wt,
                         **{k: _percentiles(v) for k, v in lat.items()},
                     }
                 )
@@ -150,20 +154,34 @@ def main() -> int:
         redis_proc.wait(10)
 
     print(
-        f"hks-service bench: {os.cpu_count()} cores, 1 worker x {THREADS} threads, "
-        f"default params (100 eigenpairs, 100 scales), {args.requests} requests each"
+        f"hks-service bench: {os.cpu_count()} cores, 1 worker x {THREADS} threads, default "
+        f"params (100 eigenpairs, 100 scales), {args.requests} sequential requests each"
     )
     print(
-        f"{'N':>8} {'pipeline s':>11} {'upload->succeeded s':>20} {'overhead s':>11} "
-        f"{'maxima p50/p95/max ms':>24} {'signature?scales=0 p50/p95/max ms':>36}"
+        "upload->succeeded = POST start to the first poll that sees succeeded.  Inside the "
+        "job: the pipeline, the maxima at every scale, storing;\n'rest' = upload, queue, "
+        "fork, records, polling."
+    )
+    print(
+        f"{'N':>7} {'pipeline s':>10} {'upload->succeeded s':>19} "
+        f"{'in job: pipeline / maxima / store s':>36} {'rest s':>7}"
+    )
+    for r in rows:
+        w = r["in_job"]
+        rest = r["service_s"] - w["pipeline_s"] - w["features_s"] - w["storing_s"]
+        print(
+            f"{r['n']:>7} {r['pipeline_s']:>10.2f} {r['service_s']:>19.2f} "
+            f"{w['pipeline_s']:>20.2f} / {w['features_s']:>5.2f} / {w['storing_s']:>5.2f} "
+            f"{rest:>7.2f}"
+        )
+    print(
+        f"{'N':>7} {'GET maxima p50/p95/max ms':>27} {'GET signature?scales=0 p50/p95/max ms':>40}"
     )
     for r in rows:
         m, s = r["maxima"], r["signature?scales=0"]
         print(
-            f"{r['n']:>8} {r['pipeline_s']:>11.2f} {r['service_s']:>20.2f} "
-            f"{r['service_s'] - r['pipeline_s']:>11.2f} "
-            f"{m[0]:>9.1f} /{m[1]:>6.1f} /{m[2]:>6.1f} "
-            f"{s[0]:>17.1f} /{s[1]:>7.1f} /{s[2]:>7.1f}"
+            f"{r['n']:>7} {m[0]:>11.1f} /{m[1]:>6.1f} /{m[2]:>6.1f} "
+            f"{s[0]:>23.1f} /{s[1]:>6.1f} /{s[2]:>6.1f}"
         )
     out = REPO / "bench" / "out"
     out.mkdir(exist_ok=True)
