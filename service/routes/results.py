@@ -131,14 +131,9 @@ def get_signature(
     sig = state.store.open_array(cloud_id, Artifact.SIGNATURE)
     if format == Format.NPY:
         return StreamingResponse(npy_columns(sig, cols), media_type=NPY)
-    if cols == list(range(sig.shape[1])):
 
-        def slab(i: int, j: int) -> np.ndarray:
-            return np.asarray(sig[i:j])
-    else:
-
-        def slab(i: int, j: int) -> np.ndarray:
-            return np.stack([sig[i:j, c] for c in cols], axis=1)
+    def slab(i: int, j: int) -> np.ndarray:
+        return sig[i:j, cols]  # a copy of rows i..j at the selected scales
 
     head = {"times": [float(all_times[c]) for c in cols], "scales": cols}
     return StreamingResponse(
