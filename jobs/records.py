@@ -182,8 +182,8 @@ class Records:
         h = self.redis.hgetall(keys.cloud(cloud_id))
         return CloudRecord.from_hash({_s(k): _s(v) for k, v in h.items()}) if h else None
 
-    def get_many(self, cloud_ids: Iterable[str]) -> list[tuple[CloudRecord, JobRecord | None]]:
-        """Clouds and their jobs in two round trips (deleted ones are skipped)."""
+    def get_many(self, cloud_ids: Iterable[str]) -> list[tuple[CloudRecord, JobRecord]]:
+        """Clouds and their jobs in two round trips (ones deleted meanwhile are skipped)."""
         ids = list(cloud_ids)
         with self.redis.pipeline(transaction=False) as p:
             for cid in ids:
@@ -196,11 +196,12 @@ class Records:
         with self.redis.pipeline(transaction=False) as p:
             for c in clouds:
                 p.hgetall(keys.job(c.job_id))
-            jobs = [
-                JobRecord.from_hash({_s(k): _s(v) for k, v in h.items()}) if h else None
-                for h in p.execute()
-            ]
-        return list(zip(clouds, jobs, strict=True))
+            jobs = p.execute()
+        return [
+            (c, JobRecord.from_hash({_s(k): _s(v) for k, v in h.items()}))
+            for c, h in zip(clouds, jobs, strict=True)
+            if h
+        ]
 
     def page(self, limit: int, cursor: str | None) -> tuple[list[str], str | None]:
         """Cloud ids, newest first, after ``cursor``; and the cursor of the next page."""

@@ -36,11 +36,11 @@ def job_view(j: JobRecord) -> Job:
     )
 
 
-def summary_view(c: CloudRecord, j: JobRecord | None) -> CloudSummary:
+def summary_view(c: CloudRecord, j: JobRecord) -> CloudSummary:
     return CloudSummary(
         cloud_id=c.cloud_id,
         name=c.name,
-        status=j.status if j else JobStatus.FAILED,
+        status=j.status,
         job_id=c.job_id,
         created_at=datetime.fromisoformat(c.created_at),
         n_points=(c.summary or {}).get("n_points"),
