@@ -27,6 +27,7 @@ from .laplacian import (
 )
 from .neighbors import local_frames
 from .reduced_basis import partition_of_unity_basis
+from .sampling import sampling_criterion
 from .signature import default_times, heat_kernel_signature
 from .spectrum import laplacian_spectrum
 
@@ -178,7 +179,14 @@ def analyze_cloud(
     timings["signature"] = time.perf_counter() - t2
     progress("features", _STAGE_START["features"])
     frames = local_frames(cloud.points, min(p.n_neighbors, 12))
+    # the seed's eps < rho/16: where the PCL's convergence proof stops covering
+    # the cloud (sharp edges and corners), reported with every result
+    t3 = time.perf_counter()
+    sampling = sampling_criterion(cloud.points, spacing=op.spacing)
+    timings["sampling_criterion"] = time.perf_counter() - t3
     warnings = [*cloud.warnings, *op.warnings, *spec.diagnostics.warnings]
+    if sampling.warning:
+        warnings.append(sampling.warning)
     diagnostics: dict[str, Any] = {
         "spacing": op.spacing,
         "t": op.t,
@@ -193,6 +201,7 @@ def analyze_cloud(
         "n_points_input": cloud.n_input,
         "n_points": int(cloud.points.shape[0]),
         "n_duplicates": cloud.n_duplicates,
+        "sampling": sampling.as_dict(),
         "timings": timings,
         "warnings": warnings,
     }

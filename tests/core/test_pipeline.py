@@ -51,3 +51,15 @@ def test_bad_file_is_a_typed_error(tmp_path):
     )
     with pytest.raises(InvalidCloudError):
         analyze_file(str(path))
+
+
+def test_every_result_reports_the_sampling_criterion():
+    sharp = analyze_points(shapes.cube(6000, seed=23), AnalysisParams(n_eigenpairs=20))
+    smooth = analyze_points(shapes.sphere(6000, seed=24), AnalysisParams(n_eigenpairs=20))
+    for res in (sharp, smooth):
+        crit = res.diagnostics["sampling"]
+        assert crit["eps_cover"] > 0
+        assert res.diagnostics["spacing"] > 0
+    assert sharp.diagnostics["sampling"]["verdict"] == "fails_at_sharp_features"
+    assert any("eps < rho/16" in w for w in sharp.diagnostics["warnings"])
+    assert smooth.diagnostics["sampling"]["verdict"] == "holds"
