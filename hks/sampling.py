@@ -63,6 +63,7 @@ RATIO = 16.0
 DEFAULT_NEIGHBORS = 24
 COARSE_FACTOR = 4  # a coarse scale keeps 1 point in 4: neighbourhoods twice as wide
 MAX_COARSE_LEVELS = 2
+DEFAULT_MAX_POINTS = 200_000  # ~2 s; the verdict of a subset is the cloud's
 
 
 @dataclass(frozen=True)
@@ -110,6 +111,9 @@ class SamplingReport:
         Per-point ``eps_cover >= radius / ratio``.
     sharp : ndarray of shape (n,)
         Per-point ``radius < sharp_factor * R_p``.
+    evaluated : ndarray of shape (m,) or None
+        Indices of the points the per-point arrays refer to, when a large
+        cloud was judged on a subset (``max_points``); None when all were.
     """
 
     spacing: float
@@ -129,6 +133,7 @@ class SamplingReport:
     radius: np.ndarray = field(repr=False)
     failing: np.ndarray = field(repr=False)
     sharp: np.ndarray = field(repr=False)
+    evaluated: np.ndarray | None = field(default=None, repr=False)
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready scalars (no per-point arrays; inf and NaN become None)."""
@@ -147,6 +152,7 @@ class SamplingReport:
             "fraction_failing": self.fraction_failing,
             "fraction_sharp": self.fraction_sharp,
             "n_failing": int(self.failing.sum()),
+            "n_evaluated": int(self.failing.size),
             "verdict": self.verdict,
             "n_points_needed": num(self.n_points_needed),
             "noise": num(self.noise),
@@ -168,6 +174,8 @@ def sampling_criterion(
     tolerance: float = 0.002,
     significance: float = 3.5,
     sharp_factor: float = 1.0,
+    max_points: int | None = DEFAULT_MAX_POINTS,
+    seed: int = 0,
 ) -> SamplingReport:
     """Estimate eps and the feature radii of a cloud, and check ``eps < rho / 16``.
 
@@ -196,6 +204,14 @@ def sampling_criterion(
         errors of the fit reads as flat.
     sharp_factor : float
         ``rho_p < sharp_factor * R_p`` flags a feature unresolved by the sampling.
+    max_points : int or None
+        Larger clouds are judged on a seeded random subset of this many points
+        (the radii need neighbourhoods, not every point): the feature radii are
+        then those of the subset, eps is still the full cloud's (from the
+        subset's nearest neighbours in the full cloud), and the per-point arrays
+        of the report refer to ``evaluated``.  None: always use every point.
+    seed : int
+        Seeds the subset and the coarse scales.
 
     Returns
     -------
@@ -213,7 +229,19 @@ def sampling_criterion(
             n_points=n,
         )
     tree = tree if tree is not None else cKDTree(pts)
+    n_total = n
+    rng = np.random.default_rng(seed)
+    evaluated: np.ndarray | None = None
+    if max_points is not None and n > max(max_points, 4 * (n_neighbors + 1)):
+        evaluated = np.sort(rng.choice(n, size=max_points, replace=False))
+        # eps is the full cloud's: nearest neighbours of the subset in the full cloud
+        nn_full = tree.query(pts[evaluated], k=2, workers=-1)[0][:, 1]
+        pts = pts[evaluated]
+        n = pts.shape[0]
+        tree = cKDTree(pts)
     fine, nn, idx = _scale_radii(pts, tree, n_neighbors, significance)
+    if evaluated is not None:
+        nn = nn_full
     eps_cover = float(cover_factor * np.quantile(nn, cover_quantile))
     radius, reach, rms = fine.radius.copy(), fine.reach, fine.rms
     sharp = radius < sharp_factor * reach
@@ -223,7 +251,6 @@ def sampling_criterion(
     # scale fills in only where the finer ones saw nothing significant.
     detect = fine.detect
     sub = np.arange(n)
-    rng = np.random.default_rng(0)
     for _ in range(MAX_COARSE_LEVELS):
         m = sub.size // COARSE_FACTOR
         if detect <= 0.5 / (ratio * eps_cover) or m < 4 * (n_neighbors + 1):
@@ -256,7 +283,7 @@ def sampling_criterion(
     if verdict == "holds":
         needed = 0.0
     elif math.isfinite(rho_res):
-        needed = float(n * (eps_cover / (rho_res / ratio)) ** 2)
+        needed = float(n_total * (eps_cover / (rho_res / ratio)) ** 2)
     else:
         needed = math.nan
     warning = _warning(verdict, eps_cover, rho_min, rho_res, frac_fail, ratio, needed)
@@ -286,6 +313,7 @@ def sampling_criterion(
         radius=radius,
         failing=failing,
         sharp=sharp,
+        evaluated=evaluated,
     )
 
 

@@ -25,7 +25,8 @@ Run::
     python studies/estimators.py --out /tmp/est --quick    # the test's size
 
 Writes ``estimators.md`` (tables), ``estimators.json`` (all numbers),
-``estimators_eigen.png`` and ``estimators_hks.png`` to ``--out``.
+``estimators_eigen.png``, ``estimators_edges.png`` and ``estimators_hks.png``
+to ``--out``.
 """
 
 from __future__ import annotations
@@ -92,6 +93,8 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
 }
 SYMMETRIC = ("spcl", "spcl_analytic", "spcl_t1", "robust")
 TIME_NAMES = ("small", "medium", "large")
+PROFILE_STEP = 0.5  # bins of the area profile, in units of eps
+PROFILE_CENTRES = PROFILE_STEP * (np.arange(12) + 0.5)  # up to 6 eps
 
 
 @dataclass
@@ -174,6 +177,14 @@ def evaluate(
         if at_corner.any()
         else 0,
     }
+    # mean point area against the distance to the nearest edge, in units of eps:
+    # how far from an edge the local Delaunay areas feel it
+    bins = (de / eps / PROFILE_STEP).astype(int)
+    keep = bins < len(PROFILE_CENTRES)
+    prof = np.bincount(bins[keep], weights=mass[keep], minlength=len(PROFILE_CENTRES))
+    cnt = np.bincount(bins[keep], minlength=len(PROFILE_CENTRES))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        row["area_profile"] = (prof / cnt / expected - 1).tolist()
     for j, tn in enumerate(TIME_NAMES):
         row[f"hks_{tn}_edges"] = float(rel[near, j].mean())
         row[f"hks_{tn}_faces"] = float(rel[far, j].mean())
@@ -359,10 +370,43 @@ def plot(rows: list[dict[str, Any]], cfg: Config, out: Path) -> None:
         ax.set_title(f"r = {r}" + (" (sharp)" if r == 0 else ""))
         ax.set_xlabel("points")
         ax.grid(True, which="both", alpha=0.3)
+        if r >= 1.0:
+            ax.set_title(f"r = {r} (sphere)")
     np.atleast_1d(axes)[0].set_ylabel("mean eigenvalue error (%)")
     np.atleast_1d(axes)[-1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "estimators_eigen.png", dpi=90)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, 2, figsize=(8.5, 3.2))
+    styles = ("-", "--", ":")
+    for r, colour in zip(cfg.radii, ("k", "C0", "C1", "C2", "C3"), strict=False):
+        if r >= 1.0:
+            continue
+        for n, ls in zip(cfg.densities, styles, strict=False):
+            hit = [x for x in rows if x["r"] == r and x["n"] == n and x["method"] == "spcl"]
+            if hit:
+                prof = 100 * np.array(hit[0]["area_profile"], dtype=float)
+                axes[0].plot(PROFILE_CENTRES, prof, ls, color=colour, label=f"r={r}, n={n}")
+    axes[0].axhline(0, color="0.6", lw=0.8)
+    axes[0].set_xlabel("distance to the sharp edge / eps")
+    axes[0].set_ylabel("mean point area vs A/n (%)")
+    axes[0].set_title("local Delaunay areas near edges (spcl, pcl)", fontsize=9)
+    axes[0].legend(fontsize=5.5, ncol=2)
+    axes[0].grid(True, alpha=0.3)
+    n_top = max(cfg.densities)
+    for m in SYMMETRIC:
+        sel = sorted((x["r"], x["eig_error"]) for x in rows if x["method"] == m and x["n"] == n_top)
+        if sel:
+            rs, es = zip(*sel, strict=True)
+            axes[1].semilogy(rs, 100 * np.array(es), "o-", color=colours[m], label=m, ms=4)
+    axes[1].set_xlabel("fillet radius r (1 = sphere)")
+    axes[1].set_ylabel("mean eigenvalue error (%)")
+    axes[1].set_title(f"eigenvalue error against the fillet radius, n = {n_top}", fontsize=9)
+    axes[1].legend(fontsize=7)
+    axes[1].grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "estimators_edges.png", dpi=90)
     plt.close(fig)
 
     n_mid = max(

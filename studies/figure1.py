@@ -102,6 +102,7 @@ QUICK = Config(
 )
 BIG, SMALL = 2.0, 1.0
 LOCATIONS = ("convex corner", "concave corner", "convex edge", "concave edge", "face")
+HIGHLIGHT_TOP = 0.1  # panels and "where": the top 10 % of each model's own HKS range
 MAIN_T = 1  # index into the times of the panels and the "where" analysis (t = 1 / lambda_1)
 
 
@@ -266,21 +267,25 @@ def highlight_table(
     return rows
 
 
+def _range_top(h: np.ndarray, c: float = HIGHLIGHT_TOP) -> float:
+    return float(h.max() - c * np.ptp(h))
+
+
 def where(
     models: list[Model], ref: MeshReference | None, cfg: Config, times: np.ndarray
 ) -> list[dict[str, Any]]:
-    """Where the top 5 % (pooled) points lie, main configuration, main time."""
+    """Where the highlighted points lie (top 10 % of each model's range), main config."""
     main = {m.name: m for m in models if m.n == cfg.main_n and m.noise == cfg.main_noise}
     j = MAIN_T
-    pooled = np.concatenate([main["sharp"].hks[:, j], main["filleted"].hks[:, j]])
-    bar = float(np.quantile(pooled, 0.95))
     out = []
     entries: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = [
-        (k, m.hks[:, j] > bar, np.ones(m.n), m.location, m.on_small) for k, m in main.items()
+        (k, m.hks[:, j] > _range_top(m.hks[:, j]), np.ones(m.n), m.location, m.on_small)
+        for k, m in main.items()
     ]
     if ref is not None:
+        h = ref.hks[:, j]
         entries.append(
-            ("sharp exact (mesh)", ref.hks[:, j] > bar, ref.mass, ref.location, ref.on_small)
+            ("sharp exact (mesh)", h > _range_top(h), ref.mass, ref.location, ref.on_small)
         )
     for name, sel, w, loc, small in entries:
         tot = float(w[sel].sum())
@@ -327,6 +332,37 @@ def numerics(models: list[Model], ref: MeshReference | None) -> list[dict[str, A
     return rows
 
 
+def peaks(
+    models: list[Model], ref: MeshReference | None, times: np.ndarray, cfg: Config
+) -> list[dict[str, Any]]:
+    """Top of each model's HKS x area distribution, main density and noise, every time.
+
+    The range thresholds hang on the maximum: a too-high peak at the small cube's
+    corners highlights fewer points near the top of the colour scale.
+    """
+    rows = []
+    main = [m for m in models if m.n == cfg.main_n and m.noise == cfg.main_noise]
+    for j, t in enumerate(times):
+        row: dict[str, Any] = {"t": float(t)}
+        for m in main:
+            h = m.hks[:, j]
+            row[f"{m.name} max"] = float(h.max())
+            row[f"{m.name} q99.9"] = float(np.quantile(h, 0.999))
+            row[f"{m.name} median"] = float(np.median(h))
+        if ref is not None:
+            h = ref.hks[:, j]
+            row["sharp exact max"] = float(h.max())
+            row["sharp exact median"] = float(_weighted_median(h, ref.mass))
+        rows.append(row)
+    return rows
+
+
+def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
+    order = np.argsort(values)
+    cw = np.cumsum(weights[order])
+    return float(values[order][np.searchsorted(cw, 0.5 * cw[-1])])
+
+
 def hks_error(models: list[Model], ref: MeshReference, times: np.ndarray) -> list[dict[str, Any]]:
     """Relative HKS error of the sharp clouds against the exact mesh, edges vs faces."""
     rows = []
@@ -354,8 +390,6 @@ def plot_panels(models: list[Model], cfg: Config, times: np.ndarray, out: Path) 
 
     main = {m.name: m for m in models if m.n == cfg.main_n and m.noise == cfg.main_noise}
     j = MAIN_T
-    pooled = np.concatenate([main["sharp"].hks[:, j], main["filleted"].hks[:, j]])
-    bar = float(np.quantile(pooled, 0.95))
     fig = plt.figure(figsize=(7.2, 7.4))
     rng = np.random.default_rng(0)
     letters = iter("abcd")
@@ -363,6 +397,7 @@ def plot_panels(models: list[Model], cfg: Config, times: np.ndarray, out: Path) 
         m = main[name]
         pick = rng.permutation(m.n)[: cfg.plot_points]
         p = m.points[pick]
+        bar = _range_top(m.hks[:, j])
         hi = m.hks[pick, j] > bar
         for col in range(2):
             ax = fig.add_subplot(2, 2, 2 * row + col + 1, projection="3d")
@@ -386,11 +421,12 @@ def plot_panels(models: list[Model], cfg: Config, times: np.ndarray, out: Path) 
             ax.set_xlim(-lim, lim)
             ax.set_ylim(-lim, lim)
             ax.set_zlim(-lim, 0.5 * BIG + SMALL + 0.05)
-            ax.set_box_aspect((1, 1, 1.5), zoom=1.25)
+            ax.set_box_aspect((1, 1, 1.5), zoom=1.15)
             ax.set_axis_off()
     fig.suptitle(
         f"n = {cfg.main_n}, noise {cfg.main_noise}, fillet r = {cfg.fillet}; "
-        f"red: HKS(t = {times[j]:.3g}) x area above the pooled 95 % quantile",
+        f"red: HKS(t = {times[j]:.3g}) in the top {round(100 * HIGHLIGHT_TOP)} % "
+        "of the model's range",
         fontsize=9,
     )
     fig.subplots_adjust(left=0, right=1, bottom=0, top=0.92, wspace=0, hspace=0.06)
@@ -417,7 +453,11 @@ def plot_where(where_rows: list[dict[str, Any]], out: Path) -> None:
         )
     ax.set_xticks(x, LOCATIONS)
     ax.set_ylabel("% of the highlighted area")
-    ax.set_title(f"where the top-5 % HKS points lie (t = {where_rows[0]['t']:.3g})", fontsize=9)
+    ax.set_title(
+        f"where the points of high HKS lie (top {round(100 * HIGHLIGHT_TOP)} % of each "
+        f"model's range, t = {where_rows[0]['t']:.3g})",
+        fontsize=9,
+    )
     ax.legend(fontsize=7)
     ax.grid(True, axis="y", alpha=0.3)
     fig.tight_layout()
@@ -456,9 +496,10 @@ def run(cfg: Config, out: Path, *, log: bool = True) -> dict[str, Any]:
     wh = where(models, ref, cfg, times)
     nu = numerics(models, ref)
     he = hks_error(models, ref, times)
+    pk = peaks(models, ref, times, cfg)
     plot_panels(models, cfg, times, out)
     plot_where(wh, out)
-    md = report(hl, wh, nu, he, cfg, times)
+    md = report(hl, wh, nu, he, pk, cfg, times)
     (out / "figure1.md").write_text(md)
     result = {
         "config": cfg.__dict__,
@@ -467,6 +508,7 @@ def run(cfg: Config, out: Path, *, log: bool = True) -> dict[str, Any]:
         "where": wh,
         "numerics": nu,
         "hks_error": he,
+        "peaks": pk,
         "models": [
             {"name": m.name, "n": m.n, "noise": m.noise, "seconds": m.seconds, **m.diagnostics}
             for m in models
@@ -485,6 +527,7 @@ def report(
     wh: list[dict[str, Any]],
     nu: list[dict[str, Any]],
     he: list[dict[str, Any]],
+    pk: list[dict[str, Any]],
     cfg: Config,
     times: np.ndarray,
 ) -> str:
@@ -524,7 +567,10 @@ def report(
         "sharp_exact_pct",
     ]
     md.append(C.markdown_table([r for r in hl if math.isclose(r["t"], main_t)], cols))
-    md.append("## Where the top-5 % (pooled) points lie, % of the highlighted area\n")
+    md.append(
+        f"## Where the highlighted points lie (top {round(100 * HIGHLIGHT_TOP)} % of each "
+        "model's range), % of the highlighted area\n"
+    )
     md.append(C.markdown_table(wh))
     md.append(
         "## Numerics: PCL areas near edges, eigenvalues (sharp vs the exact mesh), criterion\n"
@@ -532,6 +578,8 @@ def report(
     md.append(C.markdown_table(nu))
     md.append("## HKS error of the sharp clouds against the exact mesh, by location (%)\n")
     md.append(C.markdown_table(he))
+    md.append(f"## Top of the HKS x area distribution (n = {cfg.main_n}, noise {cfg.main_noise})\n")
+    md.append(C.markdown_table(pk))
     return "\n".join(md)
 
 

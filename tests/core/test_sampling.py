@@ -112,3 +112,13 @@ def test_invalid_input() -> None:
         sampling_criterion(shapes.sphere(20))
     with pytest.raises(HKSError):
         sampling_criterion(shapes.sphere(200), n_neighbors=5)
+
+
+def test_large_clouds_are_judged_on_a_subset_with_the_full_clouds_eps() -> None:
+    pts = parts.rounded_box(30000, fillet_radius=0.0, seed=6).points
+    full = sampling_criterion(pts, max_points=None)
+    sub = sampling_criterion(pts, max_points=10000)
+    assert full.evaluated is None and sub.evaluated is not None
+    assert sub.radius.shape == (10000,) and sub.as_dict()["n_evaluated"] == 10000
+    assert sub.eps_cover == pytest.approx(full.eps_cover, rel=0.03)
+    assert sub.verdict == full.verdict == "fails_at_sharp_features"
