@@ -27,3 +27,20 @@ def test_constant_field_on_a_ring_has_one_maximum():
     n = 50
     nb = np.stack([(np.arange(n) - 1) % n, (np.arange(n) + 1) % n], axis=1)
     assert one_ring_maxima(np.ones(n), nb).tolist() == [0]
+
+
+def test_all_scales_matches_per_scale(rng):
+    from hks import shapes
+    from hks.features import one_ring_maxima_all_scales
+    from hks.neighbors import local_frames
+
+    pts = shapes.sphere(2000, seed=3)
+    nb = local_frames(pts, 12).neighbors
+    sig = rng.random((2000, 7))
+    sig[:, 3] = np.round(sig[:, 3], 1)  # many ties
+    index, offsets = one_ring_maxima_all_scales(sig, nb)
+    assert offsets.shape == (8,)
+    for j in range(7):
+        assert (
+            index[offsets[j] : offsets[j + 1]].tolist() == one_ring_maxima(sig[:, j], nb).tolist()
+        )
