@@ -41,6 +41,9 @@ class Artifact(StrEnum):
 
     POINTS = "points"  # (n, 3) float64, centred (add offset for input coordinates)
     INPUT_INDEX = "input_index"  # (n,) int64, row of each point in the uploaded file
+    # (n_input,) int64: for every row of the uploaded file, the analysed point that
+    # represents it (itself, or the nearest kept point if it was dropped/thinned)
+    INPUT_MAP = "input_map"
     EIGENVALUES = "eigenvalues"  # (k,) float64
     EIGENVECTORS = "eigenvectors"  # (n, k) float64, M-orthonormal
     MASS = "mass"  # (n,) float64, per-point area

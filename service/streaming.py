@@ -55,14 +55,20 @@ def npy_header(dtype: np.dtype, shape: Sequence[int], *, fortran_order: bool) ->
     return buf.getvalue()
 
 
-def npy_columns(a: np.ndarray, cols: Sequence[int]) -> Iterator[bytes]:
-    """``a[:, cols]`` as an .npy in Fortran order: each column is a contiguous
-    run of the F-ordered memory map, so this copies nothing but the output."""
-    yield npy_header(a.dtype, (a.shape[0], len(cols)), fortran_order=True)
+def npy_columns(
+    a: np.ndarray, cols: Sequence[int], rows: np.ndarray | None = None
+) -> Iterator[bytes]:
+    """``a[:, cols]`` (or ``a[rows][:, cols]``) as an .npy in Fortran order: each
+    column is a contiguous run of the F-ordered memory map, so this copies
+    nothing but the output (a gather per slab of ``rows`` when given)."""
+    n = a.shape[0] if rows is None else rows.shape[0]
+    yield npy_header(a.dtype, (n, len(cols)), fortran_order=True)
+    step = ROWS * 16
     for j in cols:
         col = a[:, j]
-        for i in range(0, a.shape[0], ROWS * 16):
-            yield np.ascontiguousarray(col[i : i + ROWS * 16]).tobytes()
+        for i in range(0, n, step):
+            part = col[i : i + step] if rows is None else col[np.asarray(rows[i : i + step])]
+            yield np.ascontiguousarray(part).tobytes()
 
 
 def npy_records(

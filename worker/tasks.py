@@ -150,6 +150,9 @@ def _arrays(r: AnalysisResult, *, keep_eigenvectors: bool) -> dict[str, np.ndarr
     arrays: dict[str, np.ndarray] = {
         Artifact.POINTS: np.ascontiguousarray(r.cloud.points, dtype=np.float64),
         Artifact.INPUT_INDEX: np.asarray(r.cloud.input_index, dtype=np.int64),
+        Artifact.INPUT_MAP: np.asarray(
+            r.input_map if r.input_map is not None else r.cloud.input_index, dtype=np.int64
+        ),
         Artifact.EIGENVALUES: np.asarray(r.eigenvalues, dtype=np.float64),
         Artifact.MASS: np.asarray(r.mass, dtype=np.float64),
         Artifact.TIMES: np.asarray(r.times, dtype=np.float64),

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from enum import StrEnum
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 from fastapi import APIRouter, Query
@@ -118,6 +118,14 @@ def get_signature(
         str | None, Query(description="Comma-separated times; nearest stored scale each.")
     ] = None,
     format: Format = Format.JSON,
+    points: Annotated[
+        Literal["analysed", "input"],
+        Query(
+            description="Rows: the analysed (cleaned) points, or every row of the uploaded "
+            "file, each taking the signature of the analysed point that represents it "
+            "(a dropped duplicate or voxel-thinned point gets its nearest kept point's)."
+        ),
+    ] = "analysed",
 ) -> StreamingResponse | FileResponse:
     """HKS values of shape (n_points, n_times) at the selected scales (default: all).
 
@@ -126,17 +134,22 @@ def get_signature(
     ready_cloud(state, cloud_id)
     all_times = state.store.open_array(cloud_id, Artifact.TIMES)
     cols = select_scales(all_times, scales, times)
-    if format == Format.NPY and scales is None and times is None:
+    by_input = points == "input"
+    if format == Format.NPY and scales is None and times is None and not by_input:
         return FileResponse(state.store.array_path(cloud_id, Artifact.SIGNATURE), media_type=NPY)
     sig = state.store.open_array(cloud_id, Artifact.SIGNATURE)
+    rows = state.store.open_array(cloud_id, Artifact.INPUT_MAP) if by_input else None
     if format == Format.NPY:
-        return StreamingResponse(npy_columns(sig, cols), media_type=NPY)
+        return StreamingResponse(npy_columns(sig, cols, rows), media_type=NPY)
+    n_rows = sig.shape[0] if rows is None else rows.shape[0]
 
     def slab(i: int, j: int) -> np.ndarray:
-        return sig[i:j, cols]  # a copy of rows i..j at the selected scales
+        # a copy of rows i..j at the selected scales
+        return sig[i:j, cols] if rows is None else sig[np.asarray(rows[i:j])][:, cols]
 
     head = {"times": [float(all_times[c]) for c in cols], "scales": cols}
     return StreamingResponse(
-        json_object(head, [("values", json_rows(sig.shape[0], slab))]),
+        json_object(head, [("values", json_rows(n_rows, slab))]),
         media_type="application/json",
     )
+
