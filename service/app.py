@@ -9,11 +9,14 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 from redis import Redis
 
+from jobs import keys
 from jobs.queue import JobQueue, QueuePolicy
 from jobs.records import Records
 from jobs.store import DirectoryStore
 
 from . import errors
+from .admission import Admission, BodyTimeoutMiddleware, capped_sniffer
+from .auth import APIKeyMiddleware, load_ring
 from .metrics import Metrics, MetricsMiddleware
 from .routes import ROUTERS
 from .settings import Settings
@@ -29,6 +32,8 @@ def create_app(settings: Settings, *, sniff: Sniffer | None = None) -> FastAPI:
         from .formats import sniff as core_sniff
 
         sniff = core_sniff
+    # before anything else: no Redis connection for a server that may not start
+    ring = load_ring(settings.API_KEYS, settings.API_KEYS_FILE, require=settings.REQUIRE_API_KEYS)
     # RQ needs undecoded responses; records decode what they read
     redis = Redis.from_url(
         settings.require_redis_url(),
@@ -49,6 +54,15 @@ def create_app(settings: Settings, *, sniff: Sniffer | None = None) -> FastAPI:
         store=DirectoryStore(settings.DATA_DIR),
         queue=queue,
         metrics=metrics,
+        admission=Admission(
+            redis,
+            keys.QUEUE,
+            max_active=settings.MAX_ACTIVE_JOBS,
+            max_active_per_client=settings.MAX_ACTIVE_JOBS_PER_CLIENT,
+            retry_after_s=settings.RETRY_AFTER_S,
+            dedup=settings.DEDUP_UPLOADS,
+            dedup_ttl_s=settings.IDEMPOTENCY_TTL_S,
+        ),
     )
 
     @asynccontextmanager
@@ -63,10 +77,16 @@ def create_app(settings: Settings, *, sniff: Sniffer | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.hks = state
-    app.state.sniff = sniff
+    app.state.sniff = capped_sniffer(sniff, settings.MAX_POINTS)
     errors.install(app)
     for r in ROUTERS:
         app.include_router(r)
+    app.add_middleware(
+        BodyTimeoutMiddleware,
+        idle_s=settings.BODY_IDLE_TIMEOUT_S,
+        total_s=settings.UPLOAD_TIMEOUT_S,
+    )
+    app.add_middleware(APIKeyMiddleware, ring=ring)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
     return app
 

@@ -8,6 +8,8 @@
     ├── InvalidInput              a request that cannot mean anything (carries errors)
     ├── ResultNotReady            the cloud's job has not succeeded (carries job status)
     ├── JobAlreadyEnded           cancel of a job that ended (carries job status)
+    ├── TooManyJobs               admission: too many active jobs (429, Retry-After)
+    ├── RequestTimedOut           a request body that stalled or dragged on (408)
     └── NotImplementedYet         a feature of the contract this server does not have yet
 
 Deeper layers raise their own errors (``jobs.errors``) and never ``HTTPException``;
@@ -73,6 +75,23 @@ class NotImplementedYet(ServiceError):
     pass
 
 
+class TooManyJobs(ServiceError):
+    def __init__(self, scope: str, active: int, limit: int, retry_after_s: int) -> None:
+        who = "this client has" if scope == "client" else "the service has"
+        super().__init__(
+            f"Too many analyses in progress: {who} {active} queued or running "
+            f"(limit {limit}). Retry later.",
+            limit_scope=scope,
+            active_jobs=active,
+            limit=limit,
+        )
+        self.headers = {"Retry-After": str(retry_after_s)}
+
+
+class RequestTimedOut(ServiceError):
+    pass
+
+
 #: error class -> (HTTP status, problem type slug); looked up along the MRO
 PROBLEMS: dict[type[Exception], tuple[int, str]] = {
     PayloadTooLarge: (413, "payload-too-large"),
@@ -81,6 +100,8 @@ PROBLEMS: dict[type[Exception], tuple[int, str]] = {
     ResultNotReady: (409, "result-not-ready"),
     JobAlreadyEnded: (409, "job-already-ended"),
     NotImplementedYet: (501, "not-implemented"),
+    TooManyJobs: (429, "too-many-jobs"),
+    RequestTimedOut: (408, "request-timeout"),
     jobs_errors.NotFound: (404, "not-found"),
     jobs_errors.InvalidTransition: (409, "invalid-transition"),
     # a result file vanished under a succeeded job: ours to fix, not the client's
@@ -124,7 +145,8 @@ async def _layer_error(request: Request, exc: Exception) -> JSONResponse:
     if status >= 500:
         log.error("%s on %s %s: %s", type(exc).__name__, request.method, request.url.path, exc)
     ext = exc.extensions if isinstance(exc, ServiceError) else {}
-    return problem(status, getattr(exc, "detail", str(exc)), slug=slug, **ext)
+    headers = getattr(exc, "headers", None)
+    return problem(status, getattr(exc, "detail", str(exc)), slug=slug, headers=headers, **ext)
 
 
 async def _validation_error(request: Request, exc: Exception) -> JSONResponse:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from pydantic import Field
 
 from jobs.settings import CommonSettings
@@ -35,3 +37,31 @@ class Settings(CommonSettings):
         default=10.0, ge=0, description="Time running jobs get to finish on stop."
     )
     LOG_LEVEL: str = Field(default="info")
+    # -- authentication and admission (issue 6; see service/auth.py, service/admission.py)
+    API_KEYS: str | None = Field(
+        default=None,
+        repr=False,
+        description="Accepted station keys: name:sha256hex pairs, comma or newline separated.",
+    )
+    API_KEYS_FILE: Path | None = Field(
+        default=None, description="File of name:sha256hex lines (besides API_KEYS)."
+    )
+    REQUIRE_API_KEYS: bool = Field(
+        default=False, description="Refuse to start without API keys (set in docker-compose)."
+    )
+    MAX_ACTIVE_JOBS: int = Field(
+        default=1000, ge=0, description="Queued + running jobs in all (429 above; 0: no bound)."
+    )
+    MAX_ACTIVE_JOBS_PER_CLIENT: int = Field(
+        default=100, ge=0, description="Queued + running jobs per client (429 above; 0: none)."
+    )
+    RETRY_AFTER_S: int = Field(default=30, ge=1, description="Retry-After of a 429.")
+    DEDUP_UPLOADS: bool = Field(
+        default=True, description="Same file + same params from a client: the existing job."
+    )
+    BODY_IDLE_TIMEOUT_S: float = Field(
+        default=30.0, gt=0, description="A request body silent this long is cut off (408)."
+    )
+    UPLOAD_TIMEOUT_S: float = Field(
+        default=900.0, gt=0, description="Longest time a request body may take (408)."
+    )

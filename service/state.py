@@ -12,6 +12,7 @@ from jobs.queue import JobQueue
 from jobs.records import Records
 from jobs.store import ArtifactStore
 
+from .admission import Admission
 from .metrics import Metrics
 from .settings import Settings
 
@@ -24,6 +25,7 @@ class AppState:
     store: ArtifactStore
     queue: JobQueue
     metrics: Metrics
+    admission: Admission
 
 
 def get_state(request: Request) -> AppState:

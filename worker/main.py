@@ -80,7 +80,9 @@ def run_worker(settings: WorkerSettings, name: str, burst: bool) -> None:
     redis = Redis.from_url(settings.require_redis_url())
     install_context(
         TaskContext(
-            store=DirectoryStore(settings.DATA_DIR), store_eigenvectors=settings.STORE_EIGENVECTORS
+            store=DirectoryStore(settings.DATA_DIR),
+            store_eigenvectors=settings.STORE_EIGENVECTORS,
+            memory_limit_mb=settings.WORKER_MEMORY_LIMIT_MB or None,
         )
     )
     w = AnalysisWorker(

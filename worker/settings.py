@@ -28,6 +28,11 @@ class WorkerSettings(CommonSettings):
         description="A job whose worker sent no heartbeat for monitor + slack seconds is "
         "abandoned (retried or failed by another worker).",
     )
+    WORKER_MEMORY_LIMIT_MB: int = Field(
+        default=8192,
+        ge=0,
+        description="Address space one job may add (RLIMIT_AS in the work-horse; 0: no cap).",
+    )
     STORE_EIGENVECTORS: bool = Field(
         default=True,
         description="Keep the (n, k) eigenvectors (for later analyses); else drop them.",

@@ -35,6 +35,7 @@ from jobs.store import Artifact, ArtifactStore
 
 from .features import one_ring_all_scales
 from .params import to_core
+from .sandbox import limit_memory, memory_error_detail
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +48,8 @@ _STORING_AT = 0.95
 class TaskContext:
     store: ArtifactStore
     store_eigenvectors: bool = True
+    #: address space the work-horse may add to what it has at the start (None: no cap)
+    memory_limit_mb: int | None = None
 
 
 _context: TaskContext | None = None
@@ -90,6 +93,8 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
     def progress(stage: str, fraction: float) -> None:
         records.set_progress(job_id, stage, fraction)
 
+    # this process is the forked work-horse: the cap binds this job only
+    limit_memory(ctx.memory_limit_mb)
     try:
         t0 = time.perf_counter()
         result = analyze_file(
@@ -111,6 +116,10 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
         return _fail(records, job_id, e.code, e.detail)
     except JobTimeoutException as e:
         return _fail(records, job_id, "timeout", f"The analysis exceeded its time limit ({e}).")
+    except MemoryError:
+        # not retried: the same input needs the same memory again
+        detail = memory_error_detail(ctx.memory_limit_mb or 0)
+        return _fail(records, job_id, "memory_limit", detail)
 
     if records.transition(
         job_id,

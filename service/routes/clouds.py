@@ -18,6 +18,7 @@ from jobs import ids, keys
 from jobs.errors import IdempotencyConflict
 from jobs.records import CloudRecord, now_iso
 
+from ..auth import client_id
 from ..errors import InvalidInput, responses
 from ..state import AppState, State
 from ..upload import ReceivedUpload, receive_upload
@@ -133,12 +134,19 @@ def _submit(
     return CloudCreated(cloud_id=cloud_id, job_id=job_id, status=JobStatus.QUEUED), False
 
 
+def _admitted(
+    state: AppState, client: str, sha256: str, wire: dict[str, Any], created: CloudCreated
+) -> None:
+    state.admission.track(client, created.job_id)
+    state.admission.remember(client, sha256, wire, created.cloud_id)
+
+
 @router.post(
     "",
     status_code=202,
     response_model=CloudCreated,
     openapi_extra=_UPLOAD_BODY,
-    responses=responses(409, 413, 415, 422),
+    responses=responses(401, 408, 409, 413, 415, 422, 429),
     summary="Upload a point cloud and queue its analysis",
 )
 async def upload_cloud(
@@ -150,6 +158,9 @@ async def upload_cloud(
 ) -> JSONResponse:
     """Multipart ``file`` (+ ``name``, ``params`` as JSON).  The same Idempotency-Key
     with the same file answers the first request's ids instead of queueing again."""
+    client = client_id(request.scope)
+    # refused before a byte of the body is read (429 + Retry-After)
+    await run_in_threadpool(state.admission.admit, client)
     up = await receive_upload(
         request,
         state.store.new_upload_path(),
@@ -161,9 +172,23 @@ async def upload_cloud(
         name = up.fields.get("name") or up.filename
         if name is not None and len(name) > MAX_NAME:
             raise InvalidInput(f"name is longer than {MAX_NAME} characters.")
+        wire = params.model_dump(mode="json")
+        # with an Idempotency-Key the client says itself which requests are one
+        dup = (
+            None
+            if idempotency_key is not None
+            else await run_in_threadpool(state.admission.find_duplicate, client, up.sha256, wire)
+        )
+        if dup is not None:  # the same work is already queued, running or done
+            up.discard()
+            headers = {"Location": f"/v1/jobs/{dup[1]}", "Deduplicated": "true"}
+            body = CloudCreated(cloud_id=dup[0], job_id=dup[1], status=JobStatus(dup[2]))
+            return JSONResponse(body.model_dump(mode="json"), status_code=202, headers=headers)
         created, replayed = await run_in_threadpool(
             _submit, state, up, params, name, idempotency_key
         )
+        if not replayed:
+            await run_in_threadpool(_admitted, state, client, up.sha256, wire, created)
     except BaseException:
         up.discard()
         raise

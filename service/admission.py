@@ -1,0 +1,212 @@
+"""Admission: what the service refuses before it does any work for a request.
+
+* **Active jobs** (queued + running): at most ``MAX_ACTIVE_JOBS`` in all and
+  ``MAX_ACTIVE_JOBS_PER_CLIENT`` per client (API key name, or remote address
+  on an open API); over either, ``POST /v1/clouds`` answers 429 with
+  ``Retry-After`` *before reading the body*.  The global count is RQ's queue
+  plus its started registry (two O(1) reads); the per-client count is a set of
+  job ids per client, pruned of ended jobs in the same Lua call that counts
+  it.  The check and the later ``track`` are two steps, so concurrent uploads
+  of one client can overshoot its bound by at most their number.
+* **Declared size**: a PLY or PCD header names its point count in the first
+  bytes; above ``MAX_POINTS`` the upload is refused with 422 while streaming
+  (the worker checks again, against the file size too, when it parses).
+* **Deduplication**: the same file with the same parameters from the same
+  client answers the existing cloud and job (if that job has not failed or
+  been canceled) instead of queueing the work again.
+* **Slow bodies**: a request body that stalls for ``BODY_IDLE_TIMEOUT_S`` or
+  takes longer than ``UPLOAD_TIMEOUT_S`` in all is cut off with 408.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import json
+import re
+import time
+from collections.abc import Callable
+from typing import Any
+
+from redis import Redis
+from rq.registry import StartedJobRegistry
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from jobs import keys
+
+from .errors import InvalidInput, RequestTimedOut, TooManyJobs
+
+PREFIX = f"{keys.PREFIX}:adm"
+
+
+def client_jobs_key(client: str) -> str:
+    """Set: ids of the jobs a client submitted that may still be active."""
+    return f"{PREFIX}:client:{hashlib.sha256(client.encode()).hexdigest()[:32]}"
+
+
+def dedup_key(client: str, sha256: str, params: dict[str, Any]) -> str:
+    """String: cloud id of the first upload of this file with these params by this client."""
+    h = hashlib.sha256(json.dumps([client, sha256, params], sort_keys=True).encode()).hexdigest()
+    return f"{PREFIX}:dedup:{h}"
+
+
+# KEYS[1] the client's job set; ARGV[1] the job hash prefix. Drops ended or
+# deleted jobs and returns how many remain.
+_COUNT_ACTIVE = """
+local n = 0
+for _, id in ipairs(redis.call('SMEMBERS', KEYS[1])) do
+  local s = redis.call('HGET', ARGV[1] .. id, 'status')
+  if s == 'queued' or s == 'running' then n = n + 1
+  else redis.call('SREM', KEYS[1], id) end
+end
+return n
+"""
+
+
+class Admission:
+    def __init__(
+        self,
+        redis: Redis,
+        queue_name: str,
+        *,
+        max_active: int,
+        max_active_per_client: int,
+        retry_after_s: int,
+        dedup: bool,
+        dedup_ttl_s: int,
+    ) -> None:
+        self.redis = redis
+        self.max_active = max_active
+        self.max_per_client = max_active_per_client
+        self.retry_after_s = retry_after_s
+        self.dedup = dedup
+        self.dedup_ttl_s = dedup_ttl_s
+        self._count = redis.register_script(_COUNT_ACTIVE)
+        self._queue_key = f"rq:queue:{queue_name}"
+        self._started = StartedJobRegistry(queue_name, connection=redis)
+
+    def active(self) -> int:
+        return int(self.redis.llen(self._queue_key)) + int(self._started.count)
+
+    def client_active(self, client: str) -> int:
+        return int(self._count(keys=[client_jobs_key(client)], args=[keys.job("")]))
+
+    def admit(self, client: str) -> None:
+        """Raise TooManyJobs when a new job would exceed a bound."""
+        if self.max_per_client > 0:
+            n = self.client_active(client)
+            if n >= self.max_per_client:
+                raise TooManyJobs("client", n, self.max_per_client, self.retry_after_s)
+        if self.max_active > 0:
+            n = self.active()
+            if n >= self.max_active:
+                raise TooManyJobs("global", n, self.max_active, self.retry_after_s)
+
+    def track(self, client: str, job_id: str) -> None:
+        k = client_jobs_key(client)
+        with self.redis.pipeline() as p:
+            p.sadd(k, job_id)
+            p.expire(k, 7 * 24 * 3600)
+            p.execute()
+
+    # -- deduplication ------------------------------------------------------
+    def find_duplicate(
+        self, client: str, sha256: str, params: dict[str, Any]
+    ) -> tuple[str, str, str] | None:
+        """``(cloud_id, job_id, status)`` of a live earlier upload of the same work."""
+        if not self.dedup:
+            return None
+        raw = self.redis.get(dedup_key(client, sha256, params))
+        if raw is None:
+            return None
+        cloud_id = raw.decode() if isinstance(raw, bytes) else str(raw)
+        job_id = self.redis.hget(keys.cloud(cloud_id), "job_id")
+        if not job_id:
+            return None  # deleted since
+        jid = job_id.decode() if isinstance(job_id, bytes) else str(job_id)
+        status = self.redis.hget(keys.job(jid), "status")
+        st = status.decode() if isinstance(status, bytes) else status
+        if st not in ("queued", "running", "succeeded"):
+            return None  # failed or canceled: the new upload gets a fresh try
+        return cloud_id, jid, st
+
+    def remember(self, client: str, sha256: str, params: dict[str, Any], cloud_id: str) -> None:
+        if self.dedup:
+            self.redis.set(dedup_key(client, sha256, params), cloud_id, ex=self.dedup_ttl_s)
+
+
+# -- declared point counts, from the sniffed head ----------------------------
+_PLY_VERTEX = re.compile(rb"^element\s+vertex\s+(\d+)\s*$", re.M)
+_PCD_POINTS = re.compile(rb"^POINTS\s+(\d+)\s*$", re.M)
+
+Sniffer = Callable[[bytes, "str | None"], str]
+
+
+def declared_points(head: bytes, fmt: str) -> int | None:
+    """The point count a PLY/PCD header declares within ``head`` (None if not seen)."""
+    if fmt == "ply":
+        end = head.find(b"end_header")
+        m = _PLY_VERTEX.search(head if end < 0 else head[:end])
+    elif fmt == "pcd":
+        m = _PCD_POINTS.search(head)
+    else:
+        return None
+    return int(m.group(1)) if m else None
+
+
+def capped_sniffer(sniff: Sniffer, max_points: int) -> Sniffer:
+    """``sniff``, then 422 if the header declares more than ``max_points`` points."""
+
+    def sniff_and_cap(head: bytes, filename: str | None) -> str:
+        fmt = sniff(head, filename)
+        n = declared_points(head, fmt)
+        if n is not None and n > max_points:
+            raise InvalidInput(
+                f"The file declares {n} points; this server accepts at most {max_points}.",
+                declared_points=n,
+                max_points=max_points,
+            )
+        return fmt
+
+    return sniff_and_cap
+
+
+# -- slow request bodies ------------------------------------------------------
+class BodyTimeoutMiddleware:
+    """Cut off a request body that stalls (``idle_s``) or drags on (``total_s``).
+
+    It wraps ``receive``: the handler reading the body gets ``RequestTimedOut``
+    (408 problem+json through the error table), and the upload is discarded.
+    """
+
+    def __init__(self, app: ASGIApp, *, idle_s: float, total_s: float) -> None:
+        self.app = app
+        self.idle_s = idle_s
+        self.total_s = total_s
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope.get("method") not in ("POST", "PUT", "PATCH"):
+            await self.app(scope, receive, send)
+            return
+        start = time.monotonic()
+        body_done = False
+
+        async def timed_receive() -> Message:
+            nonlocal body_done
+            if body_done:  # after the body: waiting for a disconnect, no limit
+                return await receive()
+            left = self.total_s - (time.monotonic() - start)
+            if left <= 0:
+                raise RequestTimedOut(f"The request body took longer than {self.total_s:.0f} s.")
+            try:
+                msg = await asyncio.wait_for(receive(), timeout=min(self.idle_s, left))
+            except TimeoutError:
+                raise RequestTimedOut(
+                    f"The request body stalled (no data for {self.idle_s:.0f} s) or took "
+                    f"longer than {self.total_s:.0f} s."
+                ) from None
+            if msg["type"] == "http.request" and not msg.get("more_body", False):
+                body_done = True
+            return msg
+
+        await self.app(scope, timed_receive, send)

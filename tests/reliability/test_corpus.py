@@ -1,0 +1,99 @@
+"""Every hostile input gets a 4xx problem+json or a ``failed`` job with a reason a
+person can read; odd-but-valid inputs succeed; and the service and the workers
+are still there for the next good upload."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import pytest
+from make_corpus import FAST, Case, cases
+from service_testkit import Env, assert_problem, ply_bytes, wait_job
+
+from hks import shapes
+
+CASES = cases()
+BY_NAME = {c.name: c for c in CASES}
+
+
+def _send(client: Any, case: Case) -> Any:
+    if case.special == "json_body":
+        return client.post("/v1/clouds", json={"file": "0 0 0"})
+    form: dict[str, str] = {}
+    if case.params is not None:
+        form["params"] = case.params
+    if case.special == "big_name":
+        form["name"] = "n" * 1000
+    headers = {"Idempotency-Key": "k" * 400} if case.special == "long_idem_key" else {}
+    if case.special == "no_file":
+        return client.post("/v1/clouds", files={"other": ("x.txt", b"1")}, data=form)
+    files: Any = [("file", (case.filename, case.file))]
+    if case.special == "two_files":
+        files.append(("file", ("second.ply", case.file)))
+    return client.post("/v1/clouds", files=files, data=form, headers=headers)
+
+
+def test_the_corpus_is_big_enough() -> None:
+    assert len(CASES) >= 40
+    assert len(BY_NAME) == len(CASES)
+
+
+@pytest.mark.parametrize("case", [c for c in CASES if isinstance(c.expect, int)], ids=str)
+def test_refused_at_the_edge(rclient, case: Case) -> None:
+    r = _send(rclient, case)
+    body = assert_problem(r, int(case.expect))
+    assert "Traceback" not in body["detail"]
+
+
+@pytest.fixture(scope="module")
+def jobs(rclient, env: Env) -> dict[str, dict[str, Any]]:
+    """Submit every case the worker must judge, then wait for all of them."""
+    submitted: dict[str, str] = {}
+    for case in CASES:
+        if isinstance(case.expect, int):
+            continue
+        r = _send(rclient, case)
+        assert r.status_code == 202, f"{case.name}: {r.status_code} {r.text}"
+        submitted[case.name] = r.json()["job_id"]
+    return {
+        name: wait_job(rclient, job_id, env=env, timeout=180, poll=0.1)[0]
+        for name, job_id in submitted.items()
+    }
+
+
+@pytest.mark.parametrize("case", [c for c in CASES if c.expect == "failed"], ids=str)
+def test_failed_with_a_reason(jobs, case: Case) -> None:
+    job = jobs[case.name]
+    assert job["status"] == "failed", job
+    err = job["error"]
+    assert err["code"] not in ("internal_error", "worker_crashed", "worker_lost"), err
+    if case.code:
+        assert err["code"] == case.code, err
+    assert err["detail"] and len(err["detail"]) >= 10 and "Traceback" not in err["detail"]
+    assert job["attempts"] == 1, "bad input must not be retried"
+
+
+@pytest.mark.parametrize("case", [c for c in CASES if c.expect == "succeeded"], ids=str)
+def test_odd_but_valid_succeeds(rclient, jobs, case: Case) -> None:
+    job = jobs[case.name]
+    assert job["status"] == "succeeded", job
+    meta = rclient.get(f"/v1/clouds/{job['cloud_id']}").json()
+    if case.name == "two_far_clusters":
+        assert meta["diagnostics"]["components"] == 2, meta["diagnostics"]
+        assert meta["diagnostics"]["warnings"], meta["diagnostics"]
+    if case.name in ("path_traversal_name", "control_chars_in_name"):
+        assert "/" not in (meta["name"] or "") and ".." not in (meta["name"] or "")
+
+
+def test_still_up_and_the_next_good_upload_succeeds(rclient, jobs, env: Env) -> None:
+    assert rclient.get("/healthz").status_code == 200
+    assert rclient.get("/readyz").status_code == 200
+    assert env.extra["workers"].poll() is None, "the worker supervisor died"
+    data = ply_bytes(shapes.sphere(800, seed=99))
+    r = rclient.post(
+        "/v1/clouds", files={"file": ("ok.ply", data)}, data={"params": json.dumps(FAST)}
+    )
+    assert r.status_code == 202, r.text
+    job, _ = wait_job(rclient, r.json()["job_id"], env=env, timeout=120)
+    assert job["status"] == "succeeded", job
