@@ -4,14 +4,15 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-APT_PACKAGES := libusb-1.0-0 libgl1 libgomp1 libsuitesparse-dev redis-server
+APT_PACKAGES := libusb-1.0-0 libgl1 libgomp1 libsuitesparse-dev redis-server chromium
 
 .PHONY: setup system-deps test test-fast run bench lint fmt clean
 
 setup: system-deps $(STAMP)
 
 # System libraries: Open3D needs libusb/libGL/libgomp, scikit-sparse builds
-# against SuiteSparse, the service needs redis-server. Installed only when missing.
+# against SuiteSparse, the service needs redis-server, the viewer's browser test
+# chromium. Installed only when missing.
 system-deps:
 	@missing=""; for p in $(APT_PACKAGES); do \
 	  dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \

@@ -8,12 +8,14 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from . import clouds, health, jobs, maxima, results
+from . import clouds, health, jobs, maxima, render, results, viewer
 
 ROUTERS: tuple[APIRouter, ...] = (
     clouds.router,
     jobs.router,
     results.router,
     maxima.router,
+    render.router,
+    viewer.router,
     health.router,
 )

@@ -1,0 +1,212 @@
+"""Pictures of clouds without a GPU or a plotting library: a numpy point splatter
+and a PNG encoder (zlib).
+
+``render(points, values, ...)`` projects the points orthographically from a view
+given by azimuth (about +z) and elevation, colours them by ``values`` through a
+viridis-like colour map (1st..99th percentile), shades by depth, resolves
+overlaps with a z-buffer (nearest point wins each pixel), and marks
+``markers`` (e.g. HKS maxima) with rings drawn on top.  A 100k-point cloud
+renders in well under a second.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+
+import numpy as np
+
+#: viridis at 9 stops (matplotlib's, rounded): cheap and perceptually ordered
+_VIRIDIS = np.array(
+    [
+        [68, 1, 84],
+        [71, 44, 122],
+        [59, 81, 139],
+        [44, 113, 142],
+        [33, 144, 141],
+        [39, 173, 129],
+        [92, 200, 99],
+        [170, 220, 50],
+        [253, 231, 37],
+    ],
+    dtype=np.float64,
+)
+#: segment colours (tab10), for label images
+_TAB10 = np.array(
+    [
+        [31, 119, 180],
+        [255, 127, 14],
+        [44, 160, 44],
+        [214, 39, 40],
+        [148, 103, 189],
+        [140, 86, 75],
+        [227, 119, 194],
+        [127, 127, 127],
+        [188, 189, 34],
+        [23, 190, 207],
+    ],
+    dtype=np.float64,
+)
+MAX_SIDE = 2048
+
+
+def colormap(values: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    """(n,) values -> (n, 3) float RGB 0..255 (viridis; NaN grey)."""
+    v = np.asarray(values, dtype=np.float64)
+    finite = np.isfinite(v)
+    if lo is None or hi is None:
+        if finite.any():
+            plo, phi = np.percentile(v[finite], [1, 99])
+        else:
+            plo, phi = 0.0, 1.0
+        lo = float(plo) if lo is None else lo
+        hi = float(phi) if hi is None else hi
+    span = hi - lo if hi > lo else 1.0
+    u = np.clip((np.where(finite, v, lo) - lo) / span, 0.0, 1.0) * (len(_VIRIDIS) - 1)
+    i = np.minimum(u.astype(np.int64), len(_VIRIDIS) - 2)
+    f = (u - i)[:, None]
+    rgb = _VIRIDIS[i] * (1 - f) + _VIRIDIS[i + 1] * f
+    rgb[~finite] = 128.0
+    return rgb
+
+
+def label_colors(labels: np.ndarray) -> np.ndarray:
+    """(n,) integer labels -> (n, 3) RGB (negative labels grey)."""
+    lab = np.asarray(labels, dtype=np.int64)
+    rgb = _TAB10[np.mod(lab, len(_TAB10))].copy()
+    rgb[lab < 0] = 160.0
+    return rgb
+
+
+def view_matrix(azimuth: float, elevation: float) -> np.ndarray:
+    """Rows: screen right, screen up, towards the viewer (degrees; z is up)."""
+    a, e = np.radians(azimuth), np.radians(elevation)
+    right = np.array([np.cos(a), np.sin(a), 0.0])
+    toward = np.array([np.sin(a) * np.cos(e), -np.cos(a) * np.cos(e), np.sin(e)])
+    up = np.cross(toward, right)
+    return np.stack([right, up, toward])
+
+
+def render(
+    points: np.ndarray,
+    values: np.ndarray | None = None,
+    *,
+    colors: np.ndarray | None = None,
+    markers: np.ndarray | None = None,
+    azimuth: float = 35.0,
+    elevation: float = 25.0,
+    width: int = 640,
+    height: int = 480,
+    point_size: int | None = None,
+    background: tuple[int, int, int] = (255, 255, 255),
+) -> np.ndarray:
+    """An (height, width, 3) uint8 image of the cloud; see the module docstring.
+
+    ``colors`` (n, 3) 0..255 overrides ``values``; ``markers`` are point indices.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    n = pts.shape[0]
+    img = np.empty((height, width, 3), dtype=np.uint8)
+    img[:] = background
+    if n == 0:
+        return img
+    if colors is None:
+        colors = colormap(values if values is not None else np.zeros(n))
+    centre = (pts.min(axis=0) + pts.max(axis=0)) / 2
+    q = (pts - centre) @ view_matrix(azimuth, elevation).T
+    radius = float(np.sqrt((q[:, :2] ** 2).sum(axis=1).max())) or 1.0
+    scale = 0.45 * min(width, height) / radius
+    sx = width / 2 + q[:, 0] * scale
+    sy = height / 2 - q[:, 1] * scale
+    depth = q[:, 2]
+    if point_size is None:
+        # enough that a surface sampled at n points closes up at this size
+        point_size = int(np.clip(round(2.2 * min(width, height) / np.sqrt(n)), 1, 8))
+    # shading: nearer is brighter (0.55..1)
+    dspan = float(depth.max() - depth.min()) or 1.0
+    shade = 0.55 + 0.45 * (depth - depth.min()) / dspan
+    rgb = np.clip(colors * shade[:, None], 0, 255).astype(np.uint8)
+
+    ox, oy = np.meshgrid(np.arange(point_size), np.arange(point_size))
+    off = point_size // 2
+    px = (np.floor(sx)[:, None] + (ox.ravel() - off)[None, :]).astype(np.int64).ravel()
+    py = (np.floor(sy)[:, None] + (oy.ravel() - off)[None, :]).astype(np.int64).ravel()
+    owner = np.repeat(np.arange(n), point_size * point_size)
+    ok = (px >= 0) & (px < width) & (py >= 0) & (py < height)
+    flat = py[ok] * width + px[ok]
+    owner = owner[ok]
+    # z-buffer: per pixel, the sample nearest the viewer (largest depth)
+    order = np.lexsort((-depth[owner], flat))
+    flat, owner = flat[order], owner[order]
+    first = np.ones(flat.shape[0], dtype=bool)
+    first[1:] = flat[1:] != flat[:-1]
+    img.reshape(-1, 3)[flat[first]] = rgb[owner[first]]
+
+    if markers is not None and len(markers):
+        m = np.asarray(markers, dtype=np.int64)
+        r_out = max(5, round(min(width, height) / 80))
+        for cx, cy in zip(sx[m], sy[m], strict=True):
+            _ring(img, cx, cy, r_out, (0, 0, 0), width=3.0)
+            _ring(img, cx, cy, r_out, (255, 40, 40), width=1.6)
+    return img
+
+
+def _ring(
+    img: np.ndarray, cx: float, cy: float, r: float, color: tuple[int, int, int], width: float
+) -> None:
+    h, w = img.shape[:2]
+    x0, x1 = max(0, int(cx - r - width)), min(w, int(cx + r + width) + 1)
+    y0, y1 = max(0, int(cy - r - width)), min(h, int(cy + r + width) + 1)
+    if x0 >= x1 or y0 >= y1:
+        return
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    d = np.hypot(xx + 0.5 - cx, yy + 0.5 - cy)
+    img[y0:y1, x0:x1][np.abs(d - r) <= width / 2] = color
+
+
+def encode_png(img: np.ndarray, *, level: int = 6) -> bytes:
+    """(h, w, 3) or (h, w, 4) uint8 -> PNG bytes (8-bit RGB/RGBA, filter 0)."""
+    a = np.ascontiguousarray(img, dtype=np.uint8)
+    if a.ndim != 3 or a.shape[2] not in (3, 4):
+        raise ValueError(f"expected an (h, w, 3|4) image, got {a.shape}")
+    h, w, c = a.shape
+    raw = np.zeros((h, 1 + w * c), dtype=np.uint8)  # each row: filter byte 0, then pixels
+    raw[:, 1:] = a.reshape(h, w * c)
+
+    def chunk(tag: bytes, data: bytes) -> bytes:
+        return (
+            struct.pack(">I", len(data))
+            + tag
+            + data
+            + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+        )
+
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 6 if c == 4 else 2, 0, 0, 0)
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", ihdr)
+        + chunk(b"IDAT", zlib.compress(raw.tobytes(), level))
+        + chunk(b"IEND", b"")
+    )
+
+
+def decode_png(data: bytes) -> np.ndarray:
+    """Decode what :func:`encode_png` writes (filter 0, 8-bit RGB/RGBA), for tests."""
+    if not data.startswith(b"\x89PNG\r\n\x1a\n"):
+        raise ValueError("not a PNG")
+    pos, idat, w = 8, b"", 0
+    h = c = 0
+    while pos < len(data):
+        (length,) = struct.unpack(">I", data[pos : pos + 4])
+        tag = data[pos + 4 : pos + 8]
+        body = data[pos + 8 : pos + 8 + length]
+        if tag == b"IHDR":
+            w, h, _, ctype = struct.unpack(">IIBB", body[:10])
+            c = 4 if ctype == 6 else 3
+        elif tag == b"IDAT":
+            idat += body
+        pos += 12 + length
+    raw = np.frombuffer(zlib.decompress(idat), dtype=np.uint8).reshape(h, 1 + w * c)
+    if raw[:, 0].any():
+        raise ValueError("only filter type 0 is decoded")
+    return raw[:, 1:].reshape(h, w, c).copy()
