@@ -205,22 +205,30 @@ def analyze(
 
 
 class _Stage:
-    """A progress bar on stderr fed by (stage, fraction) reports."""
+    """Progress on stderr fed by (stage, fraction) reports: a bar on a terminal,
+    else one line per stage (for logs of scanning stations)."""
 
     def __init__(self, *, enabled: bool = True) -> None:
         self.enabled = enabled
+        self.tty = sys.stderr.isatty()
         self.bar: Any = None
         self.done = 0
+        self.last: str | None = None
 
     def __enter__(self) -> _Stage:
-        if self.enabled:
+        if self.enabled and self.tty:
             self.bar = click.progressbar(
                 length=1000, label="queued".ljust(10), file=sys.stderr, show_eta=False, width=30
             ).__enter__()
         return self
 
     def update(self, stage: str | None, fraction: float) -> None:
+        if not self.enabled:
+            return
         if self.bar is None:
+            if stage != self.last:
+                click.echo(f"{stage or '-'} {fraction:.0%}", err=True)
+                self.last = stage
             return
         self.bar.label = (stage or "").ljust(10)
         step = round(1000 * max(0.0, min(1.0, fraction))) - self.done
