@@ -1,0 +1,79 @@
+"""Fixtures of the viewer tests: the client tests' live server (real uvicorn,
+redis-server and workers) and a headless Chromium (Debian's ``chromium``,
+installed by ``make setup``)."""
+
+from __future__ import annotations
+
+import importlib.util
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import pytest
+
+_CLIENT_TESTS = Path(__file__).resolve().parents[1] / "client"
+_spec = importlib.util.spec_from_file_location(
+    "hks_client_test_fixtures", _CLIENT_TESTS / "conftest.py"
+)
+assert _spec is not None and _spec.loader is not None
+_fixtures = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_fixtures)
+
+env = _fixtures.env
+workers = _fixtures.workers
+settings = _fixtures.settings
+client = _fixtures.client
+live_url = _fixtures.live_url
+
+CHROMIUM_FLAGS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--hide-scrollbars",
+    "--force-device-scale-factor=1",
+    # the page's fetches run under virtual time: the snapshot waits for them
+    "--virtual-time-budget=15000",
+)
+
+
+class Browser:
+    def __init__(self, exe: str) -> None:
+        self.exe = exe
+
+    def _run(self, url: str, *extra: str) -> subprocess.CompletedProcess[str]:
+        with tempfile.TemporaryDirectory(prefix="hks-chromium-") as profile:
+            r = subprocess.run(
+                [self.exe, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", *extra, url],
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
+        if r.returncode != 0:
+            raise AssertionError(f"chromium failed ({r.returncode}): {r.stderr[-2000:]}")
+        return r
+
+    def screenshot(self, url: str, path: Path, *, size: tuple[int, int] = (820, 620)) -> Path:
+        self._run(url, f"--screenshot={path}", f"--window-size={size[0]},{size[1]}")
+        assert path.exists() and path.stat().st_size > 0, f"no screenshot of {url}"
+        return path
+
+    def dom(self, url: str) -> str:
+        return self._run(url, "--dump-dom").stdout
+
+
+@pytest.fixture(scope="session")
+def browser() -> Browser:
+    exe = shutil.which("chromium") or shutil.which("chromium-browser")
+    if exe is None:
+        pytest.fail(
+            "chromium is not installed: the viewer test needs a real headless browser "
+            "(`make setup` installs Debian's chromium; or apt-get install chromium)",
+            pytrace=False,
+        )
+    return Browser(exe)

@@ -1,0 +1,77 @@
+"""The HTML viewer in a real headless Chromium: the page loads, draws a
+non-empty canvas, and moving the scale slider (set by ?scale=) changes it."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+from service_testkit import FAST_PARAMS, analyse
+
+from hks import shapes
+
+
+@pytest.fixture(scope="module")
+def cloud(client, env) -> str:  # type: ignore[no-untyped-def]
+    f = analyse(client, shapes.cube(3000, seed=11), env=env, params=FAST_PARAMS, name="viewer")
+    assert f.job["status"] == "succeeded", f.job
+    return f.cloud_id
+
+
+def _attr(dom: str, element: str, name: str) -> str | None:
+    m = re.search(rf"<{element}\b[^>]*\b{name}=\"([^\"]*)\"", dom)
+    return m.group(1) if m else None
+
+
+def _pixels(path: Path) -> np.ndarray:
+    with Image.open(path) as im:
+        return np.asarray(im.convert("RGB"), dtype=np.int16)
+
+
+def test_page_is_served(client, cloud: str) -> None:  # type: ignore[no-untyped-def]
+    r = client.get(f"/v1/clouds/{cloud}/view")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+    assert f'"{cloud}"' in r.text and "<canvas" in r.text and "__CLOUD_ID__" not in r.text
+    missing = client.get("/v1/clouds/cld_00000000000000000000000000/view")
+    assert missing.status_code == 404
+    assert missing.headers["content-type"].startswith("application/problem+json")
+
+
+def test_page_draws_and_the_slider_changes_the_picture(
+    browser, live_url: str, cloud: str, tmp_path: Path, client
+) -> None:  # type: ignore[no-untyped-def]
+    n_times = len(client.get(f"/v1/clouds/{cloud}").json()["times"])
+    base = f"{live_url}/v1/clouds/{cloud}/view?rotate=0&azimuth=35&elevation=25"
+
+    dom = browser.dom(base + "&scale=0")
+    assert _attr(dom, "body", "data-state") == "ready", dom[-3000:]
+    assert _attr(dom, "body", "data-scale") == "0"
+    assert int(_attr(dom, "canvas", "data-painted") or 0) > 20_000  # pixels the cloud covers
+    assert int(_attr(dom, "body", "data-maxima") or 0) >= 1
+    # segments: coloured when the server has them, the toggle disabled when not
+    assert _attr(dom, "body", "data-segments") in ("available", "unavailable")
+
+    low = _pixels(browser.screenshot(base + "&scale=0", tmp_path / "low.png"))
+    high = _pixels(browser.screenshot(base + f"&scale={n_times - 1}", tmp_path / "high.png"))
+    assert low.shape == high.shape
+    canvas_rows = slice(60, low.shape[0])  # below the toolbar
+    drawn = (low[canvas_rows] < 245).any(axis=2).mean()
+    assert drawn > 0.05, f"the canvas is nearly empty ({drawn:.1%} drawn)"
+    changed = (np.abs(low - high)[canvas_rows].sum(axis=2) > 30).mean()
+    assert changed > 0.02, f"moving the slider changed only {changed:.2%} of the picture"
+
+
+def test_unknown_or_unready_cloud_says_so(browser, live_url: str, client) -> None:  # type: ignore[no-untyped-def]
+    from service_testkit import ply_bytes, upload
+
+    r = upload(client, ply_bytes(shapes.sphere(10, seed=1)))  # fails: too few points
+    cid = r.json()["cloud_id"]
+    from service_testkit import wait_job
+
+    wait_job(client, r.json()["job_id"])
+    dom = browser.dom(f"{live_url}/v1/clouds/{cid}/view?rotate=0")
+    assert _attr(dom, "body", "data-state") == "error"
+    assert "failed" in dom
