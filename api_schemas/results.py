@@ -33,7 +33,23 @@ class Maximum(BaseModel):
     input_index: int = Field(description="Row in the uploaded file.")
     xyz: tuple[float, float, float] = Field(description="Position in the client's coordinates.")
     value: float
-    persistence: float | None = Field(default=None, description="Null for one-ring maxima.")
+    persistence: float | None = Field(
+        default=None,
+        description="Null for one-ring maxima; for persistent ones null means infinite "
+        "(the global maximum).",
+    )
+    relative_persistence: float | None = Field(
+        default=None, description="persistence / value range of the HKS at this scale."
+    )
+    refined_xyz: tuple[float, float, float] | None = Field(
+        default=None, description="Sub-sample position of the maximum (client's coordinates)."
+    )
+    refinement: str | None = Field(
+        default=None, description="How refined_xyz was made: sample|fit|surface|edge|corner."
+    )
+    scale_range: tuple[float, float] | None = Field(
+        default=None, description="First and last time of the maximum's track across scales."
+    )
 
 
 class Maxima(BaseModel):

@@ -34,3 +34,10 @@ def idempotency(digest: str) -> str:
 #: key probed by /readyz to prove Redis accepts writes (noeviction + maxmemory
 #: can make a reachable Redis refuse them)
 READY_PROBE = f"{PREFIX}:ready-probe"
+
+#: the similarity library (jobs/library.py): hash cloud id -> JSON {name, descriptor}
+#: of every succeeded cloud that has a global descriptor, hash cloud id -> JSON list
+#: of its labels, and a counter bumped on every change of either (API caches key on it)
+LIBRARY_DESCRIPTORS = f"{PREFIX}:library:descriptors"
+LIBRARY_LABELS = f"{PREFIX}:library:labels"
+LIBRARY_VERSION = f"{PREFIX}:library:version"

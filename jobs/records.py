@@ -24,7 +24,7 @@ from redis.client import Pipeline
 
 from api_schemas.jobs import JobStatus
 
-from . import keys
+from . import keys, library
 
 # KEYS[1] job hash, KEYS[2] (optional) another hash written in the same step.
 # ARGV[1] allowed current statuses, comma-separated; ARGV[2] a field to HINCRBY
@@ -258,4 +258,5 @@ class Records:
             if cloud.idempotency_key:
                 p.delete(cloud.idempotency_key)
             p.zrem(keys.CLOUD_INDEX, cloud.cloud_id)
+            library.forget(p, cloud.cloud_id)
             p.execute()

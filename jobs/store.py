@@ -56,6 +56,16 @@ class Artifact(StrEnum):
     # ONE_RING_INDEX[ONE_RING_OFFSETS[j]:ONE_RING_OFFSETS[j+1]], by decreasing value
     ONE_RING_INDEX = "maxima_one_ring_index"
     ONE_RING_OFFSETS = "maxima_one_ring_offsets"
+    # shape analysis (worker/features.py documents the dtypes): persistent maxima of
+    # the smoothed HKS at the columns PERSISTENT_SCALES, ragged like the one-ring ones
+    PERSISTENT_SCALES = "maxima_persistent_scales"
+    PERSISTENT_OFFSETS = "maxima_persistent_offsets"
+    PERSISTENT = "maxima_persistent"
+    SEGMENT_FIELD = "segment_field"  # (n,) the smoothed column the segmentation cuts
+    SEGMENT_LABELS = "segment_labels"  # (n,) int64, default segmentation
+    SEGMENTS = "segments"  # one structured row per segment
+    FEATURES = "features"  # hks.matching.FeatureSet as structured rows
+    FEATURE_EXPONENTS = "feature_small_t_exponents"  # (g,) int64
 
 
 class ArtifactStore(Protocol):

@@ -75,6 +75,11 @@ class NotImplementedYet(ServiceError):
     pass
 
 
+class ResultUnavailable(ServiceError):
+    """The cloud's analysis succeeded but lacks this result (e.g. too few eigenpairs
+    for a global descriptor, or analysed before the result existed)."""
+
+
 class TooManyJobs(ServiceError):
     def __init__(self, scope: str, active: int, limit: int, retry_after_s: int) -> None:
         who = "this client has" if scope == "client" else "the service has"
@@ -100,6 +105,7 @@ PROBLEMS: dict[type[Exception], tuple[int, str]] = {
     ResultNotReady: (409, "result-not-ready"),
     JobAlreadyEnded: (409, "job-already-ended"),
     NotImplementedYet: (501, "not-implemented"),
+    ResultUnavailable: (409, "result-unavailable"),
     TooManyJobs: (429, "too-many-jobs"),
     RequestTimedOut: (408, "request-timeout"),
     jobs_errors.NotFound: (404, "not-found"),

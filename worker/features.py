@@ -13,6 +13,10 @@ returns more arrays for the store; the service reads them by name.
 
 from __future__ import annotations
 
+import time
+from dataclasses import dataclass
+from typing import Any
+
 import numpy as np
 
 from hks.features import one_ring_maxima_all_scales
@@ -36,3 +40,265 @@ def one_ring_all_scales(signature: np.ndarray, neighbors: np.ndarray) -> dict[st
     """
     index, offsets = one_ring_maxima_all_scales(signature, neighbors)
     return {Artifact.ONE_RING_INDEX: index, Artifact.ONE_RING_OFFSETS: offsets}
+
+
+# --- shape analysis (issue 4): everything the analysis queries read -------------------
+#
+# Measured on a busy 2-core machine (cube of 1e4 points with 1 % noise, 100
+# eigenpairs, 100 scales): a persistence diagram of the smoothed HKS costs ~9 ms at
+# 1e4 points and ~0.1 s at 1e5, tracking as much again, and refining a maximum
+# ~3 ms; all 100 scales came to 3-6 s at 1e4 points (16 s for the refinement alone
+# with the machine loaded) and ~25 s at 1e5.  So diagrams, tracks and refined
+# positions are computed at every stored scale only while n_points * n_scales <=
+# PERSISTENCE_BUDGET (the small clouds), else at PERSISTENCE_SCALES evenly spaced
+# columns (the times are log-spaced, so evenly in log t), always including the
+# default "large t" column.  A query at another scale is answered at the nearest
+# column that has a diagram, and says which it used.
+
+PERSISTENCE_BUDGET = 500_000
+PERSISTENCE_SCALES = 24
+#: maxima refined to sub-sample positions per diagram scale (the most persistent,
+#: with at least REFINE_MIN_RELATIVE of the value range), at REFINE_SCALES of the
+#: diagram columns (evenly spaced, the default column included): 3-30 ms each
+REFINE_MAX = 16
+REFINE_SCALES = 6
+REFINE_MIN_RELATIVE = 0.01
+#: relative persistence a maximum needs at a scale to be tracked there
+TRACK_MIN_RELATIVE = 0.02
+SMOOTHING_STEPS = 1
+
+PERSISTENT_DTYPE = np.dtype(
+    [
+        ("point", "<i8"),
+        ("value", "<f8"),  # the unsmoothed HKS at the sample
+        ("persistence", "<f8"),  # of the smoothed HKS, inf for the global maximum
+        ("relative", "<f8"),  # persistence / value range
+        ("position", "<f8", (3,)),  # refined (analysed frame); the sample when not refined
+        ("snap", "<i8"),  # hks.persistence.SNAP_KINDS[snap + 1]
+        ("t_first", "<f8"),  # scale range of its track; nan when not tracked
+        ("t_last", "<f8"),
+    ]
+)
+
+SEGMENT_DTYPE = np.dtype(
+    [
+        ("label", "<i8"),
+        ("seed_point", "<i8"),
+        ("size", "<i8"),
+        ("area", "<f8"),
+        ("persistence", "<f8"),
+        ("birth", "<f8"),
+    ]
+)
+
+
+def persistence_columns(n_points: int, times: np.ndarray) -> np.ndarray:
+    """Signature columns that get a persistence diagram (ascending, default column in)."""
+    from hks.persistence import scale_of
+
+    n_times = int(np.asarray(times).shape[0])
+    if n_times == 0:
+        return np.zeros(0, dtype=np.int64)
+    default = scale_of(times)
+    if n_points * n_times <= PERSISTENCE_BUDGET or n_times <= PERSISTENCE_SCALES:
+        return np.arange(n_times, dtype=np.int64)
+    cols = np.round(np.linspace(0, n_times - 1, PERSISTENCE_SCALES)).astype(np.int64)
+    return np.unique(np.concatenate([cols, [default]]))
+
+
+def feature_set_record(fs: Any) -> tuple[np.ndarray, np.ndarray]:
+    """A ``hks.matching.FeatureSet`` as one structured array + its small-time exponents."""
+    m, k = fs.rows.shape
+    g = fs.small_t.shape[1]
+    dt = np.dtype(
+        [
+            ("point", "<i8"),
+            ("xyz", "<f8", (3,)),
+            ("persistence", "<f8"),
+            ("scale_range", "<f8", (2,)),
+            ("rows", "<f8", (k,)),
+            ("small_t", "<f8", (g,)),
+            ("near_boundary", "?"),
+        ]
+    )
+    out = np.zeros(m, dtype=dt)
+    out["point"] = fs.points
+    out["xyz"] = fs.xyz
+    out["persistence"] = fs.persistence
+    out["scale_range"] = fs.scale_range.reshape(m, 2)
+    out["rows"] = fs.rows
+    if g:
+        out["small_t"] = fs.small_t
+    out["near_boundary"] = fs.near_boundary
+    return out, np.asarray(fs.small_t_exponents, dtype=np.int64)
+
+
+def feature_set_from_record(
+    rec: np.ndarray, exponents: np.ndarray, eigenvalues: np.ndarray, area: float
+) -> Any:
+    """Inverse of :func:`feature_set_record` (the service reads feature sets with it)."""
+    from hks.matching import FeatureSet
+
+    m = rec.shape[0]
+    k = eigenvalues.shape[0]
+    g = exponents.shape[0]
+    return FeatureSet(
+        points=np.asarray(rec["point"], dtype=np.int64),
+        xyz=np.asarray(rec["xyz"], dtype=np.float64).reshape(m, 3),
+        persistence=np.asarray(rec["persistence"], dtype=np.float64),
+        scale_range=np.asarray(rec["scale_range"], dtype=np.float64).reshape(m, 2),
+        rows=np.asarray(rec["rows"], dtype=np.float64).reshape(m, k),
+        eigenvalues=np.asarray(eigenvalues, dtype=np.float64),
+        area=float(area),
+        small_t_exponents=np.asarray(exponents, dtype=np.int64),
+        small_t=np.asarray(rec["small_t"], dtype=np.float64).reshape(m, g),
+        near_boundary=np.asarray(rec["near_boundary"], dtype=bool),
+    )
+
+
+@dataclass
+class AnalysisFeatures:
+    """What :func:`analysis_features` computed: arrays for the store, JSON for Redis."""
+
+    arrays: dict[str, np.ndarray]
+    descriptor: dict[str, Any] | None  # GlobalDescriptor.as_dict(), None if not computable
+    summary: dict[str, Any]  # small facts for the cloud summary's ``extra``
+
+
+def analysis_features(result: Any, signature: np.ndarray) -> AnalysisFeatures:
+    """Persistent maxima, tracks, default segmentation, feature set and descriptor.
+
+    ``result`` is the core's ``AnalysisResult``; ``signature`` its HKS in Fortran
+    order.  A piece the spectrum is too short for (the global descriptor needs 30
+    non-zero eigenvalues) is left out and noted in ``summary["warnings"]``;
+    it never fails the job.
+    """
+    from hks.descriptors import InsufficientSpectrumError, descriptor_of
+    from hks.errors import HKSError
+    from hks.matching import features_of
+    from hks.persistence import (
+        merge_sweep,
+        persistence_diagram,
+        refine_maxima,
+        scale_of,
+        smooth_on_graph,
+        symmetric_graph,
+        track_maxima,
+    )
+    from hks.segmentation import segment
+
+    timings: dict[str, float] = {}
+    warnings: list[str] = []
+    t0 = time.perf_counter()
+    pts = np.asarray(result.cloud.points, dtype=np.float64)
+    mass = np.asarray(result.mass, dtype=np.float64)
+    times = np.asarray(result.times, dtype=np.float64)
+    n = signature.shape[0]
+    g = symmetric_graph(result.neighbors)
+    cols = persistence_columns(n, times)
+    smoothed = np.asfortranarray(
+        smooth_on_graph(signature[:, cols], g, steps=SMOOTHING_STEPS, weights=mass)
+    )
+    timings["smooth_s"] = time.perf_counter() - t0
+
+    # tracks over the diagram columns: (column position, point) -> scale range
+    t1 = time.perf_counter()
+    ranges: dict[tuple[int, int], tuple[float, float]] = {}
+    for tr in track_maxima(smoothed, g, min_persistence=TRACK_MIN_RELATIVE):
+        span = (float(times[cols[tr.first_scale]]), float(times[cols[tr.last_scale]]))
+        for s, x in zip(tr.scales.tolist(), tr.points.tolist(), strict=True):
+            ranges.setdefault((int(s), int(x)), span)
+    timings["track_s"] = time.perf_counter() - t1
+
+    t2 = time.perf_counter()
+    blocks: list[np.ndarray] = []
+    refine_s = 0.0
+    default_col = scale_of(times)
+    refine_at = set(
+        np.round(np.linspace(0, len(cols) - 1, min(REFINE_SCALES, len(cols)))).astype(int).tolist()
+    ) | set(np.flatnonzero(cols == default_col).tolist())
+    for s, c in enumerate(cols.tolist()):
+        field = smoothed[:, s]
+        dg = persistence_diagram(field, g)
+        rows = np.zeros(len(dg), dtype=PERSISTENT_DTYPE)
+        rows["point"] = dg.maxima
+        rows["value"] = signature[dg.maxima, c]
+        rows["persistence"] = dg.persistence
+        rows["relative"] = dg.relative_persistence
+        rows["position"] = pts[dg.maxima]
+        rows["snap"] = -1
+        rows["t_first"] = np.nan
+        rows["t_last"] = np.nan
+        for i, x in enumerate(dg.maxima.tolist()):
+            span = ranges.get((s, int(x)))
+            if span is not None:
+                rows["t_first"][i], rows["t_last"][i] = span
+        n_ref = min(
+            REFINE_MAX, int(np.count_nonzero(dg.relative_persistence >= REFINE_MIN_RELATIVE))
+        )
+        if n_ref and s in refine_at:
+            tr0 = time.perf_counter()
+            finite = dg.persistence[:n_ref][np.isfinite(dg.persistence[:n_ref])]
+            tau = max(float(finite.min()) if finite.size else np.inf, np.finfo(np.float64).tiny)
+            roots, _, _ = merge_sweep(field, g, tau=tau)
+            pos, snap = refine_maxima(
+                pts, np.asarray(signature[:, c]), dg.maxima[:n_ref], labels=roots, mass=mass
+            )
+            rows["position"][:n_ref] = pos
+            rows["snap"][:n_ref] = snap
+            refine_s += time.perf_counter() - tr0
+        blocks.append(rows)
+    offsets = np.zeros(len(blocks) + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum([b.shape[0] for b in blocks])
+    persistent = np.concatenate(blocks) if blocks else np.zeros(0, dtype=PERSISTENT_DTYPE)
+    timings["diagrams_s"] = time.perf_counter() - t2 - refine_s
+    timings["refine_s"] = refine_s
+
+    # default segmentation: the large-t column, cut at the largest persistence gap
+    t3 = time.perf_counter()
+    seg_col = default_col
+    seg_field = smooth_on_graph(signature[:, seg_col], g, steps=SMOOTHING_STEPS, weights=mass)
+    seg = segment(seg_field, g, mass=mass)
+    segments = np.zeros(len(seg.segments), dtype=SEGMENT_DTYPE)
+    for i, sg in enumerate(seg.segments):
+        segments[i] = (sg.label, sg.seed_point, sg.size, sg.area, sg.persistence, sg.birth)
+    timings["segment_s"] = time.perf_counter() - t3
+
+    arrays: dict[str, np.ndarray] = {
+        Artifact.PERSISTENT_SCALES: cols.astype(np.int64),
+        Artifact.PERSISTENT_OFFSETS: offsets,
+        Artifact.PERSISTENT: persistent,
+        Artifact.SEGMENT_FIELD: np.asarray(seg_field, dtype=np.float64),
+        Artifact.SEGMENT_LABELS: np.asarray(seg.labels, dtype=np.int64),
+        Artifact.SEGMENTS: segments,
+    }
+
+    t4 = time.perf_counter()
+    try:
+        fs = features_of(result, operator=getattr(result, "operator", None))
+        arrays[Artifact.FEATURES], arrays[Artifact.FEATURE_EXPONENTS] = feature_set_record(fs)
+    except HKSError as e:
+        warnings.append(f"no feature set for partial matching: {e}")
+    timings["feature_set_s"] = time.perf_counter() - t4
+
+    t5 = time.perf_counter()
+    descriptor: dict[str, Any] | None = None
+    try:
+        descriptor = descriptor_of(result).as_dict()
+    except InsufficientSpectrumError as e:
+        warnings.append(f"no global descriptor: {e}")
+    timings["descriptor_s"] = time.perf_counter() - t5
+    timings["total_s"] = time.perf_counter() - t0
+    summary = {
+        "persistence_scales": len(cols),
+        "segmentation": {
+            "scale": int(seg_col),
+            "threshold": seg.threshold,
+            "n_segments": seg.n_segments,
+        },
+        "n_features": int(arrays[Artifact.FEATURES].shape[0]) if Artifact.FEATURES in arrays else 0,
+        "has_descriptor": descriptor is not None,
+        "feature_timings": timings,
+        "feature_warnings": warnings,
+    }
+    return AnalysisFeatures(arrays=arrays, descriptor=descriptor, summary=summary)

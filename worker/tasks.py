@@ -30,10 +30,11 @@ from rq.timeouts import JobTimeoutException
 from api_schemas.jobs import JobStatus
 from hks.errors import HKSError
 from hks.pipeline import AnalysisResult, analyze_file
+from jobs.library import publish_descriptor
 from jobs.records import Records, now_iso
 from jobs.store import Artifact, ArtifactStore
 
-from .features import one_ring_all_scales
+from .features import analysis_features, one_ring_all_scales
 from .params import to_core
 from .sandbox import limit_memory, memory_error_detail
 
@@ -102,6 +103,9 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
         )
         t1 = time.perf_counter()
         arrays = _arrays(result, keep_eigenvectors=ctx.store_eigenvectors)
+        # persistent maxima, segments, feature set, descriptor (worker/features.py)
+        analysis = analysis_features(result, arrays[Artifact.SIGNATURE])
+        arrays.update(analysis.arrays)
         t2 = time.perf_counter()
         progress("storing", _STORING_AT)
         ctx.store.write_results(cloud_id, arrays)
@@ -112,6 +116,7 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
             "storing_s": time.perf_counter() - t2,
         }
         summary = _summary(result, arrays, timings)
+        summary["extra"]["analysis"] = analysis.summary
     except HKSError as e:
         return _fail(records, job_id, e.code, e.detail)
     except JobTimeoutException as e:
@@ -131,6 +136,11 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
         cloud_id=cloud_id,
         cloud={"summary": _json(summary)},
     ):
+        if analysis.descriptor is not None:  # into the similarity library (if not deleted)
+            rec = records.get_cloud(cloud_id)
+            publish_descriptor(
+                rq_job.connection, cloud_id, rec.name if rec else None, analysis.descriptor
+            )
         return JobStatus.SUCCEEDED.value
     # canceled while we computed, or the cloud was deleted: in the latter case
     # nothing may stay behind on disk

@@ -8,13 +8,15 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from . import clouds, health, jobs, maxima, render, results, viewer
+from . import analysis, clouds, health, jobs, maxima, render, results, viewer
 
 ROUTERS: tuple[APIRouter, ...] = (
     clouds.router,
     jobs.router,
     results.router,
     maxima.router,
+    analysis.router,
+    analysis.root_router,
     render.router,
     viewer.router,
     health.router,

@@ -14,7 +14,7 @@ from pydantic import ValidationError
 from api_schemas.clouds import Cloud, CloudCreated, CloudList
 from api_schemas.jobs import JobStatus
 from api_schemas.params import AnalysisParams
-from jobs import ids, keys
+from jobs import ids, keys, library
 from jobs.errors import IdempotencyConflict
 from jobs.records import CloudRecord, now_iso
 
@@ -23,6 +23,7 @@ from ..errors import InvalidInput, responses
 from ..state import AppState, State
 from ..upload import ReceivedUpload, receive_upload
 from ..views import cloud_view, get_cloud, summary_view
+from .analysis import parse_labels
 
 router = APIRouter(prefix="/v1/clouds", tags=["clouds"])
 
@@ -47,6 +48,10 @@ _UPLOAD_BODY: dict[str, Any] = {
                         "params": {
                             "type": "string",
                             "description": "AnalysisParams as a JSON object (see schemas).",
+                        },
+                        "labels": {
+                            "type": "string",
+                            "description": "The cloud's labels as a JSON list of strings.",
                         },
                     },
                 }
@@ -172,6 +177,7 @@ async def upload_cloud(
         name = up.fields.get("name") or up.filename
         if name is not None and len(name) > MAX_NAME:
             raise InvalidInput(f"name is longer than {MAX_NAME} characters.")
+        labels = parse_labels(up.fields.get("labels"))
         wire = params.model_dump(mode="json")
         # with an Idempotency-Key the client says itself which requests are one
         dup = (
@@ -187,6 +193,8 @@ async def upload_cloud(
         created, replayed = await run_in_threadpool(
             _submit, state, up, params, name, idempotency_key
         )
+        if labels and not replayed:
+            await run_in_threadpool(library.set_labels, state.redis, created.cloud_id, labels)
         if not replayed:
             await run_in_threadpool(_admitted, state, client, up.sha256, wire, created)
     except BaseException:

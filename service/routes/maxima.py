@@ -13,6 +13,7 @@ from typing import Annotated
 import numpy as np
 from fastapi import APIRouter, Query
 
+from api_schemas.analysis import MaximaCut
 from api_schemas.results import Maxima, MaximaKind, Maximum
 from jobs.store import Artifact, ArtifactStore
 
@@ -49,9 +50,36 @@ def get_maxima(
     t: Annotated[float | None, Query(gt=0, description="Time; the nearest stored scale.")] = None,
     kind: MaximaKind = MaximaKind.ONE_RING,
     limit: Annotated[int, Query(ge=1, le=10000)] = 100,
+    min_persistence: Annotated[
+        float | None, Query(ge=0, description="kind=persistent: keep persistence >= this.")
+    ] = None,
+    relative: Annotated[
+        bool, Query(description="Read min_persistence as a fraction of the value range.")
+    ] = False,
+    cut: Annotated[
+        MaximaCut, Query(description="kind=persistent: gap keeps those above the largest gap.")
+    ] = MaximaCut.THRESHOLD,
 ) -> Maxima:
-    """Local maxima of the HKS at one scale, largest first, in the client's coordinates."""
+    """Local maxima of the HKS at one scale, largest first, in the client's coordinates.
+
+    ``kind=persistent``: maxima of the smoothed HKS by decreasing persistence, from
+    the diagrams the worker stored (at the stored scale nearest the one asked; the
+    default is large t), with refined positions and scale ranges.
+    """
     rec = ready_cloud(state, cloud_id)
+    if kind == MaximaKind.PERSISTENT:
+        from .analysis import persistent_maxima
+
+        return persistent_maxima(
+            state,
+            rec,
+            scale=scale,
+            t=t,
+            limit=limit,
+            min_persistence=min_persistence,
+            relative=relative,
+            cut=cut,
+        )
     provider = PROVIDERS.get(kind)
     if provider is None:
         raise NotImplementedYet(

@@ -1,0 +1,154 @@
+"""Shape analysis: persistent maxima extras, highlights, similarity, segments, embedding.
+
+The maxima response itself is ``results.Maxima`` (its rows carry the optional
+persistence fields); everything else of the analysis issue is here.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+from pydantic import BaseModel, ConfigDict, Field
+
+MAX_LABELS = 32
+MAX_LABEL_LENGTH = 100
+
+
+class MatchMode(StrEnum):
+    GLOBAL = "global"
+    PARTIAL = "partial"
+
+
+class EmbeddingMethod(StrEnum):
+    MDS = "mds"
+    ISOMAP = "isomap"
+
+
+class MaximaCut(StrEnum):
+    THRESHOLD = "threshold"
+    GAP = "gap"
+
+
+class HighlightPoint(BaseModel):
+    point_index: int
+    input_index: int
+    xyz: tuple[float, float, float] = Field(description="In the client's coordinates.")
+    value: float
+
+
+class Highlights(BaseModel):
+    """Points whose HKS at ``t`` is above the ``quantile`` (the paper's Figure 1)."""
+
+    t: float
+    scales: list[int] = Field(description="Stored scale(s) used: one, or two interpolated.")
+    interpolated: bool
+    quantile: float
+    threshold: float = Field(description="The HKS value at the quantile.")
+    count: int
+    points: list[HighlightPoint] = Field(description="By decreasing value.")
+
+
+class SimilarResult(BaseModel):
+    cloud_id: str
+    name: str | None
+    distance: float
+    labels: list[str] = Field(default_factory=list)
+
+
+class Similar(BaseModel):
+    query: str
+    mode: MatchMode
+    scale_invariant: bool
+    library_size: int = Field(description="Clouds ranked (the query excluded).")
+    results: list[SimilarResult] = Field(description="Nearest first.")
+
+
+class SimilarityRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    a: str = Field(description="Cloud id; the partial scan in mode=partial.")
+    b: str = Field(description="Cloud id; the complete model in mode=partial.")
+    mode: MatchMode = MatchMode.GLOBAL
+    scale_invariant: bool = Field(
+        default=False, description="Global distance ignores size (parts in other units)."
+    )
+
+
+class Correspondence(BaseModel):
+    a_index: int = Field(description="Point index in a.")
+    b_index: int = Field(description="Point index in b.")
+    score: float = Field(description="exp(-d / 0.1) of the local descriptor distance, (0, 1].")
+    a_input_index: int
+    b_input_index: int
+    a_xyz: tuple[float, float, float]
+    b_xyz: tuple[float, float, float]
+
+
+class Similarity(BaseModel):
+    a: str
+    b: str
+    mode: MatchMode
+    distance: float | None = Field(
+        description="Global: descriptor distance; partial: directed feature distance a -> b "
+        "(null when a side has no features)."
+    )
+    correspondences: list[Correspondence] = Field(description="By decreasing score.")
+
+
+class SegmentInfo(BaseModel):
+    label: int
+    size: int
+    seed_point: int
+    seed_input_index: int
+    seed_xyz: tuple[float, float, float]
+    area: float
+    persistence: float | None = Field(description="Null (infinite) for the global maximum.")
+
+
+class Segments(BaseModel):
+    t: float
+    scale: int
+    threshold: float = Field(description="Absolute ToMATo threshold used (HKS units).")
+    source: str = Field(description="precomputed (default cut) or computed (custom threshold).")
+    labels: list[int] = Field(description="Segment label of every point (point order).")
+    segments: list[SegmentInfo] = Field(description="By decreasing persistence (label order).")
+
+
+class LabelsUpdate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    labels: list[str] = Field(max_length=MAX_LABELS)
+
+
+class CloudLabels(BaseModel):
+    cloud_id: str
+    labels: list[str]
+
+
+class EmbeddedCloud(BaseModel):
+    cloud_id: str
+    name: str | None
+    labels: list[str]
+    coords: list[float]
+
+
+class Embedding(BaseModel):
+    method: EmbeddingMethod
+    dim: int
+    scale_invariant: bool
+    points: list[EmbeddedCloud]
+
+
+class Neighbor(BaseModel):
+    cloud_id: str
+    name: str | None
+    label: str | None
+    distance: float
+
+
+class Classification(BaseModel):
+    cloud_id: str
+    label: str | None = Field(description="Null when no library cloud is labelled.")
+    confidence: float
+    votes: dict[str, float]
+    neighbors: list[Neighbor] = Field(description="The labelled neighbours that voted.")

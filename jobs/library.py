@@ -1,0 +1,99 @@
+"""The similarity library in Redis: global descriptors and labels of the stored clouds.
+
+The worker publishes a cloud's descriptor when its job has succeeded; labels are
+set on upload or by ``PATCH /v1/clouds/{id}``; a delete forgets both
+(``Records.delete``).  Every change bumps ``keys.LIBRARY_VERSION`` in the same
+atomic step, so an API process can keep the whole library as a matrix in memory
+and check one counter per request instead of reading 1,000 descriptors.
+
+Publishing and labelling only happen while the cloud's record exists (one Lua
+step each), so a cloud deleted while its job was finishing leaves nothing here.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import Any
+
+from redis import Redis
+from redis.client import Pipeline
+
+from . import keys
+
+# KEYS[1] cloud hash, KEYS[2] library hash, KEYS[3] version; ARGV[1] cloud id,
+# ARGV[2] value ("" deletes the field)
+_SET_IF_CLOUD = """
+if redis.call('EXISTS', KEYS[1]) == 0 then return 0 end
+if ARGV[2] == '' then
+  redis.call('HDEL', KEYS[2], ARGV[1])
+else
+  redis.call('HSET', KEYS[2], ARGV[1], ARGV[2])
+end
+redis.call('INCR', KEYS[3])
+return 1
+"""
+
+
+def _s(v: bytes | str) -> str:
+    return v.decode() if isinstance(v, bytes) else v
+
+
+def _set_if_cloud(redis: Redis, library_key: str, cloud_id: str, value: str) -> bool:
+    script = redis.register_script(_SET_IF_CLOUD)
+    return bool(
+        script(
+            keys=[keys.cloud(cloud_id), library_key, keys.LIBRARY_VERSION], args=[cloud_id, value]
+        )
+    )
+
+
+def publish_descriptor(
+    redis: Redis, cloud_id: str, name: str | None, descriptor: dict[str, Any]
+) -> bool:
+    """Add a succeeded cloud's descriptor; False (and nothing written) if it was deleted."""
+    value = json.dumps({"name": name, "descriptor": descriptor})
+    return _set_if_cloud(redis, keys.LIBRARY_DESCRIPTORS, cloud_id, value)
+
+
+def set_labels(redis: Redis, cloud_id: str, labels: list[str]) -> bool:
+    """Replace a cloud's labels (an empty list removes them); False if it does not exist."""
+    return _set_if_cloud(redis, keys.LIBRARY_LABELS, cloud_id, json.dumps(labels) if labels else "")
+
+
+def get_labels(redis: Redis, cloud_id: str) -> list[str]:
+    raw = redis.hget(keys.LIBRARY_LABELS, cloud_id)
+    return list(json.loads(_s(raw))) if raw else []  # type: ignore[arg-type]
+
+
+def forget(pipe: Pipeline, cloud_id: str) -> None:
+    """Queue the commands removing a cloud from the library (with its record's delete)."""
+    pipe.hdel(keys.LIBRARY_DESCRIPTORS, cloud_id)
+    pipe.hdel(keys.LIBRARY_LABELS, cloud_id)
+    pipe.incr(keys.LIBRARY_VERSION)
+
+
+def version(redis: Redis) -> int:
+    raw = redis.get(keys.LIBRARY_VERSION)
+    return int(_s(raw)) if raw else 0  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class LibraryData:
+    version: int
+    #: cloud id -> {"name", "descriptor"} (descriptor as GlobalDescriptor.as_dict())
+    entries: dict[str, dict[str, Any]]
+    labels: dict[str, list[str]]
+
+
+def load(redis: Redis) -> LibraryData:
+    """The whole library.  The version is read first: if a change lands between the
+    reads the data are newer than the version, and the next check reloads."""
+    v = version(redis)
+    with redis.pipeline(transaction=False) as p:
+        p.hgetall(keys.LIBRARY_DESCRIPTORS)
+        p.hgetall(keys.LIBRARY_LABELS)
+        raw_d, raw_l = p.execute()
+    entries = {_s(k): json.loads(_s(x)) for k, x in raw_d.items()}
+    labels = {_s(k): list(json.loads(_s(x))) for k, x in raw_l.items()}
+    return LibraryData(version=v, entries=entries, labels=labels)
