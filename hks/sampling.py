@@ -94,7 +94,8 @@ class SamplingReport:
     n_points_needed : float
         Points needed (same part, same kind of sampling) for the criterion to
         hold at ``rho_resolved_min``: ``n (eps_cover / (rho_resolved_min / ratio))^2``;
-        NaN when nothing is resolved, 0 when it holds already.
+        0 when it holds already, NaN when it fails at sharp features (no density
+        helps there) or nothing is resolved.
     noise : float
         Median RMS residual of the quadric fits on non-sharp points: an
         estimate of the noise level (plus unresolved roughness).
@@ -282,6 +283,8 @@ def sampling_criterion(
         verdict = "fails"
     if verdict == "holds":
         needed = 0.0
+    elif verdict == "fails_at_sharp_features":
+        needed = math.nan  # rho -> 0 there: no density makes the criterion hold
     elif math.isfinite(rho_res):
         needed = float(n_total * (eps_cover / (rho_res / ratio)) ** 2)
     else:

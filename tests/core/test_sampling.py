@@ -98,10 +98,15 @@ def test_report_is_json_ready_and_deterministic() -> None:
 def test_fast_at_100k_points() -> None:
     pts = parts.union_of_cubes(100_000, fillet_radius=0.1, seed=1).points
     sampling_criterion(pts[:2000])  # compile outside the timing
+    # machines running this are shared: time against one 24-NN query of the cloud
+    # (the criterion's own first step) rather than the clock; measured ~2-3 such
+    # queries, < 1 s in all on an idle 2-core machine
+    t0 = time.perf_counter()
+    cKDTree(pts).query(pts, k=25, workers=-1)
+    query = time.perf_counter() - t0
     t0 = time.perf_counter()
     rep = sampling_criterion(pts)
-    # < 1 s on an idle 2-core machine; generous here because CI machines are shared
-    assert time.perf_counter() - t0 < 5.0
+    assert time.perf_counter() - t0 < 6 * query + 0.5
     assert rep.radius.shape == (100_000,)
 
 
