@@ -63,7 +63,7 @@ def set_labels(redis: Redis, cloud_id: str, labels: list[str]) -> bool:
 
 def get_labels(redis: Redis, cloud_id: str) -> list[str]:
     raw = redis.hget(keys.LIBRARY_LABELS, cloud_id)
-    return list(json.loads(_s(raw))) if raw else []  # type: ignore[arg-type]
+    return list(json.loads(_s(raw))) if raw else []
 
 
 def forget(pipe: Pipeline, cloud_id: str) -> None:
@@ -75,7 +75,7 @@ def forget(pipe: Pipeline, cloud_id: str) -> None:
 
 def version(redis: Redis) -> int:
     raw = redis.get(keys.LIBRARY_VERSION)
-    return int(_s(raw)) if raw else 0  # type: ignore[arg-type]
+    return int(_s(raw)) if raw else 0
 
 
 @dataclass(frozen=True)

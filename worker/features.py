@@ -230,9 +230,9 @@ def analysis_features(result: Any, signature: np.ndarray) -> AnalysisFeatures:
         rows["t_first"] = np.nan
         rows["t_last"] = np.nan
         for i, x in enumerate(dg.maxima.tolist()):
-            span = ranges.get((s, int(x)))
-            if span is not None:
-                rows["t_first"][i], rows["t_last"][i] = span
+            found = ranges.get((s, int(x)))
+            if found is not None:
+                rows["t_first"][i], rows["t_last"][i] = found
         n_ref = min(
             REFINE_MAX, int(np.count_nonzero(dg.relative_persistence >= REFINE_MIN_RELATIVE))
         )

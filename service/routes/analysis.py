@@ -248,6 +248,10 @@ def get_library(request: Request) -> LibraryCache:
     return lib
 
 
+def _first_label(labels: list[str] | None) -> str | None:
+    return labels[0] if labels else None
+
+
 def _row(state: AppState, snap: Snapshot, cloud_id: str) -> int:
     """The cloud's row in the library; 404 / 409 (not ready) / 409 (no descriptor)."""
     i = snap.index.get(cloud_id)
@@ -606,7 +610,7 @@ def get_embedding(
     if coords is None:
         X = snap.matrices[scale_invariant]
         coords = (
-            embed(X, method=method.value, n_components=dim, n_neighbors=n_neighbors)  # type: ignore[arg-type]
+            embed(X, method=method.value, n_components=dim, n_neighbors=n_neighbors)
             if len(snap.ids)
             else np.zeros((0, dim))
         )
@@ -643,7 +647,7 @@ def classify(
     L = snap.matrices[scale_invariant]
     d = np.sqrt(np.maximum(((L - L[i][None, :]) ** 2).sum(axis=1), 0.0))
     others = [j for j in range(len(snap.ids)) if j != i]
-    labels = [(snap.labels.get(snap.ids[j]) or [None])[0] for j in others]
+    labels = [_first_label(snap.labels.get(snap.ids[j])) for j in others]
     pred = knn_predict(d[others], labels, k=k)
     return Classification(
         cloud_id=cloud_id,
