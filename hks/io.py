@@ -1,4 +1,4 @@
-"""Point-cloud readers (PLY, PCD, XYZ/PTS/TXT/CSV, NPY) and a PLY writer.
+"""Point-cloud readers (PLY, PCD, XYZ/PTS/TXT/CSV, NPY, LAS/LAZ, E57) and a PLY writer.
 
 The readers are our own, in numpy: they check every count a header declares
 against the file's size *before* allocating anything (an upload that claims 10^9
@@ -7,6 +7,13 @@ their errors are :class:`~hks.errors.InvalidCloudError` sentences that name the
 problem (and, for text, the line).  Open3D is used only for the one variant we
 do not decode, ``binary_compressed`` PCD, and is imported only then (it is slow
 to import).
+
+Scanner formats use their reference libraries, imported only when such a file
+is read (the optional ``scanners`` extra): LAS and LAZ with laspy (LAZ through
+its lazrs backend; scaled and offset coordinates, the declared point count
+checked before reading), E57 with pye57 (every scan of the file, each with its
+pose applied, in file order; points flagged invalid are skipped, so a row of
+an E57 file is its row among the valid points).
 
 ``load_points`` returns raw float64 xyz (no cleaning, NaN kept);
 ``read_point_cloud`` adds :func:`hks.cleaning.clean_points`.
@@ -24,6 +31,7 @@ import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from struct import error as struct_error
 from typing import IO, Any, BinaryIO, Literal
 
 import numpy as np
@@ -31,7 +39,7 @@ import numpy as np
 from .cleaning import PointCloud, clean_points
 from .errors import InvalidCloudError, UnsupportedFormatError
 
-SUPPORTED_FORMATS = ("ply", "pcd", "xyz", "pts", "csv", "npy", "txt")
+SUPPORTED_FORMATS = ("ply", "pcd", "xyz", "pts", "csv", "npy", "txt", "las", "laz", "e57")
 TEXT_FORMATS = ("xyz", "pts", "csv", "txt")
 
 # bytes read for sniffing; also how far a text header row / count line is looked for
@@ -48,8 +56,6 @@ _FOREIGN_MAGIC: tuple[tuple[bytes, str], ...] = (
     (b"BZh", "a bzip2-compressed file"),
     (b"\xfd7zXZ", "an xz-compressed file"),
     (b"7z\xbc\xaf", "a 7-Zip archive"),
-    (b"LASF", "a LAS/LAZ lidar file"),
-    (b"ASTM-E57", "an E57 scan file"),
     (b"\x89HDF", "an HDF5 file"),
     (b"%PDF", "a PDF document"),
     (b"\x89PNG", "a PNG image"),
@@ -102,6 +108,10 @@ def sniff_format(head: bytes, filename: str | os.PathLike[str] | None = None) ->
         return "npy"
     if _looks_like_pcd(head):
         return "pcd"
+    if head.startswith(b"LASF"):
+        return _las_or_laz(head, ext)
+    if head.startswith(b"ASTM-E57"):
+        return "e57"
     if head.startswith((b"\xff\xfe", b"\xfe\xff")):
         raise UnsupportedFormatError(
             "the file is UTF-16 text; save it as UTF-8 or ASCII text", detected="utf-16")
@@ -110,9 +120,10 @@ def sniff_format(head: bytes, filename: str | os.PathLike[str] | None = None) ->
             raise UnsupportedFormatError(
                 f"the file looks like {what}, which is not a supported point-cloud format "
                 f"(supported: {', '.join(SUPPORTED_FORMATS)})", detected=what)
-    if ext in ("ply", "pcd", "npy"):
+    if ext in ("ply", "pcd", "npy", "las", "laz", "e57"):
         expected = {"ply": "the line 'ply'", "pcd": "a PCD header",
-                    "npy": "the NumPy magic '\\x93NUMPY'"}[ext]
+                    "npy": "the NumPy magic '\\x93NUMPY'", "las": "the signature 'LASF'",
+                    "laz": "the signature 'LASF'", "e57": "the signature 'ASTM-E57'"}[ext]
         kind = "binary data" if _is_binary(head) else "text"
         raise InvalidCloudError(
             f"the file is named .{ext} but is not a {ext.upper()} file: it does not start "
@@ -335,6 +346,10 @@ def _load(path_or_file: str | os.PathLike[str] | BinaryIO, format: str | None,
             pts = _read_pcd(src, max_points, warn)
         elif fmt == "npy":
             pts = _read_npy(src, max_points)
+        elif fmt in ("las", "laz"):
+            pts = _read_las(src, max_points)
+        elif fmt == "e57":
+            pts = _read_e57(src, max_points, warn)
         else:
             pts = _read_text(src, fmt, max_points, warn)
     finally:
@@ -715,6 +730,102 @@ def _read_npy(src: _Source, max_points: int | None) -> np.ndarray:
     if dtype.names is not None:
         return _xyz_from_records(arr)
     return np.array(arr[:, :3], dtype=np.float64)
+
+
+# --------------------------------------------------------------------------- LAS / LAZ
+
+_SCANNERS_HINT = "install the scanner formats with: pip install 'hks-service[scanners]'"
+
+
+def _las_or_laz(head: bytes, ext: str | None) -> str:
+    """LAS 1.x public header: the point data format id is byte 104; LAZ sets its bit 7."""
+    if len(head) > 104:
+        return "laz" if head[104] & 0x80 else "las"
+    return "laz" if ext == "laz" else "las"
+
+
+def _read_las(src: _Source, max_points: int | None) -> np.ndarray:
+    try:
+        import laspy
+    except ImportError as exc:  # pragma: no cover - laspy is in the dev extra
+        raise UnsupportedFormatError(f"reading LAS/LAZ files needs laspy; {_SCANNERS_HINT}",
+                                     format="las") from exc
+    src.f.seek(0)
+    try:
+        with laspy.open(src.f, closefd=False) as reader:
+            n = int(reader.header.point_count)
+            _check_declared(n, max_points)
+            las = reader.read()
+    except InvalidCloudError:
+        raise
+    except laspy.errors.LaspyException as exc:
+        msg = str(exc)
+        if "backend" in msg.lower() or ("laz" in msg.lower() and "support" in msg.lower()):
+            raise UnsupportedFormatError(f"cannot decompress this LAZ file ({msg}); "
+                                         f"{_SCANNERS_HINT}", format="laz") from exc
+        raise InvalidCloudError(f"the LAS/LAZ file could not be read: {msg}") from exc
+    except (ValueError, OSError, EOFError, struct_error) as exc:
+        raise InvalidCloudError(f"the LAS/LAZ file could not be read (truncated or corrupt?): "
+                                f"{exc}") from exc
+    pts = np.stack([np.asarray(las.x, dtype=np.float64), np.asarray(las.y, dtype=np.float64),
+                    np.asarray(las.z, dtype=np.float64)], axis=1)
+    if pts.shape[0] != n:
+        raise InvalidCloudError(f"truncated: the LAS header declares {n} points, "
+                                f"{pts.shape[0]} were read", declared=n, found=int(pts.shape[0]))
+    return pts
+
+
+# --------------------------------------------------------------------------- E57
+
+def _read_e57(src: _Source, max_points: int | None, warn: list[str]) -> np.ndarray:
+    try:
+        import pye57
+    except ImportError as exc:  # pragma: no cover - pye57 is in the dev extra
+        raise UnsupportedFormatError(f"reading E57 files needs pye57; {_SCANNERS_HINT}",
+                                     format="e57") from exc
+    tmp: str | None = None
+    path = src.path
+    if path is None:  # libE57Format reads files, not streams
+        fd, tmp = tempfile.mkstemp(suffix=".e57")
+        with os.fdopen(fd, "wb") as out:
+            src.f.seek(0)
+            while chunk := src.f.read(1 << 20):
+                out.write(chunk)
+        path = tmp
+    try:
+        try:
+            e57 = pye57.E57(path)
+        except Exception as exc:  # libE57Format raises its own E57Exception
+            raise InvalidCloudError(f"the E57 file could not be opened: {exc}") from exc
+        try:
+            n_scans = e57.scan_count
+            if n_scans == 0:
+                raise InvalidCloudError("the E57 file holds no 3D scans")
+            declared = sum(int(e57.get_header(i).point_count) for i in range(n_scans))
+            _check_declared(declared, max_points)
+            parts = []
+            for i in range(n_scans):
+                try:
+                    data = e57.read_scan(i, ignore_missing_fields=True, transform=True)
+                except (ValueError, KeyError, RuntimeError) as exc:
+                    raise InvalidCloudError(f"scan {i} of the E57 file could not be read: "
+                                            f"{exc}", scan=i) from exc
+                except Exception as exc:
+                    raise InvalidCloudError(f"scan {i} of the E57 file could not be read "
+                                            f"(truncated or corrupt?): {exc}", scan=i) from exc
+                parts.append(np.stack([np.asarray(data[f"cartesian{c}"], dtype=np.float64)
+                                       for c in "XYZ"], axis=1))
+        finally:
+            e57.close()
+    finally:
+        if tmp is not None:
+            os.unlink(tmp)
+    pts = np.concatenate(parts) if parts else np.empty((0, 3))
+    if n_scans > 1:
+        warn.append(f"merged {n_scans} E57 scans ({pts.shape[0]} points), each with its pose")
+    if pts.shape[0] < declared:
+        warn.append(f"skipped {declared - pts.shape[0]} E57 points flagged invalid")
+    return pts
 
 
 # --------------------------------------------------------------------------- text

@@ -556,7 +556,7 @@ def test_sniff_format(head, name, expected):
 
 
 @pytest.mark.parametrize(("head", "what"), [
-    (b"PK\x03\x04....", "ZIP"), (b"LASF\x00\x00", "LAS"), (b"ASTM-E57\x00", "E57"),
+    (b"PK\x03\x04....", "ZIP"), (b"\x89HDF\r\n", "HDF5"),
     (b"solid part\n facet normal 0 0 1\n", "STL"), (b"\x1f\x8b\x08\x00", "gzip"),
     (b"# Blender\nv 1 2 3\nv 4 5 6\n", "OBJ"),
 ])
@@ -577,8 +577,8 @@ def test_explicit_format_overrides_and_unknown_format(tmp_path, pts):
     path.write_text("".join(f"{p[0]!r},{p[1]!r},{p[2]!r}\n" for p in pts.tolist()))
     np.testing.assert_array_equal(load_points(path, format=".CSV"), pts)
     assert read_point_cloud(path, format="csv").format == "csv"
-    with pytest.raises(UnsupportedFormatError, match=r"'las' is not supported"):
-        load_points(path, format="las")
+    with pytest.raises(UnsupportedFormatError, match=r"'stl' is not supported"):
+        load_points(path, format="stl")
     with pytest.raises(InvalidCloudError, match=r"not a PLY file"):
         load_points(path, format="ply")
 
