@@ -23,9 +23,11 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import json
+import logging
 import re
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from redis import Redis
@@ -35,6 +37,8 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from jobs import keys
 
 from .errors import InvalidInput, RequestTimedOut, TooManyJobs
+
+log = logging.getLogger(__name__)
 
 PREFIX = f"{keys.PREFIX}:adm"
 
@@ -210,3 +214,24 @@ class BodyTimeoutMiddleware:
             return msg
 
         await self.app(scope, timed_receive, send)
+
+
+def sweep_stale_uploads(uploads: Path, idle_s: float) -> int:
+    """Remove ``*.part`` files no one has written to for ``idle_s`` + 60 s.
+
+    An API process killed mid-upload leaves its part file behind; a live upload
+    writes at least every ``BODY_IDLE_TIMEOUT_S`` (else it is cut off), so an
+    older file is an orphan, whichever API process (sharing DATA_DIR) owned it.
+    """
+    cutoff = time.time() - idle_s - 60
+    n = 0
+    for p in uploads.glob("*.part"):
+        try:
+            if p.stat().st_mtime < cutoff:
+                p.unlink()
+                n += 1
+        except FileNotFoundError:
+            pass
+    if n:
+        log.info("removed %d orphaned upload part file(s) from %s", n, uploads)
+    return n

@@ -9,13 +9,13 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 from redis import Redis
 
-from jobs import keys
+from jobs import keys, telemetry
 from jobs.queue import JobQueue, QueuePolicy
 from jobs.records import Records
 from jobs.store import DirectoryStore
 
 from . import errors
-from .admission import Admission, BodyTimeoutMiddleware, capped_sniffer
+from .admission import Admission, BodyTimeoutMiddleware, capped_sniffer, sweep_stale_uploads
 from .auth import APIKeyMiddleware, load_ring
 from .metrics import Metrics, MetricsMiddleware
 from .routes import ROUTERS
@@ -47,6 +47,7 @@ def create_app(settings: Settings, *, sniff: Sniffer | None = None) -> FastAPI:
         redis, records, QueuePolicy(timeout_s=settings.JOB_TIMEOUT_S, retries=settings.JOB_RETRIES)
     )
     metrics.watch_queue(queue.depth)
+    metrics.watch_jobs(lambda: telemetry.read(redis))
     state = AppState(
         settings=settings,
         redis=redis,
@@ -67,6 +68,8 @@ def create_app(settings: Settings, *, sniff: Sniffer | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        # part files of uploads cut short by a killed API process
+        sweep_stale_uploads(settings.DATA_DIR / "uploads", settings.BODY_IDLE_TIMEOUT_S)
         yield
         redis.close()
 

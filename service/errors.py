@@ -10,6 +10,7 @@
     ├── JobAlreadyEnded           cancel of a job that ended (carries job status)
     ├── TooManyJobs               admission: too many active jobs (429, Retry-After)
     ├── RequestTimedOut           a request body that stalled or dragged on (408)
+    ├── IdempotencyInProgress     the first request with the key has not finished (409)
     └── NotImplementedYet         a feature of the contract this server does not have yet
 
 Deeper layers raise their own errors (``jobs.errors``) and never ``HTTPException``;
@@ -97,6 +98,14 @@ class RequestTimedOut(ServiceError):
     pass
 
 
+class IdempotencyInProgress(ServiceError):
+    def __init__(self) -> None:
+        super().__init__(
+            "The first request with this Idempotency-Key is still being processed; retry."
+        )
+        self.headers = {"Retry-After": "1"}
+
+
 #: error class -> (HTTP status, problem type slug); looked up along the MRO
 PROBLEMS: dict[type[Exception], tuple[int, str]] = {
     PayloadTooLarge: (413, "payload-too-large"),
@@ -108,6 +117,7 @@ PROBLEMS: dict[type[Exception], tuple[int, str]] = {
     ResultUnavailable: (409, "result-unavailable"),
     TooManyJobs: (429, "too-many-jobs"),
     RequestTimedOut: (408, "request-timeout"),
+    IdempotencyInProgress: (409, "idempotency-key-in-progress"),
     jobs_errors.NotFound: (404, "not-found"),
     jobs_errors.InvalidTransition: (409, "invalid-transition"),
     # a result file vanished under a succeeded job: ours to fix, not the client's

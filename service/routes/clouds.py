@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import time
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Header, Query, Request, Response
@@ -19,7 +20,7 @@ from jobs.errors import IdempotencyConflict
 from jobs.records import CloudRecord, now_iso
 
 from ..auth import client_id
-from ..errors import InvalidInput, responses
+from ..errors import IdempotencyInProgress, InvalidInput, responses
 from ..state import AppState, State
 from ..upload import ReceivedUpload, receive_upload
 from ..views import cloud_view, get_cloud, summary_view
@@ -29,6 +30,8 @@ router = APIRouter(prefix="/v1/clouds", tags=["clouds"])
 
 MAX_NAME = 200
 MAX_IDEMPOTENCY_KEY = 255
+#: an Idempotency-Key whose first request made no record in this long was orphaned
+IDEMPOTENCY_ORPHAN_S = 10.0
 
 _UPLOAD_BODY: dict[str, Any] = {
     "requestBody": {
@@ -94,7 +97,9 @@ def _submit(
         fingerprint = hashlib.sha256(
             json.dumps([up.sha256, name, params.model_dump(mode="json")]).encode()
         ).hexdigest()
-        mine = json.dumps({"cloud_id": cloud_id, "job_id": job_id, "fingerprint": fingerprint})
+        mine = json.dumps(
+            {"cloud_id": cloud_id, "job_id": job_id, "fingerprint": fingerprint, "at": time.time()}
+        )
         for _ in range(3):  # the first holder may vanish (failed, deleted) between our calls
             if state.redis.set(idem, mine, nx=True, ex=state.settings.IDEMPOTENCY_TTL_S):
                 break
@@ -104,12 +109,18 @@ def _submit(
             first = json.loads(raw)
             if first["fingerprint"] != fingerprint:
                 raise IdempotencyConflict()
-            up.discard()
             job = state.records.get_job(first["job_id"])
-            # no record yet: the first request is still between its two writes
-            status = job.status if job else JobStatus.QUEUED
+            if job is None:
+                # no record: the first request is between its two writes (milliseconds),
+                # or its API process died there; then the key is an orphan, and ours
+                if time.time() - float(first.get("at", 0)) < IDEMPOTENCY_ORPHAN_S:
+                    raise IdempotencyInProgress()
+                if state.redis.get(idem) == raw:
+                    state.redis.delete(idem)
+                continue
+            up.discard()
             return CloudCreated(
-                cloud_id=first["cloud_id"], job_id=first["job_id"], status=status
+                cloud_id=first["cloud_id"], job_id=first["job_id"], status=job.status
             ), True
         else:
             raise InvalidInput("Could not settle the Idempotency-Key; retry the request.")
