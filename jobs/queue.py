@@ -20,7 +20,7 @@ from rq.job import JobStatus as RQStatus
 
 from api_schemas.jobs import JobStatus
 
-from . import keys
+from . import keys, telemetry
 from .records import CloudRecord, JobRecord, Records, now_iso
 
 log = logging.getLogger(__name__)
@@ -145,6 +145,7 @@ def record_failure(
     retries it (keeping the attempt's error), else failed with the reason."""
     rec = records.get_job(job_id)
     n = rec.attempts if rec else "?"
+    telemetry.record_outcome(records.redis, None if retrying else JobStatus.FAILED.value, code)
     if retrying:
         log.warning("job %s attempt %s failed (%s), retrying", job_id, n, detail)
         return records.transition(

@@ -9,7 +9,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Histogram
-from prometheus_client.core import GaugeMetricFamily
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
 from prometheus_client.registry import Collector
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -31,6 +31,41 @@ class _QueueCollector(Collector):
             log.warning("queue depth unavailable: %s", e)
             return
         yield g
+
+
+class _JobCollector(Collector):
+    """Job metrics the work-horses keep in Redis (``jobs.telemetry``), read at scrape
+    time: stage durations (histogram), failures by reason, outcomes by status."""
+
+    def __init__(self, read: Callable[[], Any]) -> None:
+        self.read = read
+
+    def collect(self) -> Iterator[Any]:
+        try:
+            m = self.read()
+        except Exception as e:  # a scrape must not fail because Redis blinked
+            log.warning("job metrics unavailable: %s", e)
+            return
+        h = HistogramMetricFamily(
+            "hks_job_stage_duration_seconds",
+            "Wall time of each stage of an analysis job.",
+            labels=["stage"],
+        )
+        for stage, hist in sorted(m.stages.items()):
+            h.add_metric([stage], buckets=hist.buckets, sum_value=hist.sum)
+        yield h
+        f = CounterMetricFamily(
+            "hks_job_failures", "Failed job attempts by reason (error code).", labels=["reason"]
+        )
+        for reason, n in sorted(m.failures.items()):
+            f.add_metric([reason], n)
+        yield f
+        o = CounterMetricFamily(
+            "hks_jobs_finished", "Jobs that ended, by final status.", labels=["status"]
+        )
+        for status, n in sorted(m.outcomes.items()):
+            o.add_metric([status], n)
+        yield o
 
 
 class Metrics:
@@ -58,6 +93,10 @@ class Metrics:
 
     def watch_queue(self, depth: Callable[[], int]) -> None:
         self.registry.register(_QueueCollector(depth))
+
+    def watch_jobs(self, read: Callable[[], Any]) -> None:
+        """Export the workers' job metrics (``jobs.telemetry.read``) at scrape time."""
+        self.registry.register(_JobCollector(read))
 
 
 class MetricsMiddleware:

@@ -23,6 +23,7 @@ import time
 
 from jobs import redis_server
 
+from .logging_config import configure as configure_logging
 from .settings import Settings
 
 log = logging.getLogger("service.run")
@@ -47,9 +48,7 @@ class Child:
 
 def main() -> int:
     settings = Settings()
-    logging.basicConfig(
-        level=logging.INFO, stream=sys.stdout, format="%(asctime)s run %(levelname)s %(message)s"
-    )
+    configure_logging("run", level="INFO")  # LOG_FORMAT=json: one JSON object a line
     data_dir = settings.DATA_DIR.resolve()
     data_dir.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "DATA_DIR": str(data_dir)}

@@ -35,6 +35,7 @@ import sys
 import time
 from multiprocessing.process import BaseProcess
 
+from service.logging_config import configure as configure_logging
 from worker.settings import WorkerSettings
 
 THREAD_VARS = (
@@ -190,11 +191,8 @@ def main(argv: list[str] | None = None) -> int:
     n = args.workers or settings.WORKERS
     threads = threads_per_worker(n, settings.WORKER_THREADS)
     set_thread_env(threads)
-    logging.basicConfig(
-        level=logging.INFO,
-        stream=sys.stdout,
-        format="%(asctime)s worker[%(process)d] %(levelname)s %(message)s",
-    )
+    # text, or JSON lines with LOG_FORMAT=json; job and cloud ids on a job's records
+    configure_logging("worker", level="INFO")
     # the numerical stack, loaded once here and inherited by every fork (see above)
     import worker.tasks  # noqa: F401
 

@@ -30,9 +30,11 @@ from rq.timeouts import JobTimeoutException
 from api_schemas.jobs import JobStatus
 from hks.errors import HKSError
 from hks.pipeline import AnalysisResult, analyze_file
+from jobs import telemetry
 from jobs.library import publish_descriptor
 from jobs.records import Records, now_iso
 from jobs.store import Artifact, ArtifactStore
+from service.logging_config import set_log_context
 
 from .features import analysis_features, one_ring_all_scales
 from .params import to_core
@@ -74,6 +76,8 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
     rq_job = get_current_job()
     assert rq_job is not None, "run_analysis runs inside an RQ job"
     records = Records(rq_job.connection)
+    set_log_context(job_id=job_id, cloud_id=cloud_id)  # this work-horse runs this job only
+    clock = telemetry.StageClock()
     worker = os.environ.get("RQ_WORKER_ID", "")
     if not records.transition(
         job_id,
@@ -92,6 +96,7 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
         return "skipped"
 
     def progress(stage: str, fraction: float) -> None:
+        clock.enter(stage)
         records.set_progress(job_id, stage, fraction)
 
     # this process is the forked work-horse: the cap binds this job only
@@ -141,6 +146,8 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
             publish_descriptor(
                 rq_job.connection, cloud_id, rec.name if rec else None, analysis.descriptor
             )
+        telemetry.record_stages(rq_job.connection, clock.durations())
+        telemetry.record_outcome(rq_job.connection, JobStatus.SUCCEEDED.value)
         return JobStatus.SUCCEEDED.value
     # canceled while we computed, or the cloud was deleted: in the latter case
     # nothing may stay behind on disk
@@ -151,6 +158,7 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
 
 def _fail(records: Records, job_id: str, code: str, detail: str) -> str:
     log.warning("job %s failed: %s: %s", job_id, code, detail)
+    telemetry.record_outcome(records.redis, JobStatus.FAILED.value, code)
     records.transition(
         job_id,
         JobStatus.FAILED,

@@ -23,6 +23,10 @@ assert _spec is not None and _spec.loader is not None
 _fixtures = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(_fixtures)
 
+# these workers log JSON lines (LOG_FORMAT=json), which test_observability reads
+_worker_env = _fixtures.worker_env
+_fixtures.worker_env = lambda e: {**_worker_env(e), "LOG_FORMAT": "json"}
+
 # re-exported: pytest finds fixtures by name in this module
 env = _fixtures.env
 workers = _fixtures.workers
