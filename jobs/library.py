@@ -81,9 +81,15 @@ def version(redis: Redis) -> int:
 @dataclass(frozen=True)
 class LibraryData:
     version: int
-    #: cloud id -> {"name", "descriptor"} (descriptor as GlobalDescriptor.as_dict())
-    entries: dict[str, dict[str, Any]]
+    #: cloud id -> the raw JSON {"name", "descriptor"} (GlobalDescriptor.as_dict()),
+    #: left unparsed so that a cache re-parses only the entries that changed
+    entries: dict[str, bytes]
     labels: dict[str, list[str]]
+
+
+def parse_entry(raw: bytes | str) -> dict[str, Any]:
+    value: dict[str, Any] = json.loads(raw)
+    return value
 
 
 def load(redis: Redis) -> LibraryData:
@@ -94,6 +100,6 @@ def load(redis: Redis) -> LibraryData:
         p.hgetall(keys.LIBRARY_DESCRIPTORS)
         p.hgetall(keys.LIBRARY_LABELS)
         raw_d, raw_l = p.execute()
-    entries = {_s(k): json.loads(_s(x)) for k, x in raw_d.items()}
+    entries = {_s(k): x if isinstance(x, bytes) else x.encode() for k, x in raw_d.items()}
     labels = {_s(k): list(json.loads(_s(x))) for k, x in raw_l.items()}
     return LibraryData(version=v, entries=entries, labels=labels)

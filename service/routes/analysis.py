@@ -49,7 +49,6 @@ from hks.descriptors import (
     DescriptorParams,
     GlobalDescriptor,
     descriptor_distance,
-    rank_descriptors,
 )
 from hks.embedding import embed, knn_predict
 from hks.errors import HKSError
@@ -162,11 +161,21 @@ class Snapshot:
     derived: dict[tuple[Any, ...], Any] = field(default_factory=dict)  # embeddings
 
 
+@dataclass(frozen=True)
+class _Entry:
+    raw: bytes
+    name: str | None
+    descriptor: GlobalDescriptor
+    vector: np.ndarray
+    vector_si: np.ndarray
+
+
 class LibraryCache:
     """Per API process: the library as matrices, rebuilt when the Redis version moves.
 
-    A rebuild reads every descriptor (~3 kB of JSON each, ~50 ms for 1,000 clouds);
-    any other request costs one ``GET`` of the version.  Feature sets for partial
+    A rebuild (after any add, delete or label change) reads the whole hash (~3 kB
+    of JSON a cloud) but parses only the entries that changed; any other request
+    costs one ``GET`` of the version.  Feature sets for partial
     matching are read from the store on first use and kept while their cloud is in
     the library.
     """
@@ -175,6 +184,9 @@ class LibraryCache:
         self._snap: Snapshot | None = None
         self._lock = threading.Lock()
         self._features: dict[str, FeatureSet] = {}
+        # cloud id -> (raw entry, name, descriptor, vector, scale-invariant vector):
+        # a rebuild parses only new or changed entries
+        self._parsed: dict[str, _Entry] = {}
 
     def snapshot(self, state: AppState) -> Snapshot:
         v = library.version(state.redis)
@@ -189,38 +201,40 @@ class LibraryCache:
             self._features = {k: f for k, f in self._features.items() if k in snap.index}
             return snap
 
-    @staticmethod
-    def _build(data: library.LibraryData) -> Snapshot:
+    def _build(self, data: library.LibraryData) -> Snapshot:
         want = DescriptorParams()
-        ids: list[str] = []
-        names: list[str | None] = []
-        descs: list[GlobalDescriptor] = []
-        for cid in sorted(data.entries):
-            entry = data.entries[cid]
+        parsed: dict[str, _Entry] = {}
+        for cid, raw in data.entries.items():
+            old = self._parsed.get(cid)
+            if old is not None and old.raw == raw:
+                parsed[cid] = old
+                continue
             try:
+                entry = library.parse_entry(raw)
                 d = GlobalDescriptor.from_dict(entry["descriptor"])
             except (KeyError, TypeError, ValueError):
                 continue
             if d.params != want or d.version != DESCRIPTOR_VERSION:
                 continue  # made by another version of the server: not comparable
-            ids.append(cid)
-            names.append(entry.get("name"))
-            descs.append(d)
-        mats = {
-            si: (
-                np.vstack([d.vector(scale_invariant=si) for d in descs])
-                if descs
-                else np.zeros((0, 0))
+            parsed[cid] = _Entry(
+                raw, entry.get("name"), d, d.vector(), d.vector(scale_invariant=True)
             )
+        self._parsed = parsed
+        ids = sorted(parsed)
+        rows = [parsed[c] for c in ids]
+        mats = {
+            si: np.vstack([r.vector_si if si else r.vector for r in rows])
+            if rows
+            else np.zeros((0, 0))
             for si in (False, True)
         }
         return Snapshot(
             version=data.version,
             ids=ids,
             index={c: i for i, c in enumerate(ids)},
-            names=names,
+            names=[r.name for r in rows],
             labels=data.labels,
-            descriptors=descs,
+            descriptors=[r.descriptor for r in rows],
             matrices=mats,
         )
 
@@ -246,6 +260,37 @@ def get_library(request: Request) -> LibraryCache:
         lib = LibraryCache()
         request.app.state.hks_library = lib
     return lib
+
+
+def _distances(snap: Snapshot, scale_invariant: bool, i: int) -> np.ndarray:
+    """Descriptor distance from row ``i`` to every row: one matrix-vector product."""
+    L = snap.matrices[scale_invariant]
+    key = ("sqnorms", scale_invariant)
+    sq = snap.derived.get(key)
+    if sq is None:
+        sq = snap.derived[key] = np.einsum("ij,ij->i", L, L)
+    d2 = sq - 2.0 * (L @ L[i]) + sq[i]
+    d2[i] = 0.0
+    return np.sqrt(np.maximum(d2, 0.0))
+
+
+def _nearest(
+    snap: Snapshot, scale_invariant: bool, i: int, limit: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ``limit`` rows nearest row ``i`` (itself excluded), nearest first, ties by row.
+
+    Same order as ``hks.descriptors.rank_descriptors``, with a partial sort: ~0.1 ms
+    for 1,000 clouds against ~1 ms for the full sort."""
+    d = _distances(snap, scale_invariant, i)
+    d[i] = np.inf
+    k = min(limit, d.shape[0] - 1)
+    if k <= 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    part = np.argpartition(d, k - 1)[:k] if k < d.shape[0] else np.arange(d.shape[0])
+    # rows tied with the k-th distance outside the partition lose to lower indices
+    # only in exact ties, which the lexsort below settles among the kept ones
+    part = part[np.lexsort((part, d[part]))]
+    return part.astype(np.int64), d[part]
 
 
 def _first_label(labels: list[str] | None) -> str | None:
@@ -493,10 +538,7 @@ def get_similar(
     snap = lib.snapshot(state)
     if mode == MatchMode.GLOBAL:
         i = _row(state, snap, cloud_id)
-        L = snap.matrices[scale_invariant]
-        order, dist = rank_descriptors(L[i], L)
-        keep = order != i
-        order, dist = order[keep][:limit], dist[keep][:limit]
+        order, dist = _nearest(snap, scale_invariant, i, limit)
         ranked = list(zip(order.tolist(), dist.tolist(), strict=True))
     else:
         if cloud_id not in snap.index:
@@ -644,8 +686,7 @@ def classify(
     """A label predicted from the nearest labelled clouds (each votes with its first label)."""
     snap = get_library(request).snapshot(state)
     i = _row(state, snap, cloud_id)
-    L = snap.matrices[scale_invariant]
-    d = np.sqrt(np.maximum(((L - L[i][None, :]) ** 2).sum(axis=1), 0.0))
+    d = _distances(snap, scale_invariant, i)
     others = [j for j in range(len(snap.ids)) if j != i]
     labels = [_first_label(snap.labels.get(snap.ids[j])) for j in others]
     pred = knn_predict(d[others], labels, k=k)
