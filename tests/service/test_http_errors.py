@@ -160,7 +160,9 @@ def test_bad_signature_queries(client, sphere: Finished, query, status) -> None:
         ({"t": 0}, 422),
         ({"limit": 0}, 422),
         ({"kind": "nope"}, 422),
-        ({"kind": "persistent"}, 501),
+        ({"kind": "persistent", "scale": 999}, 422),
+        ({"kind": "persistent", "min_persistence": -1}, 422),
+        ({"kind": "persistent", "cut": "nope"}, 422),
     ],
 )
 def test_bad_maxima_queries(client, sphere: Finished, query, status) -> None:
