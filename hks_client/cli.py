@@ -358,11 +358,18 @@ def maxima(
 @click.argument("cloud_id")
 @_server_options
 @click.option("--limit", type=click.IntRange(1, 1000), default=10, show_default=True)
+@click.option(
+    "--mode",
+    type=click.Choice(["global", "partial"]),
+    help="Global descriptor, or partial matching (a partial scan against whole parts).",
+)
 @_json_option
-def similar(cloud_id: str, server: str, api_key: str | None, limit: int, as_json: bool) -> None:
+def similar(
+    cloud_id: str, server: str, api_key: str | None, limit: int, mode: str | None, as_json: bool
+) -> None:
     """Stored clouds most similar to CLOUD_ID, nearest first."""
     with _client(server, api_key) as c:
-        s = c.similar(cloud_id, limit=limit)
+        s = c.similar(cloud_id, limit=limit, mode=mode)
     if as_json:
         click.echo(s.model_dump_json())
         return

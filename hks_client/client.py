@@ -278,10 +278,14 @@ class HKSClient:
             params={"scale": scale, "t": t, "kind": str(MaximaKind(kind)), "limit": limit},
         )
 
-    def similar(self, cloud_id: str, *, limit: int = 10) -> Similar:
-        """Stored clouds nearest this one, nearest first."""
+    def similar(self, cloud_id: str, *, limit: int = 10, **params: Any) -> Similar:
+        """Stored clouds nearest this one, nearest first (``mode="partial"`` and other
+        query parameters of the server pass through)."""
         return self._model(
-            Similar, "GET", f"/v1/clouds/{cloud_id}/similar", params={"limit": limit}
+            Similar,
+            "GET",
+            f"/v1/clouds/{cloud_id}/similar",
+            params={"limit": limit, **params},
         )
 
     def similarity(self, a: str, b: str, *, mode: str = "global") -> Similarity:

@@ -96,4 +96,8 @@ def create_app(settings: Settings, *, sniff: Sniffer | None = None) -> FastAPI:
 
 def app_from_env() -> FastAPI:
     """Factory for ``uvicorn --factory service.app:app_from_env`` (settings from the env)."""
-    return create_app(Settings())
+    from .logging_config import configure
+
+    settings = Settings()
+    configure("api", level=settings.LOG_LEVEL)  # LOG_FORMAT=json: JSON lines, uvicorn's too
+    return create_app(settings)
