@@ -27,6 +27,12 @@ services:
       MAX_UPLOAD_BYTES: ${MAX_UPLOAD_BYTES:-536870912}
       JOB_TIMEOUT_S: ${JOB_TIMEOUT_S:-3600}
       JOB_RETRIES: ${JOB_RETRIES:-2}
+      # the deployment refuses to start without station keys (service/auth.py):
+      # API_KEYS="station-1:<sha256>,..." from `python -m service.auth new station-1`
+      REQUIRE_API_KEYS: "true"
+      API_KEYS: ${API_KEYS:?set API_KEYS (python -m service.auth new <station>)}
+      MAX_ACTIVE_JOBS: ${MAX_ACTIVE_JOBS:-1000}
+      MAX_ACTIVE_JOBS_PER_CLIENT: ${MAX_ACTIVE_JOBS_PER_CLIENT:-100}
     ports:
       - "${PORT:-8000}:8000"
     volumes:
@@ -53,6 +59,7 @@ services:
       REDIS_URL: redis://redis:6379/0
       DATA_DIR: /data
       WORKER_THREADS: ${WORKER_THREADS:-1}
+      WORKER_MEMORY_LIMIT_MB: ${WORKER_MEMORY_LIMIT_MB:-8192}
     volumes:
       - artifacts:/data
     depends_on:

@@ -113,6 +113,8 @@ def main() -> int:
         log.info(
             "http: http://%s:%d (docs at /docs), pid %d", settings.HOST, settings.PORT, proc.pid
         )
+        if not (settings.API_KEYS or settings.API_KEYS_FILE):
+            log.warning("no API keys configured: the API is OPEN (local use; see API_KEYS)")
         log.info("Ctrl-C stops everything")
         while stop["signal"] is None:
             dead = [c for c in children if c.proc.poll() is not None]
