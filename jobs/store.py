@@ -64,8 +64,7 @@ class Artifact(StrEnum):
     SEGMENT_FIELD = "segment_field"  # (n,) the smoothed column the segmentation cuts
     SEGMENT_LABELS = "segment_labels"  # (n,) int64, default segmentation
     SEGMENTS = "segments"  # one structured row per segment
-    FEATURES = "features"  # hks.matching.FeatureSet as structured rows
-    FEATURE_EXPONENTS = "feature_small_t_exponents"  # (g,) int64
+    FEATURES = "features"  # hks.matching.FeatureSet: uint8 bytes of an .npz of its fields
 
 
 class ArtifactStore(Protocol):

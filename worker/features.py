@@ -13,6 +13,8 @@ returns more arrays for the store; the service reads them by name.
 
 from __future__ import annotations
 
+import dataclasses
+import io
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -106,54 +108,34 @@ def persistence_columns(n_points: int, times: np.ndarray) -> np.ndarray:
     return np.unique(np.concatenate([cols, [default]]))
 
 
-def feature_set_record(fs: Any) -> tuple[np.ndarray, np.ndarray]:
-    """A ``hks.matching.FeatureSet`` as one structured array + its small-time exponents."""
-    m, k = fs.rows.shape
-    g = fs.small_t.shape[1]
-    dt = np.dtype(
-        [
-            ("point", "<i8"),
-            ("xyz", "<f8", (3,)),
-            ("persistence", "<f8"),
-            ("scale_range", "<f8", (2,)),
-            ("rows", "<f8", (k,)),
-            ("small_t", "<f8", (g,)),
-            ("near_boundary", "?"),
-        ]
-    )
-    out = np.zeros(m, dtype=dt)
-    out["point"] = fs.points
-    out["xyz"] = fs.xyz
-    out["persistence"] = fs.persistence
-    out["scale_range"] = fs.scale_range.reshape(m, 2)
-    out["rows"] = fs.rows
-    if g:
-        out["small_t"] = fs.small_t
-    out["near_boundary"] = fs.near_boundary
-    return out, np.asarray(fs.small_t_exponents, dtype=np.int64)
+def feature_set_record(fs: Any) -> np.ndarray:
+    """A ``hks.matching.FeatureSet`` as one uint8 array (an .npz of its fields).
+
+    Generic over the dataclass's fields, so fields the core adds later (with
+    defaults) are stored and read back without a change here.
+    """
+    buf = io.BytesIO()
+    fields = {f.name: np.asarray(getattr(fs, f.name)) for f in dataclasses.fields(fs)}
+    np.savez(buf, **fields)  # type: ignore[arg-type]
+    return np.frombuffer(buf.getvalue(), dtype=np.uint8)
 
 
-def feature_set_from_record(
-    rec: np.ndarray, exponents: np.ndarray, eigenvalues: np.ndarray, area: float
-) -> Any:
-    """Inverse of :func:`feature_set_record` (the service reads feature sets with it)."""
+def feature_set_from_record(blob: np.ndarray) -> Any:
+    """Inverse of :func:`feature_set_record` (the service reads feature sets with it).
+
+    Fields the stored set lacks take the dataclass's defaults; stored fields the
+    dataclass no longer has are ignored.
+    """
     from hks.matching import FeatureSet
 
-    m = rec.shape[0]
-    k = eigenvalues.shape[0]
-    g = exponents.shape[0]
-    return FeatureSet(
-        points=np.asarray(rec["point"], dtype=np.int64),
-        xyz=np.asarray(rec["xyz"], dtype=np.float64).reshape(m, 3),
-        persistence=np.asarray(rec["persistence"], dtype=np.float64),
-        scale_range=np.asarray(rec["scale_range"], dtype=np.float64).reshape(m, 2),
-        rows=np.asarray(rec["rows"], dtype=np.float64).reshape(m, k),
-        eigenvalues=np.asarray(eigenvalues, dtype=np.float64),
-        area=float(area),
-        small_t_exponents=np.asarray(exponents, dtype=np.int64),
-        small_t=np.asarray(rec["small_t"], dtype=np.float64).reshape(m, g),
-        near_boundary=np.asarray(rec["near_boundary"], dtype=bool),
-    )
+    with np.load(io.BytesIO(np.asarray(blob, dtype=np.uint8).tobytes()), allow_pickle=False) as z:
+        stored = {k: z[k] for k in z.files}
+    kwargs: dict[str, Any] = {}
+    for f in dataclasses.fields(FeatureSet):
+        if f.name in stored:
+            v = stored[f.name]
+            kwargs[f.name] = v.item() if v.ndim == 0 else v
+    return FeatureSet(**kwargs)
 
 
 @dataclass
@@ -276,7 +258,7 @@ def analysis_features(result: Any, signature: np.ndarray) -> AnalysisFeatures:
     t4 = time.perf_counter()
     try:
         fs = features_of(result, operator=getattr(result, "operator", None))
-        arrays[Artifact.FEATURES], arrays[Artifact.FEATURE_EXPONENTS] = feature_set_record(fs)
+        arrays[Artifact.FEATURES] = feature_set_record(fs)
     except HKSError as e:
         warnings.append(f"no feature set for partial matching: {e}")
     timings["feature_set_s"] = time.perf_counter() - t4
@@ -296,7 +278,7 @@ def analysis_features(result: Any, signature: np.ndarray) -> AnalysisFeatures:
             "threshold": seg.threshold,
             "n_segments": seg.n_segments,
         },
-        "n_features": int(arrays[Artifact.FEATURES].shape[0]) if Artifact.FEATURES in arrays else 0,
+        "n_features": len(fs) if Artifact.FEATURES in arrays else 0,
         "has_descriptor": descriptor is not None,
         "feature_timings": timings,
         "feature_warnings": warnings,

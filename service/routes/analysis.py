@@ -247,11 +247,10 @@ class LibraryCache:
 
 
 def load_features(store: ArtifactStore, cloud_id: str) -> FeatureSet:
-    rec = _open(store, cloud_id, Artifact.FEATURES, "feature set")
-    expo = _open(store, cloud_id, Artifact.FEATURE_EXPONENTS, "feature set")
-    lam = store.open_array(cloud_id, Artifact.EIGENVALUES)
-    area = float(np.sum(store.open_array(cloud_id, Artifact.MASS)))
-    return feature_set_from_record(np.asarray(rec), np.asarray(expo), np.asarray(lam), area)
+    fs: FeatureSet = feature_set_from_record(
+        _open(store, cloud_id, Artifact.FEATURES, "feature set")
+    )
+    return fs
 
 
 def get_library(request: Request) -> LibraryCache:
