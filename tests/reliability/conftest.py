@@ -43,7 +43,8 @@ def rsettings(env: Env) -> Settings:
         MAX_UPLOAD_BYTES=MAX_UPLOAD,
         MAX_POINTS=MAX_POINTS,
         JOB_RETRIES=1,
-        JOB_TIMEOUT_S=300,
+        # short, so that the corpus' hanging LAS header fails on time (see make_corpus)
+        JOB_TIMEOUT_S=30,
     )
 
 

@@ -5,6 +5,7 @@ are still there for the next good upload."""
 from __future__ import annotations
 
 import json
+import os
 from typing import Any
 
 import pytest
@@ -56,10 +57,23 @@ def jobs(rclient, env: Env) -> dict[str, dict[str, Any]]:
         r = _send(rclient, case)
         assert r.status_code == 202, f"{case.name}: {r.status_code} {r.text}"
         submitted[case.name] = r.json()["job_id"]
-    return {
+    done = {
         name: wait_job(rclient, job_id, env=env, timeout=180, poll=0.1)[0]
         for name, job_id in submitted.items()
     }
+    report = os.environ.get("HKS_CORPUS_REPORT")  # what each case gives, for the docs
+    if report:
+        rows = {n: {"status": j["status"], "error": j["error"]} for n, j in done.items()}
+        for case in CASES:
+            if isinstance(case.expect, int):
+                r = _send(rclient, case)
+                rows[case.name] = {"status": r.status_code, "detail": r.json().get("detail")}
+            elif case.expect == "succeeded":
+                meta = rclient.get(f"/v1/clouds/{done[case.name]['cloud_id']}").json()
+                rows[case.name]["warnings"] = meta["diagnostics"].get("warnings")
+        with open(report, "w") as f:
+            json.dump(rows, f, indent=1)
+    return done
 
 
 @pytest.mark.parametrize("case", [c for c in CASES if c.expect == "failed"], ids=str)
