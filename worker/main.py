@@ -114,6 +114,10 @@ class Supervisor:
         self.children: dict[int, BaseProcess] = {}
         self.stopping_since: float | None = None
         self.cold_sent = False
+        # per slot: when its worker started, its restart delay, when it restarts
+        self.started_at: dict[int, float] = {}
+        self.backoff: dict[int, float] = {}
+        self.restart_at: dict[int, float] = {}
 
     def _spawn(self, slot: int) -> None:
         name = f"{socket.gethostname()}.{os.getpid()}.{slot}.{int(time.time())}"
@@ -125,6 +129,7 @@ class Supervisor:
         )
         p.start()
         self.children[slot] = p
+        self.started_at[slot] = time.monotonic()
         log.info("worker %d started: pid %s, name %s", slot, p.pid, name)
 
     def _signal_all(self, sig: int) -> None:
@@ -148,9 +153,9 @@ class Supervisor:
         signal.signal(signal.SIGTERM, self._on_stop)
         for slot in range(self.n):
             self._spawn(slot)
-        backoff = 1.0
-        while self.children:
+        while self.children or (self.restart_at and self.stopping_since is None):
             time.sleep(0.2)
+            now = time.monotonic()
             for slot, p in list(self.children.items()):
                 if p.is_alive():
                     continue
@@ -159,11 +164,22 @@ class Supervisor:
                 if self.stopping_since is not None or (self.burst and code == 0):
                     log.info("worker %d exited (%s)", slot, code)
                     continue
-                # a worker process should never die on its own; keep the pool full
-                log.error("worker %d died (exit %s): restarting in %.0fs", slot, code, backoff)
-                time.sleep(backoff)
-                backoff = min(backoff * 2, 30.0)
-                self._spawn(slot)
+                # a worker process should never die on its own; keep the pool full.
+                # The delay grows only while a slot keeps dying young (a crash loop),
+                # and one slot's delay never holds up the others (it used to sleep
+                # here, and never reset: killed workers then cost 30 s of the pool)
+                if now - self.started_at.get(slot, now) > 30.0:
+                    self.backoff[slot] = 1.0
+                delay = self.backoff.get(slot, 1.0)
+                self.backoff[slot] = min(delay * 2, 30.0)
+                self.restart_at[slot] = now + delay
+                log.error("worker %d died (exit %s): restarting in %.0fs", slot, code, delay)
+            for slot, at in list(self.restart_at.items()):
+                if self.stopping_since is not None:
+                    self.restart_at.clear()
+                elif now >= at:
+                    del self.restart_at[slot]
+                    self._spawn(slot)
             if (
                 self.stopping_since is not None
                 and not self.cold_sent
