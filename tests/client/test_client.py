@@ -176,3 +176,22 @@ def test_api_key_header_and_non_json_errors(monkeypatch: pytest.MonkeyPatch) -> 
         hc.cloud("cld_x")
     assert gw.value.status == 502 and gw.value.retry_after == 3.0
     assert "Bad gateway" in str(gw.value)
+
+
+def test_scanner_formats_upload_end_to_end(hc: HKSClient, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """A LAZ scan (written by laspy) is sniffed, stored and analysed like any other."""
+    laspy = pytest.importorskip("laspy")
+    pts = shapes.sphere(2000, seed=31) * 0.5 + np.array([651_000.0, 5_200_000.0, 310.0])
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.scales = np.array([1e-5] * 3)
+    header.offsets = np.floor(pts.min(axis=0))
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = pts[:, 0], pts[:, 1], pts[:, 2]
+    path = tmp_path / "scan.laz"
+    las.write(str(path))
+    created = hc.upload(path, params=FAST_PARAMS)
+    hc.wait(created.job_id, timeout=120, poll=0.05)
+    meta = hc.cloud(created.cloud_id)
+    assert meta.format == "laz" and meta.n_points_input == 2000
+    xyz, idx = hc.points(created.cloud_id)
+    np.testing.assert_allclose(xyz, pts[idx], atol=1e-5)

@@ -63,6 +63,10 @@ def test_page_draws_and_the_slider_changes_the_picture(
     changed = (np.abs(low - high)[canvas_rows].sum(axis=2) > 30).mean()
     assert changed > 0.02, f"moving the slider changed only {changed:.2%} of the picture"
 
+    if _attr(dom, "body", "data-segments") == "available":  # the segments toggle recolours
+        seg = _pixels(browser.screenshot(base + "&scale=0&segments=1", tmp_path / "seg.png"))
+        assert (np.abs(seg - low)[canvas_rows].sum(axis=2) > 30).mean() > 0.02
+
 
 def test_unknown_or_unready_cloud_says_so(browser, live_url: str, client) -> None:  # type: ignore[no-untyped-def]
     from service_testkit import ply_bytes, upload
