@@ -34,8 +34,10 @@ def _write_las(path: Path, points: np.ndarray, *, version: str = "1.4", fmt: int
     las.write(str(path))  # .laz: compressed by the lazrs backend
 
 
-@pytest.mark.parametrize(("suffix", "version", "fmt"), [
-    ("las", "1.2", 3), ("las", "1.4", 6), ("laz", "1.4", 6), ("laz", "1.2", 1)])
+@pytest.mark.parametrize(
+    ("suffix", "version", "fmt"),
+    [("las", "1.2", 3), ("las", "1.4", 6), ("laz", "1.4", 6), ("laz", "1.2", 1)],
+)
 def test_las_and_laz_round_trip(tmp_path, pts, suffix, version, fmt):
     path = tmp_path / f"scan.{suffix}"
     _write_las(path, pts, version=version, fmt=fmt)
