@@ -17,6 +17,7 @@ from jobs.store import DirectoryStore
 from . import errors
 from .admission import Admission, BodyTimeoutMiddleware, capped_sniffer, sweep_stale_uploads
 from .auth import APIKeyMiddleware, load_ring
+from .logging_config import LogContextMiddleware
 from .metrics import Metrics, MetricsMiddleware
 from .routes import ROUTERS
 from .settings import Settings
@@ -91,6 +92,7 @@ def create_app(settings: Settings, *, sniff: Sniffer | None = None) -> FastAPI:
     )
     app.add_middleware(APIKeyMiddleware, ring=ring)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
+    app.add_middleware(LogContextMiddleware)  # ids of the path on the request's logs
     return app
 
 

@@ -88,3 +88,23 @@ def test_json_formatter_and_context() -> None:
     assert a["component"] == "api" and a["level"] == "warning"
     assert b["cloud_id"] == "cld_b" and "job_id" not in b
     assert c["job_id"] == "job_c" and c["level"] == "error"
+
+
+def test_request_logs_carry_the_ids_of_the_path(client, caplog) -> None:  # type: ignore[no-untyped-def]
+    import asyncio
+
+    from service.logging_config import LogContextMiddleware
+
+    seen: list[dict[str, object]] = []
+
+    async def app(scope, receive, send) -> None:  # type: ignore[no-untyped-def]
+        rec = logging.LogRecord("t", logging.INFO, __file__, 1, "handled", None, None)
+        ContextFilter().filter(rec)
+        seen.append({"job_id": getattr(rec, "job_id", None), "cloud": rec.__dict__.get("cloud_id")})
+
+    mw = LogContextMiddleware(app)
+    path = "/v1/clouds/cld_01abc/maxima"
+    asyncio.run(mw({"type": "http", "path": path}, None, None))
+    asyncio.run(mw({"type": "http", "path": "/v1/jobs/job_01xyz"}, None, None))
+    assert seen == [{"job_id": None, "cloud": "cld_01abc"}, {"job_id": "job_01xyz", "cloud": None}]
+    assert client.get("/healthz").status_code == 200  # the app runs with the middleware
