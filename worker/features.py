@@ -58,7 +58,7 @@ def one_ring_all_scales(signature: np.ndarray, neighbors: np.ndarray) -> dict[st
 # column that has a diagram, and says which it used.
 
 PERSISTENCE_BUDGET = 500_000
-PERSISTENCE_SCALES = 24
+PERSISTENCE_SCALES = 16
 #: maxima refined to sub-sample positions per diagram scale (the most persistent,
 #: with at least REFINE_MIN_RELATIVE of the value range), at REFINE_SCALES of the
 #: diagram columns (evenly spaced, the default column included): 3-30 ms each
