@@ -68,6 +68,12 @@ REFINE_MIN_RELATIVE = 0.01
 #: relative persistence a maximum needs at a scale to be tracked there
 TRACK_MIN_RELATIVE = 0.02
 SMOOTHING_STEPS = 1
+#: above this many points the feature set for partial matching is not computed:
+#: the core's ``features_of`` (exact small-time HKS by heat diffusion) took 2 s at
+#: 1e4 points, 29 s at 4e4 and 1-3 min at 1e5 on the 2-core machine, against ~1 s,
+#: 5 s and 10 s for everything else here.  Such clouds answer 409 to partial
+#: matching; raise this once the core's small-time signature is cheaper.
+FEATURE_SET_MAX_POINTS = 25_000
 
 PERSISTENT_DTYPE = np.dtype(
     [
@@ -256,11 +262,19 @@ def analysis_features(result: Any, signature: np.ndarray) -> AnalysisFeatures:
     }
 
     t4 = time.perf_counter()
-    try:
-        fs = features_of(result, operator=getattr(result, "operator", None))
-        arrays[Artifact.FEATURES] = feature_set_record(fs)
-    except HKSError as e:
-        warnings.append(f"no feature set for partial matching: {e}")
+    n_features = 0
+    if n > FEATURE_SET_MAX_POINTS:
+        warnings.append(
+            f"no feature set for partial matching: the cloud has more than "
+            f"{FEATURE_SET_MAX_POINTS} points"
+        )
+    else:
+        try:
+            fs = features_of(result, operator=getattr(result, "operator", None))
+            arrays[Artifact.FEATURES] = feature_set_record(fs)
+            n_features = len(fs)
+        except HKSError as e:
+            warnings.append(f"no feature set for partial matching: {e}")
     timings["feature_set_s"] = time.perf_counter() - t4
 
     t5 = time.perf_counter()
@@ -278,7 +292,7 @@ def analysis_features(result: Any, signature: np.ndarray) -> AnalysisFeatures:
             "threshold": seg.threshold,
             "n_segments": seg.n_segments,
         },
-        "n_features": len(fs) if Artifact.FEATURES in arrays else 0,
+        "n_features": n_features,
         "has_descriptor": descriptor is not None,
         "feature_timings": timings,
         "feature_warnings": warnings,

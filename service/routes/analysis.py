@@ -94,8 +94,8 @@ def _open(store: ArtifactStore, cloud_id: str, name: str, what: str) -> np.ndarr
         return store.open_array(cloud_id, name)
     except ArtifactMissing:
         raise ResultUnavailable(
-            f"Cloud {cloud_id!r} has no {what} (analysed before this server computed it); "
-            "upload it again."
+            f"Cloud {cloud_id!r} has no {what}: see extra.analysis.feature_warnings of "
+            "the cloud (too large for it), or it was analysed before this server computed it."
         ) from None
 
 
