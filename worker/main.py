@@ -165,10 +165,11 @@ class Supervisor:
                     log.info("worker %d exited (%s)", slot, code)
                     continue
                 # a worker process should never die on its own; keep the pool full.
-                # The delay grows only while a slot keeps dying young (a crash loop),
-                # and one slot's delay never holds up the others (it used to sleep
-                # here, and never reset: killed workers then cost 30 s of the pool)
-                if now - self.started_at.get(slot, now) > 30.0:
+                # The delay grows only while a slot keeps exiting young by itself (a
+                # crash loop; killed by a signal, by the OOM killer or a person, is
+                # not one), and one slot's delay never holds up the others (it used to
+                # sleep here, and never reset: killed workers then cost the pool 30 s)
+                if (code is not None and code < 0) or now - self.started_at.get(slot, now) > 10.0:
                     self.backoff[slot] = 1.0
                 delay = self.backoff.get(slot, 1.0)
                 self.backoff[slot] = min(delay * 2, 30.0)
