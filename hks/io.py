@@ -32,6 +32,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from struct import error as struct_error
+from struct import unpack_from as struct_unpack_from
 from typing import IO, Any, BinaryIO, Literal
 
 import numpy as np
@@ -739,9 +740,30 @@ _SCANNERS_HINT = "install the scanner formats with: pip install 'hks-service[sca
 
 def _las_or_laz(head: bytes, ext: str | None) -> str:
     """LAS 1.x public header: the point data format id is byte 104; LAZ sets its bit 7."""
-    if len(head) > 104:
-        return "laz" if head[104] & 0x80 else "las"
-    return "laz" if ext == "laz" else "las"
+    _check_las_header(head)
+    return "laz" if head[104] & 0x80 else "las"
+
+
+def _check_las_header(head: bytes) -> None:
+    """Refuse a 'LASF' header whose fields cannot be (before laspy sees it: laspy
+    loops over whatever VLR count a garbage header declares)."""
+    if len(head) < 227:
+        raise InvalidCloudError(f"truncated LAS header: {len(head)} bytes, at least 227 needed")
+    major, minor = head[24], head[25]
+    header_size, = struct_unpack_from("<H", head, 94)
+    offset, n_vlrs = struct_unpack_from("<II", head, 96)
+    fmt_id = head[104] & 0x3F
+    why = None
+    if major != 1 or minor > 4:
+        why = f"version {major}.{minor} (LAS 1.0 to 1.4 are read)"
+    elif header_size < 227 or offset < header_size:
+        why = f"header size {header_size} and point data offset {offset}"
+    elif n_vlrs * 54 > offset - header_size:  # VLRs lie between the header and the points
+        why = f"{n_vlrs} VLRs declared in {offset - header_size} bytes"
+    elif fmt_id > 10:
+        why = f"point data format {fmt_id}"
+    if why is not None:
+        raise InvalidCloudError(f"the file starts with 'LASF' but is not a valid LAS header: {why}")
 
 
 def _read_las(src: _Source, max_points: int | None) -> np.ndarray:
@@ -750,6 +772,7 @@ def _read_las(src: _Source, max_points: int | None) -> np.ndarray:
     except ImportError as exc:  # pragma: no cover - laspy is in the dev extra
         raise UnsupportedFormatError(f"reading LAS/LAZ files needs laspy; {_SCANNERS_HINT}",
                                      format="las") from exc
+    _check_las_header(src.read_at(0, 512))
     src.f.seek(0)
     try:
         with laspy.open(src.f, closefd=False) as reader:

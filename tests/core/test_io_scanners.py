@@ -64,6 +64,19 @@ def test_las_refusals(tmp_path, pts):
         sniff_format(b"1 2 3\n", "a.las")
 
 
+def test_garbage_las_header_is_refused_from_the_header(tmp_path):
+    rng = np.random.default_rng(0)
+    garbage = b"LASF" + rng.bytes(400)
+    with pytest.raises(InvalidCloudError, match="not a valid LAS header"):
+        sniff_format(garbage, "scan.las")
+    path = tmp_path / "g.las"
+    path.write_bytes(garbage)
+    with pytest.raises(InvalidCloudError, match="not a valid LAS header"):
+        load_points(path, format="las")  # before laspy, which would loop over the VLR count
+    with pytest.raises(InvalidCloudError, match="truncated LAS header"):
+        sniff_format(b"LASF" + b"\x00" * 50, None)
+
+
 def _rotation_z(deg: float) -> tuple[np.ndarray, np.ndarray]:
     """(quaternion w, x, y, z; rotation matrix) of a turn about z."""
     a = np.radians(deg)
