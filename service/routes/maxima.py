@@ -1,8 +1,8 @@
 """Maxima of the signature at one scale.
 
-Each kind is a provider reading what the worker stored for it; ``one_ring`` is
-here, ``persistent`` arrives with the persistence analysis (it registers a
-provider in ``PROVIDERS``, backed by the arrays its worker step stores).
+Each kind reads what the worker stored for it: ``one_ring`` is a provider here;
+``persistent`` (persistence, refined positions, scale ranges, cuts) is answered
+by ``routes/analysis.py`` from the diagrams ``worker/features.py`` stores.
 """
 
 from __future__ import annotations
