@@ -32,18 +32,17 @@ Normalisation of the local descriptor (``normalize``):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
-from scipy import sparse
-from scipy.sparse.linalg import expm_multiply
+from scipy import sparse, special
 from scipy.spatial import cKDTree
 
 from .errors import HKSError
 from .laplacian import LaplacianOperator, estimate_operator
 from .neighbors import local_frames
-from .persistence import smooth_on_graph, symmetric_graph, track_maxima
+from .persistence import MaximumTrack, smooth_on_graph, symmetric_graph, track_maxima
 from .signature import LN10x4
 
 if TYPE_CHECKING:
@@ -61,6 +60,12 @@ SMALL_T_MAX_AREA_FRACTION = 1.0 / 150.0
 
 LocalNormalization = Literal["local", "heat_trace"]
 Scales = Literal["small", "spectral", "both"]
+Extrema = Literal["both", "max"]
+PartialMethod = Literal["registration", "descriptor"]
+
+# farthest-point sample stored per cloud for the rigid verification of partial
+# matches: 1024 points (24 kB) resolve parts of 5-20k points to ~2 spacings
+SAMPLE_POINTS = 1024
 
 
 @dataclass(frozen=True)
@@ -91,6 +96,17 @@ class FeatureSet:
         The feature lies within reach of the small-time heat of an open
         boundary of the scan (a cut, an occlusion): its descriptor describes the
         cut, not the part, and partial matching ignores it.
+    sign : ndarray of shape (m,), int64
+        ``+1`` for a maximum of the HKS, ``-1`` for a minimum (concave corners,
+        the rims of holes); only features of one sign are matched together.
+    sample : ndarray of shape (s, 3)
+        A farthest-point sample of the cloud (its shape, for the rigid
+        verification of :func:`register`; ``s <= SAMPLE_POINTS``).
+    sample_spacing : float
+        ``sqrt(area / s)``.
+    spacing : float
+        The cloud's sampling size ``sqrt(mean point area)``: the unit of feature
+        localisation in :func:`register`.
     """
 
     points: np.ndarray
@@ -103,6 +119,14 @@ class FeatureSet:
     small_t_exponents: np.ndarray
     small_t: np.ndarray
     near_boundary: np.ndarray
+    sign: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    sample: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    sample_spacing: float = math.nan
+    spacing: float = math.nan
+
+    def __post_init__(self) -> None:
+        if self.sign.shape[0] != self.points.shape[0]:  # made without signs: all maxima
+            object.__setattr__(self, "sign", np.ones(self.points.shape[0], dtype=np.int64))
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -184,15 +208,24 @@ def small_time_grid(kernel_t: float, area: float) -> np.ndarray:
 
 
 def small_time_signature(L: sparse.spmatrix, mass: np.ndarray, centers: np.ndarray,
-                         times: np.ndarray, *, points: np.ndarray | None = None) -> np.ndarray:
+                         times: np.ndarray, *, points: np.ndarray | None = None,
+                         tol: float = 1e-10) -> np.ndarray:
     """Exact HKS at small times by heat diffusion from each centre.
 
     ``h_t(x) = [exp(-t S)]_xx / m_x`` with ``S = M^-1/2 L M^-1/2``, applied to
-    the indicator columns of the centres with ``expm_multiply``: no eigenpair
-    truncation, so scales far below ``4 ln10 / lambda_k`` (where the spectral
-    HKS only shows the band limit) are resolved.  With ``points`` the diffusion
-    runs on the points within ``8 sqrt(t_max)`` of a centre (the heat beyond is
-    below 1e-6), which bounds the cost on large clouds.
+    the indicator columns of the centres: no eigenpair truncation, so scales far
+    below ``4 ln10 / lambda_k`` (where the spectral HKS only shows the band
+    limit) are resolved.  With ``points`` the diffusion runs on the points
+    within ``8 sqrt(t_max)`` of a centre (the heat beyond is below 1e-6), which
+    bounds the cost on large clouds.
+
+    ``exp(-t S)`` is the Chebyshev series ``e^-a (I_0(a) + 2 sum_k (-1)^k I_k(a)
+    T_k(Y))`` with ``Y = 2 S / b - I`` and ``a = t b / 2``, ``b`` a Gershgorin
+    bound on ``S``'s spectrum (Tal-Ezer & Kosloff 1984): one three-term
+    recurrence serves every time at once and only the centres' rows are read, so
+    the cost is one sparse product per term (~40 terms at ``t = A / 150``),
+    ~20 times less than ``expm_multiply`` per time (measured: 64 centres on
+    5k points, 8 times, 0.26 s instead of 3.0 s; the two agree to 1e-6).
 
     Parameters
     ----------
@@ -202,6 +235,8 @@ def small_time_signature(L: sparse.spmatrix, mass: np.ndarray, centers: np.ndarr
     times : ndarray of shape (g,)
         Ascending, positive.
     points : ndarray of shape (n, 3), optional
+    tol : float
+        Relative truncation of the series.
 
     Returns
     -------
@@ -221,34 +256,91 @@ def small_time_signature(L: sparse.spmatrix, mass: np.ndarray, centers: np.ndarr
         near = tree.query_ball_point(points[c], r=8.0 * math.sqrt(t[-1]))
         sub = np.unique(np.concatenate([np.asarray(x, dtype=np.int64) for x in near] + [c]))
     pos = np.searchsorted(sub, c)
+    cols = np.arange(c.shape[0])
     d = 1.0 / np.sqrt(m[sub])
     Lc = sparse.csr_matrix(L)[sub][:, sub]
     S = (sparse.diags(d) @ Lc @ sparse.diags(d)).tocsr()
-    X = np.zeros((sub.shape[0], c.shape[0]))
-    X[pos, np.arange(c.shape[0])] = 1.0
-    out = np.empty((c.shape[0], t.shape[0]))
-    prev = 0.0
-    for k, tk in enumerate(t):  # march from one time to the next
-        X = expm_multiply(-(tk - prev) * S, X)
-        prev = tk
-        h = X[pos, np.arange(c.shape[0])] / m[c]
-        out[:, k] = np.log(np.maximum(4.0 * math.pi * tk * h, np.finfo(np.float64).tiny))
+    b = float(np.abs(S).sum(axis=1).max())
+    if not b > 0:
+        raise HKSError("the operator is zero")
+    Y = (S * (2.0 / b) - sparse.identity(S.shape[0], format="csr")).tocsr()
+    a = t * (0.5 * b)
+    n_terms = 1
+    while special.ive(n_terms, a[-1]) > tol * special.ive(0, a[-1]):
+        n_terms += 1
+    prev = np.zeros((S.shape[0], c.shape[0]))
+    prev[pos, cols] = 1.0
+    acc = np.outer(np.ones(c.shape[0]), special.ive(0, a))
+    cur = np.asarray(Y @ prev)
+    acc -= 2.0 * np.outer(cur[pos, cols], special.ive(1, a))
+    for k in range(2, n_terms + 1):
+        prev, cur = cur, np.asarray(2.0 * (Y @ cur) - prev)
+        acc += (2.0 * (-1.0) ** k) * np.outer(cur[pos, cols], special.ive(k, a))
+    h = acc / m[c][:, None]
+    return np.log(np.maximum(4.0 * math.pi * t[None, :] * h, np.finfo(np.float64).tiny))
+
+
+def farthest_point_sample(points: np.ndarray, count: int) -> np.ndarray:
+    """Indices of a farthest-point sample, starting from the point farthest from the centroid.
+
+    Deterministic and independent of the pose (only distances enter); ties go
+    to the lower index.
+
+    Returns
+    -------
+    ndarray of shape (min(count, n),), int64
+    """
+    P = np.asarray(points, dtype=np.float64)
+    n = P.shape[0]
+    k = min(max(int(count), 0), n)
+    out = np.empty(k, dtype=np.int64)
+    if k == 0:
+        return out
+    i = int(np.argmax(np.linalg.norm(P - P.mean(axis=0), axis=1)))
+    d = np.full(n, np.inf)
+    for r in range(k):
+        out[r] = i
+        d = np.minimum(d, np.einsum("ij,ij->i", P - P[i], P - P[i]))
+        i = int(np.argmax(d))
     return out
+
+
+def _scan_boundary(points: np.ndarray, flagged: np.ndarray, *, k: int = 12, chain: int = 2
+                   ) -> np.ndarray:
+    """Flagged points with at least ``chain`` flagged among their ``k`` nearest.
+
+    A scan's boundary is a curve of flagged points; the isolated flags that
+    :func:`boundary_points` leaves at sharp features and sampling gaps (~1.2 %
+    of the points of complete engineering parts, measured on 8 families) are
+    not, and dropping them halves the false alarms (0.7 % left, against 2-5 %
+    flagged on partial scans).
+    """
+    if not flagged.any():
+        return flagged
+    nb = cKDTree(points).query(points, k=min(k + 1, points.shape[0]))[1][:, 1:]
+    return np.asarray(flagged & (flagged[nb].sum(axis=1) >= chain))
 
 
 def feature_set(eigenvalues: np.ndarray, eigenvectors: np.ndarray, mass: np.ndarray,
                 neighbors: np.ndarray | sparse.spmatrix, points: np.ndarray, *,
                 operator: LaplacianOperator | None = None, n_scales: int = 16,
-                min_persistence: float = 0.03, smoothing_steps: int = 1,
-                max_features: int = 64) -> FeatureSet:
-    """Persistent, multi-scale HKS maxima of a cloud (the worker computes this once).
+                min_persistence: float = 0.02, smoothing_steps: int = 1,
+                max_features: int = 64, extrema: Extrema = "both",
+                sample_points: int | None = None) -> FeatureSet:
+    """Persistent, multi-scale HKS extrema of a cloud (the worker computes this once).
 
-    Maxima are tracked (:func:`hks.persistence.track_maxima`) over ``n_scales``
-    log-spaced times between ``4 ln10 / lambda_k`` and ``4 ln10 / lambda_1`` on
-    the HKS smoothed by ``smoothing_steps`` area-weighted neighbourhood
-    averages; each track gives one feature, at the point where it was most
-    persistent.  Tracks are ranked by how many scales they span, then by their
-    best persistence.
+    Extrema are tracked (:func:`hks.persistence.track_maxima`, on ``H`` for
+    maxima and on ``-H`` for minima) over ``n_scales`` log-spaced times between
+    ``4 ln10 / lambda_k`` and ``4 ln10 / lambda_1`` on the HKS smoothed by
+    ``smoothing_steps`` area-weighted neighbourhood averages; each track gives
+    one feature, at the point where it was most persistent.  Tracks are ranked
+    by how many scales they span, then by their best persistence, maxima and
+    minima together.
+
+    Minima matter on engineering parts: the HKS is intrinsic, so a straight
+    sharp edge is invisible to it, and besides convex corners (maxima) what it
+    sees are concave corners and the rims of holes and bores (the plane side of
+    a rim carries negative geodesic curvature), i.e. minima.
 
     Parameters
     ----------
@@ -264,15 +356,21 @@ def feature_set(eigenvalues: np.ndarray, eigenvectors: np.ndarray, mass: np.ndar
         omitted (pass it to avoid the rebuild).
     n_scales : int
     min_persistence : float
-        Relative persistence (fraction of each scale's value range) a maximum
+        Relative persistence (fraction of each scale's value range) an extremum
         needs at a scale to count there.
     smoothing_steps : int
     max_features : int
+    extrema : {"both", "max"}
+        ``"max"``: maxima only (the original Dey et al. features).
+    sample_points : int, optional
+        Size of the stored farthest-point sample (default SAMPLE_POINTS).
 
     Returns
     -------
     FeatureSet
     """
+    if extrema not in ("both", "max"):
+        raise HKSError(f"unknown extrema {extrema!r}; use both or max", extrema=extrema)
     lam = np.asarray(eigenvalues, dtype=np.float64)
     phi = np.asarray(eigenvectors, dtype=np.float64)
     pts = np.asarray(points, dtype=np.float64)
@@ -285,15 +383,23 @@ def feature_set(eigenvalues: np.ndarray, eigenvectors: np.ndarray, mass: np.ndar
     H = (phi * phi) @ np.exp(-np.outer(lam, times))
     g = symmetric_graph(neighbors)
     Hs = smooth_on_graph(H, g, steps=smoothing_steps, weights=np.asarray(mass, dtype=np.float64))
-    tracks = track_maxima(Hs, g, min_persistence=min_persistence)
+    signs = (1, -1) if extrema == "both" else (1,)
+    ranked: list[tuple[tuple[int, float, int, int], int, MaximumTrack]] = []
+    for sgn in signs:
+        for tr in track_maxima(sgn * Hs, g, min_persistence=min_persistence):
+            key = (-tr.length, -float(np.max(tr.persistence)), tr.first_scale, int(tr.points[0]))
+            ranked.append((key, sgn, tr))
+    ranked.sort(key=lambda r: r[0])
     chosen: list[int] = []
+    sign: list[int] = []
     pers: list[float] = []
     ranges: list[tuple[float, float]] = []
-    for tr in tracks:  # already ranked by length, then persistence
+    for _, sgn, tr in ranked:
         x = tr.point
         if x in chosen:
             continue
         chosen.append(x)
+        sign.append(sgn)
         pers.append(float(np.max(tr.persistence)))
         ranges.append((float(times[tr.first_scale]), float(times[tr.last_scale])))
         if len(chosen) >= max_features:
@@ -305,7 +411,8 @@ def feature_set(eigenvalues: np.ndarray, eigenvectors: np.ndarray, mass: np.ndar
     small = small_time_signature(op.L, np.asarray(op.M.diagonal()), idx,
                                  np.exp2(expo / SMALL_T_STEPS_PER_OCTAVE), points=pts)
     near = np.zeros(idx.shape[0], dtype=bool)
-    bnd = np.flatnonzero(boundary_points(pts)) if idx.size else np.zeros(0, dtype=np.int64)
+    bnd = (np.flatnonzero(_scan_boundary(pts, boundary_points(pts))) if idx.size
+           else np.zeros(0, dtype=np.int64))
     if bnd.size:
         # within one diffusion length sqrt(4 t) of the largest small time, and
         # at least 3 boundary points there (single ones are sampling gaps)
@@ -313,20 +420,25 @@ def feature_set(eigenvalues: np.ndarray, eigenvectors: np.ndarray, mass: np.ndar
         counts = cKDTree(pts[bnd]).query_ball_point(pts[idx], r=2.0 * math.sqrt(t_top),
                                                     return_length=True)
         near = np.asarray(counts) >= 3
+    n_s = SAMPLE_POINTS if sample_points is None else int(sample_points)
+    sample = pts[farthest_point_sample(pts, n_s)]
     return FeatureSet(points=idx, xyz=pts[idx], persistence=np.asarray(pers, dtype=np.float64),
                       scale_range=np.asarray(ranges, dtype=np.float64).reshape(-1, 2),
                       rows=phi[idx].copy(), eigenvalues=lam.copy(), area=area,
-                      small_t_exponents=expo, small_t=small, near_boundary=near)
+                      small_t_exponents=expo, small_t=small, near_boundary=near,
+                      sign=np.asarray(sign, dtype=np.int64), sample=sample,
+                      sample_spacing=math.sqrt(area / max(sample.shape[0], 1)),
+                      spacing=math.sqrt(area / max(pts.shape[0], 1)))
 
 
 def features_of(result: AnalysisResult, *, operator: LaplacianOperator | None = None,
-                **kwargs: int | float) -> FeatureSet:
+                **kwargs: int | float | str) -> FeatureSet:
     """:func:`feature_set` of an :class:`hks.AnalysisResult`.
 
-    Without ``operator`` the Laplacian is rebuilt with the result's method and
-    heat time (``AnalysisResult`` does not keep it).
+    The operator is ``operator``, else the result's own, else rebuilt with the
+    result's method and heat time.
     """
-    op = operator
+    op = operator if operator is not None else result.operator
     if op is None:
         diag = result.diagnostics
         op = estimate_operator(result.cloud.points, method=diag.get("method", "spcl"),
@@ -497,45 +609,64 @@ def match_features(a: FeatureSet, b: FeatureSet, *, scales: Scales = "both",
                            score=score[order], distance=d[order])
 
 
-def partial_distance(partial: FeatureSet, full: FeatureSet, *, scales: Scales = "small",
+def partial_distance(partial: FeatureSet, full: FeatureSet, *,
+                     method: PartialMethod = "registration", scales: Scales = "small",
                      times: np.ndarray | None = None, normalize: LocalNormalization = "local",
                      trim: float = 0.75) -> float:
     """Directed distance from a (possibly partial) scan to a complete model.
 
-    The mean, over the partial's features, of the distance to the nearest
-    feature of the full model, after dropping the worst ``1 - trim`` fraction
-    (the features the cut itself creates near the scan's boundary match
-    nothing on the complete model).  Small when the partial is a piece of the
-    full shape; not symmetric.
+    ``method="registration"`` (default): the residual of :func:`register`, the
+    trimmed point-to-plane distance of the scan to the model under the best
+    rigid pose that the HKS features propose (in units of the scan's sampling
+    size).  Measured on 8 families of engineering parts, 20-40 % cut away: the
+    right part ranked first for 0.84-0.97 of the scans (see bench/matching.py).
+
+    ``method="descriptor"``: the mean, over the partial's features, of the
+    distance to the nearest feature of the full model, after dropping the worst
+    ``1 - trim`` fraction (the features the cut itself creates near the scan's
+    boundary match nothing on the complete model).  Pose-free and cheap, but
+    measured at 0.34 on the same benchmark; use it to shortlist.
+
+    Both are small when the partial is a piece of the full shape; not symmetric.
 
     Parameters
     ----------
     partial, full : FeatureSet
+    method : {"registration", "descriptor"}
     scales : {"small", "spectral", "both"}
-        ``"small"`` (default): only the exact small-time HKS, which a piece
-        shares with the whole; the spectral scales of a partial scan see its
-        missing part.
+        Descriptor method only.  ``"small"`` (default): only the exact
+        small-time HKS, which a piece shares with the whole; the spectral scales
+        of a partial scan see its missing part.
     times : ndarray, optional
         Spectral times; defaults to :func:`common_times`.
     normalize : {"local", "heat_trace"}
     trim : float
-        Fraction of the partial's features kept, in (0, 1].
+        Fraction of the partial's features kept, in (0, 1] (descriptor method).
 
     Returns
     -------
     float
-        ``inf`` if either side has no features.
+        ``inf`` if either side has no features (or no pose was found).
     """
+    if method == "registration":
+        return register(partial, full).residual
+    if method != "descriptor":
+        raise HKSError(f"unknown method {method!r}; use registration or descriptor",
+                       method=method)
     if not 0 < trim <= 1:
         raise HKSError("trim must be in (0, 1]", trim=trim)
     if len(partial) == 0 or len(full) == 0:
         return math.inf
     D = descriptor_distances(*pair_descriptors(partial, full, scales=scales,
                                                normalize=normalize, times=times))
+    D[partial.sign[:, None] != full.sign[None, :]] = np.inf
     inner = ~partial.near_boundary
     if inner.any():  # features on the cut describe the cut; if all are, use them anyway
         D = D[inner]
     best = np.sort(D.min(axis=1))
+    best = best[np.isfinite(best)]
+    if best.size == 0:
+        return math.inf
     keep = max(1, math.ceil(trim * best.shape[0]))
     return float(best[:keep].mean())
 
@@ -543,7 +674,276 @@ def partial_distance(partial: FeatureSet, full: FeatureSet, *, scales: Scales = 
 def feature_distance(a: FeatureSet, b: FeatureSet, *, scales: Scales = "both",
                      times: np.ndarray | None = None, normalize: LocalNormalization = "local",
                      trim: float = 0.75) -> float:
-    """Symmetric version of :func:`partial_distance`: the larger of both directions."""
+    """Symmetric descriptor distance: the larger of both directions of
+    :func:`partial_distance` with ``method="descriptor"``."""
     t = common_times(a, b) if times is None else times
-    return max(partial_distance(a, b, scales=scales, times=t, normalize=normalize, trim=trim),
-               partial_distance(b, a, scales=scales, times=t, normalize=normalize, trim=trim))
+    return max(partial_distance(a, b, method="descriptor", scales=scales, times=t,
+                                normalize=normalize, trim=trim),
+               partial_distance(b, a, method="descriptor", scales=scales, times=t,
+                                normalize=normalize, trim=trim))
+
+
+# --- rigid verification of partial matches ------------------------------------------
+#
+# Descriptor distances alone did not separate the parts: measured on 8 families of
+# engineering parts with 20-40 % cut away (bench/matching.py), the directed
+# feature distance ranked the right part first for 0.34 of the scans (small-time
+# HKS), 0.47 (small + spectral); dense small-time descriptors at 160-384 sample
+# points did no better (0.28-0.37), nor did their distributions (<= 0.50).  The
+# HKS is intrinsic, so straight sharp edges are invisible to it, and at the
+# scales a cut leaves intact its per-point noise (~0.05 in log units between two
+# samplings) is as large as the differences between parts.  What a partial scan
+# does share exactly with its complete model is its *shape*: the HKS gives
+# candidate correspondences, triples of them that preserve distances give rigid
+# poses (RANSAC over triangles), and the pose under which the scan's points lie
+# on the model's surface (trimmed point-to-plane ICP) decides.  A wrong part has
+# no pose that makes a 60-80 % piece of another part lie on it.
+
+REGISTRATION_KEEP = 0.8  # fraction of the scan's points scored (the rest: noise, the cut)
+REGISTRATION_SOURCE = 384  # scan points used by ICP (a farthest-point prefix)
+MAX_TRIANGLES = 4000
+
+
+@dataclass(frozen=True)
+class Registration:
+    """The rigid pose under which a (partial) scan best lies on a model, and its quality.
+
+    Attributes
+    ----------
+    rotation : ndarray of shape (3, 3)
+    translation : ndarray of shape (3,)
+        ``x_model = rotation @ x_scan + translation`` (analysed-cloud frames).
+    residual : float
+        Trimmed RMS point-to-plane distance of the scan's sample to the model's,
+        over the best REGISTRATION_KEEP of the points, in units of the scan's
+        sampling size (``inf`` when no pose was found).  Near 0.3-0.5 for the
+        right part with 0.3 % noise; several units for a wrong one.
+    overlap : float
+        Fraction of the scan's sample within two model sample spacings of the
+        model after alignment.
+    inliers : int
+        Scan features whose candidate match the pose confirms.
+    correspondences : Correspondences
+        Feature pairs (scan point index, model point index) within the matching
+        tolerance after alignment, scored ``exp(-(d / tol)^2)``.
+    """
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    residual: float
+    overlap: float
+    inliers: int
+    correspondences: Correspondences
+
+
+def _kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Batched least-squares rigid maps ``R a + t ~ b`` of point sets (h, k, 3)."""
+    ca, cb = A.mean(axis=1, keepdims=True), B.mean(axis=1, keepdims=True)
+    Hm = np.einsum("hki,hkj->hij", A - ca, B - cb)
+    U, _, Vt = np.linalg.svd(Hm)
+    V = np.swapaxes(Vt, 1, 2)
+    det = np.linalg.det(V @ np.swapaxes(U, 1, 2))
+    D = np.broadcast_to(np.eye(3), Hm.shape).copy()
+    D[:, 2, 2] = np.sign(det)
+    R = V @ D @ np.swapaxes(U, 1, 2)
+    t = cb[:, 0] - np.einsum("hij,hj->hi", R, ca[:, 0])
+    return R, t
+
+
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    th = float(np.linalg.norm(w))
+    if th < 1e-15:
+        return np.eye(3)
+    k = w / th
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(th) * K + (1.0 - math.cos(th)) * (K @ K)
+
+
+def _normals(points: np.ndarray, tree: cKDTree, k: int = 12) -> np.ndarray:
+    k = min(k, points.shape[0] - 1)
+    _, nb = tree.query(points, k=k + 1)
+    Q = points[nb] - points[nb].mean(axis=1, keepdims=True)
+    return np.linalg.eigh(np.einsum("nki,nkj->nij", Q, Q))[1][:, :, 0]
+
+
+def _icp(src: np.ndarray, dst: np.ndarray, tree: cKDTree, normals: np.ndarray,
+         R: np.ndarray, t: np.ndarray, gate: float, iterations: int
+         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Trimmed point-to-plane ICP; returns the pose and the final per-point errors.
+
+    Each step keeps the REGISTRATION_KEEP closest pairs, linearises the rotation
+    and solves the 6x6 normal equations; it stops when a step moves the points
+    by less than 1e-4 of ``gate``.  A point farther than ``gate`` from every
+    model point counts ``gate``.
+    """
+    extent = float(np.linalg.norm(np.ptp(src, axis=0))) if src.shape[0] else 1.0
+    keep = max(6, int(REGISTRATION_KEEP * src.shape[0]))
+    for _ in range(iterations):
+        X = src @ R.T + t
+        d, j = tree.query(X)
+        o = np.argsort(d, kind="stable")[:keep]
+        n, q, x = normals[j[o]], dst[j[o]], X[o]
+        J = np.hstack([np.cross(x, n), n])
+        r = np.einsum("ij,ij->i", n, q - x)
+        step = np.linalg.lstsq(J.T @ J + 1e-12 * np.eye(6), J.T @ r, rcond=None)[0]
+        dR = _rodrigues(step[:3])
+        R, t = dR @ R, dR @ t + step[3:]
+        if float(np.linalg.norm(step[:3])) * extent + float(np.linalg.norm(step[3:])) \
+                < 1e-4 * gate:
+            break
+    X = src @ R.T + t
+    d, j = tree.query(X)
+    err = np.where(d <= gate, np.abs(np.einsum("ij,ij->i", normals[j], X - dst[j])), gate)
+    return R, t, err
+
+
+def register(partial: FeatureSet, full: FeatureSet, *, candidates: int = 5,
+             tolerance: float = 4.0, hypotheses: int = 8, iterations: int = 30
+             ) -> Registration:
+    """Rigidly align a (partial) scan to a complete model through its HKS features.
+
+    1. Candidate matches: each scan feature away from the scan boundary (all of
+       them when fewer than 3 are) with its ``candidates`` nearest model features
+       of the same sign in small-time HKS descriptor space.
+    2. Poses: every triangle of candidate matches whose three pairwise distances
+       agree within ``tolerance`` spacings (and is not degenerate) gives a rigid
+       pose (Kabsch); poses are ranked by how many scan features they confirm.
+    3. The ``hypotheses`` best poses are refined by trimmed point-to-plane ICP of
+       the scan's sample onto the model's; the lowest residual wins.
+
+    Parameters
+    ----------
+    partial, full : FeatureSet
+        Made by :func:`feature_set` (they need their ``sample``).
+    candidates : int
+    tolerance : float
+        Feature localisation tolerance in units of the larger of the two clouds'
+        spacings.
+    hypotheses : int
+    iterations : int
+        ICP steps per pose.
+
+    Returns
+    -------
+    Registration
+        ``residual = inf`` when no consistent triangle exists (fewer than three
+        features, or none that agree).
+    """
+    none = Registration(np.eye(3), np.zeros(3), math.inf, 0.0, 0, _no_correspondences())
+    if len(partial) < 3 or len(full) < 3 or partial.sample.shape[0] < 6 or \
+            full.sample.shape[0] < 6:
+        return none
+    A, B = pair_descriptors(partial, full, scales="small")
+    D = descriptor_distances(A, B)
+    D[partial.sign[:, None] != full.sign[None, :]] = np.inf
+    # every scan feature proposes candidates, those on the cut too: a real feature
+    # near the cut keeps its position even where its descriptor is perturbed, and
+    # the spurious ones the cut creates only add triangles that the ICP residual
+    # rejects (using only features away from the cut left too few on 5 of 32 scans)
+    rows = np.arange(len(partial))
+    kk = min(int(candidates), len(full))
+    order = np.argsort(D[rows], axis=1, kind="stable")[:, :kk]
+    ci = np.repeat(rows, kk)
+    cj = order.ravel()
+    ok = np.isfinite(D[ci, cj])
+    ci, cj = ci[ok], cj[ok]
+    # best descriptor matches first, so that the triangle cap keeps the likeliest
+    first = np.argsort(D[ci, cj], kind="stable")
+    ci, cj = ci[first], cj[first]
+    spacing = max(_finite(partial.spacing, partial.sample_spacing),
+                  _finite(full.spacing, full.sample_spacing))
+    tol = float(tolerance) * spacing
+    pa, pb = partial.xyz[ci], full.xyz[cj]
+    da = np.linalg.norm(pa[:, None] - pa[None], axis=2)
+    db = np.linalg.norm(pb[:, None] - pb[None], axis=2)
+    cons = ((np.abs(da - db) < tol) & (ci[:, None] != ci[None]) & (cj[:, None] != cj[None])
+            & (da > 2.0 * tol))
+    tri = _triangles(cons, pa, 2.0 * tol * tol)
+    if tri.shape[0] == 0:
+        return none
+    R, t = _kabsch(pa[tri], pb[tri])
+    X = np.einsum("hij,nj->hni", R, pa) + t[:, None]
+    hit = np.linalg.norm(X - pb[None], axis=2) < tol
+    score = np.array([np.unique(ci[h]).size for h in hit])
+    best = np.argsort(-score, kind="stable")[:max(int(hypotheses), 1)]
+    src = partial.sample[:REGISTRATION_SOURCE]
+    dst = full.sample
+    tree = cKDTree(dst)
+    normals = _normals(dst, tree)
+    gate = 2.0 * full.sample_spacing
+    # coarse to fine: every pose a few steps on a third of the points, the two best
+    # to convergence on all of them (the same ranking at a quarter of the cost)
+    coarse = []
+    for h in best.tolist():
+        Rh, th, err = _icp(src[:REGISTRATION_SOURCE // 3], dst, tree, normals, R[h], t[h],
+                           gate, max(iterations // 4, 1))
+        coarse.append((_trimmed_rms(err), h, Rh, th))
+    coarse.sort(key=lambda c: (c[0], c[1]))
+    found: tuple[float, np.ndarray, np.ndarray, np.ndarray, int] | None = None
+    for _, h, Rh, th in coarse[:2]:
+        Rh, th, err = _icp(src, dst, tree, normals, Rh, th, gate, iterations)
+        res = _trimmed_rms(err)
+        if found is None or res < found[0]:
+            found = (res, Rh, th, err, int(score[h]))
+    assert found is not None
+    res, Rb, tb, err, n_in = found
+    unit = _finite(partial.sample_spacing, spacing)
+    # correspondences: each scan feature with its nearest same-sign model feature
+    Xf = partial.xyz @ Rb.T + tb
+    dd = np.linalg.norm(Xf[:, None] - full.xyz[None], axis=2)
+    dd[partial.sign[:, None] != full.sign[None, :]] = np.inf
+    j = np.argmin(dd, axis=1)
+    d = dd[np.arange(len(partial)), j]
+    m = d < tol
+    sc = np.exp(-((d[m] / tol) ** 2))
+    o = np.lexsort((partial.points[m], -sc))
+    corr = Correspondences(a_index=partial.points[m][o], b_index=full.points[j[m]][o],
+                           score=sc[o], distance=d[m][o])
+    return Registration(rotation=Rb, translation=tb, residual=res / unit,
+                        overlap=float(np.mean(err < gate)), inliers=n_in, correspondences=corr)
+
+
+def _trimmed_rms(err: np.ndarray) -> float:
+    kept = np.sort(err)[:max(1, int(REGISTRATION_KEEP * err.shape[0]))]
+    return float(np.sqrt(np.mean(kept ** 2)))
+
+
+def _finite(x: float, fallback: float) -> float:
+    return float(x) if math.isfinite(x) and x > 0 else float(fallback)
+
+
+def _no_correspondences() -> Correspondences:
+    empty = np.zeros(0, dtype=np.int64)
+    return Correspondences(empty, empty.copy(), np.zeros(0), np.zeros(0))
+
+
+def _triangles(cons: np.ndarray, pts: np.ndarray, min_area2: float) -> np.ndarray:
+    """Triangles ``u < v < w`` of a consistency graph, first by ``u``, at most MAX_TRIANGLES.
+
+    Degenerate ones (twice the area squared below ``min_area2``, e.g. three
+    features on one line of a shaft) give no stable rotation and are skipped.
+    """
+    out: list[np.ndarray] = []
+    total = 0
+    n = cons.shape[0]
+    upper = np.triu(cons, 1)
+    for u in range(n):
+        nb = np.flatnonzero(upper[u])
+        if nb.size < 2:
+            continue
+        sub = np.triu(cons[np.ix_(nb, nb)], 1)
+        vi, wi = np.nonzero(sub)
+        if vi.size == 0:
+            continue
+        tri = np.column_stack([np.full(vi.size, u), nb[vi], nb[wi]])
+        e1 = pts[tri[:, 1]] - pts[tri[:, 0]]
+        e2 = pts[tri[:, 2]] - pts[tri[:, 0]]
+        area2 = np.einsum("ij,ij->i", np.cross(e1, e2), np.cross(e1, e2))
+        tri = tri[area2 > min_area2 ** 2]
+        out.append(tri)
+        total += tri.shape[0]
+        if total >= MAX_TRIANGLES:
+            break
+    if not out:
+        return np.zeros((0, 3), dtype=np.int64)
+    return np.concatenate(out)[:MAX_TRIANGLES]
