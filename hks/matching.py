@@ -32,8 +32,9 @@ Normalisation of the local descriptor (``normalize``):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Literal
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields, replace
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from scipy import sparse, special
@@ -62,6 +63,9 @@ LocalNormalization = Literal["local", "heat_trace"]
 Scales = Literal["small", "spectral", "both"]
 Extrema = Literal["both", "max"]
 PartialMethod = Literal["registration", "descriptor"]
+
+FEATURE_SET_VERSION = 2
+_SCALAR_FIELDS = ("area", "sample_spacing", "spacing")
 
 # farthest-point sample stored per cloud for the rigid verification of partial
 # matches: 1024 points (24 kB) resolve parts of 5-20k points to ~2 spacings
@@ -102,6 +106,8 @@ class FeatureSet:
     sample : ndarray of shape (s, 3)
         A farthest-point sample of the cloud (its shape, for the rigid
         verification of :func:`register`; ``s <= SAMPLE_POINTS``).
+    sample_index : ndarray of shape (s,), int64
+        Point indices of the sample.
     sample_spacing : float
         ``sqrt(area / s)``.
     spacing : float
@@ -121,6 +127,7 @@ class FeatureSet:
     near_boundary: np.ndarray
     sign: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     sample: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    sample_index: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     sample_spacing: float = math.nan
     spacing: float = math.nan
 
@@ -130,6 +137,39 @@ class FeatureSet:
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
+
+    def subset(self, rows: np.ndarray) -> FeatureSet:
+        """The features at ``rows`` (indices or a boolean mask); the sample is kept."""
+        r = np.arange(len(self))[np.asarray(rows)]
+        return replace(self, points=self.points[r], xyz=self.xyz[r],
+                       persistence=self.persistence[r], scale_range=self.scale_range[r],
+                       rows=self.rows[r], small_t=self.small_t[r],
+                       near_boundary=self.near_boundary[r], sign=self.sign[r])
+
+    def as_arrays(self) -> dict[str, np.ndarray]:
+        """Every field as an array (what the worker stores, e.g. in one ``.npz``)."""
+        out = {f.name: np.asarray(getattr(self, f.name)) for f in fields(self)}
+        out["version"] = np.asarray(FEATURE_SET_VERSION)
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> FeatureSet:
+        """Inverse of :meth:`as_arrays`.
+
+        Raises
+        ------
+        HKSError
+            Arrays written by another version.
+        """
+        version = int(np.asarray(arrays.get("version", -1)))
+        if version != FEATURE_SET_VERSION:
+            raise HKSError(f"feature set version {version}, this library reads "
+                           f"{FEATURE_SET_VERSION}", version=version)
+        kw: dict[str, Any] = {}
+        for f in fields(cls):
+            v = np.asarray(arrays[f.name])
+            kw[f.name] = float(v) if f.name in _SCALAR_FIELDS else v.copy()
+        return cls(**kw)
 
     @property
     def t_resolved(self) -> float:
@@ -421,12 +461,14 @@ def feature_set(eigenvalues: np.ndarray, eigenvectors: np.ndarray, mass: np.ndar
                                                     return_length=True)
         near = np.asarray(counts) >= 3
     n_s = SAMPLE_POINTS if sample_points is None else int(sample_points)
-    sample = pts[farthest_point_sample(pts, n_s)]
+    sample_index = farthest_point_sample(pts, n_s)
+    sample = pts[sample_index]
     return FeatureSet(points=idx, xyz=pts[idx], persistence=np.asarray(pers, dtype=np.float64),
                       scale_range=np.asarray(ranges, dtype=np.float64).reshape(-1, 2),
                       rows=phi[idx].copy(), eigenvalues=lam.copy(), area=area,
                       small_t_exponents=expo, small_t=small, near_boundary=near,
                       sign=np.asarray(sign, dtype=np.int64), sample=sample,
+                      sample_index=sample_index,
                       sample_spacing=math.sqrt(area / max(sample.shape[0], 1)),
                       spacing=math.sqrt(area / max(pts.shape[0], 1)))
 
@@ -947,3 +989,63 @@ def _triangles(cons: np.ndarray, pts: np.ndarray, min_area2: float) -> np.ndarra
     if not out:
         return np.zeros((0, 3), dtype=np.int64)
     return np.concatenate(out)[:MAX_TRIANGLES]
+
+
+def rank_partial(partial: FeatureSet, library: Sequence[FeatureSet], *,
+                 shortlist: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Rank complete models for a (partial) scan, best first (``similar?mode=partial``).
+
+    Parameters
+    ----------
+    partial : FeatureSet
+    library : sequence of FeatureSet
+    shortlist : int, optional
+        Register only against the ``shortlist`` models nearest by the pose-free
+        descriptor distance (the others follow, ranked by it, with distance
+        ``inf``); default all.  Registration costs ~50-100 ms a pair.
+
+    Returns
+    -------
+    order : ndarray of shape (m,), int64
+        Library indices, nearest first (ties by index).
+    distances : ndarray of shape (m,)
+        :func:`partial_distance` (registration residual) in that order.
+    """
+    m = len(library)
+    d = np.full(m, np.inf)
+    todo = np.arange(m)
+    if shortlist is not None and shortlist < m:
+        pre = np.array([partial_distance(partial, f, method="descriptor") for f in library])
+        todo = np.lexsort((np.arange(m), pre))[:max(int(shortlist), 0)]
+    for i in todo.tolist():
+        d[i] = register(partial, library[i]).residual
+    order = np.lexsort((np.arange(m), d)).astype(np.int64)
+    return order, d[order]
+
+
+def sample_correspondences(partial: FeatureSet, full: FeatureSet, registration: Registration,
+                           *, max_distance: float | None = None) -> Correspondences:
+    """Dense correspondences of a registration: each scan sample point and its model point.
+
+    The scan's farthest-point sample is moved by the registration's pose and
+    paired with the nearest point of the model's sample; pairs farther apart
+    than ``max_distance`` (default two model sample spacings) are dropped.
+
+    Returns
+    -------
+    Correspondences
+        Point indices of both clouds, scored ``exp(-(d / max_distance)^2)``,
+        best first.
+    """
+    if not math.isfinite(registration.residual) or partial.sample.shape[0] == 0 \
+            or full.sample.shape[0] == 0:
+        return _no_correspondences()
+    gate = 2.0 * full.sample_spacing if max_distance is None else float(max_distance)
+    X = partial.sample @ registration.rotation.T + registration.translation
+    d, j = cKDTree(full.sample).query(X)
+    m = d <= gate
+    sc = np.exp(-((d[m] / gate) ** 2))
+    a = partial.sample_index[m]
+    o = np.lexsort((a, -sc))
+    return Correspondences(a_index=a[o], b_index=full.sample_index[j[m]][o], score=sc[o],
+                           distance=d[m][o])
