@@ -59,7 +59,7 @@ services:
       REDIS_URL: redis://redis:6379/0
       DATA_DIR: /data
       WORKER_THREADS: ${WORKER_THREADS:-1}
-      WORKER_MEMORY_LIMIT_MB: ${WORKER_MEMORY_LIMIT_MB:-8192}
+      WORKER_MEMORY_LIMIT_MB: ${WORKER_MEMORY_LIMIT_MB:-12288}
     volumes:
       - artifacts:/data
     depends_on:

@@ -28,8 +28,10 @@ class WorkerSettings(CommonSettings):
         description="A job whose worker sent no heartbeat for monitor + slack seconds is "
         "abandoned (retried or failed by another worker).",
     )
+    # 12 GiB: the scale target (docs/performance.md) — a 10^6-point analysis peaks
+    # at ~5.5 GB resident, and address space runs ahead of resident memory
     WORKER_MEMORY_LIMIT_MB: int = Field(
-        default=8192,
+        default=12288,
         ge=0,
         description="Address space one job may add (RLIMIT_AS in the work-horse; 0: no cap).",
     )
