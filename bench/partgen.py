@@ -123,7 +123,8 @@ class Prism(Solid):
     def _tri(self) -> tuple[np.ndarray, np.ndarray]:
         p = self.polygon
         a, b, c = p[0], p[1:-1], p[2:]
-        areas = 0.5 * np.abs((b[:, 0] - a[0]) * (c[:, 1] - a[1]) - (b[:, 1] - a[1]) * (c[:, 0] - a[0]))
+        areas = 0.5 * np.abs((b[:, 0] - a[0]) * (c[:, 1] - a[1])
+                             - (b[:, 1] - a[1]) * (c[:, 0] - a[0]))
         return areas, np.stack([np.broadcast_to(a, b.shape), b, c], axis=1)
 
     def area(self) -> float:
@@ -309,8 +310,8 @@ def gear(j: Callable[[float], float]) -> Node:
         a = 2 * math.pi * k / n_teeth
         c, s = math.cos(a), math.sin(a)
         Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
-        parts.append(Box(R=Rz, t=np.array([(R + tooth_h / 2 - 0.02) * c, (R + tooth_h / 2 - 0.02) * s,
-                                            T / 2]),
+        r_mid = R + tooth_h / 2 - 0.02
+        parts.append(Box(R=Rz, t=np.array([r_mid * c, r_mid * s, T / 2]),
                          half=np.array([tooth_h / 2 + 0.02, tooth_w / 2, T / 2])))
     return Difference(Union(parts), _cyl(rb, -1, 2))
 

@@ -1,20 +1,29 @@
-"""Local descriptors at persistent maxima, correspondences and partial matching.
+"""Local descriptors at persistent extrema, correspondences and partial matching.
 
 In the spirit of Dey, Li, Luo, Wang, Wang & Wang (2010), "Persistent heat
 signature for pose-oblivious matching of incomplete models": the feature
-points of a cloud are the maxima of its HKS that are persistent (0-dim
+points of a cloud are the extrema of its HKS that are persistent (0-dim
 persistence of superlevel sets, :mod:`hks.persistence`) and that persist over
-a range of scales; each is described by its multi-scale HKS.  A partial scan
-keeps the features of the part it shows, so the *directed* distance from its
-features to their nearest features on the complete model is small when the
-scan is a piece of that model, whatever the rest of the model looks like.
+a range of scales; each is described by its multi-scale HKS.  Maxima are the
+convex corners; minima (concave corners, the rims of holes and bores) are kept
+too, since the HKS, being intrinsic, does not see straight sharp edges at all.
 
-What the worker stores per cloud is a :class:`FeatureSet`: the feature points
-and the rows of the eigenvector matrix at them (``m x k``, a few kB).  From
-that, the HKS of the features at *any* time is one small matrix product, so a
-pair of clouds is compared on a time grid common to both (the smallest time
-resolved by both spectra up to the larger of the two smallest non-zero
-eigenvalues' times) without touching the per-point arrays.
+Partial matching (:func:`partial_distance`, :func:`register`) uses the HKS to
+*propose* correspondences and the shape to *verify* them: triangles of
+candidate matches that preserve distances give rigid poses, and the pose under
+which the scan's points lie on the model (trimmed point-to-plane ICP) scores the
+pair.  A piece of a part lies exactly on that part and on no other, whatever
+the cut; descriptor distances alone ranked the right part first for only about
+a third of the scans of bench/matching.py (see the comment above
+:data:`REGISTRATION_KEEP`).
+
+What the worker stores per cloud is a :class:`FeatureSet` (:meth:`FeatureSet.as_arrays`):
+the feature points, the rows of the eigenvector matrix at them (``m x k``, a
+few kB), their exact small-time HKS, and a farthest-point sample of the cloud
+(SAMPLE_POINTS points, ~32 kB) for the verification.  From the rows the HKS of
+the features at *any* spectral time is one small matrix product, so a pair of
+clouds is compared on a time grid common to both without touching the
+per-point arrays.
 
 Normalisation of the local descriptor (``normalize``):
 

@@ -544,41 +544,42 @@ def track_maxima(signature: np.ndarray, graph: np.ndarray | sparse.spmatrix, *,
 #
 # A maximum found on the graph is a *sample*: on a cube of edge 2 with 10k random
 # points and noise sigma = 0.02, the nearest sample to some corner is more than
-# 0.06 away in most draws, so no sample-level answer can be within 3 % of the edge
-# reliably.  The refined position combines two estimates whose errors are
-# independent (measured on that cube, 10 seeds, worst of the 8 corners per seed;
-# see bench/matching.py):
+# 0.06 away in most draws, so no sample-level answer is within 3 % of the edge
+# reliably (the graph maxima's worst corner: 0.076 on average over 10 seeds, 0.101
+# at most; bench/matching.py).  The refined position combines two estimates whose
+# errors are independent:
 #
-# 1. *HKS peak fit* ``c_h``: least squares of ``h = a + b.x + g |x|^2`` (an isotropic
-#    paraboloid in 3-D, whose apex is ``-b / 2g``) over the raw HKS of the basin's
-#    points within FIT_RADIUS spacings.  At large t the peak is extremely flat (the
-#    cube's HKS changes by 0.2 % within 0.4 of a corner) and the discrete
-#    Laplacian's sampling noise perturbs it smoothly, so the field's own maximum
-#    is off the corner by ~0.02-0.05: worst corner 0.036 on average, 0.047 at most.
+# 1. *HKS peak fit* ``c_h``: least squares of a quadratic peak over the raw HKS of
+#    the basin's points within FIT_RADIUS spacings, its apex (see _peak_fit for
+#    the isotropic / anisotropic choice).  At large t the peak is extremely flat
+#    (the cube's HKS changes by 0.2 % within 0.4 of a corner) and the discrete
+#    Laplacian's sampling noise perturbs it smoothly, so the field's own maximum is
+#    off the corner by ~0.02-0.05: worst corner 0.037 on average, 0.049 at most.
 #    Graph smoothing before the fit made it worse (0.05-0.08: the averaging
-#    windows are lopsided near a corner); small-time exact HKS was far noisier.
-#    Euclidean distance is the right radius: on a cube's faces the geodesic
-#    distance to the corner is the Euclidean one.
+#    windows are lopsided near a corner); the exact small-time HKS was far noisier.
 # 2. *Feature snap* ``x_q``: the point minimising the quadric error
-#    ``sum_i w_i (n_i . (x - p_i))^2`` of the tangent planes of the basin's
-#    points within SNAP_RADIUS spacings of ``c_h`` (the vertex placement of dual
+#    ``sum_i w_i (n_i . (x - p_i))^2`` of the tangent planes of the basin's points
+#    within SNAP_RADIUS spacings of ``c_h`` (the vertex placement of dual
 #    contouring, Ju et al. 2002, and of Kobbelt et al.'s extended marching cubes,
-#    which is exact at sharp corners and edges).  PCA normals of the flatter half
-#    of the points (the others straddle an edge and their planes chamfer it),
-#    Cauchy-reweighted by their plane residual.  The eigenvectors of
-#    ``sum w n n^T`` say what the geometry pins: three at a corner, two across an
-#    edge, one (the normal) on a smooth patch; directions with an eigenvalue below
-#    SNAP_RANK_RATIO of the largest are left to the HKS fit.  Alone: 0.028 mean,
-#    0.036 max.
+#    exact at sharp corners and edges).  PCA normals of the flatter half of the
+#    points (the others straddle an edge and their planes chamfer it), Cauchy
+#    reweighted by their plane residual.  The eigenvectors of ``sum w n n^T`` say
+#    what the geometry pins: three at a corner, two across an edge; it counts as
+#    sharp only if SHARP_QUANTILE of the planes pass within SHARP_RESIDUAL noise
+#    levels of ``x_q`` (on a smooth cap -- a large fillet, an ellipsoid's tip --
+#    they do not, and ``x_q`` is off the surface, near the centre of curvature or
+#    the virtual sharp corner).  Alone: 0.028 mean, 0.036 max on the cube.
 #
-# The position is ``c_h`` in the directions only the HKS resolves and the mean of
-# ``c_h`` and ``x_q`` in those the geometry pins as well (on a smooth patch the
-# normal component comes from ``x_q`` alone: the paraboloid does not resolve it):
-# 0.023 mean, 0.027 max.  A snap that moves more than FIT_RADIUS spacings from
-# ``c_h`` or lands far from every sample (the virtual sharp corner of a large
-# fillet, the centre of a small sphere) loses its weakest direction until it is
-# consistent; with none left the position is ``c_h``, and with a failed fit too
-# (a basin of a few points), the sample itself.
+# Sharp: the mean of ``c_h`` and ``x_q`` in the pinned directions, ``c_h`` along an
+# edge: worst corner 0.025 on average, 0.031 at most (10 seeds, all 80 corners
+# classified "corner").  Smooth: ``c_h`` moved along the normal onto a quadratic
+# fit of the surface (the peak fit does not resolve the normal direction): the
+# tips of an ellipsoid 2 x 1 x 1 to 0.01 (samples 0.015, the fit alone 0.05), the
+# rounded corners of a box with fillet radius 0.5 to 0.03 (samples 0.045).
+# Limitation: at 1 % noise a fillet of radius below ~5 spacings passes for a sharp
+# corner, and the position lies between the rounded tip and the virtual corner
+# (fillet 0.25 = 5 spacings: 0.08 from the tip, samples 0.04).  With too few
+# points to fit (a basin of a few points) the position is the sample.
 
 FIT_RADIUS = 6.0
 SNAP_RADIUS = 10.0
@@ -612,8 +613,10 @@ def _peak_fit(X: np.ndarray, h: np.ndarray, x0: np.ndarray, radius: float
     the worst error (0.087 against 0.047), while along the short edge of a plate
     (2 x 2 x 0.3) the field is a ridge, the isotropic apex slid 0.15 along it and
     the full fit's stayed within 0.011.  Directions of weak curvature (below
-    ISOTROPY_RATIO / 4 of the strongest) are not moved along.  ``None`` when
-    the fit is not a peak or its apex leaves the ball.
+    ISOTROPY_RATIO of the strongest) are not moved along: along them the apex
+    is ill-determined (stepping along curvatures down to a quarter of that let a
+    noisy corner's apex jump 0.19).  ``None`` when the fit is not a peak or its
+    apex leaves the ball.
     """
     d = (X - x0) / radius
     sd = float(h.std())
@@ -636,7 +639,7 @@ def _peak_fit(X: np.ndarray, h: np.ndarray, x0: np.ndarray, radius: float
         c = -ci[1:4] / (2.0 * ci[4])
     else:
         b = co[1:4]
-        strong = q < 0.25 * ISOTROPY_RATIO * q[0]
+        strong = q < ISOTROPY_RATIO * q[0]
         c = E[:, strong] @ (-(E[:, strong].T @ b) / (2.0 * q[strong]))
     if not float(np.linalg.norm(c)) <= 1.0:
         return None
@@ -947,8 +950,8 @@ def scale_of(times: np.ndarray, *, scale: int | None = None, t: float | None = N
 def maxima_of(result: AnalysisResult, *, scale: int | None = None, t: float | None = None,
               kind: MaximaKind = "persistent", min_persistence: float | None = None,
               relative: bool = False, limit: int | None = None, cut: Cut = "threshold",
-              smoothing_steps: int = 1, refine: bool = True, track: bool = True,
-              track_min_persistence: float = 0.02) -> Maxima:
+              smoothing_steps: int = 1, refine: bool = True, snap: bool = True,
+              track: bool = True, track_min_persistence: float = 0.02) -> Maxima:
     """Maxima of the HKS of an analysed cloud at one scale (what ``GET .../maxima`` serves).
 
     Parameters
@@ -970,6 +973,9 @@ def maxima_of(result: AnalysisResult, *, scale: int | None = None, t: float | No
     refine : bool
         Sub-sample positions (:func:`refine_maxima`, about 3 ms a maximum);
         ``False`` reports the samples.
+    snap : bool
+        Fuse the HKS peak fit with the geometry (see :func:`refine_maxima`);
+        ``False``: the peak fit alone.
     track : bool
         Give each maximum its scale range by tracking over :data:`TRACK_SCALES`
         scales (about 0.3 s at 10k points).
@@ -999,19 +1005,20 @@ def maxima_of(result: AnalysisResult, *, scale: int | None = None, t: float | No
             kept = kept.top(int(limit))
     idx = kept.maxima
     pos = result.cloud.points[idx].copy()
-    snap = np.full(idx.shape[0], -1, dtype=np.int64)
+    how = np.full(idx.shape[0], -1, dtype=np.int64)
     if refine and idx.size:
         finite = kept.persistence[np.isfinite(kept.persistence)]
         tau = float(finite.min()) if finite.size else np.inf
         tau = max(tau, np.finfo(np.float64).tiny) if kind == "persistent" else np.inf
         roots, _, _ = merge_sweep(field, g, tau=tau)
-        pos, snap = refine_maxima(result.cloud.points, raw, idx, labels=roots, mass=mass)
+        pos, how = refine_maxima(result.cloud.points, raw, idx, labels=roots, mass=mass,
+                                 snap=snap)
     ranges = np.full((idx.shape[0], 2), np.nan)
     if track and idx.size:
         ranges = _scale_ranges(result, g, idx, col, steps, mass, track_min_persistence)
     rng = dg.value_range if dg.value_range > 0 else 1.0
     return Maxima(point_index=idx, position=pos, value=raw[idx], persistence=kept.persistence,
-                  relative_persistence=kept.persistence / rng, scale_range=ranges, snap=snap,
+                  relative_persistence=kept.persistence / rng, scale_range=ranges, snap=how,
                   scale=col, time=float(result.times[col]))
 
 
