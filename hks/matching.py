@@ -877,8 +877,9 @@ def register(partial: FeatureSet, full: FeatureSet, *, candidates: int = 5,
     Returns
     -------
     Registration
-        ``residual = inf`` when no consistent triangle exists (fewer than three
-        features, or none that agree).
+        ``residual = inf`` with fewer than three features on either side.  When
+        no triangle agrees (features too few or too coarse), ICP starts from the
+        four principal-axes alignments instead.
     """
     none = Registration(np.eye(3), np.zeros(3), math.inf, 0.0, 0, _no_correspondences())
     if len(partial) < 3 or len(full) < 3 or partial.sample.shape[0] < 6 or \
@@ -910,12 +911,14 @@ def register(partial: FeatureSet, full: FeatureSet, *, candidates: int = 5,
     cons = ((np.abs(da - db) < tol) & (ci[:, None] != ci[None]) & (cj[:, None] != cj[None])
             & (da > 2.0 * tol))
     tri = _triangles(cons, pa, 2.0 * tol * tol)
-    if tri.shape[0] == 0:
-        return none
-    R, t = _kabsch(pa[tri], pb[tri])
-    X = np.einsum("hij,nj->hni", R, pa) + t[:, None]
-    hit = np.linalg.norm(X - pb[None], axis=2) < tol
-    score = np.array([np.unique(ci[h]).size for h in hit])
+    if tri.shape[0]:
+        R, t = _kabsch(pa[tri], pb[tri])
+        X = np.einsum("hij,nj->hni", R, pa) + t[:, None]
+        hit = np.linalg.norm(X - pb[None], axis=2) < tol
+        score = np.array([np.unique(ci[h]).size for h in hit])
+    else:  # too few or too coarse features (a sphere of 300 points): principal axes
+        R, t = _principal_poses(partial.sample, full.sample)
+        score = np.zeros(R.shape[0], dtype=np.int64)
     best = np.argsort(-score, kind="stable")[:max(int(hypotheses), 1)]
     src = partial.sample[:REGISTRATION_SOURCE]
     dst = full.sample
@@ -952,6 +955,25 @@ def register(partial: FeatureSet, full: FeatureSet, *, candidates: int = 5,
                            score=sc[o], distance=d[m][o])
     return Registration(rotation=Rb, translation=tb, residual=res / unit,
                         overlap=float(np.mean(err < gate)), inliers=n_in, correspondences=corr)
+
+
+def _principal_poses(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The 4 proper rotations aligning the principal axes of two point sets, centroids
+    matched: starting poses when no feature triangle agrees (exact for complete
+    copies, a rough start for a partial scan)."""
+    def frame(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c = P.mean(axis=0)
+        return c, np.linalg.eigh((P - c).T @ (P - c))[1]
+
+    cs, Fs = frame(src)
+    cd, Fd = frame(dst)
+    Rs, ts = [], []
+    for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+        S = np.diag([sx, sy, sx * sy * np.linalg.det(Fd) * np.linalg.det(Fs)])
+        R = Fd @ S @ Fs.T
+        Rs.append(R)
+        ts.append(cd - R @ cs)
+    return np.asarray(Rs), np.asarray(ts)
 
 
 def _trimmed_rms(err: np.ndarray) -> float:

@@ -103,8 +103,11 @@ def test_plane_cut_part_matches_its_model(library, seed):
     assert min(d, key=d.__getitem__) == "L"
     print(f"cut L seed {seed}: residual {d['L']:.2f}, margin {margin(d, 'L'):.2f}")
     assert margin(d, "L") > 3.0  # measured 8.4 and 11.0 (residual 0.08)
-    order, dist = rank_partial(f, [full for _, full in library.values()])
+    fulls = [full for _, full in library.values()]
+    order, dist = rank_partial(f, fulls)
     assert list(library)[order[0]] == "L" and np.all(np.diff(dist) >= 0)
+    _, sd = rank_partial(f, fulls, shortlist=3)
+    assert np.count_nonzero(np.isfinite(sd)) == 3 and np.all(np.diff(sd[:3]) >= 0)
 
 
 def test_partial_correspondences_on_a_cropped_copy(library):
@@ -174,6 +177,15 @@ def test_feature_set_round_trip_and_invariants(library):
     assert register(f, g).residual < 1e-6  # a cloud lies on itself
     with pytest.raises(HKSError):
         partial_distance(f, g, method="nope")  # type: ignore[arg-type]
+
+
+def test_coarse_clouds_still_register():
+    # 300 points on a sphere: features too coarse for any triangle to agree
+    p = shapes.sphere(300, seed=1)
+    coarse = AnalysisParams(n_eigenpairs=20)
+    f = features_of(analyze_points(p, coarse))
+    g = features_of(analyze_points(p @ shapes.random_rotation(2).T, coarse))
+    assert register(f, g).residual < 0.1
 
 
 def test_farthest_point_sample_is_pose_free():
