@@ -6,6 +6,7 @@ import json
 import logging
 import subprocess
 import sys
+import time
 from typing import Any
 
 import pytest
@@ -120,7 +121,7 @@ def test_global_bound(env: Env, workers: object) -> None:
     from jobs import keys
     from service.admission import Admission
 
-    now = Admission(
+    adm = Admission(
         env.redis,
         keys.QUEUE,
         max_active=0,
@@ -128,8 +129,14 @@ def test_global_bound(env: Env, workers: object) -> None:
         retry_after_s=1,
         dedup=False,
         dedup_ttl_s=60,
-    ).active()
-    s = Settings(REDIS_URL=env.redis_url, DATA_DIR=env.data_dir, MAX_ACTIVE_JOBS=now + 1)
+    )
+    # the session's workers may still be draining other tests' jobs: a job that
+    # ends between r1 and r2 would free a slot, so start from an idle queue
+    deadline = time.monotonic() + 180
+    while adm.active() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert adm.active() == 0
+    s = Settings(REDIS_URL=env.redis_url, DATA_DIR=env.data_dir, MAX_ACTIVE_JOBS=1)
     with TestClient(create_app(s)) as c:
         r1 = _post(c, ply_bytes(shapes.sphere(4000, seed=301)))
         assert r1.status_code == 202
