@@ -21,6 +21,13 @@ each vertex attaches to its highest processed neighbour's cluster, and two
 clusters that meet merge if the younger's prominence so far is below ``tau``.
 ``tau = inf`` gives the full persistence diagram; a finite ``tau`` gives the
 segmentation of :mod:`hks.segmentation`.
+
+:func:`maxima_of` is what the service's ``GET .../maxima`` reports: for one scale
+of an analysed cloud, each maximum's sample (``point_index``), its sub-sample
+``position`` (:func:`refine_maxima`: an HKS peak fit fused with the sharp
+features of the surface; a cube's corners to 0.031 of an edge of 2 at 1 % noise,
+against 0.101 for the samples), its persistence and the scale range over which
+it persists (:func:`track_maxima`).
 """
 
 from __future__ import annotations
