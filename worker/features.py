@@ -68,12 +68,11 @@ REFINE_MIN_RELATIVE = 0.01
 #: relative persistence a maximum needs at a scale to be tracked there
 TRACK_MIN_RELATIVE = 0.02
 SMOOTHING_STEPS = 1
-#: above this many points the feature set for partial matching is not computed:
-#: the core's ``features_of`` (exact small-time HKS by heat diffusion) took 2 s at
-#: 1e4 points, 29 s at 4e4 and 1-3 min at 1e5 on the 2-core machine, against ~1 s,
-#: 5 s and 10 s for everything else here.  Such clouds answer 409 to partial
-#: matching; raise this once the core's small-time signature is cheaper.
-FEATURE_SET_MAX_POINTS = 25_000
+#: above this many points the feature set for partial matching is not computed
+#: (such clouds answer 409 to partial matching): the core's ``features_of``, with
+#: its Chebyshev small-time HKS, takes ~1 s at 1e4 points, 5 s at 4e4 and 20 s at
+#: 1e5 on the 2-core machine (it was 1-3 min at 1e5 with expm_multiply).
+FEATURE_SET_MAX_POINTS = 120_000
 
 PERSISTENT_DTYPE = np.dtype(
     [

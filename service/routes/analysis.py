@@ -52,7 +52,13 @@ from hks.descriptors import (
 )
 from hks.embedding import embed, knn_predict
 from hks.errors import HKSError
-from hks.matching import FeatureSet, match_features, partial_distance
+from hks.matching import (
+    FeatureSet,
+    match_features,
+    rank_partial,
+    register,
+    sample_correspondences,
+)
 from hks.persistence import SNAP_KINDS, largest_gap_count, scale_of
 from hks.segmentation import segment
 from jobs import library
@@ -146,6 +152,9 @@ def get_labels(cloud_id: str, state: State) -> CloudLabels:
 
 # --- the library cache --------------------------------------------------------------
 
+
+# models registered for a partial query (the rest are ranked by descriptor distance)
+PARTIAL_SHORTLIST = 16
 
 @dataclass
 class Snapshot:
@@ -531,7 +540,9 @@ def get_similar(
 
     ``global``: the stored global descriptors (one matrix product over the cached
     library).  ``partial``: the directed partial-matching distance from this
-    cloud's features to each library cloud's (for a partial scan; ~0.2 ms a cloud).
+    cloud's features: the library is shortlisted by the pose-free feature-descriptor
+    distance, and the ``PARTIAL_SHORTLIST`` nearest are registered rigidly (~50-100 ms
+    each); the distance is the registration residual.
     """
     lib = get_library(request)
     snap = lib.snapshot(state)
@@ -543,17 +554,20 @@ def get_similar(
         if cloud_id not in snap.index:
             ready_cloud(state, cloud_id)
         q = lib.features(state.store, cloud_id)
-        scored: list[tuple[float, int]] = []
+        cand: list[int] = []
+        feats: list[FeatureSet] = []
         for j, cid in enumerate(snap.ids):
             if cid == cloud_id:
                 continue
             try:
-                d = partial_distance(q, lib.features(state.store, cid))
+                feats.append(lib.features(state.store, cid))
             except ResultUnavailable:
                 continue
-            scored.append((d, j))
-        scored.sort()
-        ranked = [(j, d) for d, j in scored[:limit]]
+            cand.append(j)
+        # registration costs ~50-100 ms a pair: only the PARTIAL_SHORTLIST models
+        # nearest by the pose-free descriptor distance are registered
+        order, dist = rank_partial(q, feats, shortlist=PARTIAL_SHORTLIST)
+        ranked = [(cand[int(o)], float(d)) for o, d in zip(order, dist, strict=True)][:limit]
     n_lib = len(snap.ids) - (1 if cloud_id in snap.index else 0)
     return Similar(
         query=cloud_id,
@@ -606,9 +620,9 @@ def post_similarity(body: SimilarityRequest, request: Request, state: State) -> 
     """Distance of two clouds and correspondences between their feature points.
 
     ``global``: the descriptor distance, correspondences on all scales.
-    ``partial``: ``a`` is a partial scan of ``b``: the directed distance from
-    ``a``'s features to ``b``'s on the small (local) scales, and their
-    correspondences on those scales.
+    ``partial``: ``a`` is a partial scan of ``b``: the residual of the rigid pose
+    under which ``a`` lies on ``b`` (found through HKS feature matches), and the
+    dense point pairs of that pose.
     """
     lib = get_library(request)
     ra, rb = ready_cloud(state, body.a), ready_cloud(state, body.b)
@@ -620,9 +634,11 @@ def post_similarity(body: SimilarityRequest, request: Request, state: State) -> 
         distance: float | None = descriptor_distance(da, db, scale_invariant=body.scale_invariant)
         corr = match_features(fa, fb, scales="both")
     else:
-        d = partial_distance(fa, fb)
-        distance = d if math.isfinite(d) else None
-        corr = match_features(fa, fb, scales="small")
+        # the pose under which the scan a lies on b: its residual is the distance,
+        # and its dense sample pairs are the correspondences
+        reg = register(fa, fb)
+        distance = reg.residual if math.isfinite(reg.residual) else None
+        corr = sample_correspondences(fa, fb, reg)
     return Similarity(
         a=body.a,
         b=body.b,
