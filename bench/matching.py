@@ -61,25 +61,35 @@ def features(points: np.ndarray) -> FeatureSet:
 
 
 def library() -> dict[str, FeatureSet]:
-    return {f: features(sample_part(part(f, 0), N_POINTS, seed=100 + i, noise=0.003,
-                                    density_ratio=2.0))
-            for i, f in enumerate(FAMILIES)}
+    return {
+        f: features(sample_part(part(f, 0), N_POINTS, seed=100 + i, noise=0.003, density_ratio=2.0))
+        for i, f in enumerate(FAMILIES)
+    }
 
 
-def scans(instance: int, noise: float, cuts: list[tuple[str, Callable[..., np.ndarray]]]
-          ) -> list[tuple[str, str, FeatureSet]]:
+def scans(
+    instance: int, noise: float, cuts: list[tuple[str, Callable[..., np.ndarray]]]
+) -> list[tuple[str, str, FeatureSet]]:
     out = []
     for i, f in enumerate(FAMILIES):
         for j, (name, cut) in enumerate(cuts):
             # sample more so that the scan keeps about N_POINTS
-            full = sample_part(part(f, instance), int(N_POINTS / 0.7), seed=200 + 10 * i + j,
-                               noise=noise, density_ratio=2.0)
+            full = sample_part(
+                part(f, instance),
+                int(N_POINTS / 0.7),
+                seed=200 + 10 * i + j,
+                noise=noise,
+                density_ratio=2.0,
+            )
             out.append((f, name, features(cut(full, 300 + j))))
     return out
 
 
-def evaluate(dist: Callable[[FeatureSet, FeatureSet], float], lib: dict[str, FeatureSet],
-             queries: list[tuple[str, str, FeatureSet]]) -> tuple[float, float, float]:
+def evaluate(
+    dist: Callable[[FeatureSet, FeatureSet], float],
+    lib: dict[str, FeatureSet],
+    queries: list[tuple[str, str, FeatureSet]],
+) -> tuple[float, float, float]:
     """Top-1 accuracy, mean and worst margin."""
     hits, margins = 0, []
     for fam, _, q in queries:
@@ -97,8 +107,10 @@ def maxima_only(f: FeatureSet) -> FeatureSet:
 
 
 METHODS: list[tuple[str, Callable[[FeatureSet, FeatureSet], float]]] = [
-    ("descriptor (max)", lambda q, f: partial_distance(maxima_only(q), maxima_only(f),
-                                                       method="descriptor")),
+    (
+        "descriptor (max)",
+        lambda q, f: partial_distance(maxima_only(q), maxima_only(f), method="descriptor"),
+    ),
     ("descriptor", lambda q, f: partial_distance(q, f, method="descriptor")),
     ("registration", lambda q, f: partial_distance(q, f, method="registration")),
 ]
@@ -108,13 +120,16 @@ def partial_table(quick: bool) -> None:
     cuts = CUTS[::2] if quick else CUTS
     t0 = time.perf_counter()
     lib = library()
-    print(f"library: 8 parts, {time.perf_counter() - t0:.0f} s "
-          f"(features per part: {', '.join(f'{k} {len(v)}' for k, v in lib.items())})")
+    print(
+        f"library: 8 parts, {time.perf_counter() - t0:.0f} s "
+        f"(features per part: {', '.join(f'{k} {len(v)}' for k, v in lib.items())})"
+    )
     conditions = [("same part", 0, 0.003), ("other instance", 1, 0.003), ("noise 1 %", 0, 0.01)]
     if quick:
         conditions = conditions[:2]
-    print(f"\n{'condition':<16}{'method':<19}{'top-1':>7}{'mean margin':>13}{'worst':>8}"
-          f"{'s/pair':>8}")
+    print(
+        f"\n{'condition':<16}{'method':<19}{'top-1':>7}{'mean margin':>13}{'worst':>8}{'s/pair':>8}"
+    )
     for cname, inst, noise in conditions:
         t0 = time.perf_counter()
         qs = scans(inst, noise, cuts)
@@ -123,14 +138,14 @@ def partial_table(quick: bool) -> None:
             t0 = time.perf_counter()
             acc, mean_m, worst = evaluate(dist, lib, qs)
             per_pair = (time.perf_counter() - t0) / (len(qs) * len(lib))
-            print(f"{cname:<16}{mname:<19}{acc:>7.3f}{mean_m:>13.2f}{worst:>8.2f}"
-                  f"{per_pair:>8.3f}")
+            print(f"{cname:<16}{mname:<19}{acc:>7.3f}{mean_m:>13.2f}{worst:>8.2f}{per_pair:>8.3f}")
         print(f"{'':<16}({len(qs)} scans, analysis + features {t_feat:.0f} s)")
 
 
 def cube_table(seeds: range) -> None:
-    print(f"\n{'seed':>4}{'sample':>9}{'HKS fit':>9}{'refined':>9}{'9th/8th pers.':>15}"
-          f"{'kinds':>8}")
+    print(
+        f"\n{'seed':>4}{'sample':>9}{'HKS fit':>9}{'refined':>9}{'9th/8th pers.':>15}{'kinds':>8}"
+    )
     worst_all = []
     for s in seeds:
         rng = np.random.default_rng(s)
@@ -149,8 +164,10 @@ def cube_table(seeds: range) -> None:
         print(f"{s:>4}{row[0]:>9.3f}{row[1]:>9.3f}{row[2]:>9.3f}{ratio:>15.4f}{kinds:>10}")
     w = np.array(worst_all)
     print(f"{'max':>4}{w[:, 0].max():>9.3f}{w[:, 1].max():>9.3f}{w[:, 2].max():>9.3f}")
-    print(f"{'mean':>4}{w[:, 0].mean():>9.3f}{w[:, 1].mean():>9.3f}{w[:, 2].mean():>9.3f}"
-          "   (bound 0.060; kinds: c = corner)")
+    print(
+        f"{'mean':>4}{w[:, 0].mean():>9.3f}{w[:, 1].mean():>9.3f}{w[:, 2].mean():>9.3f}"
+        "   (bound 0.060; kinds: c = corner)"
+    )
 
 
 def _maxima(res: AnalysisResult, refine: bool, snap: bool) -> Maxima:
@@ -164,8 +181,10 @@ def main() -> None:
     t0 = time.perf_counter()
     print("Partial matching: 8 engineering-part families (bench/partgen.py)")
     partial_table(args.quick)
-    print("\nCube of edge 2, 10k points, noise 0.02: worst corner error of the 8 most "
-          "persistent large-t maxima")
+    print(
+        "\nCube of edge 2, 10k points, noise 0.02: worst corner error of the 8 most "
+        "persistent large-t maxima"
+    )
     cube_table(range(5) if args.quick else range(10))
     print(f"\ntotal {time.perf_counter() - t0:.0f} s")
 

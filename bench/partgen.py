@@ -25,8 +25,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-FAMILIES = ("l_bracket", "flange", "stepped_shaft", "hex_nut", "slotted_plate", "pipe_elbow",
-            "gear", "box_union")
+FAMILIES = (
+    "l_bracket",
+    "flange",
+    "stepped_shaft",
+    "hex_nut",
+    "slotted_plate",
+    "pipe_elbow",
+    "gear",
+    "box_union",
+)
 
 
 def _rot_to(axis: np.ndarray) -> np.ndarray:
@@ -96,7 +104,7 @@ class Cylinder(Solid):
     z1: float = 1.0
 
     def area(self) -> float:
-        return 2 * math.pi * self.radius * (self.z1 - self.z0) + 2 * math.pi * self.radius ** 2
+        return 2 * math.pi * self.radius * (self.z1 - self.z0) + 2 * math.pi * self.radius**2
 
     def _sample_local(self, n: int, rng: np.random.Generator) -> np.ndarray:
         r, h = self.radius, self.z1 - self.z0
@@ -108,8 +116,11 @@ class Cylinder(Solid):
         return np.column_stack([rr * np.cos(th), rr * np.sin(th), z])
 
     def _inside_local(self, x: np.ndarray) -> np.ndarray:
-        return ((x[:, 0] ** 2 + x[:, 1] ** 2 < self.radius ** 2) & (x[:, 2] > self.z0)
-                & (x[:, 2] < self.z1))
+        return (
+            (x[:, 0] ** 2 + x[:, 1] ** 2 < self.radius**2)
+            & (x[:, 2] > self.z0)
+            & (x[:, 2] < self.z1)
+        )
 
 
 @dataclass
@@ -123,8 +134,9 @@ class Prism(Solid):
     def _tri(self) -> tuple[np.ndarray, np.ndarray]:
         p = self.polygon
         a, b, c = p[0], p[1:-1], p[2:]
-        areas = 0.5 * np.abs((b[:, 0] - a[0]) * (c[:, 1] - a[1])
-                             - (b[:, 1] - a[1]) * (c[:, 0] - a[0]))
+        areas = 0.5 * np.abs(
+            (b[:, 0] - a[0]) * (c[:, 1] - a[1]) - (b[:, 1] - a[1]) * (c[:, 0] - a[0])
+        )
         return areas, np.stack([np.broadcast_to(a, b.shape), b, c], axis=1)
 
     def area(self) -> float:
@@ -174,7 +186,7 @@ class TorusSector(Solid):
     sweep: float = math.pi / 2
 
     def area(self) -> float:
-        return 4 * math.pi ** 2 * self.major * self.minor * self.sweep / (2 * math.pi)
+        return 4 * math.pi**2 * self.major * self.minor * self.sweep / (2 * math.pi)
 
     def _sample_local(self, n: int, rng: np.random.Generator) -> np.ndarray:
         R, r = self.major, self.minor
@@ -194,8 +206,11 @@ class TorusSector(Solid):
     def _inside_local(self, x: np.ndarray) -> np.ndarray:
         phi = np.arctan2(x[:, 1], x[:, 0])
         rho = np.hypot(x[:, 0], x[:, 1])
-        return (phi > 0) & (phi < self.sweep) & ((rho - self.major) ** 2 + x[:, 2] ** 2
-                                                 < self.minor ** 2)
+        return (
+            (phi > 0)
+            & (phi < self.sweep)
+            & ((rho - self.major) ** 2 + x[:, 2] ** 2 < self.minor**2)
+        )
 
 
 @dataclass
@@ -236,10 +251,12 @@ class Difference:
 Node = Solid | Union | Difference
 
 
-def _cyl(radius: float, z0: float, z1: float, *, axis=(0.0, 0.0, 1.0), at=(0.0, 0.0, 0.0)
-         ) -> Cylinder:
-    return Cylinder(R=_rot_to(np.asarray(axis)), t=np.asarray(at, dtype=np.float64),
-                    radius=radius, z0=z0, z1=z1)
+def _cyl(
+    radius: float, z0: float, z1: float, *, axis=(0.0, 0.0, 1.0), at=(0.0, 0.0, 0.0)
+) -> Cylinder:
+    return Cylinder(
+        R=_rot_to(np.asarray(axis)), t=np.asarray(at, dtype=np.float64), radius=radius, z0=z0, z1=z1
+    )
 
 
 def _box(half, at=(0.0, 0.0, 0.0)) -> Box:
@@ -269,8 +286,9 @@ def flange(j: Callable[[float], float]) -> Node:
 def stepped_shaft(j: Callable[[float], float]) -> Node:
     r1, r2, r3 = j(0.45), j(0.33), j(0.22)
     l1, l2, l3 = j(0.8), j(0.9), j(0.7)
-    return Union([_cyl(r1, 0, l1), _cyl(r2, l1 - 0.01, l1 + l2),
-                  _cyl(r3, l1 + l2 - 0.01, l1 + l2 + l3)])
+    return Union(
+        [_cyl(r1, 0, l1), _cyl(r2, l1 - 0.01, l1 + l2), _cyl(r3, l1 + l2 - 0.01, l1 + l2 + l3)]
+    )
 
 
 def hex_nut(j: Callable[[float], float]) -> Node:
@@ -283,21 +301,33 @@ def slotted_plate(j: Callable[[float], float]) -> Node:
     L, W, T = j(2.2), j(1.2), j(0.2)
     plate = _box((L / 2, W / 2, T / 2))
     s_len, s_r = j(0.8), j(0.15)
-    slot = Union([_box((s_len / 2, s_r, 1.0), at=(-0.3, 0, 0)),
-                  _cyl(s_r, -1, 1, at=(-0.3 - s_len / 2, 0, 0)),
-                  _cyl(s_r, -1, 1, at=(-0.3 + s_len / 2, 0, 0))])
+    slot = Union(
+        [
+            _box((s_len / 2, s_r, 1.0), at=(-0.3, 0, 0)),
+            _cyl(s_r, -1, 1, at=(-0.3 - s_len / 2, 0, 0)),
+            _cyl(s_r, -1, 1, at=(-0.3 + s_len / 2, 0, 0)),
+        ]
+    )
     hole = _cyl(j(0.18), -1, 1, at=(0.75, 0, 0))
     return Difference(plate, Union([slot, hole]))
 
 
 def pipe_elbow(j: Callable[[float], float]) -> Node:
     R, ro, ri, Ls = j(1.0), j(0.38), j(0.22), j(0.6)
-    out = Union([TorusSector(major=R, minor=ro),
-                 _cyl(ro, -Ls, 0.01, axis=(0, 1, 0), at=(R, 0, 0)),  # along -y from (R,0,0)
-                 _cyl(ro, -Ls, 0.01, axis=(1, 0, 0), at=(0, R, 0))])  # along -x from (0,R,0)
-    inner = Union([TorusSector(major=R, minor=ri, sweep=math.pi / 2),
-                   _cyl(ri, -Ls - 0.1, 0.02, axis=(0, 1, 0), at=(R, 0, 0)),
-                   _cyl(ri, -Ls - 0.1, 0.02, axis=(1, 0, 0), at=(0, R, 0))])
+    out = Union(
+        [
+            TorusSector(major=R, minor=ro),
+            _cyl(ro, -Ls, 0.01, axis=(0, 1, 0), at=(R, 0, 0)),  # along -y from (R,0,0)
+            _cyl(ro, -Ls, 0.01, axis=(1, 0, 0), at=(0, R, 0)),
+        ]
+    )  # along -x from (0,R,0)
+    inner = Union(
+        [
+            TorusSector(major=R, minor=ri, sweep=math.pi / 2),
+            _cyl(ri, -Ls - 0.1, 0.02, axis=(0, 1, 0), at=(R, 0, 0)),
+            _cyl(ri, -Ls - 0.1, 0.02, axis=(1, 0, 0), at=(0, R, 0)),
+        ]
+    )
     return Difference(out, inner)
 
 
@@ -311,8 +341,13 @@ def gear(j: Callable[[float], float]) -> Node:
         c, s = math.cos(a), math.sin(a)
         Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
         r_mid = R + tooth_h / 2 - 0.02
-        parts.append(Box(R=Rz, t=np.array([r_mid * c, r_mid * s, T / 2]),
-                         half=np.array([tooth_h / 2 + 0.02, tooth_w / 2, T / 2])))
+        parts.append(
+            Box(
+                R=Rz,
+                t=np.array([r_mid * c, r_mid * s, T / 2]),
+                half=np.array([tooth_h / 2 + 0.02, tooth_w / 2, T / 2]),
+            )
+        )
     return Difference(Union(parts), _cyl(rb, -1, 2))
 
 
@@ -325,9 +360,14 @@ def box_union(j: Callable[[float], float]) -> Node:
 
 
 BUILDERS: dict[str, Callable[[Callable[[float], float]], Node]] = {
-    "l_bracket": l_bracket, "flange": flange, "stepped_shaft": stepped_shaft,
-    "hex_nut": hex_nut, "slotted_plate": slotted_plate, "pipe_elbow": pipe_elbow,
-    "gear": gear, "box_union": box_union,
+    "l_bracket": l_bracket,
+    "flange": flange,
+    "stepped_shaft": stepped_shaft,
+    "hex_nut": hex_nut,
+    "slotted_plate": slotted_plate,
+    "pipe_elbow": pipe_elbow,
+    "gear": gear,
+    "box_union": box_union,
 }
 
 
@@ -344,8 +384,15 @@ def part(family: str, instance: int = 0, *, jitter: float = 0.08) -> Node:
     return BUILDERS[family](j)
 
 
-def sample_part(node: Node, n: int, *, seed: int = 0, noise: float = 0.0,
-                density_ratio: float = 1.0, pose: bool = True) -> np.ndarray:
+def sample_part(
+    node: Node,
+    n: int,
+    *,
+    seed: int = 0,
+    noise: float = 0.0,
+    density_ratio: float = 1.0,
+    pose: bool = True,
+) -> np.ndarray:
     """``n`` surface points of a part, uniform by area unless ``density_ratio > 1``.
 
     Parameters

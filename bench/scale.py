@@ -33,8 +33,9 @@ def run_pipeline(n: int) -> dict[str, float]:
     pts = shapes.sphere(n, seed=0)
     stamps: dict[str, float] = {}
     with measure() as m:
-        res = analyze_points(pts, AnalysisParams(),
-                             progress=lambda s, f: stamps.setdefault(s, time.perf_counter()))
+        res = analyze_points(
+            pts, AnalysisParams(), progress=lambda s, f: stamps.setdefault(s, time.perf_counter())
+        )
     end = time.perf_counter()
     order = ["cleaning", "laplacian", "eigensolve", "signature", "features"]
     seconds = {a: stamps[b] - stamps[a] for a, b in itertools.pairwise(order)}
@@ -49,22 +50,29 @@ def main() -> None:
     ap.add_argument("--robust-max", type=int, default=300000)
     args = ap.parse_args()
     run_pipeline(3000)  # compile numba kernels outside the timings
-    head = (f"{'N':>8} {'pipeline':<9} {'clean s':>8} {'laplace s':>9} {'eigen s':>8} "
-            f"{'hks s':>6} {'total s':>8} {'peak GB':>8} {'mean err':>9} {'max err':>8}")
+    head = (
+        f"{'N':>8} {'pipeline':<9} {'clean s':>8} {'laplace s':>9} {'eigen s':>8} "
+        f"{'hks s':>6} {'total s':>8} {'peak GB':>8} {'mean err':>9} {'max err':>8}"
+    )
     print(head)
     print("-" * len(head))
     for n in (int(s) for s in args.sizes.split(",")):
         r = run_pipeline(n)
-        print(f"{n:>8} {'spcl':<9} {r['cleaning']:>8.1f} {r['laplacian']:>9.1f} "
-              f"{r['eigensolve']:>8.1f} {r['signature']:>6.1f} {r['total']:>8.1f} "
-              f"{r['peak'] / 2**30:>8.2f} {100 * r['mean']:>8.3f}% {100 * r['max']:>7.3f}%",
-              flush=True)
+        print(
+            f"{n:>8} {'spcl':<9} {r['cleaning']:>8.1f} {r['laplacian']:>9.1f} "
+            f"{r['eigensolve']:>8.1f} {r['signature']:>6.1f} {r['total']:>8.1f} "
+            f"{r['peak'] / 2**30:>8.2f} {100 * r['mean']:>8.3f}% {100 * r['max']:>7.3f}%",
+            flush=True,
+        )
         gc.collect()
         if n <= args.robust_max:
             b = run_robust(shapes.sphere(n, seed=0), 100)
-            print(f"{n:>8} {'robust':<9} {'':>8} {b['build']:>9.1f} {b['eig']:>8.1f} "
-                  f"{b['hks']:>6.1f} {b['total']:>8.1f} {b['peak'] / 2**30:>8.2f} "
-                  f"{100 * b['mean']:>8.3f}% {100 * b['max']:>7.3f}%", flush=True)
+            print(
+                f"{n:>8} {'robust':<9} {'':>8} {b['build']:>9.1f} {b['eig']:>8.1f} "
+                f"{b['hks']:>6.1f} {b['total']:>8.1f} {b['peak'] / 2**30:>8.2f} "
+                f"{100 * b['mean']:>8.3f}% {100 * b['max']:>7.3f}%",
+                flush=True,
+            )
             gc.collect()
 
 

@@ -44,24 +44,37 @@ def run(n_workers: int, n_jobs: int, n_points: int) -> dict[str, float]:
             for i in range(n_jobs):
                 buf = io.BytesIO()
                 write_ply(buf, shapes.sphere(n_points, seed=1000 + i))
-                r = client.post("/v1/clouds", files={"file": ("s.ply", buf.getvalue())},
-                                data={"params": json.dumps({"n_eigenpairs": 50})})
+                r = client.post(
+                    "/v1/clouds",
+                    files={"file": ("s.ply", buf.getvalue())},
+                    data={"params": json.dumps({"n_eigenpairs": 50})},
+                )
                 r.raise_for_status()
                 ids.append(r.json()["job_id"])
             env = {**os.environ, "REDIS_URL": url, "DATA_DIR": str(tmp / "data")}
             t0 = time.perf_counter()
             with open(tmp / "worker.log", "wb") as log:
-                subprocess.run([sys.executable, "-m", "worker.main", "--workers",
-                                str(n_workers), "--burst"], cwd=REPO, env=env, stdout=log,
-                               stderr=subprocess.STDOUT, check=True, timeout=1800)
+                subprocess.run(
+                    [sys.executable, "-m", "worker.main", "--workers", str(n_workers), "--burst"],
+                    cwd=REPO,
+                    env=env,
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                    check=True,
+                    timeout=1800,
+                )
             seconds = time.perf_counter() - t0
             status = [client.get(f"/v1/jobs/{j}").json()["status"] for j in ids]
     finally:
         redis_proc.terminate()
         redis_proc.wait(timeout=30)
     ok = status.count("succeeded")
-    return {"seconds": seconds, "succeeded": ok, "failed": len(status) - ok,
-            "per_min": 60.0 * ok / seconds}
+    return {
+        "seconds": seconds,
+        "succeeded": ok,
+        "failed": len(status) - ok,
+        "per_min": 60.0 * ok / seconds,
+    }
 
 
 def main() -> None:
@@ -78,8 +91,11 @@ def main() -> None:
     for w in (int(x) for x in args.workers.split(",")):
         r = run(w, args.jobs, args.points)
         base = base or r["per_min"]
-        print(f"{w:>7} {r['seconds']:>8.1f} {r['per_min']:>9.1f} {r['per_min'] / base:>8.2f}x "
-              f"{r['failed']:>7}", flush=True)
+        print(
+            f"{w:>7} {r['seconds']:>8.1f} {r['per_min']:>9.1f} {r['per_min'] / base:>8.2f}x "
+            f"{r['failed']:>7}",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

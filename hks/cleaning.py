@@ -141,18 +141,23 @@ def clean_points(
     point even if its ends are further apart than the tolerance; at the default
     tolerance (a millionth of the spacing) that needs a million-point chain.
     """
-    _check_options(dedup_tolerance, outlier_neighbors, outlier_std_ratio, voxel_size,
-                   min_points, max_points)
+    _check_options(
+        dedup_tolerance, outlier_neighbors, outlier_std_ratio, voxel_size, min_points, max_points
+    )
     raw = _as_coordinates(points)
     n_input = raw.shape[0]
     if max_points is not None and n_input > max_points:
         raise InvalidCloudError(
             f"the cloud has {n_input} points; the limit is {max_points}",
-            n_points=n_input, max_points=max_points)
+            n_points=n_input,
+            max_points=max_points,
+        )
     if n_input == 0:
         raise TooFewPointsError(
             f"the cloud has no points; at least {min_points} are needed",
-            n_points=0, required=min_points)
+            n_points=0,
+            required=min_points,
+        )
     _check_finite(raw)
 
     centre = _bbox_centre(raw)
@@ -162,15 +167,15 @@ def clean_points(
 
     keep = _first_of_exact_duplicates(pts)
     if keep.size == 1 and n_input > 1:
-        raise DegenerateGeometryError(
-            f"all {n_input} points are identical", n_points=n_input)
+        raise DegenerateGeometryError(f"all {n_input} points are identical", n_points=n_input)
     if dedup_tolerance > 0 and keep.size > 1:
         keep = keep[_first_of_near_duplicates(pts[keep], dedup_tolerance)]
     n_duplicates = n_input - keep.size
     if keep.size == 1 and n_input > 1:
         raise DegenerateGeometryError(
             f"all {n_input} points are identical (within the de-duplication tolerance)",
-            n_points=n_input)
+            n_points=n_input,
+        )
 
     n_outliers = 0
     if remove_outliers and keep.size > 2:
@@ -188,14 +193,17 @@ def clean_points(
     if n_outliers:
         warnings.append(f"dropped {n_outliers} outlier points")
     if keep.size < n_before_voxel:
-        warnings.append(f"voxel downsampling at {voxel_size:g} kept {keep.size} of "
-                        f"{n_before_voxel} points")
+        warnings.append(
+            f"voxel downsampling at {voxel_size:g} kept {keep.size} of {n_before_voxel} points"
+        )
 
     if keep.size < min_points:
         raise TooFewPointsError(
             f"the cloud has {keep.size} points after cleaning (of {n_input} in the input); "
             f"at least {min_points} are needed",
-            n_points=int(keep.size), required=min_points)
+            n_points=int(keep.size),
+            required=min_points,
+        )
 
     kept = pts[keep]
     # re-centre on what survived; exact enough because kept is already small-valued
@@ -208,13 +216,25 @@ def clean_points(
     if precision:
         warnings.append(precision)
     keep = keep.astype(np.int64, copy=False)
-    return PointCloud(points=kept, input_index=keep, n_input=int(n_input), offset=offset,
-                      n_duplicates=int(n_duplicates), n_outliers=n_outliers,
-                      warnings=tuple(warnings))
+    return PointCloud(
+        points=kept,
+        input_index=keep,
+        n_input=int(n_input),
+        offset=offset,
+        n_duplicates=int(n_duplicates),
+        n_outliers=n_outliers,
+        warnings=tuple(warnings),
+    )
 
 
-def _check_options(dedup_tolerance: float, outlier_neighbors: int, outlier_std_ratio: float,
-                   voxel_size: float | None, min_points: int, max_points: int | None) -> None:
+def _check_options(
+    dedup_tolerance: float,
+    outlier_neighbors: int,
+    outlier_std_ratio: float,
+    voxel_size: float | None,
+    min_points: int,
+    max_points: int | None,
+) -> None:
     if not (math.isfinite(dedup_tolerance) and dedup_tolerance >= 0):
         raise ValueError(f"dedup_tolerance must be finite and >= 0, got {dedup_tolerance}")
     if outlier_neighbors < 1:
@@ -238,11 +258,13 @@ def _as_coordinates(points: np.ndarray) -> np.ndarray:
     if arr.dtype.kind not in "biuf":
         raise InvalidCloudError(
             f"the points must be real numbers, got an array of dtype {arr.dtype}",
-            dtype=str(arr.dtype))
+            dtype=str(arr.dtype),
+        )
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise InvalidCloudError(
             f"the points must be an array of shape (n, 3), got shape {arr.shape}",
-            shape=list(arr.shape))
+            shape=list(arr.shape),
+        )
     return np.array(arr, dtype=np.float64, order="C", copy=True)
 
 
@@ -254,7 +276,9 @@ def _check_finite(raw: np.ndarray) -> None:
         raise InvalidCloudError(
             f"{n_bad} of {raw.shape[0]} points have NaN or infinite coordinates "
             f"(the first is row {first})",
-            n_bad=n_bad, first_bad_row=first)
+            n_bad=n_bad,
+            first_bad_row=first,
+        )
 
 
 def _bbox_centre(pts: np.ndarray) -> np.ndarray:
@@ -274,12 +298,14 @@ def _check_extent(raw: np.ndarray, centre: np.ndarray) -> None:
         raise InvalidCloudError(
             f"the coordinates are too large (up to {biggest:.3g}): squared distances across "
             "the cloud overflow double precision; rescale the points",
-            max_abs_coordinate=biggest)
+            max_abs_coordinate=biggest,
+        )
     if diag2 < np.finfo(np.float64).tiny and np.any(half > 0):
         raise InvalidCloudError(
             f"the coordinates are too small: the cloud spans only {float(np.max(2 * half)):.3g} "
             "units, and squared distances underflow double precision; rescale the points",
-            extent=[float(v) for v in 2 * half])
+            extent=[float(v) for v in 2 * half],
+        )
 
 
 def _first_of_exact_duplicates(pts: np.ndarray) -> np.ndarray:
@@ -340,8 +366,9 @@ def _first_of_near_duplicates(pts: np.ndarray, tolerance: float) -> np.ndarray:
         pairs = pairs[d < tol]  # query_pairs is inclusive; "closer than" is strict
     if pairs.size == 0:
         return np.arange(m)
-    graph = sparse.coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])),
-                              shape=(m, m))
+    graph = sparse.coo_matrix(
+        (np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(m, m)
+    )
     _, label = csgraph.connected_components(graph, directed=False)
     # component labels are arbitrary, but each component's lowest position is not
     _, first = np.unique(label, return_index=True)
@@ -367,7 +394,8 @@ def _voxel_representatives(pts: np.ndarray, voxel_size: float) -> np.ndarray:
         raise InvalidCloudError(
             f"voxel_size {voxel_size:g} is too small for a cloud spanning "
             f"{float((pts.max(axis=0) - lo).max()):.3g} units",
-            voxel_size=voxel_size)
+            voxel_size=voxel_size,
+        )
     cell = np.floor((pts - lo) / voxel_size).astype(np.int64)
     idx = np.arange(m)
     order = np.lexsort((idx, cell[:, 2], cell[:, 1], cell[:, 0]))
@@ -392,8 +420,10 @@ def _precision_warning(offset: np.ndarray, pts: np.ndarray) -> str | None:
     far = float(np.max(np.abs(offset)))
     resolution = float(np.spacing(far))
     if size > 0 and resolution > 1e-8 * size:
-        return (f"the coordinates carry a large offset ({far:.3g}) for a part {size:.3g} "
-                f"across: the input can resolve only {resolution:.2g} units there")
+        return (
+            f"the coordinates carry a large offset ({far:.3g}) for a part {size:.3g} "
+            f"across: the input can resolve only {resolution:.2g} units there"
+        )
     return None
 
 
@@ -401,12 +431,15 @@ def _check_not_collinear(pts: np.ndarray) -> None:
     n = pts.shape[0]
     if n < 3:
         raise DegenerateGeometryError(
-            f"{n} point{'s' if n != 1 else ''} cannot sample a surface", n_points=n)
+            f"{n} point{'s' if n != 1 else ''} cannot sample a surface", n_points=n
+        )
     s = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
     if s[1] <= COLLINEAR_RTOL * s[0]:
         raise DegenerateGeometryError(
             f"the {n} points are collinear (they lie on one line, so they sample no surface)",
-            n_points=n, singular_values=[float(v) for v in s])
+            n_points=n,
+            singular_values=[float(v) for v in s],
+        )
 
 
 def representatives(raw_points: np.ndarray, cloud: PointCloud) -> np.ndarray:
@@ -431,7 +464,8 @@ def representatives(raw_points: np.ndarray, cloud: PointCloud) -> np.ndarray:
     raw = np.asarray(raw_points, dtype=np.float64)
     if raw.shape[0] != cloud.n_input:
         raise InvalidCloudError(
-            f"raw_points has {raw.shape[0]} rows; the cloud was cleaned from {cloud.n_input}")
+            f"raw_points has {raw.shape[0]} rows; the cloud was cleaned from {cloud.n_input}"
+        )
     rep = np.full(cloud.n_input, -1, dtype=np.int64)
     rep[cloud.input_index] = np.arange(cloud.points.shape[0], dtype=np.int64)
     missing = np.flatnonzero(rep < 0)

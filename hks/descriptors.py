@@ -143,15 +143,23 @@ class GlobalDescriptor:
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready (the worker stores this; :meth:`from_dict` reads it back)."""
-        return {"version": self.version, "params": asdict(self.params),
-                "spectrum": self.spectrum.tolist(), "hks": self.hks.tolist(),
-                "log_area": self.log_area}
+        return {
+            "version": self.version,
+            "params": asdict(self.params),
+            "spectrum": self.spectrum.tolist(),
+            "hks": self.hks.tolist(),
+            "log_area": self.log_area,
+        }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> GlobalDescriptor:
-        return cls(spectrum=np.asarray(d["spectrum"], dtype=np.float64),
-                   hks=np.asarray(d["hks"], dtype=np.float64), log_area=float(d["log_area"]),
-                   params=DescriptorParams(**d["params"]), version=int(d["version"]))
+        return cls(
+            spectrum=np.asarray(d["spectrum"], dtype=np.float64),
+            hks=np.asarray(d["hks"], dtype=np.float64),
+            log_area=float(d["log_area"]),
+            params=DescriptorParams(**d["params"]),
+            version=int(d["version"]),
+        )
 
 
 def weighted_quantiles(values: np.ndarray, weights: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -189,8 +197,13 @@ def weighted_quantiles(values: np.ndarray, weights: np.ndarray, q: np.ndarray) -
     return out[0] if one else out
 
 
-def global_descriptor(eigenvalues: np.ndarray, eigenvectors: np.ndarray, mass: np.ndarray, *,
-                      params: DescriptorParams | None = None) -> GlobalDescriptor:
+def global_descriptor(
+    eigenvalues: np.ndarray,
+    eigenvectors: np.ndarray,
+    mass: np.ndarray,
+    *,
+    params: DescriptorParams | None = None,
+) -> GlobalDescriptor:
     """The global descriptor of a cloud from its spectrum.
 
     Parameters
@@ -218,8 +231,9 @@ def global_descriptor(eigenvalues: np.ndarray, eigenvectors: np.ndarray, mass: n
     phi = np.asarray(eigenvectors, dtype=np.float64)
     m_arr = np.asarray(mass, dtype=np.float64)
     if phi.ndim != 2 or phi.shape != (m_arr.shape[0], lam.shape[0]):
-        raise HKSError("eigenvectors must have shape (n, k) matching mass (n,) and "
-                       "eigenvalues (k,)")
+        raise HKSError(
+            "eigenvectors must have shape (n, k) matching mass (n,) and eigenvalues (k,)"
+        )
     if np.any(~np.isfinite(lam)) or np.any(lam < 0):
         raise HKSError("eigenvalues must be finite and non-negative")
     area = float(m_arr.sum())
@@ -231,9 +245,11 @@ def global_descriptor(eigenvalues: np.ndarray, eigenvectors: np.ndarray, mass: n
         raise InsufficientSpectrumError(
             f"the descriptor needs {m} non-zero eigenvalues, the spectrum has "
             f"{lam.shape[0] - n_zero}; analyse with n_eigenpairs >= {m + max(n_zero, 1)}",
-            required=m, available=lam.shape[0] - n_zero)
+            required=m,
+            available=lam.shape[0] - n_zero,
+        )
     order = np.argsort(lam, kind="stable")
-    keep = order[:n_zero + m]  # the zero modes and the first m non-zero ones
+    keep = order[: n_zero + m]  # the zero modes and the first m non-zero ones
     lam_k, phi_k = lam[keep], phi[:, keep]
     i = np.arange(1, m + 1)
     spectrum = np.log(lam_k[n_zero:] * area / (4.0 * math.pi * i))
@@ -247,8 +263,9 @@ def global_descriptor(eigenvalues: np.ndarray, eigenvectors: np.ndarray, mass: n
     return GlobalDescriptor(spectrum=spectrum, hks=hks, log_area=math.log(area), params=p)
 
 
-def descriptor_of(result: AnalysisResult, *, params: DescriptorParams | None = None
-                  ) -> GlobalDescriptor:
+def descriptor_of(
+    result: AnalysisResult, *, params: DescriptorParams | None = None
+) -> GlobalDescriptor:
     """:func:`global_descriptor` of an :class:`hks.AnalysisResult`."""
     return global_descriptor(result.eigenvalues, result.eigenvectors, result.mass, params=params)
 
@@ -261,11 +278,14 @@ def _check_compatible(descs: Sequence[GlobalDescriptor]) -> None:
         if d.params != p0 or d.version != v0:
             raise IncompatibleDescriptorsError(
                 "descriptors made with different parameters or versions cannot be compared",
-                params=[asdict(p0), asdict(d.params)], versions=[v0, d.version])
+                params=[asdict(p0), asdict(d.params)],
+                versions=[v0, d.version],
+            )
 
 
-def descriptor_matrix(descriptors: Sequence[GlobalDescriptor], *,
-                      scale_invariant: bool = False) -> np.ndarray:
+def descriptor_matrix(
+    descriptors: Sequence[GlobalDescriptor], *, scale_invariant: bool = False
+) -> np.ndarray:
     """Stack descriptor vectors for fast ranking (what the service keeps in memory).
 
     Returns
@@ -278,8 +298,9 @@ def descriptor_matrix(descriptors: Sequence[GlobalDescriptor], *,
     return np.vstack([d.vector(scale_invariant=scale_invariant) for d in descriptors])
 
 
-def descriptor_distance(a: GlobalDescriptor, b: GlobalDescriptor, *,
-                        scale_invariant: bool = False) -> float:
+def descriptor_distance(
+    a: GlobalDescriptor, b: GlobalDescriptor, *, scale_invariant: bool = False
+) -> float:
     """Euclidean distance of the weighted descriptor vectors (symmetric, 0 on equal)."""
     _check_compatible([a, b])
     va = a.vector(scale_invariant=scale_invariant)
@@ -287,8 +308,9 @@ def descriptor_distance(a: GlobalDescriptor, b: GlobalDescriptor, *,
     return float(np.linalg.norm(va - vb))
 
 
-def rank_descriptors(query: np.ndarray, library: np.ndarray, *,
-                     limit: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def rank_descriptors(
+    query: np.ndarray, library: np.ndarray, *, limit: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Library rows nearest to a query vector, nearest first (ties by row).
 
     Parameters
@@ -307,10 +329,11 @@ def rank_descriptors(query: np.ndarray, library: np.ndarray, *,
     q = np.asarray(query, dtype=np.float64).ravel()
     L = np.asarray(library, dtype=np.float64)
     if L.ndim != 2 or (L.shape[0] and L.shape[1] != q.shape[0]):
-        raise IncompatibleDescriptorsError("the query and the library have different lengths",
-                                           query=q.shape, library=L.shape)
+        raise IncompatibleDescriptorsError(
+            "the query and the library have different lengths", query=q.shape, library=L.shape
+        )
     d = np.sqrt(np.maximum(((L - q[None, :]) ** 2).sum(axis=1), 0.0))
     order = np.lexsort((np.arange(d.shape[0]), d))
     if limit is not None:
-        order = order[:max(int(limit), 0)]
+        order = order[: max(int(limit), 0)]
     return order.astype(np.int64), d[order]

@@ -122,12 +122,19 @@ def isomap(distances: np.ndarray, *, n_components: int = 2, n_neighbors: int = 5
     -------
     coordinates : ndarray of shape (n, n_components)
     """
-    return classical_mds(geodesic_distances(distances, n_neighbors=n_neighbors),
-                         n_components=n_components)
+    return classical_mds(
+        geodesic_distances(distances, n_neighbors=n_neighbors), n_components=n_components
+    )
 
 
-def embed(data: np.ndarray, *, method: EmbeddingMethod = "mds", n_components: int = 2,
-          n_neighbors: int = 5, precomputed: bool = False) -> np.ndarray:
+def embed(
+    data: np.ndarray,
+    *,
+    method: EmbeddingMethod = "mds",
+    n_components: int = 2,
+    n_neighbors: int = 5,
+    precomputed: bool = False,
+) -> np.ndarray:
     """Embed a set of clouds for display and clustering.
 
     Parameters
@@ -175,8 +182,9 @@ class LabelPrediction:
     neighbors: np.ndarray
 
 
-def knn_predict(distances: np.ndarray, labels: Sequence[str | None], *, k: int = 5,
-                weighted: bool = True) -> LabelPrediction:
+def knn_predict(
+    distances: np.ndarray, labels: Sequence[str | None], *, k: int = 5, weighted: bool = True
+) -> LabelPrediction:
     """Predict a label from the labelled clouds nearest to a query.
 
     Parameters
@@ -224,5 +232,6 @@ def knn_predict(distances: np.ndarray, labels: Sequence[str | None], *, k: int =
         first.setdefault(lab, rank)
     best = min(votes, key=lambda lab: (-votes[lab], first[lab], lab))
     total = sum(votes.values())
-    return LabelPrediction(best, votes[best] / total if total > 0 else 0.0, votes,
-                           order.astype(np.int64))
+    return LabelPrediction(
+        best, votes[best] / total if total > 0 else 0.0, votes, order.astype(np.int64)
+    )

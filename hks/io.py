@@ -66,16 +66,37 @@ _FOREIGN_MAGIC: tuple[tuple[bytes, str], ...] = (
 )
 
 _PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
-_NUMPY_TO_PLY = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort",
-                 "i4": "int", "u4": "uint", "f4": "float", "f8": "double"}
+_NUMPY_TO_PLY = {
+    "i1": "char",
+    "u1": "uchar",
+    "i2": "short",
+    "u2": "ushort",
+    "i4": "int",
+    "u4": "uint",
+    "f4": "float",
+    "f8": "double",
+}
 
 
 # --------------------------------------------------------------------------- public API
+
 
 def sniff_format(head: bytes, filename: str | os.PathLike[str] | None = None) -> str:
     """Guess a point-cloud file's format from its first bytes.
@@ -115,25 +136,36 @@ def sniff_format(head: bytes, filename: str | os.PathLike[str] | None = None) ->
         return "e57"
     if head.startswith((b"\xff\xfe", b"\xfe\xff")):
         raise UnsupportedFormatError(
-            "the file is UTF-16 text; save it as UTF-8 or ASCII text", detected="utf-16")
+            "the file is UTF-16 text; save it as UTF-8 or ASCII text", detected="utf-16"
+        )
     for magic, what in _FOREIGN_MAGIC:
         if head.startswith(magic):
             raise UnsupportedFormatError(
                 f"the file looks like {what}, which is not a supported point-cloud format "
-                f"(supported: {', '.join(SUPPORTED_FORMATS)})", detected=what)
+                f"(supported: {', '.join(SUPPORTED_FORMATS)})",
+                detected=what,
+            )
     if ext in ("ply", "pcd", "npy", "las", "laz", "e57"):
-        expected = {"ply": "the line 'ply'", "pcd": "a PCD header",
-                    "npy": "the NumPy magic '\\x93NUMPY'", "las": "the signature 'LASF'",
-                    "laz": "the signature 'LASF'", "e57": "the signature 'ASTM-E57'"}[ext]
+        expected = {
+            "ply": "the line 'ply'",
+            "pcd": "a PCD header",
+            "npy": "the NumPy magic '\\x93NUMPY'",
+            "las": "the signature 'LASF'",
+            "laz": "the signature 'LASF'",
+            "e57": "the signature 'ASTM-E57'",
+        }[ext]
         kind = "binary data" if _is_binary(head) else "text"
         raise InvalidCloudError(
             f"the file is named .{ext} but is not a {ext.upper()} file: it does not start "
-            f"with {expected} (it starts with {kind}: {_preview(head)})", format=ext)
+            f"with {expected} (it starts with {kind}: {_preview(head)})",
+            format=ext,
+        )
     if _is_binary(head):
         raise UnsupportedFormatError(
             "the file contains binary data that is not a PLY, PCD or NPY point cloud "
             f"(it starts with {_preview(head)}); supported formats: "
-            f"{', '.join(SUPPORTED_FORMATS)}")
+            f"{', '.join(SUPPORTED_FORMATS)}"
+        )
     if ext in TEXT_FORMATS:
         return ext
     first = _first_content_line(head.decode("utf-8", errors="replace"))
@@ -141,7 +173,9 @@ def sniff_format(head: bytes, filename: str | os.PathLike[str] | None = None) ->
     if tokens and tokens[0] in ("v", "vn", "vt", "f", "o", "g", "mtllib", "usemtl"):
         raise UnsupportedFormatError(
             "the file looks like a Wavefront OBJ mesh, which is not a supported point-cloud "
-            f"format (supported: {', '.join(SUPPORTED_FORMATS)})", detected="obj")
+            f"format (supported: {', '.join(SUPPORTED_FORMATS)})",
+            detected="obj",
+        )
     if "," in first:
         return "csv"
     if len(tokens) == 1 and tokens[0].isdigit():
@@ -149,8 +183,12 @@ def sniff_format(head: bytes, filename: str | os.PathLike[str] | None = None) ->
     return "xyz"
 
 
-def load_points(path_or_file: str | os.PathLike[str] | BinaryIO, *, format: str | None = None,
-                max_points: int | None = None) -> np.ndarray:
+def load_points(
+    path_or_file: str | os.PathLike[str] | BinaryIO,
+    *,
+    format: str | None = None,
+    max_points: int | None = None,
+) -> np.ndarray:
     """Read the xyz coordinates of a point-cloud file, without cleaning.
 
     Parameters
@@ -175,14 +213,23 @@ def load_points(path_or_file: str | os.PathLike[str] | BinaryIO, *, format: str 
     return _load(path_or_file, format, max_points).points
 
 
-def load_file(path_or_file: str | os.PathLike[str] | BinaryIO, *, format: str | None = None,
-              max_points: int | None = None) -> LoadedPoints:
+def load_file(
+    path_or_file: str | os.PathLike[str] | BinaryIO,
+    *,
+    format: str | None = None,
+    max_points: int | None = None,
+) -> LoadedPoints:
     """Like :func:`load_points`, with the detected format and the reader's warnings."""
     return _load(path_or_file, format, max_points)
 
 
-def read_point_cloud(path: str | os.PathLike[str] | BinaryIO, *, format: str | None = None,
-                     max_points: int | None = None, **clean_kwargs: Any) -> PointCloud:
+def read_point_cloud(
+    path: str | os.PathLike[str] | BinaryIO,
+    *,
+    format: str | None = None,
+    max_points: int | None = None,
+    **clean_kwargs: Any,
+) -> PointCloud:
     """Read and clean a point-cloud file.
 
     Parameters
@@ -204,13 +251,19 @@ def read_point_cloud(path: str | os.PathLike[str] | BinaryIO, *, format: str | N
     """
     loaded = load_file(path, format=format, max_points=max_points)
     cloud = clean_points(loaded.points, max_points=max_points, **clean_kwargs)
-    return dataclasses.replace(cloud, format=loaded.format,
-                               warnings=(*loaded.warnings, *cloud.warnings))
+    return dataclasses.replace(
+        cloud, format=loaded.format, warnings=(*loaded.warnings, *cloud.warnings)
+    )
 
 
-def write_ply(path: str | os.PathLike[str] | BinaryIO, points: np.ndarray, *,
-              binary: bool = True, fields: dict[str, np.ndarray] | None = None,
-              big_endian: bool = False) -> None:
+def write_ply(
+    path: str | os.PathLike[str] | BinaryIO,
+    points: np.ndarray,
+    *,
+    binary: bool = True,
+    fields: dict[str, np.ndarray] | None = None,
+    big_endian: bool = False,
+) -> None:
     """Write points (and optional per-point scalars) as a PLY vertex element.
 
     Parameters
@@ -234,7 +287,8 @@ def write_ply(path: str | os.PathLike[str] | BinaryIO, points: np.ndarray, *,
     n = pts.shape[0]
     coord = "f4" if pts.dtype == np.float32 else "f8"
     columns: list[tuple[str, np.ndarray, str]] = [
-        (name, pts[:, j].astype(coord), coord) for j, name in enumerate("xyz")]
+        (name, pts[:, j].astype(coord), coord) for j, name in enumerate("xyz")
+    ]
     for name, values in (fields or {}).items():
         arr = np.asarray(values)
         if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name) or name in "xyz":
@@ -242,8 +296,11 @@ def write_ply(path: str | os.PathLike[str] | BinaryIO, points: np.ndarray, *,
         if arr.shape != (n,):
             raise ValueError(f"field {name!r} has shape {arr.shape}, expected ({n},)")
         code = _ply_code_for(arr.dtype)
-        if arr.dtype.kind in "iu" and arr.size and not (
-                np.iinfo(code).min <= arr.min() and arr.max() <= np.iinfo(code).max):
+        if (
+            arr.dtype.kind in "iu"
+            and arr.size
+            and not (np.iinfo(code).min <= arr.min() and arr.max() <= np.iinfo(code).max)
+        ):
             raise ValueError(f"field {name!r} has values outside the range of PLY {code}")
         columns.append((name, arr.astype(code), code))
     fmt = ("binary_big_endian" if big_endian else "binary_little_endian") if binary else "ascii"
@@ -278,6 +335,7 @@ def write_ply(path: str | os.PathLike[str] | BinaryIO, points: np.ndarray, *,
 
 
 # --------------------------------------------------------------------------- dispatch
+
 
 @dataclass
 class LoadedPoints:
@@ -326,8 +384,9 @@ class _Source:
             self.f.close()
 
 
-def _load(path_or_file: str | os.PathLike[str] | BinaryIO, format: str | None,
-          max_points: int | None) -> LoadedPoints:
+def _load(
+    path_or_file: str | os.PathLike[str] | BinaryIO, format: str | None, max_points: int | None
+) -> LoadedPoints:
     src = _Source(path_or_file)
     try:
         if src.size == 0:
@@ -339,7 +398,9 @@ def _load(path_or_file: str | os.PathLike[str] | BinaryIO, format: str | None,
             if fmt not in SUPPORTED_FORMATS:
                 raise UnsupportedFormatError(
                     f"format {format!r} is not supported (supported: "
-                    f"{', '.join(SUPPORTED_FORMATS)})", format=format)
+                    f"{', '.join(SUPPORTED_FORMATS)})",
+                    format=format,
+                )
         warn: list[str] = []
         if fmt == "ply":
             pts = _read_ply(src, max_points)
@@ -356,24 +417,35 @@ def _load(path_or_file: str | os.PathLike[str] | BinaryIO, format: str | None,
     finally:
         src.close()
     if max_points is not None and pts.shape[0] > max_points:
-        raise InvalidCloudError(f"the file has {pts.shape[0]} points; the limit is {max_points}",
-                                n_points=int(pts.shape[0]), max_points=max_points)
+        raise InvalidCloudError(
+            f"the file has {pts.shape[0]} points; the limit is {max_points}",
+            n_points=int(pts.shape[0]),
+            max_points=max_points,
+        )
     return LoadedPoints(np.ascontiguousarray(pts, dtype=np.float64), fmt, warn)
 
 
 def _check_declared(n: int, max_points: int | None) -> None:
     if max_points is not None and n > max_points:
-        raise InvalidCloudError(f"the file declares {n} points; the limit is {max_points}",
-                                n_points=n, max_points=max_points)
+        raise InvalidCloudError(
+            f"the file declares {n} points; the limit is {max_points}",
+            n_points=n,
+            max_points=max_points,
+        )
 
 
 def _truncated(n: int, what: str, row_bytes: int, available: int) -> InvalidCloudError:
     return InvalidCloudError(
         f"truncated: header declares {n} {what} of {row_bytes} bytes, file has only "
-        f"{available} bytes of data", declared=n, row_bytes=row_bytes, available=available)
+        f"{available} bytes of data",
+        declared=n,
+        row_bytes=row_bytes,
+        available=available,
+    )
 
 
 # --------------------------------------------------------------------------- PLY
+
 
 @dataclass
 class _PlyElement:
@@ -382,8 +454,9 @@ class _PlyElement:
     props: list[tuple[str, str]]  # (name, numpy code); list properties have code "list"
 
 
-def _read_header(src: _Source, terminator: re.Pattern[bytes], what: str,
-                 end_line: str) -> tuple[bytes, re.Match[bytes]]:
+def _read_header(
+    src: _Source, terminator: re.Pattern[bytes], what: str, end_line: str
+) -> tuple[bytes, re.Match[bytes]]:
     """Read the header up to the first match of ``terminator`` (its last line).
 
     Returns the bytes read and the match; the body starts at ``match.end()``.
@@ -400,9 +473,11 @@ def _read_header(src: _Source, terminator: re.Pattern[bytes], what: str,
         if at_eof:
             raise InvalidCloudError(f"the {what} header is not terminated (no '{end_line}' line)")
         if chunk >= _MAX_HEADER_BYTES:
-            raise InvalidCloudError(f"the {what} header is longer than "
-                                    f"{_MAX_HEADER_BYTES // (1024 * 1024)} MiB without an "
-                                    f"'{end_line}' line")
+            raise InvalidCloudError(
+                f"the {what} header is longer than "
+                f"{_MAX_HEADER_BYTES // (1024 * 1024)} MiB without an "
+                f"'{end_line}' line"
+            )
         chunk *= 4
 
 
@@ -412,8 +487,10 @@ _PLY_END = re.compile(rb"(?m)^end_header[ \t]*(\r?\n|\Z)")
 def _read_ply(src: _Source, max_points: int | None) -> np.ndarray:
     head = src.read_at(0, 5)
     if not (head.startswith(b"ply") and head[3:4] in (b"\n", b"\r")):
-        raise InvalidCloudError(f"not a PLY file: it does not start with the line 'ply' "
-                                f"(it starts with {_preview(src.read_at(0, 64))})")
+        raise InvalidCloudError(
+            f"not a PLY file: it does not start with the line 'ply' "
+            f"(it starts with {_preview(src.read_at(0, 64))})"
+        )
     data, m = _read_header(src, _PLY_END, "PLY", "end_header")
     body_start = m.end()
     lines = data[: m.start()].decode("ascii", errors="replace").splitlines()
@@ -427,14 +504,18 @@ def _read_ply(src: _Source, max_points: int | None) -> np.ndarray:
     names = [p for p, _ in vertex.props]
     missing = [c for c in "xyz" if c not in names]
     if missing:
-        raise InvalidCloudError(f"the PLY vertex element has no {', '.join(missing)} "
-                                f"propert{'y' if len(missing) == 1 else 'ies'} "
-                                f"(it has: {', '.join(names) or 'none'})")
+        raise InvalidCloudError(
+            f"the PLY vertex element has no {', '.join(missing)} "
+            f"propert{'y' if len(missing) == 1 else 'ies'} "
+            f"(it has: {', '.join(names) or 'none'})"
+        )
     if len(set(names)) != len(names):
         raise InvalidCloudError("the PLY vertex element declares a property twice")
     if any(code == "list" for _, code in vertex.props):
-        raise InvalidCloudError("the PLY vertex element has a list property; only scalar "
-                                "vertex properties are supported")
+        raise InvalidCloudError(
+            "the PLY vertex element has a list property; only scalar "
+            "vertex properties are supported"
+        )
     _check_declared(vertex.count, max_points)
     available = src.size - body_start
 
@@ -449,7 +530,8 @@ def _read_ply(src: _Source, max_points: int | None) -> np.ndarray:
                 continue
             raise InvalidCloudError(
                 f"the PLY element {e.name!r} comes before 'vertex' and has list properties, "
-                "which cannot be skipped in a binary file; write the vertex element first")
+                "which cannot be skipped in a binary file; write the vertex element first"
+            )
         skip += e.count * sum(np.dtype(code).itemsize for _, code in e.props)
     dtype = np.dtype([(p, order + code) for p, code in vertex.props])
     need = vertex.count * dtype.itemsize
@@ -472,10 +554,11 @@ def _parse_ply_header(lines: list[str]) -> tuple[str, list[_PlyElement]]:
         key = tok[0]
         where = f"PLY header line {lineno} ({raw.strip()[:80]!r})"
         if key == "format":
-            if len(tok) < 2 or tok[1] not in ("ascii", "binary_little_endian",
-                                              "binary_big_endian"):
-                raise InvalidCloudError(f"{where}: unknown PLY format; expected ascii, "
-                                        "binary_little_endian or binary_big_endian")
+            if len(tok) < 2 or tok[1] not in ("ascii", "binary_little_endian", "binary_big_endian"):
+                raise InvalidCloudError(
+                    f"{where}: unknown PLY format; expected ascii, "
+                    "binary_little_endian or binary_big_endian"
+                )
             fmt = tok[1]
         elif key == "element":
             if len(tok) != 3 or not tok[2].isdigit():
@@ -491,8 +574,10 @@ def _parse_ply_header(lines: list[str]) -> tuple[str, list[_PlyElement]]:
             elif len(tok) == 3 and tok[1] in _PLY_TYPES:
                 elements[-1].props.append((tok[2], _PLY_TYPES[tok[1]]))
             else:
-                raise InvalidCloudError(f"{where}: expected 'property <type> <name>' with a "
-                                        f"type among {', '.join(sorted(set(_PLY_TYPES)))}")
+                raise InvalidCloudError(
+                    f"{where}: expected 'property <type> <name>' with a "
+                    f"type among {', '.join(sorted(set(_PLY_TYPES)))}"
+                )
         else:
             raise InvalidCloudError(f"{where}: unknown PLY header keyword {key!r}")
     if fmt is None:
@@ -500,8 +585,14 @@ def _parse_ply_header(lines: list[str]) -> tuple[str, list[_PlyElement]]:
     return fmt, elements
 
 
-def _read_ply_ascii(src: _Source, body_start: int, available: int,
-                    elements: list[_PlyElement], idx: int, n_header_lines: int) -> np.ndarray:
+def _read_ply_ascii(
+    src: _Source,
+    body_start: int,
+    available: int,
+    elements: list[_PlyElement],
+    idx: int,
+    n_header_lines: int,
+) -> np.ndarray:
     vertex = elements[idx]
     n_props = len(vertex.props)
     skip_lines = sum(e.count for e in elements[:idx])
@@ -511,19 +602,31 @@ def _read_ply_ascii(src: _Source, body_start: int, available: int,
         raise InvalidCloudError(
             f"truncated: header declares {vertex.count} ASCII vertices (at least {min_bytes} "
             f"bytes each), file has only {available} bytes of data",
-            declared=vertex.count, available=available)
+            declared=vertex.count,
+            available=available,
+        )
     if vertex.count == 0:
         return np.empty((0, 3))
     names = [p for p, _ in vertex.props]
     cols = tuple(names.index(c) for c in "xyz")
     text = _decode(src.read_at(body_start))
-    pts = _loadtxt(text, delimiter=None, skiprows=skip_lines, usecols=cols,
-                   max_rows=vertex.count, first_lineno=n_header_lines + 1,
-                   comments=None, min_tokens=n_props)
+    pts = _loadtxt(
+        text,
+        delimiter=None,
+        skiprows=skip_lines,
+        usecols=cols,
+        max_rows=vertex.count,
+        first_lineno=n_header_lines + 1,
+        comments=None,
+        min_tokens=n_props,
+    )
     if pts.shape[0] < vertex.count:
         raise InvalidCloudError(
             f"truncated: header declares {vertex.count} vertices, file has only "
-            f"{pts.shape[0]} vertex lines", declared=vertex.count, found=int(pts.shape[0]))
+            f"{pts.shape[0]} vertex lines",
+            declared=vertex.count,
+            found=int(pts.shape[0]),
+        )
     return pts
 
 
@@ -576,27 +679,32 @@ def _read_pcd(src: _Source, max_points: int | None, warn: list[str]) -> np.ndarr
     if "POINTS" in h:
         n = _pcd_ints(h, "POINTS", 1, None)[0]
         if width is not None and width * height != n:
-            warn.append(f"the PCD header's WIDTH x HEIGHT ({width} x {height}) differs from "
-                        f"POINTS ({n}); POINTS was used")
+            warn.append(
+                f"the PCD header's WIDTH x HEIGHT ({width} x {height}) differs from "
+                f"POINTS ({n}); POINTS was used"
+            )
     elif width is not None:
         n = width * height
     else:
         raise InvalidCloudError("the PCD header has neither POINTS nor WIDTH")
     missing = [c for c in "xyz" if c not in fields]
     if missing:
-        raise InvalidCloudError(f"the PCD file has no {', '.join(missing)} field "
-                                f"(it has: {', '.join(fields)})")
+        raise InvalidCloudError(
+            f"the PCD file has no {', '.join(missing)} field (it has: {', '.join(fields)})"
+        )
     codes = []
     for name, t, size in zip(fields, types, sizes, strict=True):
         code = {"F": "f", "I": "i", "U": "u"}.get(t.upper(), "?") + str(size)
         if code not in ("f4", "f8", "i1", "i2", "i4", "i8", "u1", "u2", "u4", "u8"):
-            raise InvalidCloudError(f"the PCD field {name!r} has unsupported TYPE {t} with "
-                                    f"SIZE {size}")
+            raise InvalidCloudError(
+                f"the PCD field {name!r} has unsupported TYPE {t} with SIZE {size}"
+            )
         codes.append(code)
     for c in "xyz":
         if counts[fields.index(c)] != 1:
-            raise InvalidCloudError(f"the PCD field {c} has COUNT {counts[fields.index(c)]}; "
-                                    "expected 1")
+            raise InvalidCloudError(
+                f"the PCD field {c} has COUNT {counts[fields.index(c)]}; expected 1"
+            )
     _check_declared(n, max_points)
     available = src.size - body_start
 
@@ -606,25 +714,40 @@ def _read_pcd(src: _Source, max_points: int | None, warn: list[str]) -> np.ndarr
         if n * min_bytes > available:
             raise InvalidCloudError(
                 f"truncated: header declares {n} ASCII points (at least {min_bytes} bytes "
-                f"each), file has only {available} bytes of data", declared=n,
-                available=available)
+                f"each), file has only {available} bytes of data",
+                declared=n,
+                available=available,
+            )
         if n == 0:
             return np.empty((0, 3))
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         cols = tuple(int(starts[fields.index(c)]) for c in "xyz")
-        pts = _loadtxt(_decode(src.read_at(body_start)), delimiter=None, skiprows=0,
-                       usecols=cols, max_rows=n, first_lineno=n_header_lines + 1,
-                       comments=None, min_tokens=n_tokens)
+        pts = _loadtxt(
+            _decode(src.read_at(body_start)),
+            delimiter=None,
+            skiprows=0,
+            usecols=cols,
+            max_rows=n,
+            first_lineno=n_header_lines + 1,
+            comments=None,
+            min_tokens=n_tokens,
+        )
         if pts.shape[0] < n:
-            raise InvalidCloudError(f"truncated: header declares {n} points, file has only "
-                                    f"{pts.shape[0]} point lines", declared=n,
-                                    found=int(pts.shape[0]))
+            raise InvalidCloudError(
+                f"truncated: header declares {n} points, file has only {pts.shape[0]} point lines",
+                declared=n,
+                found=int(pts.shape[0]),
+            )
         return pts
     if data_kind == "binary":
         # PCL writes padding fields all named "_"; numpy needs unique names
         names = [f if f in "xyz" else f"f{i}_{f}" for i, f in enumerate(fields)]
-        dtype = np.dtype([(nm, "<" + code, (cnt,)) if cnt > 1 else (nm, "<" + code)
-                          for nm, code, cnt in zip(names, codes, counts, strict=True)])
+        dtype = np.dtype(
+            [
+                (nm, "<" + code, (cnt,)) if cnt > 1 else (nm, "<" + code)
+                for nm, code, cnt in zip(names, codes, counts, strict=True)
+            ]
+        )
         need = n * dtype.itemsize
         if available < need:
             raise _truncated(n, "points", dtype.itemsize, available)
@@ -634,8 +757,9 @@ def _read_pcd(src: _Source, max_points: int | None, warn: list[str]) -> np.ndarr
         return _xyz_from_records(np.frombuffer(body, dtype=dtype, count=n))
     if data_kind == "binary_compressed":
         return _read_pcd_open3d(src, n)
-    raise UnsupportedFormatError(f"PCD 'DATA {data_kind}' is not supported (expected ascii, "
-                                 "binary or binary_compressed)")
+    raise UnsupportedFormatError(
+        f"PCD 'DATA {data_kind}' is not supported (expected ascii, binary or binary_compressed)"
+    )
 
 
 def _pcd_ints(h: dict[str, list[str]], key: str, n: int, default: int | None) -> list[int]:
@@ -645,8 +769,10 @@ def _pcd_ints(h: dict[str, list[str]], key: str, n: int, default: int | None) ->
         return [default] * n
     vals = h[key]
     if len(vals) != n or not all(v.isdigit() for v in vals):
-        raise InvalidCloudError(f"the PCD header's {key} line must list {n} non-negative "
-                                f"integer{'s' if n > 1 else ''}, got {' '.join(vals)!r}")
+        raise InvalidCloudError(
+            f"the PCD header's {key} line must list {n} non-negative "
+            f"integer{'s' if n > 1 else ''}, got {' '.join(vals)!r}"
+        )
     return [int(v) for v in vals]
 
 
@@ -663,8 +789,9 @@ def _read_pcd_open3d(src: _Source, n: int) -> np.ndarray:
             with os.fdopen(fd, "wb") as f:
                 f.write(src.read_at(0))
             path = tmp
-        pcd = o3d.io.read_point_cloud(Path(path), format="pcd", remove_nan_points=False,
-                                      remove_infinite_points=False)
+        pcd = o3d.io.read_point_cloud(
+            Path(path), format="pcd", remove_nan_points=False, remove_infinite_points=False
+        )
         pts = np.asarray(pcd.points, dtype=np.float64)
     finally:
         if tmp is not None:
@@ -673,11 +800,14 @@ def _read_pcd_open3d(src: _Source, n: int) -> np.ndarray:
         raise InvalidCloudError(
             f"could not decode the binary_compressed PCD body: the header declares {n} points, "
             f"{pts.shape[0]} were decoded (the file may be truncated or corrupt)",
-            declared=n, found=int(pts.shape[0]))
+            declared=n,
+            found=int(pts.shape[0]),
+        )
     return pts.copy()
 
 
 # --------------------------------------------------------------------------- NPY
+
 
 def _read_npy(src: _Source, max_points: int | None) -> np.ndarray:
     fmt = np.lib.format
@@ -693,15 +823,18 @@ def _read_npy(src: _Source, max_points: int | None) -> np.ndarray:
         raise InvalidCloudError(f"the NPY header is not valid: {exc}") from exc
     offset = src.f.tell()
     if dtype.hasobject:
-        raise InvalidCloudError("the NPY file holds Python objects, which are not loaded "
-                                "(only numeric arrays)")
+        raise InvalidCloudError(
+            "the NPY file holds Python objects, which are not loaded (only numeric arrays)"
+        )
     if dtype.names is not None:
         if len(shape) != 1:
             raise InvalidCloudError(f"a structured NPY array must be 1-D, got shape {shape}")
         missing = [c for c in "xyz" if c not in dtype.names]
         if missing:
-            raise InvalidCloudError(f"the structured NPY array has no {', '.join(missing)} "
-                                    f"field (it has: {', '.join(dtype.names)})")
+            raise InvalidCloudError(
+                f"the structured NPY array has no {', '.join(missing)} "
+                f"field (it has: {', '.join(dtype.names)})"
+            )
         for c in "xyz":
             sub = dtype[c]
             if sub.kind not in "iuf" or sub.shape:
@@ -710,8 +843,10 @@ def _read_npy(src: _Source, max_points: int | None) -> np.ndarray:
         if dtype.kind not in "iuf":
             raise InvalidCloudError(f"the NPY array has dtype {dtype}; expected real numbers")
         if len(shape) != 2 or shape[1] < 3:
-            raise InvalidCloudError(f"the NPY array has shape {shape}; expected (n, 3) or "
-                                    "(n, k) with k >= 3 (the first 3 columns are x, y, z)")
+            raise InvalidCloudError(
+                f"the NPY array has shape {shape}; expected (n, 3) or "
+                "(n, k) with k >= 3 (the first 3 columns are x, y, z)"
+            )
     n = int(shape[0])
     _check_declared(n, max_points)
     count = math.prod(shape)
@@ -750,7 +885,7 @@ def _check_las_header(head: bytes) -> None:
     if len(head) < 227:
         raise InvalidCloudError(f"truncated LAS header: {len(head)} bytes, at least 227 needed")
     major, minor = head[24], head[25]
-    header_size, = struct_unpack_from("<H", head, 94)
+    (header_size,) = struct_unpack_from("<H", head, 94)
     offset, n_vlrs = struct_unpack_from("<II", head, 96)
     fmt_id = head[104] & 0x3F
     why = None
@@ -770,8 +905,9 @@ def _read_las(src: _Source, max_points: int | None) -> np.ndarray:
     try:
         import laspy
     except ImportError as exc:  # pragma: no cover - laspy is in the dev extra
-        raise UnsupportedFormatError(f"reading LAS/LAZ files needs laspy; {_SCANNERS_HINT}",
-                                     format="las") from exc
+        raise UnsupportedFormatError(
+            f"reading LAS/LAZ files needs laspy; {_SCANNERS_HINT}", format="las"
+        ) from exc
     _check_las_header(src.read_at(0, 512))
     src.f.seek(0)
     try:
@@ -784,28 +920,41 @@ def _read_las(src: _Source, max_points: int | None) -> np.ndarray:
     except laspy.errors.LaspyException as exc:
         msg = str(exc)
         if "backend" in msg.lower() or ("laz" in msg.lower() and "support" in msg.lower()):
-            raise UnsupportedFormatError(f"cannot decompress this LAZ file ({msg}); "
-                                         f"{_SCANNERS_HINT}", format="laz") from exc
+            raise UnsupportedFormatError(
+                f"cannot decompress this LAZ file ({msg}); {_SCANNERS_HINT}", format="laz"
+            ) from exc
         raise InvalidCloudError(f"the LAS/LAZ file could not be read: {msg}") from exc
     except (ValueError, OSError, EOFError, struct_error) as exc:
-        raise InvalidCloudError(f"the LAS/LAZ file could not be read (truncated or corrupt?): "
-                                f"{exc}") from exc
-    pts = np.stack([np.asarray(las.x, dtype=np.float64), np.asarray(las.y, dtype=np.float64),
-                    np.asarray(las.z, dtype=np.float64)], axis=1)
+        raise InvalidCloudError(
+            f"the LAS/LAZ file could not be read (truncated or corrupt?): {exc}"
+        ) from exc
+    pts = np.stack(
+        [
+            np.asarray(las.x, dtype=np.float64),
+            np.asarray(las.y, dtype=np.float64),
+            np.asarray(las.z, dtype=np.float64),
+        ],
+        axis=1,
+    )
     if pts.shape[0] != n:
-        raise InvalidCloudError(f"truncated: the LAS header declares {n} points, "
-                                f"{pts.shape[0]} were read", declared=n, found=int(pts.shape[0]))
+        raise InvalidCloudError(
+            f"truncated: the LAS header declares {n} points, {pts.shape[0]} were read",
+            declared=n,
+            found=int(pts.shape[0]),
+        )
     return pts
 
 
 # --------------------------------------------------------------------------- E57
 
+
 def _read_e57(src: _Source, max_points: int | None, warn: list[str]) -> np.ndarray:
     try:
         import pye57
     except ImportError as exc:  # pragma: no cover - pye57 is in the dev extra
-        raise UnsupportedFormatError(f"reading E57 files needs pye57; {_SCANNERS_HINT}",
-                                     format="e57") from exc
+        raise UnsupportedFormatError(
+            f"reading E57 files needs pye57; {_SCANNERS_HINT}", format="e57"
+        ) from exc
     tmp: str | None = None
     path = src.path
     if path is None:  # libE57Format reads files, not streams
@@ -831,13 +980,20 @@ def _read_e57(src: _Source, max_points: int | None, warn: list[str]) -> np.ndarr
                 try:
                     data = e57.read_scan(i, ignore_missing_fields=True, transform=True)
                 except (ValueError, KeyError, RuntimeError) as exc:
-                    raise InvalidCloudError(f"scan {i} of the E57 file could not be read: "
-                                            f"{exc}", scan=i) from exc
+                    raise InvalidCloudError(
+                        f"scan {i} of the E57 file could not be read: {exc}", scan=i
+                    ) from exc
                 except Exception as exc:
-                    raise InvalidCloudError(f"scan {i} of the E57 file could not be read "
-                                            f"(truncated or corrupt?): {exc}", scan=i) from exc
-                parts.append(np.stack([np.asarray(data[f"cartesian{c}"], dtype=np.float64)
-                                       for c in "XYZ"], axis=1))
+                    raise InvalidCloudError(
+                        f"scan {i} of the E57 file could not be read "
+                        f"(truncated or corrupt?): {exc}",
+                        scan=i,
+                    ) from exc
+                parts.append(
+                    np.stack(
+                        [np.asarray(data[f"cartesian{c}"], dtype=np.float64) for c in "XYZ"], axis=1
+                    )
+                )
         finally:
             e57.close()
     finally:
@@ -853,15 +1009,18 @@ def _read_e57(src: _Source, max_points: int | None, warn: list[str]) -> np.ndarr
 
 # --------------------------------------------------------------------------- text
 
-_NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?|[+-]?(nan|inf|infinity)",
-                     re.IGNORECASE)
+_NUMBER = re.compile(
+    r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?|[+-]?(nan|inf|infinity)", re.IGNORECASE
+)
 
 
 def _read_text(src: _Source, fmt: str, max_points: int | None, warn: list[str]) -> np.ndarray:
     data = src.read_at(0)
     if _is_binary(data[:_HEAD_BYTES]):
-        raise UnsupportedFormatError(f"the file is named as {fmt.upper()} text but contains "
-                                     f"binary data (it starts with {_preview(data)})")
+        raise UnsupportedFormatError(
+            f"the file is named as {fmt.upper()} text but contains "
+            f"binary data (it starts with {_preview(data)})"
+        )
     text = _decode(data)
     lines = _content_lines(text)
     first = next(lines, None)
@@ -885,8 +1044,11 @@ def _read_text(src: _Source, fmt: str, max_points: int | None, warn: list[str]) 
         delimiter = "," if "," in line else (";" if ";" in line else None)
     elif not all(_NUMBER.fullmatch(t) for t in tokens[:3]) or len(tokens) < 3:
         if all(_NUMBER.fullmatch(t) for t in tokens):
-            raise InvalidCloudError(f"line {lineno}: expected at least 3 numbers (x y z), got "
-                                    f"{len(tokens)}: {line.strip()[:80]!r}", line=lineno)
+            raise InvalidCloudError(
+                f"line {lineno}: expected at least 3 numbers (x y z), got "
+                f"{len(tokens)}: {line.strip()[:80]!r}",
+                line=lineno,
+            )
         # a header row: use its x/y/z names if it has them, else the first 3 columns
         names = [t.strip().strip("\"'").lstrip("/#").strip().lower() for t in tokens]
         if all(c in names for c in "xyz"):
@@ -894,43 +1056,71 @@ def _read_text(src: _Source, fmt: str, max_points: int | None, warn: list[str]) 
         skiprows = lineno
     min_tokens = max(cols) + 1
     try:
-        pts = _loadtxt(text, delimiter=delimiter, skiprows=skiprows, usecols=cols,
-                       max_rows=None, first_lineno=1, comments="#", min_tokens=min_tokens)
+        pts = _loadtxt(
+            text,
+            delimiter=delimiter,
+            skiprows=skiprows,
+            usecols=cols,
+            max_rows=None,
+            first_lineno=1,
+            comments="#",
+            min_tokens=min_tokens,
+        )
     except InvalidCloudError:
         if fmt != "pts" and declared is None:
             raise
         # multi-scan PTS: several blocks, each with its own count line
         pts, declared = _read_pts_blocks(text, delimiter, cols, skiprows)
     if declared is not None and declared != pts.shape[0]:
-        warn.append(f"the count line declares {declared} points but the file has "
-                    f"{pts.shape[0]}")
+        warn.append(f"the count line declares {declared} points but the file has {pts.shape[0]}")
     return pts
 
 
-def _loadtxt(text: str, *, delimiter: str | None, skiprows: int, usecols: tuple[int, ...],
-             max_rows: int | None, first_lineno: int, comments: str | None,
-             min_tokens: int) -> np.ndarray:
+def _loadtxt(
+    text: str,
+    *,
+    delimiter: str | None,
+    skiprows: int,
+    usecols: tuple[int, ...],
+    max_rows: int | None,
+    first_lineno: int,
+    comments: str | None,
+    min_tokens: int,
+) -> np.ndarray:
     """np.loadtxt fast path; on failure, find and name the bad line."""
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
-            pts = np.loadtxt(io.StringIO(text), dtype=np.float64, delimiter=delimiter,
-                             skiprows=skiprows, usecols=usecols, max_rows=max_rows,
-                             comments=comments, ndmin=2)
+            pts = np.loadtxt(
+                io.StringIO(text),
+                dtype=np.float64,
+                delimiter=delimiter,
+                skiprows=skiprows,
+                usecols=usecols,
+                max_rows=max_rows,
+                comments=comments,
+                ndmin=2,
+            )
     except ValueError as exc:
-        where = _find_bad_line(text, delimiter, skiprows, usecols, max_rows, comments,
-                               min_tokens)
+        where = _find_bad_line(text, delimiter, skiprows, usecols, max_rows, comments, min_tokens)
         if where is None:
             raise InvalidCloudError(f"the file's numbers could not be read: {exc}") from exc
         lineno, why = where
-        raise InvalidCloudError(f"line {lineno + first_lineno - 1}: {why}",
-                                line=lineno + first_lineno - 1) from exc
+        raise InvalidCloudError(
+            f"line {lineno + first_lineno - 1}: {why}", line=lineno + first_lineno - 1
+        ) from exc
     return pts.reshape(-1, 3)
 
 
-def _find_bad_line(text: str, delimiter: str | None, skiprows: int, usecols: tuple[int, ...],
-                   max_rows: int | None, comments: str | None,
-                   min_tokens: int) -> tuple[int, str] | None:
+def _find_bad_line(
+    text: str,
+    delimiter: str | None,
+    skiprows: int,
+    usecols: tuple[int, ...],
+    max_rows: int | None,
+    comments: str | None,
+    min_tokens: int,
+) -> tuple[int, str] | None:
     """(1-based line in ``text``, reason) of the first line np.loadtxt would refuse."""
     rows = 0
     for lineno, line in enumerate(io.StringIO(text), start=1):
@@ -942,8 +1132,7 @@ def _find_bad_line(text: str, delimiter: str | None, skiprows: int, usecols: tup
             continue
         shown = line.strip()[:80]
         if len(tokens) < min_tokens:
-            return lineno, (f"expected at least {min_tokens} values, got {len(tokens)}: "
-                            f"{shown!r}")
+            return lineno, (f"expected at least {min_tokens} values, got {len(tokens)}: {shown!r}")
         for c in usecols:
             if not _NUMBER.fullmatch(tokens[c]):
                 return lineno, f"{tokens[c][:40]!r} is not a number (in {shown!r})"
@@ -953,8 +1142,9 @@ def _find_bad_line(text: str, delimiter: str | None, skiprows: int, usecols: tup
     return None
 
 
-def _read_pts_blocks(text: str, delimiter: str | None, cols: tuple[int, ...],
-                     skiprows: int) -> tuple[np.ndarray, int]:
+def _read_pts_blocks(
+    text: str, delimiter: str | None, cols: tuple[int, ...], skiprows: int
+) -> tuple[np.ndarray, int]:
     """Points of a text file whose blocks each start with a count line; (points, sum of counts)."""
     counts: list[int] = []
 
@@ -969,16 +1159,23 @@ def _read_pts_blocks(text: str, delimiter: str | None, cols: tuple[int, ...],
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
-            pts = np.loadtxt(data_lines(), dtype=np.float64, delimiter=delimiter,
-                             usecols=cols, comments="#", ndmin=2)
+            pts = np.loadtxt(
+                data_lines(),
+                dtype=np.float64,
+                delimiter=delimiter,
+                usecols=cols,
+                comments="#",
+                ndmin=2,
+            )
     except ValueError as exc:
         _parse_text_slow(text, delimiter, cols, skiprows)  # raises naming the line
         raise InvalidCloudError(f"the file's numbers could not be read: {exc}") from exc
     return pts.reshape(-1, 3), sum(counts)
 
 
-def _parse_text_slow(text: str, delimiter: str | None, cols: tuple[int, ...],
-                     skiprows: int) -> tuple[np.ndarray, int]:
+def _parse_text_slow(
+    text: str, delimiter: str | None, cols: tuple[int, ...], skiprows: int
+) -> tuple[np.ndarray, int]:
     """Line-by-line parse that skips count lines; returns (points, sum of counts).
 
     Slow; used to name the bad line when the fast path fails.  The first
@@ -1000,15 +1197,21 @@ def _parse_text_slow(text: str, delimiter: str | None, cols: tuple[int, ...],
             declared += int(tokens[0])
             continue
         if len(tokens) < need:
-            raise InvalidCloudError(f"line {lineno}: expected at least {need} values, got "
-                                    f"{len(tokens)}: {line.strip()[:80]!r}", line=lineno)
+            raise InvalidCloudError(
+                f"line {lineno}: expected at least {need} values, got "
+                f"{len(tokens)}: {line.strip()[:80]!r}",
+                line=lineno,
+            )
         try:
             out.append((float(tokens[cols[0]]), float(tokens[cols[1]]), float(tokens[cols[2]])))
         except ValueError:
-            bad = next((tokens[c] for c in cols if not _NUMBER.fullmatch(tokens[c])),
-                       tokens[cols[0]])
-            raise InvalidCloudError(f"line {lineno}: {bad[:40]!r} is not a number (in "
-                                    f"{line.strip()[:80]!r})", line=lineno) from None
+            bad = next(
+                (tokens[c] for c in cols if not _NUMBER.fullmatch(tokens[c])), tokens[cols[0]]
+            )
+            raise InvalidCloudError(
+                f"line {lineno}: {bad[:40]!r} is not a number (in {line.strip()[:80]!r})",
+                line=lineno,
+            ) from None
     return np.array(out, dtype=np.float64).reshape(-1, 3), declared
 
 
@@ -1028,6 +1231,7 @@ def _content_lines(text: str) -> Iterator[tuple[int, str]]:
 
 
 # --------------------------------------------------------------------------- helpers
+
 
 def _extension(filename: str | os.PathLike[str] | None) -> str | None:
     if filename is None:

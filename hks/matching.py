@@ -150,10 +150,17 @@ class FeatureSet:
     def subset(self, rows: np.ndarray) -> FeatureSet:
         """The features at ``rows`` (indices or a boolean mask); the sample is kept."""
         r = np.arange(len(self))[np.asarray(rows)]
-        return replace(self, points=self.points[r], xyz=self.xyz[r],
-                       persistence=self.persistence[r], scale_range=self.scale_range[r],
-                       rows=self.rows[r], small_t=self.small_t[r],
-                       near_boundary=self.near_boundary[r], sign=self.sign[r])
+        return replace(
+            self,
+            points=self.points[r],
+            xyz=self.xyz[r],
+            persistence=self.persistence[r],
+            scale_range=self.scale_range[r],
+            rows=self.rows[r],
+            small_t=self.small_t[r],
+            near_boundary=self.near_boundary[r],
+            sign=self.sign[r],
+        )
 
     def as_arrays(self) -> dict[str, np.ndarray]:
         """Every field as an array (what the worker stores, e.g. in one ``.npz``)."""
@@ -172,8 +179,10 @@ class FeatureSet:
         """
         version = int(np.asarray(arrays.get("version", -1)))
         if version != FEATURE_SET_VERSION:
-            raise HKSError(f"feature set version {version}, this library reads "
-                           f"{FEATURE_SET_VERSION}", version=version)
+            raise HKSError(
+                f"feature set version {version}, this library reads {FEATURE_SET_VERSION}",
+                version=version,
+            )
         kw: dict[str, Any] = {}
         for f in fields(cls):
             v = np.asarray(arrays[f.name])
@@ -202,8 +211,9 @@ class FeatureSet:
         return (self.rows * self.rows) @ np.exp(-np.outer(self.eigenvalues, t))
 
 
-def boundary_points(points: np.ndarray, *, n_neighbors: int = 24,
-                    max_gap: float = 0.6 * math.pi) -> np.ndarray:
+def boundary_points(
+    points: np.ndarray, *, n_neighbors: int = 24, max_gap: float = 0.6 * math.pi
+) -> np.ndarray:
     """Points on an open boundary of the sampled surface (a scan's edge).
 
     A point is on the boundary when its neighbours, projected onto its PCA
@@ -252,13 +262,20 @@ def small_time_grid(kernel_t: float, area: float) -> np.ndarray:
     if not (lo > 0 and hi > 0 and math.isfinite(lo) and math.isfinite(hi)):
         return np.zeros(0, dtype=np.int64)
     q = SMALL_T_STEPS_PER_OCTAVE
-    return np.arange(math.ceil(q * math.log2(lo)), math.floor(q * math.log2(hi)) + 1,
-                     dtype=np.int64)
+    return np.arange(
+        math.ceil(q * math.log2(lo)), math.floor(q * math.log2(hi)) + 1, dtype=np.int64
+    )
 
 
-def small_time_signature(L: sparse.spmatrix, mass: np.ndarray, centers: np.ndarray,
-                         times: np.ndarray, *, points: np.ndarray | None = None,
-                         tol: float = 1e-10) -> np.ndarray:
+def small_time_signature(
+    L: sparse.spmatrix,
+    mass: np.ndarray,
+    centers: np.ndarray,
+    times: np.ndarray,
+    *,
+    points: np.ndarray | None = None,
+    tol: float = 1e-10,
+) -> np.ndarray:
     """Exact HKS at small times by heat diffusion from each centre.
 
     ``h_t(x) = [exp(-t S)]_xx / m_x`` with ``S = M^-1/2 L M^-1/2``, applied to
@@ -354,8 +371,9 @@ def farthest_point_sample(points: np.ndarray, count: int) -> np.ndarray:
     return out
 
 
-def _scan_boundary(points: np.ndarray, flagged: np.ndarray, *, k: int = 12, chain: int = 2
-                   ) -> np.ndarray:
+def _scan_boundary(
+    points: np.ndarray, flagged: np.ndarray, *, k: int = 12, chain: int = 2
+) -> np.ndarray:
     """Flagged points with at least ``chain`` flagged among their ``k`` nearest.
 
     A scan's boundary is a curve of flagged points; the isolated flags that
@@ -370,12 +388,21 @@ def _scan_boundary(points: np.ndarray, flagged: np.ndarray, *, k: int = 12, chai
     return np.asarray(flagged & (flagged[nb].sum(axis=1) >= chain))
 
 
-def feature_set(eigenvalues: np.ndarray, eigenvectors: np.ndarray, mass: np.ndarray,
-                neighbors: np.ndarray | sparse.spmatrix, points: np.ndarray, *,
-                operator: LaplacianOperator | None = None, n_scales: int = 16,
-                min_persistence: float = 0.02, smoothing_steps: int = 1,
-                max_features: int = 64, extrema: Extrema = "both",
-                sample_points: int | None = None) -> FeatureSet:
+def feature_set(
+    eigenvalues: np.ndarray,
+    eigenvectors: np.ndarray,
+    mass: np.ndarray,
+    neighbors: np.ndarray | sparse.spmatrix,
+    points: np.ndarray,
+    *,
+    operator: LaplacianOperator | None = None,
+    n_scales: int = 16,
+    min_persistence: float = 0.02,
+    smoothing_steps: int = 1,
+    max_features: int = 64,
+    extrema: Extrema = "both",
+    sample_points: int | None = None,
+) -> FeatureSet:
     """Persistent, multi-scale HKS extrema of a cloud (the worker computes this once).
 
     Extrema are tracked (:func:`hks.persistence.track_maxima`, on ``H`` for
@@ -457,33 +484,51 @@ def feature_set(eigenvalues: np.ndarray, eigenvectors: np.ndarray, mass: np.ndar
     op = operator if operator is not None else estimate_operator(pts)
     area = float(np.sum(mass))
     expo = small_time_grid(op.t, area)
-    small = small_time_signature(op.L, np.asarray(op.M.diagonal()), idx,
-                                 np.exp2(expo / SMALL_T_STEPS_PER_OCTAVE), points=pts)
+    small = small_time_signature(
+        op.L, np.asarray(op.M.diagonal()), idx, np.exp2(expo / SMALL_T_STEPS_PER_OCTAVE), points=pts
+    )
     near = np.zeros(idx.shape[0], dtype=bool)
-    bnd = (np.flatnonzero(_scan_boundary(pts, boundary_points(pts))) if idx.size
-           else np.zeros(0, dtype=np.int64))
+    bnd = (
+        np.flatnonzero(_scan_boundary(pts, boundary_points(pts)))
+        if idx.size
+        else np.zeros(0, dtype=np.int64)
+    )
     if bnd.size:
         # within one diffusion length sqrt(4 t) of the largest small time, and
         # at least 3 boundary points there (single ones are sampling gaps)
         t_top = np.exp2(expo[-1] / SMALL_T_STEPS_PER_OCTAVE) if expo.size else op.t
-        counts = cKDTree(pts[bnd]).query_ball_point(pts[idx], r=2.0 * math.sqrt(t_top),
-                                                    return_length=True)
+        counts = cKDTree(pts[bnd]).query_ball_point(
+            pts[idx], r=2.0 * math.sqrt(t_top), return_length=True
+        )
         near = np.asarray(counts) >= 3
     n_s = SAMPLE_POINTS if sample_points is None else int(sample_points)
     sample_index = farthest_point_sample(pts, n_s)
     sample = pts[sample_index]
-    return FeatureSet(points=idx, xyz=pts[idx], persistence=np.asarray(pers, dtype=np.float64),
-                      scale_range=np.asarray(ranges, dtype=np.float64).reshape(-1, 2),
-                      rows=phi[idx].copy(), eigenvalues=lam.copy(), area=area,
-                      small_t_exponents=expo, small_t=small, near_boundary=near,
-                      sign=np.asarray(sign, dtype=np.int64), sample=sample,
-                      sample_index=sample_index,
-                      sample_spacing=math.sqrt(area / max(sample.shape[0], 1)),
-                      spacing=math.sqrt(area / max(pts.shape[0], 1)))
+    return FeatureSet(
+        points=idx,
+        xyz=pts[idx],
+        persistence=np.asarray(pers, dtype=np.float64),
+        scale_range=np.asarray(ranges, dtype=np.float64).reshape(-1, 2),
+        rows=phi[idx].copy(),
+        eigenvalues=lam.copy(),
+        area=area,
+        small_t_exponents=expo,
+        small_t=small,
+        near_boundary=near,
+        sign=np.asarray(sign, dtype=np.int64),
+        sample=sample,
+        sample_index=sample_index,
+        sample_spacing=math.sqrt(area / max(sample.shape[0], 1)),
+        spacing=math.sqrt(area / max(pts.shape[0], 1)),
+    )
 
 
-def features_of(result: AnalysisResult, *, operator: LaplacianOperator | None = None,
-                **kwargs: int | float | str) -> FeatureSet:
+def features_of(
+    result: AnalysisResult,
+    *,
+    operator: LaplacianOperator | None = None,
+    **kwargs: int | float | str,
+) -> FeatureSet:
     """:func:`feature_set` of an :class:`hks.AnalysisResult`.
 
     The operator is ``operator``, else the result's own, else rebuilt with the
@@ -492,14 +537,23 @@ def features_of(result: AnalysisResult, *, operator: LaplacianOperator | None = 
     op = operator if operator is not None else result.operator
     if op is None:
         diag = result.diagnostics
-        op = estimate_operator(result.cloud.points, method=diag.get("method", "spcl"),
-                               t=diag.get("t"))
-    return feature_set(result.eigenvalues, result.eigenvectors, result.mass, result.neighbors,
-                       result.cloud.points, operator=op, **kwargs)  # type: ignore[arg-type]
+        op = estimate_operator(
+            result.cloud.points, method=diag.get("method", "spcl"), t=diag.get("t")
+        )
+    return feature_set(
+        result.eigenvalues,
+        result.eigenvectors,
+        result.mass,
+        result.neighbors,
+        result.cloud.points,
+        operator=op,
+        **kwargs,
+    )  # type: ignore[arg-type]
 
 
-def common_times(a: FeatureSet, b: FeatureSet, *, n_times: int = 8,
-                 span: float = 0.5) -> np.ndarray:
+def common_times(
+    a: FeatureSet, b: FeatureSet, *, n_times: int = 8, span: float = 0.5
+) -> np.ndarray:
     """A log-spaced time grid both spectra resolve.
 
     From the larger of the two ``t_resolved`` up to a fraction ``span`` (in log
@@ -519,8 +573,9 @@ def common_times(a: FeatureSet, b: FeatureSet, *, n_times: int = 8,
     return np.geomspace(lo, max(hi, lo * 1.5), int(n_times))
 
 
-def local_descriptors(features: FeatureSet, times: np.ndarray, *,
-                      normalize: LocalNormalization = "local") -> np.ndarray:
+def local_descriptors(
+    features: FeatureSet, times: np.ndarray, *, normalize: LocalNormalization = "local"
+) -> np.ndarray:
     """Multi-scale log HKS of each feature (see the module docstring for ``normalize``).
 
     Returns
@@ -551,9 +606,14 @@ def descriptor_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.sqrt(d2)
 
 
-def pair_descriptors(a: FeatureSet, b: FeatureSet, *, scales: Scales = "small",
-                     normalize: LocalNormalization = "local",
-                     times: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def pair_descriptors(
+    a: FeatureSet,
+    b: FeatureSet,
+    *,
+    scales: Scales = "small",
+    normalize: LocalNormalization = "local",
+    times: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Local descriptors of two feature sets on the scales both resolve.
 
     ``scales="small"`` uses the exact small-time HKS on the exponents both
@@ -572,8 +632,9 @@ def pair_descriptors(a: FeatureSet, b: FeatureSet, *, scales: Scales = "small",
     blocks_a: list[np.ndarray] = []
     blocks_b: list[np.ndarray] = []
     if scales in ("small", "both"):
-        common, ia, ib = np.intersect1d(a.small_t_exponents, b.small_t_exponents,
-                                        assume_unique=True, return_indices=True)
+        common, ia, ib = np.intersect1d(
+            a.small_t_exponents, b.small_t_exponents, assume_unique=True, return_indices=True
+        )
         if common.size:
             blocks_a.append(a.small_t[:, ia])
             blocks_b.append(b.small_t[:, ib])
@@ -607,11 +668,17 @@ class Correspondences:
         return int(self.a_index.shape[0])
 
 
-def match_features(a: FeatureSet, b: FeatureSet, *, scales: Scales = "both",
-                   times: np.ndarray | None = None,
-                   normalize: LocalNormalization = "local", mutual: bool = True,
-                   max_distance: float | None = None, score_scale: float = 0.1
-                   ) -> Correspondences:
+def match_features(
+    a: FeatureSet,
+    b: FeatureSet,
+    *,
+    scales: Scales = "both",
+    times: np.ndarray | None = None,
+    normalize: LocalNormalization = "local",
+    mutual: bool = True,
+    max_distance: float | None = None,
+    score_scale: float = 0.1,
+) -> Correspondences:
     """Correspondences between the feature points of two clouds.
 
     Each feature of ``a`` is paired with its nearest feature of ``b`` in
@@ -643,8 +710,9 @@ def match_features(a: FeatureSet, b: FeatureSet, *, scales: Scales = "both",
     if len(a) == 0 or len(b) == 0:
         empty = np.zeros(0, dtype=np.int64)
         return Correspondences(empty, empty.copy(), np.zeros(0), np.zeros(0))
-    D = descriptor_distances(*pair_descriptors(a, b, scales=scales, normalize=normalize,
-                                               times=times))
+    D = descriptor_distances(
+        *pair_descriptors(a, b, scales=scales, normalize=normalize, times=times)
+    )
     j = np.argmin(D, axis=1)  # first minimum: deterministic ties
     i = np.arange(D.shape[0])
     keep = np.ones(i.shape[0], dtype=bool)
@@ -656,14 +724,24 @@ def match_features(a: FeatureSet, b: FeatureSet, *, scales: Scales = "both",
     i, j, d = i[keep], j[keep], d[keep]
     score = np.exp(-d / score_scale)
     order = np.lexsort((a.points[i], -score))
-    return Correspondences(a_index=a.points[i][order], b_index=b.points[j][order],
-                           score=score[order], distance=d[order])
+    return Correspondences(
+        a_index=a.points[i][order],
+        b_index=b.points[j][order],
+        score=score[order],
+        distance=d[order],
+    )
 
 
-def partial_distance(partial: FeatureSet, full: FeatureSet, *,
-                     method: PartialMethod = "registration", scales: Scales = "small",
-                     times: np.ndarray | None = None, normalize: LocalNormalization = "local",
-                     trim: float = 0.75) -> float:
+def partial_distance(
+    partial: FeatureSet,
+    full: FeatureSet,
+    *,
+    method: PartialMethod = "registration",
+    scales: Scales = "small",
+    times: np.ndarray | None = None,
+    normalize: LocalNormalization = "local",
+    trim: float = 0.75,
+) -> float:
     """Directed distance from a (possibly partial) scan to a complete model.
 
     ``method="registration"`` (default): the residual of :func:`register`, the
@@ -702,14 +780,14 @@ def partial_distance(partial: FeatureSet, full: FeatureSet, *,
     if method == "registration":
         return register(partial, full).residual
     if method != "descriptor":
-        raise HKSError(f"unknown method {method!r}; use registration or descriptor",
-                       method=method)
+        raise HKSError(f"unknown method {method!r}; use registration or descriptor", method=method)
     if not 0 < trim <= 1:
         raise HKSError("trim must be in (0, 1]", trim=trim)
     if len(partial) == 0 or len(full) == 0:
         return math.inf
-    D = descriptor_distances(*pair_descriptors(partial, full, scales=scales,
-                                               normalize=normalize, times=times))
+    D = descriptor_distances(
+        *pair_descriptors(partial, full, scales=scales, normalize=normalize, times=times)
+    )
     D[partial.sign[:, None] != full.sign[None, :]] = np.inf
     inner = ~partial.near_boundary
     if inner.any():  # features on the cut describe the cut; if all are, use them anyway
@@ -722,16 +800,26 @@ def partial_distance(partial: FeatureSet, full: FeatureSet, *,
     return float(best[:keep].mean())
 
 
-def feature_distance(a: FeatureSet, b: FeatureSet, *, scales: Scales = "both",
-                     times: np.ndarray | None = None, normalize: LocalNormalization = "local",
-                     trim: float = 0.75) -> float:
+def feature_distance(
+    a: FeatureSet,
+    b: FeatureSet,
+    *,
+    scales: Scales = "both",
+    times: np.ndarray | None = None,
+    normalize: LocalNormalization = "local",
+    trim: float = 0.75,
+) -> float:
     """Symmetric descriptor distance: the larger of both directions of
     :func:`partial_distance` with ``method="descriptor"``."""
     t = common_times(a, b) if times is None else times
-    return max(partial_distance(a, b, method="descriptor", scales=scales, times=t,
-                                normalize=normalize, trim=trim),
-               partial_distance(b, a, method="descriptor", scales=scales, times=t,
-                                normalize=normalize, trim=trim))
+    return max(
+        partial_distance(
+            a, b, method="descriptor", scales=scales, times=t, normalize=normalize, trim=trim
+        ),
+        partial_distance(
+            b, a, method="descriptor", scales=scales, times=t, normalize=normalize, trim=trim
+        ),
+    )
 
 
 # --- rigid verification of partial matches ------------------------------------------
@@ -817,9 +905,16 @@ def _normals(points: np.ndarray, tree: cKDTree, k: int = 12) -> np.ndarray:
     return np.linalg.eigh(np.einsum("nki,nkj->nij", Q, Q))[1][:, :, 0]
 
 
-def _icp(src: np.ndarray, dst: np.ndarray, tree: cKDTree, normals: np.ndarray,
-         R: np.ndarray, t: np.ndarray, gate: float, iterations: int
-         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _icp(
+    src: np.ndarray,
+    dst: np.ndarray,
+    tree: cKDTree,
+    normals: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    gate: float,
+    iterations: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Trimmed point-to-plane ICP; returns the pose and the final per-point errors.
 
     Each step keeps the REGISTRATION_KEEP closest pairs, linearises the rotation
@@ -839,8 +934,7 @@ def _icp(src: np.ndarray, dst: np.ndarray, tree: cKDTree, normals: np.ndarray,
         step = np.linalg.lstsq(J.T @ J + 1e-12 * np.eye(6), J.T @ r, rcond=None)[0]
         dR = _rodrigues(step[:3])
         R, t = dR @ R, dR @ t + step[3:]
-        if float(np.linalg.norm(step[:3])) * extent + float(np.linalg.norm(step[3:])) \
-                < 1e-4 * gate:
+        if float(np.linalg.norm(step[:3])) * extent + float(np.linalg.norm(step[3:])) < 1e-4 * gate:
             break
     X = src @ R.T + t
     d, j = tree.query(X)
@@ -848,9 +942,15 @@ def _icp(src: np.ndarray, dst: np.ndarray, tree: cKDTree, normals: np.ndarray,
     return R, t, err
 
 
-def register(partial: FeatureSet, full: FeatureSet, *, candidates: int = 5,
-             tolerance: float = 4.0, hypotheses: int = 8, iterations: int = 30
-             ) -> Registration:
+def register(
+    partial: FeatureSet,
+    full: FeatureSet,
+    *,
+    candidates: int = 5,
+    tolerance: float = 4.0,
+    hypotheses: int = 8,
+    iterations: int = 30,
+) -> Registration:
     """Rigidly align a (partial) scan to a complete model through its HKS features.
 
     1. Candidate matches: each scan feature away from the scan boundary (all of
@@ -882,8 +982,7 @@ def register(partial: FeatureSet, full: FeatureSet, *, candidates: int = 5,
         four principal-axes alignments instead.
     """
     none = Registration(np.eye(3), np.zeros(3), math.inf, 0.0, 0, _no_correspondences())
-    if len(partial) < 3 or len(full) < 3 or partial.sample.shape[0] < 6 or \
-            full.sample.shape[0] < 6:
+    if len(partial) < 3 or len(full) < 3 or partial.sample.shape[0] < 6 or full.sample.shape[0] < 6:
         return none
     A, B = pair_descriptors(partial, full, scales="small")
     D = descriptor_distances(A, B)
@@ -902,14 +1001,19 @@ def register(partial: FeatureSet, full: FeatureSet, *, candidates: int = 5,
     # best descriptor matches first, so that the triangle cap keeps the likeliest
     first = np.argsort(D[ci, cj], kind="stable")
     ci, cj = ci[first], cj[first]
-    spacing = max(_finite(partial.spacing, partial.sample_spacing),
-                  _finite(full.spacing, full.sample_spacing))
+    spacing = max(
+        _finite(partial.spacing, partial.sample_spacing), _finite(full.spacing, full.sample_spacing)
+    )
     tol = float(tolerance) * spacing
     pa, pb = partial.xyz[ci], full.xyz[cj]
     da = np.linalg.norm(pa[:, None] - pa[None], axis=2)
     db = np.linalg.norm(pb[:, None] - pb[None], axis=2)
-    cons = ((np.abs(da - db) < tol) & (ci[:, None] != ci[None]) & (cj[:, None] != cj[None])
-            & (da > 2.0 * tol))
+    cons = (
+        (np.abs(da - db) < tol)
+        & (ci[:, None] != ci[None])
+        & (cj[:, None] != cj[None])
+        & (da > 2.0 * tol)
+    )
     tri = _triangles(cons, pa, 2.0 * tol * tol)
     if tri.shape[0]:
         R, t = _kabsch(pa[tri], pb[tri])
@@ -919,7 +1023,7 @@ def register(partial: FeatureSet, full: FeatureSet, *, candidates: int = 5,
     else:  # too few or too coarse features (a sphere of 300 points): principal axes
         R, t = _principal_poses(partial.sample, full.sample)
         score = np.zeros(R.shape[0], dtype=np.int64)
-    best = np.argsort(-score, kind="stable")[:max(int(hypotheses), 1)]
+    best = np.argsort(-score, kind="stable")[: max(int(hypotheses), 1)]
     src = partial.sample[:REGISTRATION_SOURCE]
     dst = full.sample
     tree = cKDTree(dst)
@@ -929,8 +1033,16 @@ def register(partial: FeatureSet, full: FeatureSet, *, candidates: int = 5,
     # to convergence on all of them (the same ranking at a quarter of the cost)
     coarse = []
     for h in best.tolist():
-        Rh, th, err = _icp(src[:REGISTRATION_SOURCE // 3], dst, tree, normals, R[h], t[h],
-                           gate, max(iterations // 4, 1))
+        Rh, th, err = _icp(
+            src[: REGISTRATION_SOURCE // 3],
+            dst,
+            tree,
+            normals,
+            R[h],
+            t[h],
+            gate,
+            max(iterations // 4, 1),
+        )
         coarse.append((_trimmed_rms(err), h, Rh, th))
     coarse.sort(key=lambda c: (c[0], c[1]))
     found: tuple[float, np.ndarray, np.ndarray, np.ndarray, int] | None = None
@@ -951,16 +1063,24 @@ def register(partial: FeatureSet, full: FeatureSet, *, candidates: int = 5,
     m = d < tol
     sc = np.exp(-((d[m] / tol) ** 2))
     o = np.lexsort((partial.points[m], -sc))
-    corr = Correspondences(a_index=partial.points[m][o], b_index=full.points[j[m]][o],
-                           score=sc[o], distance=d[m][o])
-    return Registration(rotation=Rb, translation=tb, residual=res / unit,
-                        overlap=float(np.mean(err < gate)), inliers=n_in, correspondences=corr)
+    corr = Correspondences(
+        a_index=partial.points[m][o], b_index=full.points[j[m]][o], score=sc[o], distance=d[m][o]
+    )
+    return Registration(
+        rotation=Rb,
+        translation=tb,
+        residual=res / unit,
+        overlap=float(np.mean(err < gate)),
+        inliers=n_in,
+        correspondences=corr,
+    )
 
 
 def _principal_poses(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The 4 proper rotations aligning the principal axes of two point sets, centroids
     matched: starting poses when no feature triangle agrees (exact for complete
     copies, a rough start for a partial scan)."""
+
     def frame(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         c = P.mean(axis=0)
         return c, np.linalg.eigh((P - c).T @ (P - c))[1]
@@ -977,8 +1097,8 @@ def _principal_poses(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.n
 
 
 def _trimmed_rms(err: np.ndarray) -> float:
-    kept = np.sort(err)[:max(1, int(REGISTRATION_KEEP * err.shape[0]))]
-    return float(np.sqrt(np.mean(kept ** 2)))
+    kept = np.sort(err)[: max(1, int(REGISTRATION_KEEP * err.shape[0]))]
+    return float(np.sqrt(np.mean(kept**2)))
 
 
 def _finite(x: float, fallback: float) -> float:
@@ -1012,7 +1132,7 @@ def _triangles(cons: np.ndarray, pts: np.ndarray, min_area2: float) -> np.ndarra
         e1 = pts[tri[:, 1]] - pts[tri[:, 0]]
         e2 = pts[tri[:, 2]] - pts[tri[:, 0]]
         area2 = np.einsum("ij,ij->i", np.cross(e1, e2), np.cross(e1, e2))
-        tri = tri[area2 > min_area2 ** 2]
+        tri = tri[area2 > min_area2**2]
         out.append(tri)
         total += tri.shape[0]
         if total >= MAX_TRIANGLES:
@@ -1022,8 +1142,9 @@ def _triangles(cons: np.ndarray, pts: np.ndarray, min_area2: float) -> np.ndarra
     return np.concatenate(out)[:MAX_TRIANGLES]
 
 
-def rank_partial(partial: FeatureSet, library: Sequence[FeatureSet], *,
-                 shortlist: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def rank_partial(
+    partial: FeatureSet, library: Sequence[FeatureSet], *, shortlist: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Rank complete models for a (partial) scan, best first (``similar?mode=partial``).
 
     Parameters
@@ -1047,15 +1168,20 @@ def rank_partial(partial: FeatureSet, library: Sequence[FeatureSet], *,
     todo = np.arange(m)
     if shortlist is not None and shortlist < m:
         pre = np.array([partial_distance(partial, f, method="descriptor") for f in library])
-        todo = np.lexsort((np.arange(m), pre))[:max(int(shortlist), 0)]
+        todo = np.lexsort((np.arange(m), pre))[: max(int(shortlist), 0)]
     for i in todo.tolist():
         d[i] = register(partial, library[i]).residual
     order = np.lexsort((np.arange(m), d)).astype(np.int64)
     return order, d[order]
 
 
-def sample_correspondences(partial: FeatureSet, full: FeatureSet, registration: Registration,
-                           *, max_distance: float | None = None) -> Correspondences:
+def sample_correspondences(
+    partial: FeatureSet,
+    full: FeatureSet,
+    registration: Registration,
+    *,
+    max_distance: float | None = None,
+) -> Correspondences:
     """Dense correspondences of a registration: each scan sample point and its model point.
 
     The scan's farthest-point sample is moved by the registration's pose and
@@ -1068,8 +1194,11 @@ def sample_correspondences(partial: FeatureSet, full: FeatureSet, registration: 
         Point indices of both clouds, scored ``exp(-(d / max_distance)^2)``,
         best first.
     """
-    if not math.isfinite(registration.residual) or partial.sample.shape[0] == 0 \
-            or full.sample.shape[0] == 0:
+    if (
+        not math.isfinite(registration.residual)
+        or partial.sample.shape[0] == 0
+        or full.sample.shape[0] == 0
+    ):
         return _no_correspondences()
     gate = 2.0 * full.sample_spacing if max_distance is None else float(max_distance)
     X = partial.sample @ registration.rotation.T + registration.translation
@@ -1078,5 +1207,6 @@ def sample_correspondences(partial: FeatureSet, full: FeatureSet, registration: 
     sc = np.exp(-((d[m] / gate) ** 2))
     a = partial.sample_index[m]
     o = np.lexsort((a, -sc))
-    return Correspondences(a_index=a[o], b_index=full.sample_index[j[m]][o], score=sc[o],
-                           distance=d[m][o])
+    return Correspondences(
+        a_index=a[o], b_index=full.sample_index[j[m]][o], score=sc[o], distance=d[m][o]
+    )

@@ -100,9 +100,15 @@ class PersistenceDiagram:
         return self._take(np.arange(min(max(int(count), 0), len(self))))
 
     def _take(self, rows: np.ndarray) -> PersistenceDiagram:
-        return PersistenceDiagram(self.maxima[rows], self.birth[rows], self.death[rows],
-                                  self.persistence[rows], self.saddle[rows],
-                                  self.merged_into[rows], self.value_range)
+        return PersistenceDiagram(
+            self.maxima[rows],
+            self.birth[rows],
+            self.death[rows],
+            self.persistence[rows],
+            self.saddle[rows],
+            self.merged_into[rows],
+            self.value_range,
+        )
 
 
 def symmetric_graph(neighbors: np.ndarray | sparse.spmatrix) -> sparse.csr_matrix:
@@ -141,16 +147,22 @@ def symmetric_graph(neighbors: np.ndarray | sparse.spmatrix) -> sparse.csr_matri
     keep = (cols >= 0) & (rows != cols)
     rows, cols = rows[keep], cols[keep]
     data = np.ones(2 * rows.size, dtype=np.int8)
-    g = sparse.csr_matrix((data, (np.concatenate([rows, cols]), np.concatenate([cols, rows]))),
-                          shape=(n, n))
+    g = sparse.csr_matrix(
+        (data, (np.concatenate([rows, cols]), np.concatenate([cols, rows]))), shape=(n, n)
+    )
     g.sum_duplicates()
     g.data[:] = 1
     g.sort_indices()
     return g
 
 
-def smooth_on_graph(values: np.ndarray, graph: np.ndarray | sparse.spmatrix, *,
-                    steps: int = 1, weights: np.ndarray | None = None) -> np.ndarray:
+def smooth_on_graph(
+    values: np.ndarray,
+    graph: np.ndarray | sparse.spmatrix,
+    *,
+    steps: int = 1,
+    weights: np.ndarray | None = None,
+) -> np.ndarray:
     """Average ``values`` over each closed neighbourhood, ``steps`` times.
 
     A smooth function evaluated at noisy sample positions has its sample-level
@@ -223,8 +235,14 @@ def _find(parent: np.ndarray, x: int) -> int:
 
 
 @njit(cache=True)
-def _merge_sweep(values: np.ndarray, order: np.ndarray, rank: np.ndarray, indptr: np.ndarray,
-                 indices: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _merge_sweep(
+    values: np.ndarray,
+    order: np.ndarray,
+    rank: np.ndarray,
+    indptr: np.ndarray,
+    indices: np.ndarray,
+    tau: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """ToMATo's sweep; returns (root of every vertex, saddle, merged_into) per vertex.
 
     A cluster's root is always its highest vertex (the elder survives every
@@ -269,8 +287,9 @@ def _merge_sweep(values: np.ndarray, order: np.ndarray, rank: np.ndarray, indptr
     return roots, saddle, merged_into
 
 
-def _prepare(values: np.ndarray, graph: np.ndarray | sparse.spmatrix
-             ) -> tuple[np.ndarray, sparse.csr_matrix]:
+def _prepare(
+    values: np.ndarray, graph: np.ndarray | sparse.spmatrix
+) -> tuple[np.ndarray, sparse.csr_matrix]:
     v = np.ascontiguousarray(values, dtype=np.float64)
     if v.ndim != 1:
         raise HKSError(f"values must have shape (n,), got {v.shape}", shape=v.shape)
@@ -278,20 +297,28 @@ def _prepare(values: np.ndarray, graph: np.ndarray | sparse.spmatrix
         raise HKSError("values contain NaN or Inf")
     g = symmetric_graph(graph)
     if g.shape[0] != v.shape[0]:
-        raise HKSError(f"the graph has {g.shape[0]} vertices but values has {v.shape[0]}",
-                       n_graph=g.shape[0], n_values=v.shape[0])
+        raise HKSError(
+            f"the graph has {g.shape[0]} vertices but values has {v.shape[0]}",
+            n_graph=g.shape[0],
+            n_values=v.shape[0],
+        )
     return v, g
 
 
 def _is_symmetric_pattern(g: sparse.csr_matrix) -> bool:
     # recognises what symmetric_graph builds (int8 pattern, sorted, no diagonal);
     # anything else is re-symmetrised, which gives the same pattern
-    return bool(g.dtype == np.int8 and g.has_sorted_indices and (g != g.T).nnz == 0
-                and not g.diagonal().any())
+    return bool(
+        g.dtype == np.int8
+        and g.has_sorted_indices
+        and (g != g.T).nnz == 0
+        and not g.diagonal().any()
+    )
 
 
-def merge_sweep(values: np.ndarray, graph: np.ndarray | sparse.spmatrix, *,
-                tau: float = np.inf) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def merge_sweep(
+    values: np.ndarray, graph: np.ndarray | sparse.spmatrix, *, tau: float = np.inf
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Run the superlevel-set sweep; the shared core of persistence and segmentation.
 
     Parameters
@@ -314,12 +341,14 @@ def merge_sweep(values: np.ndarray, graph: np.ndarray | sparse.spmatrix, *,
     if not tau > 0:
         raise HKSError("tau must be positive", tau=tau)
     order, rank = sweep_order(v)
-    return _merge_sweep(v, order, rank, g.indptr.astype(np.int64), g.indices.astype(np.int64),
-                        float(tau))
+    return _merge_sweep(
+        v, order, rank, g.indptr.astype(np.int64), g.indices.astype(np.int64), float(tau)
+    )
 
 
-def persistence_diagram(values: np.ndarray, graph: np.ndarray | sparse.spmatrix
-                        ) -> PersistenceDiagram:
+def persistence_diagram(
+    values: np.ndarray, graph: np.ndarray | sparse.spmatrix
+) -> PersistenceDiagram:
     """0-dimensional persistence of the superlevel sets of ``values`` on ``graph``.
 
     Parameters
@@ -341,8 +370,9 @@ def persistence_diagram(values: np.ndarray, graph: np.ndarray | sparse.spmatrix
     n = v.shape[0]
     if n == 0:
         raise HKSError("values is empty")
-    roots, saddle, merged_into = _merge_sweep(v, order, rank, g.indptr.astype(np.int64),
-                                              g.indices.astype(np.int64), np.inf)
+    roots, saddle, merged_into = _merge_sweep(
+        v, order, rank, g.indptr.astype(np.int64), g.indices.astype(np.int64), np.inf
+    )
     is_max = (saddle >= 0) | (roots == np.arange(n))
     maxima = np.flatnonzero(is_max).astype(np.int64)
     birth = v[maxima]
@@ -351,14 +381,20 @@ def persistence_diagram(values: np.ndarray, graph: np.ndarray | sparse.spmatrix
     pers = np.where(s >= 0, birth - death, np.inf)
     # decreasing persistence, then decreasing birth, then the vertex order's tie-break
     rows = np.lexsort((rank[maxima], -birth, -pers))
-    return PersistenceDiagram(maxima=maxima[rows], birth=birth[rows], death=death[rows],
-                              persistence=pers[rows], saddle=s[rows],
-                              merged_into=merged_into[maxima][rows],
-                              value_range=float(v.max() - v.min()))
+    return PersistenceDiagram(
+        maxima=maxima[rows],
+        birth=birth[rows],
+        death=death[rows],
+        persistence=pers[rows],
+        saddle=s[rows],
+        merged_into=merged_into[maxima][rows],
+        value_range=float(v.max() - v.min()),
+    )
 
 
-def largest_gap_count(persistence: np.ndarray, *, min_count: int = 1,
-                      max_count: int | None = None) -> int:
+def largest_gap_count(
+    persistence: np.ndarray, *, min_count: int = 1, max_count: int | None = None
+) -> int:
     """How many maxima lie above the largest gap of the sorted persistences.
 
     The essential maxima (``inf``) are always counted; the gap is searched
@@ -395,9 +431,14 @@ def largest_gap_count(persistence: np.ndarray, *, min_count: int = 1,
     return count
 
 
-def persistent_maxima(diagram: PersistenceDiagram, *, min_persistence: float | None = None,
-                      relative: bool = False, limit: int | None = None,
-                      cut: str = "threshold") -> PersistenceDiagram:
+def persistent_maxima(
+    diagram: PersistenceDiagram,
+    *,
+    min_persistence: float | None = None,
+    relative: bool = False,
+    limit: int | None = None,
+    cut: str = "threshold",
+) -> PersistenceDiagram:
     """The maxima that matter: cut the diagram by a threshold or at its largest gap.
 
     Parameters
@@ -475,9 +516,13 @@ class MaximumTrack:
         return int(self.points[int(np.argmax(fin))])
 
 
-def track_maxima(signature: np.ndarray, graph: np.ndarray | sparse.spmatrix, *,
-                 min_persistence: float = 0.05, scales: np.ndarray | None = None
-                 ) -> list[MaximumTrack]:
+def track_maxima(
+    signature: np.ndarray,
+    graph: np.ndarray | sparse.spmatrix,
+    *,
+    min_persistence: float = 0.05,
+    scales: np.ndarray | None = None,
+) -> list[MaximumTrack]:
     """Follow the persistent maxima of every scale of a multi-scale signature.
 
     At each scale the maxima with relative persistence ``>= min_persistence``
@@ -539,11 +584,22 @@ def track_maxima(signature: np.ndarray, graph: np.ndarray | sparse.spmatrix, *,
         open_tracks = new_tracks
         prev_roots = roots
     done.extend(open_tracks.values())
-    tracks = [MaximumTrack(scales=np.array([h[0] for h in hist], dtype=np.int64),
-                           points=np.array([h[1] for h in hist], dtype=np.int64),
-                           persistence=np.array([h[2] for h in hist])) for hist in done]
-    tracks.sort(key=lambda tr: (-tr.length, -float(np.max(tr.persistence)), tr.first_scale,
-                                int(tr.points[0])))
+    tracks = [
+        MaximumTrack(
+            scales=np.array([h[0] for h in hist], dtype=np.int64),
+            points=np.array([h[1] for h in hist], dtype=np.int64),
+            persistence=np.array([h[2] for h in hist]),
+        )
+        for hist in done
+    ]
+    tracks.sort(
+        key=lambda tr: (
+            -tr.length,
+            -float(np.max(tr.persistence)),
+            tr.first_scale,
+            int(tr.points[0]),
+        )
+    )
     return tracks
 
 
@@ -607,8 +663,7 @@ SNAP_KINDS = ("sample", "fit", "surface", "edge", "corner")
 """
 
 
-def _peak_fit(X: np.ndarray, h: np.ndarray, x0: np.ndarray, radius: float
-              ) -> np.ndarray | None:
+def _peak_fit(X: np.ndarray, h: np.ndarray, x0: np.ndarray, radius: float) -> np.ndarray | None:
     """Apex of a least-squares quadratic peak through ``(X, h)``, or None.
 
     Coordinates are centred at ``x0`` and scaled by ``radius``, values
@@ -633,8 +688,13 @@ def _peak_fit(X: np.ndarray, h: np.ndarray, x0: np.ndarray, radius: float
     u, v, w = d.T
     A = np.column_stack([np.ones(d.shape[0]), u, v, w, u * u, v * v, w * w, u * v, u * w, v * w])
     co = np.linalg.lstsq(A, y, rcond=1e-6)[0]
-    Q = np.array([[co[4], co[7] / 2, co[8] / 2], [co[7] / 2, co[5], co[9] / 2],
-                  [co[8] / 2, co[9] / 2, co[6]]])
+    Q = np.array(
+        [
+            [co[4], co[7] / 2, co[8] / 2],
+            [co[7] / 2, co[5], co[9] / 2],
+            [co[8] / 2, co[9] / 2, co[6]],
+        ]
+    )
     q, E = np.linalg.eigh(Q)  # ascending: q[0] is the strongest downward curvature
     if not q[0] < 0:
         return None
@@ -653,8 +713,9 @@ def _peak_fit(X: np.ndarray, h: np.ndarray, x0: np.ndarray, radius: float
     return np.asarray(x0 + radius * c)
 
 
-def _patch_normals(points: np.ndarray, tree: cKDTree, idx: np.ndarray, k: int
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _patch_normals(
+    points: np.ndarray, tree: cKDTree, idx: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """PCA normal, planarity (smallest / middle eigenvalue) and normal spread of points."""
     k = min(int(k), points.shape[0] - 1)
     _, nb = tree.query(points[idx], k=k + 1)
@@ -665,8 +726,9 @@ def _patch_normals(points: np.ndarray, tree: cKDTree, idx: np.ndarray, k: int
     return vecs[:, :, 0], planarity, np.sqrt(np.maximum(ev[:, 0], 0.0))
 
 
-def _quadric_directions(X: np.ndarray, N: np.ndarray, w: np.ndarray, x0: np.ndarray
-                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _quadric_directions(
+    X: np.ndarray, N: np.ndarray, w: np.ndarray, x0: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Eigenpairs of ``sum w n n^T`` (descending) and ``sum w n n^T (p - x0)``."""
     A = (N * w[:, None]).T @ N / w.sum()
     b = (N * w[:, None]).T @ np.einsum("ij,ij->i", N, X - x0) / w.sum()
@@ -699,8 +761,14 @@ def _surface_point(points: np.ndarray, tree: cKDTree, x: np.ndarray, k: int) -> 
     return np.asarray(mu + frame @ np.array([xu, xv, float(at @ coef)]))
 
 
-def _snap(points: np.ndarray, tree: cKDTree, patch: np.ndarray, c_h: np.ndarray,
-          spacing: float, max_shift: float) -> tuple[np.ndarray, int]:
+def _snap(
+    points: np.ndarray,
+    tree: cKDTree,
+    patch: np.ndarray,
+    c_h: np.ndarray,
+    spacing: float,
+    max_shift: float,
+) -> tuple[np.ndarray, int]:
     """Fuse the HKS apex ``c_h`` with the geometry of the patch around it.
 
     Returns the position and the number of directions the geometry pinned:
@@ -733,8 +801,7 @@ def _snap(points: np.ndarray, tree: cKDTree, patch: np.ndarray, c_h: np.ndarray,
         # sharp only if the planes meet there to within the noise: on a smooth cap
         # (a fillet, an ellipsoid's tip) they do not, and the point they nearly
         # share is off the surface
-        residual = float(np.quantile(np.abs(np.einsum("ij,ij->i", Nf, x_q - Xf)),
-                                     SHARP_QUANTILE))
+        residual = float(np.quantile(np.abs(np.einsum("ij,ij->i", Nf, x_q - Xf)), SHARP_QUANTILE))
         if residual > SHARP_RESIDUAL * noise + floor:
             continue
         if float(np.linalg.norm(x_q - c_h)) > max_shift:
@@ -746,10 +813,16 @@ def _snap(points: np.ndarray, tree: cKDTree, patch: np.ndarray, c_h: np.ndarray,
     return surface, 1
 
 
-def refine_maxima(points: np.ndarray, values: np.ndarray, maxima: np.ndarray, *,
-                  labels: np.ndarray | None = None, spacing: float | None = None,
-                  mass: np.ndarray | None = None, snap: bool = True
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def refine_maxima(
+    points: np.ndarray,
+    values: np.ndarray,
+    maxima: np.ndarray,
+    *,
+    labels: np.ndarray | None = None,
+    spacing: float | None = None,
+    mass: np.ndarray | None = None,
+    snap: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
     """Sub-sample positions of maxima of a smooth function sampled on a cloud.
 
     See the comment above :data:`FIT_RADIUS` for the method and its measured
@@ -920,14 +993,16 @@ class Maxima:
             row: dict[str, Any] = {"point_index": int(self.point_index[i])}
             if cloud is not None:
                 row["input_index"] = int(cloud.input_index[self.point_index[i]])
-            row.update({
-                "xyz": (self.position[i] + offset).tolist(),
-                "value": float(self.value[i]),
-                "persistence": p if math.isfinite(p) else None,
-                "relative_persistence": rp if math.isfinite(rp) else None,
-                "scale_range": sr.tolist() if np.all(np.isfinite(sr)) else None,
-                "kind": SNAP_KINDS[int(self.snap[i]) + 1],
-            })
+            row.update(
+                {
+                    "xyz": (self.position[i] + offset).tolist(),
+                    "value": float(self.value[i]),
+                    "persistence": p if math.isfinite(p) else None,
+                    "relative_persistence": rp if math.isfinite(rp) else None,
+                    "scale_range": sr.tolist() if np.all(np.isfinite(sr)) else None,
+                    "kind": SNAP_KINDS[int(self.snap[i]) + 1],
+                }
+            )
             out.append(row)
         return out
 
@@ -954,11 +1029,22 @@ def scale_of(times: np.ndarray, *, scale: int | None = None, t: float | None = N
     return round(LARGE_T_FRACTION * (T.shape[0] - 1))
 
 
-def maxima_of(result: AnalysisResult, *, scale: int | None = None, t: float | None = None,
-              kind: MaximaKind = "persistent", min_persistence: float | None = None,
-              relative: bool = False, limit: int | None = None, cut: Cut = "threshold",
-              smoothing_steps: int = 1, refine: bool = True, snap: bool = True,
-              track: bool = True, track_min_persistence: float = 0.02) -> Maxima:
+def maxima_of(
+    result: AnalysisResult,
+    *,
+    scale: int | None = None,
+    t: float | None = None,
+    kind: MaximaKind = "persistent",
+    min_persistence: float | None = None,
+    relative: bool = False,
+    limit: int | None = None,
+    cut: Cut = "threshold",
+    smoothing_steps: int = 1,
+    refine: bool = True,
+    snap: bool = True,
+    track: bool = True,
+    track_min_persistence: float = 0.02,
+) -> Maxima:
     """Maxima of the HKS of an analysed cloud at one scale (what ``GET .../maxima`` serves).
 
     Parameters
@@ -1003,8 +1089,9 @@ def maxima_of(result: AnalysisResult, *, scale: int | None = None, t: float | No
     field = smooth_on_graph(raw, g, steps=steps, weights=mass)
     dg = persistence_diagram(field, g)
     if kind == "persistent":
-        kept = persistent_maxima(dg, min_persistence=min_persistence, relative=relative,
-                                 limit=limit, cut=cut)
+        kept = persistent_maxima(
+            dg, min_persistence=min_persistence, relative=relative, limit=limit, cut=cut
+        )
     else:
         by_value = np.lexsort((dg.maxima, -dg.birth))
         kept = dg._take(by_value)
@@ -1018,23 +1105,38 @@ def maxima_of(result: AnalysisResult, *, scale: int | None = None, t: float | No
         tau = float(finite.min()) if finite.size else np.inf
         tau = max(tau, np.finfo(np.float64).tiny) if kind == "persistent" else np.inf
         roots, _, _ = merge_sweep(field, g, tau=tau)
-        pos, how = refine_maxima(result.cloud.points, raw, idx, labels=roots, mass=mass,
-                                 snap=snap)
+        pos, how = refine_maxima(result.cloud.points, raw, idx, labels=roots, mass=mass, snap=snap)
     ranges = np.full((idx.shape[0], 2), np.nan)
     if track and idx.size:
         ranges = _scale_ranges(result, g, idx, col, steps, mass, track_min_persistence)
     rng = dg.value_range if dg.value_range > 0 else 1.0
-    return Maxima(point_index=idx, position=pos, value=raw[idx], persistence=kept.persistence,
-                  relative_persistence=kept.persistence / rng, scale_range=ranges, snap=how,
-                  scale=col, time=float(result.times[col]))
+    return Maxima(
+        point_index=idx,
+        position=pos,
+        value=raw[idx],
+        persistence=kept.persistence,
+        relative_persistence=kept.persistence / rng,
+        scale_range=ranges,
+        snap=how,
+        scale=col,
+        time=float(result.times[col]),
+    )
 
 
-def _scale_ranges(result: AnalysisResult, g: sparse.csr_matrix, idx: np.ndarray, col: int,
-                  steps: int, mass: np.ndarray, min_persistence: float) -> np.ndarray:
+def _scale_ranges(
+    result: AnalysisResult,
+    g: sparse.csr_matrix,
+    idx: np.ndarray,
+    col: int,
+    steps: int,
+    mass: np.ndarray,
+    min_persistence: float,
+) -> np.ndarray:
     """``[t_first, t_last]`` of the track through each maximum at column ``col``."""
     T = result.times.shape[0]
-    cols = np.unique(np.concatenate([np.round(np.linspace(0, T - 1, TRACK_SCALES)),
-                                     [col]]).astype(np.int64))
+    cols = np.unique(
+        np.concatenate([np.round(np.linspace(0, T - 1, TRACK_SCALES)), [col]]).astype(np.int64)
+    )
     H = smooth_on_graph(result.signature[:, cols], g, steps=steps, weights=mass)
     tracks = track_maxima(H, g, min_persistence=min_persistence)
     at = int(np.flatnonzero(cols == col)[0])

@@ -86,10 +86,16 @@ class Segmentation:
         return len(self.segments)
 
 
-def segment(values: np.ndarray, graph: np.ndarray | sparse.spmatrix, *,
-            threshold: float | None = None, relative: bool = False,
-            n_segments: int | None = None, smoothing_steps: int = 0,
-            mass: np.ndarray | None = None) -> Segmentation:
+def segment(
+    values: np.ndarray,
+    graph: np.ndarray | sparse.spmatrix,
+    *,
+    threshold: float | None = None,
+    relative: bool = False,
+    n_segments: int | None = None,
+    smoothing_steps: int = 0,
+    mass: np.ndarray | None = None,
+) -> Segmentation:
     """Segment the points into basins of the persistent maxima of ``values``.
 
     Parameters
@@ -148,9 +154,17 @@ def segment(values: np.ndarray, graph: np.ndarray | sparse.spmatrix, *,
     w = np.ones(v.shape[0]) if mass is None else np.asarray(mass, dtype=np.float64)
     sizes = np.bincount(labels, minlength=seeds.shape[0])
     areas = np.bincount(labels, weights=w, minlength=seeds.shape[0])
-    segments = [Segment(label=i, seed_point=int(s), size=int(sizes[i]), area=float(areas[i]),
-                        persistence=float(p[row_of[int(s)]]), birth=float(v[s]))
-                for i, s in enumerate(seeds.tolist())]
+    segments = [
+        Segment(
+            label=i,
+            seed_point=int(s),
+            size=int(sizes[i]),
+            area=float(areas[i]),
+            persistence=float(p[row_of[int(s)]]),
+            birth=float(v[s]),
+        )
+        for i, s in enumerate(seeds.tolist())
+    ]
     return Segmentation(labels=labels, segments=segments, threshold=float(tau), diagram=dg)
 
 

@@ -156,6 +156,7 @@ def get_labels(cloud_id: str, state: State) -> CloudLabels:
 # models registered for a partial query (the rest are ranked by descriptor distance)
 PARTIAL_SHORTLIST = 16
 
+
 @dataclass
 class Snapshot:
     """The library at one version: descriptor matrices and what ranks need to name rows."""

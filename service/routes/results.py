@@ -152,4 +152,3 @@ def get_signature(
         json_object(head, [("values", json_rows(n_rows, slab))]),
         media_type="application/json",
     )
-

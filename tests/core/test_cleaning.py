@@ -68,11 +68,18 @@ def test_float32_input_is_promoted():
     np.testing.assert_allclose(cloud.points + cloud.offset, raw.astype(np.float64), atol=1e-7)
 
 
-@pytest.mark.parametrize("bad", [
-    np.zeros((10, 2)), np.zeros((10, 4)), np.zeros(30), np.zeros((2, 3, 3)),
-    np.array([["a", "b", "c"]] * 40), np.zeros((40, 3), dtype=complex),
-    [[1, 2, 3], [1, 2]],
-])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        np.zeros((10, 2)),
+        np.zeros((10, 4)),
+        np.zeros(30),
+        np.zeros((2, 3, 3)),
+        np.array([["a", "b", "c"]] * 40),
+        np.zeros((40, 3), dtype=complex),
+        [[1, 2, 3], [1, 2]],
+    ],
+)
 def test_wrong_shapes_and_dtypes(bad):
     with pytest.raises(InvalidCloudError, match=r"points"):
         clean_points(bad)
@@ -115,14 +122,13 @@ def test_near_duplicates_are_dropped_far_ones_kept():
     rng = np.random.default_rng(5)
     dirs = rng.normal(size=(20, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    near = base[:20] + dirs * 1e-9 * spacing   # well inside 1e-6 * spacing
+    near = base[:20] + dirs * 1e-9 * spacing  # well inside 1e-6 * spacing
     far = base[20:40] + dirs * 1e-3 * spacing  # real, if close, samples
     raw = np.concatenate([near, base, far])
     cloud = clean_points(raw)
     assert cloud.n_duplicates == 20
     # the near copies come first, so they are the survivors of their pairs
-    np.testing.assert_array_equal(cloud.input_index,
-                                  np.r_[0:20, 40:220, 220:240])
+    np.testing.assert_array_equal(cloud.input_index, np.r_[0:20, 40:220, 220:240])
     cloud0 = clean_points(raw, dedup_tolerance=0)
     assert cloud0.n_duplicates == 0
 
@@ -149,7 +155,8 @@ def _clouds_with_copies(draw):
     g = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2)[:n_base]
     base = np.column_stack([g + rng.uniform(-0.2, 0.2, g.shape), rng.uniform(-0.2, 0.2, n_base)])
     base = base * draw(st.sampled_from([1e-3, 1.0, 250.0])) + draw(
-        st.sampled_from([0.0, 1e6, -3e5]))
+        st.sampled_from([0.0, 1e6, -3e5])
+    )
     copies = draw(st.lists(st.tuples(st.integers(0, n_base - 1), st.booleans()), max_size=40))
     scale = float(np.median(pdist(base)))  # any length ~ the cloud size works for jitter
     rows, owner = [base], list(range(n_base))
@@ -280,8 +287,7 @@ def test_deterministic_bit_identical():
     assert a.points.tobytes() == b.points.tobytes()
     assert a.input_index.tobytes() == b.input_index.tobytes()
     assert a.offset.tobytes() == b.offset.tobytes()
-    assert (a.n_duplicates, a.n_outliers, a.warnings) == (b.n_duplicates, b.n_outliers,
-                                                          b.warnings)
+    assert (a.n_duplicates, a.n_outliers, a.warnings) == (b.n_duplicates, b.n_outliers, b.warnings)
 
 
 def test_input_is_not_modified():
@@ -291,11 +297,18 @@ def test_input_is_not_modified():
     np.testing.assert_array_equal(raw, before)
 
 
-@pytest.mark.parametrize("kwargs", [
-    {"dedup_tolerance": -1}, {"dedup_tolerance": float("nan")}, {"voxel_size": 0},
-    {"outlier_neighbors": 0}, {"outlier_std_ratio": 0}, {"min_points": 0},
-    {"max_points": 0},
-])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"dedup_tolerance": -1},
+        {"dedup_tolerance": float("nan")},
+        {"voxel_size": 0},
+        {"outlier_neighbors": 0},
+        {"outlier_std_ratio": 0},
+        {"min_points": 0},
+        {"max_points": 0},
+    ],
+)
 def test_invalid_options(kwargs):
     with pytest.raises(ValueError):
         clean_points(_surface(50), **kwargs)

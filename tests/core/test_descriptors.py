@@ -77,14 +77,17 @@ def test_errors_and_quantiles():
     res = analyze_points(FAMILIES["sphere"](800, 1), AnalysisParams(n_eigenpairs=12))
     with pytest.raises(InsufficientSpectrumError):
         descriptor_of(res)
-    small = global_descriptor(res.eigenvalues, res.eigenvectors, res.mass,
-                              params=DescriptorParams(n_eigenvalues=8))
+    small = global_descriptor(
+        res.eigenvalues, res.eigenvectors, res.mass, params=DescriptorParams(n_eigenvalues=8)
+    )
     with pytest.raises(IncompatibleDescriptorsError):
         descriptor_distance(small, library_descriptor("sphere"))
     # duplicating every sample (half the weight each) leaves weighted quantiles unchanged
     x = np.array([3.0, 1.0, 2.0])
     w = np.array([1.0, 2.0, 1.0])
     q = np.array([0.1, 0.5, 0.9])
-    np.testing.assert_allclose(weighted_quantiles(x, w, q),
-                               weighted_quantiles(np.repeat(x, 2), np.repeat(w, 2) / 2, q),
-                               atol=0.3)
+    np.testing.assert_allclose(
+        weighted_quantiles(x, w, q),
+        weighted_quantiles(np.repeat(x, 2), np.repeat(w, 2) / 2, q),
+        atol=0.3,
+    )

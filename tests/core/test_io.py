@@ -29,8 +29,14 @@ def pts() -> np.ndarray:
     return rng.normal(size=(200, 3)) * [3.0, 2.0, 1.0] + [4.5e5, 5.2e6, 310.0]
 
 
-def _write_pcd(path: Path, points: np.ndarray, *, data: str = "ascii",
-               extra: bool = True, points_line: int | None = None) -> None:
+def _write_pcd(
+    path: Path,
+    points: np.ndarray,
+    *,
+    data: str = "ascii",
+    extra: bool = True,
+    points_line: int | None = None,
+) -> None:
     """A PCL-style PCD: x y z, then an intensity, a 4-count field and two '_' pads."""
     n = len(points)
     rng = np.random.default_rng(0)
@@ -46,7 +52,8 @@ def _write_pcd(path: Path, points: np.ndarray, *, data: str = "ascii",
         f"FIELDS {' '.join(fields)}\nSIZE {' '.join(map(str, sizes))}\n"
         f"TYPE {' '.join(types)}\nCOUNT {' '.join(map(str, counts))}\n"
         f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
-        f"POINTS {n if points_line is None else points_line}\nDATA {data}\n")
+        f"POINTS {n if points_line is None else points_line}\nDATA {data}\n"
+    )
     intensity = rng.random(n).astype(np.float32)
     hist = rng.integers(0, 60000, size=(n, 4)).astype(np.uint16)
     if data == "ascii":
@@ -59,8 +66,17 @@ def _write_pcd(path: Path, points: np.ndarray, *, data: str = "ascii",
         path.write_bytes(header.encode() + ("\n".join(lines) + "\n").encode())
     else:
         if extra:
-            dt = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("i", "<f4"),
-                           ("h", "<u2", (4,)), ("p1", "u1"), ("p2", "u1")])
+            dt = np.dtype(
+                [
+                    ("x", "<f8"),
+                    ("y", "<f8"),
+                    ("z", "<f8"),
+                    ("i", "<f4"),
+                    ("h", "<u2", (4,)),
+                    ("p1", "u1"),
+                    ("p2", "u1"),
+                ]
+            )
         else:
             dt = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8")])
         rec = np.zeros(n, dtype=dt)
@@ -72,17 +88,21 @@ def _write_pcd(path: Path, points: np.ndarray, *, data: str = "ascii",
 
 # --------------------------------------------------------------------------- round trips
 
+
 @pytest.mark.parametrize(("binary", "big_endian"), [(False, False), (True, False), (True, True)])
 def test_ply_round_trip_is_exact(tmp_path, pts, binary, big_endian):
     path = tmp_path / "part.ply"
     rng = np.random.default_rng(1)
-    fields = {"intensity": rng.random(len(pts)).astype(np.float32),
-              "red": rng.integers(0, 256, len(pts)).astype(np.uint8),
-              "label": rng.integers(-5, 5, len(pts)).astype(np.int16)}
+    fields = {
+        "intensity": rng.random(len(pts)).astype(np.float32),
+        "red": rng.integers(0, 256, len(pts)).astype(np.uint8),
+        "label": rng.integers(-5, 5, len(pts)).astype(np.int16),
+    }
     write_ply(path, pts, binary=binary, fields=fields, big_endian=big_endian)
     head = path.read_bytes()[:60]
-    expected = (b"binary_big_endian" if big_endian else b"binary_little_endian") if binary \
-        else b"ascii"
+    expected = (
+        (b"binary_big_endian" if big_endian else b"binary_little_endian") if binary else b"ascii"
+    )
     assert expected in head
     got = load_points(path)
     assert got.dtype == np.float64 and got.shape == pts.shape
@@ -122,10 +142,12 @@ def _ply_with_faces(points: np.ndarray, fmt: str, before: str = "") -> bytes:
     """A PLY with (optionally) an element before 'vertex' and a face list element after."""
     n = len(points)
     faces = np.array([[0, 1, 2], [1, 2, 3]], dtype=np.int32)
-    header = f"ply\nformat {fmt} 1.0\ncomment made by a test\n{before}" \
-             f"element vertex {n}\nproperty double x\nproperty double y\nproperty double z\n" \
-             "property uchar alpha\nelement face 2\nproperty list uchar int vertex_indices\n" \
-             "end_header\n"
+    header = (
+        f"ply\nformat {fmt} 1.0\ncomment made by a test\n{before}"
+        f"element vertex {n}\nproperty double x\nproperty double y\nproperty double z\n"
+        "property uchar alpha\nelement face 2\nproperty list uchar int vertex_indices\n"
+        "end_header\n"
+    )
     if fmt == "ascii":
         pre = ""
         if "element camera 2" in before:
@@ -140,8 +162,7 @@ def _ply_with_faces(points: np.ndarray, fmt: str, before: str = "") -> bytes:
     if "element camera 2" in before:
         cam = np.array([(1.5, 2), (-3.0, 4)], dtype=[("a", order + "f4"), ("b", order + "i2")])
         pre = cam.tobytes()
-    vdt = np.dtype([("x", order + "f8"), ("y", order + "f8"), ("z", order + "f8"),
-                    ("alpha", "u1")])
+    vdt = np.dtype([("x", order + "f8"), ("y", order + "f8"), ("z", order + "f8"), ("alpha", "u1")])
     rec = np.zeros(n, dtype=vdt)
     rec["x"], rec["y"], rec["z"] = points.T
     rec["alpha"] = 255
@@ -188,8 +209,11 @@ def test_pcd_written_by_open3d_including_binary_compressed(tmp_path, pts):
 
     small = pts - pts.mean(axis=0)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(small))
-    for name, kwargs in [("a.pcd", {"write_ascii": True}), ("b.pcd", {}),
-                         ("c.pcd", {"compressed": True})]:
+    for name, kwargs in [
+        ("a.pcd", {"write_ascii": True}),
+        ("b.pcd", {}),
+        ("c.pcd", {"compressed": True}),
+    ]:
         path = tmp_path / name
         assert o3d.io.write_point_cloud(str(path), pcd, **kwargs)
         got = load_points(path)
@@ -235,8 +259,9 @@ def test_pts_count_mismatch_warns_and_max_points_uses_the_count(tmp_path, pts):
     path = tmp_path / "s.pts"
     path.write_text(f"{len(pts) + 5}\n{body}")
     cloud = read_point_cloud(path)
-    assert any(f"declares {len(pts) + 5} points but the file has {len(pts)}" in w
-               for w in cloud.warnings)
+    assert any(
+        f"declares {len(pts) + 5} points but the file has {len(pts)}" in w for w in cloud.warnings
+    )
     path.write_text(f"1000000000\n{body}")
     with pytest.raises(InvalidCloudError, match=r"declares 1000000000 points; the limit is 500"):
         load_points(path, max_points=500)
@@ -252,12 +277,15 @@ def test_pts_with_several_scans(tmp_path, pts):
     assert read_point_cloud(path).warnings == ()
 
 
-@pytest.mark.parametrize(("header", "columns"), [
-    ("X,Y,Z,intensity", "xyzi"),
-    ("//X,Y,Z,Intensity", "xyzi"),
-    ('"id","z","x","y"', "izxy"),  # named columns win over position
-    (None, "xyzi"),
-])
+@pytest.mark.parametrize(
+    ("header", "columns"),
+    [
+        ("X,Y,Z,intensity", "xyzi"),
+        ("//X,Y,Z,Intensity", "xyzi"),
+        ('"id","z","x","y"', "izxy"),  # named columns win over position
+        (None, "xyzi"),
+    ],
+)
 def test_csv_with_and_without_header(tmp_path, pts, header, columns):
     rng = np.random.default_rng(3)
     by_name = {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "i": rng.random(len(pts))}
@@ -324,9 +352,12 @@ def test_npy_refusals(tmp_path, pts):
 
 # --------------------------------------------------------------------------- hostile / broken
 
+
 def test_lying_vertex_count_fails_fast_without_allocating(tmp_path):
-    header = b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000\n" \
-             b"property float x\nproperty float y\nproperty float z\nend_header\n"
+    header = (
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000\n"
+        b"property float x\nproperty float y\nproperty float z\nend_header\n"
+    )
     path = tmp_path / "liar.ply"
     path.write_bytes(header + b"\x00" * (160 - len(header)))
     assert path.stat().st_size == 160
@@ -340,13 +371,17 @@ def test_lying_vertex_count_fails_fast_without_allocating(tmp_path):
         tracemalloc.stop()
     assert time.perf_counter() - t0 < 1.0
     assert peak < 5_000_000
-    assert info.value.detail == ("truncated: header declares 1000000000 vertices of 12 bytes, "
-                                 f"file has only {160 - len(header)} bytes of data")
+    assert info.value.detail == (
+        "truncated: header declares 1000000000 vertices of 12 bytes, "
+        f"file has only {160 - len(header)} bytes of data"
+    )
 
 
 def test_lying_ascii_count_fails_before_parsing(tmp_path):
-    header = b"ply\nformat ascii 1.0\nelement vertex 50000000\nproperty float x\n" \
-             b"property float y\nproperty float z\nend_header\n"
+    header = (
+        b"ply\nformat ascii 1.0\nelement vertex 50000000\nproperty float x\n"
+        b"property float y\nproperty float z\nend_header\n"
+    )
     path = tmp_path / "liar.ply"
     path.write_bytes(header + b"1 2 3\n" * 10)
     with pytest.raises(InvalidCloudError, match=r"truncated: header declares 50000000 ASCII"):
@@ -356,19 +391,24 @@ def test_lying_ascii_count_fails_before_parsing(tmp_path):
 def test_lying_pcd_count(tmp_path, pts):
     path = tmp_path / "liar.pcd"
     _write_pcd(path, pts[:10], data="binary", extra=False, points_line=10**9)
-    with pytest.raises(InvalidCloudError,
-                       match=r"truncated: header declares 1000000000 points of 24 bytes, "
-                             "file has only 240 bytes of data"):
+    with pytest.raises(
+        InvalidCloudError,
+        match=r"truncated: header declares 1000000000 points of 24 bytes, "
+        "file has only 240 bytes of data",
+    ):
         load_points(path)
 
 
 def test_max_points_is_checked_from_the_header_before_the_body(tmp_path):
-    header = b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000\n" \
-             b"property float x\nproperty float y\nproperty float z\nend_header\n"
+    header = (
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000\n"
+        b"property float x\nproperty float y\nproperty float z\nend_header\n"
+    )
     path = tmp_path / "big.ply"
     path.write_bytes(header)  # no body at all: the limit must win over "truncated"
-    with pytest.raises(InvalidCloudError,
-                       match=r"^the file declares 1000000000 points; the limit is 5000$"):
+    with pytest.raises(
+        InvalidCloudError, match=r"^the file declares 1000000000 points; the limit is 5000$"
+    ):
         load_points(path, max_points=5000)
     pcd = tmp_path / "big.pcd"
     _write_pcd(pcd, np.zeros((3, 3)), data="binary", extra=False, points_line=10**7)
@@ -393,8 +433,10 @@ def test_truncated_binary_ply(tmp_path, pts, fmt):
     header_len = data.index(b"end_header\n") + len(b"end_header\n")
     with pytest.raises(InvalidCloudError) as info:
         load_points(path)
-    assert info.value.detail == ("truncated: header declares 100 vertices of 24 bytes, "
-                                 f"file has only {len(data) - header_len - 10} bytes of data")
+    assert info.value.detail == (
+        "truncated: header declares 100 vertices of 24 bytes, "
+        f"file has only {len(data) - header_len - 10} bytes of data"
+    )
 
 
 def test_truncated_ascii_ply_and_pcd(tmp_path, pts):
@@ -429,12 +471,15 @@ def test_ascii_ply_junk_names_the_line(tmp_path, pts):
         load_points(path)
 
 
-@pytest.mark.parametrize(("name", "bad_line", "content", "pattern"), [
-    ("s.xyz", "1.0 2.0 oops", None, "'oops' is not a number"),
-    ("s.csv", "1.0,2.0", "x,y,z", "expected at least 3 values, got 2"),
-    ("s.txt", "1.0 2.0", None, "expected at least 3 values, got 2"),
-    ("s.pts", "1 2 three 4", "5", "'three' is not a number"),
-])
+@pytest.mark.parametrize(
+    ("name", "bad_line", "content", "pattern"),
+    [
+        ("s.xyz", "1.0 2.0 oops", None, "'oops' is not a number"),
+        ("s.csv", "1.0,2.0", "x,y,z", "expected at least 3 values, got 2"),
+        ("s.txt", "1.0 2.0", None, "expected at least 3 values, got 2"),
+        ("s.pts", "1 2 three 4", "5", "'three' is not a number"),
+    ],
+)
 def test_text_junk_names_the_line(tmp_path, name, bad_line, content, pattern):
     sep = "," if name.endswith(".csv") else " "
     rows = [sep.join(["1.5", "2.5", str(i)]) for i in range(8)]
@@ -483,20 +528,34 @@ def test_garbage_named_ply(tmp_path):
         load_points(anon)
 
 
-@pytest.mark.parametrize(("header", "pattern"), [
-    (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
-     b"end_header\n", "no z property"),
-    (b"ply\nformat ascii 1.0\nelement face 3\nproperty list uchar int v\nend_header\n",
-     "no 'vertex' element"),
-    (b"ply\nformat utf8 1.0\nelement vertex 3\nend_header\n", "line 2.*unknown PLY format"),
-    (b"ply\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
-     b"end_header\n", "no 'format' line"),
-    (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty quad x\nend_header\n", "line 4"),
-    (b"ply\nformat ascii 1.0\nelement vertex many\nend_header\n", "line 3"),
-    (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n", "not terminated"),
-    (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
-     b"property float z\nproperty float x\nend_header\n1 2 3 4\n", "property twice"),
-])
+@pytest.mark.parametrize(
+    ("header", "pattern"),
+    [
+        (
+            b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+            b"end_header\n",
+            "no z property",
+        ),
+        (
+            b"ply\nformat ascii 1.0\nelement face 3\nproperty list uchar int v\nend_header\n",
+            "no 'vertex' element",
+        ),
+        (b"ply\nformat utf8 1.0\nelement vertex 3\nend_header\n", "line 2.*unknown PLY format"),
+        (
+            b"ply\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+            b"end_header\n",
+            "no 'format' line",
+        ),
+        (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty quad x\nend_header\n", "line 4"),
+        (b"ply\nformat ascii 1.0\nelement vertex many\nend_header\n", "line 3"),
+        (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n", "not terminated"),
+        (
+            b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
+            b"property float z\nproperty float x\nend_header\n1 2 3 4\n",
+            "property twice",
+        ),
+    ],
+)
 def test_bad_ply_headers(tmp_path, header, pattern):
     path = tmp_path / "h.ply"
     path.write_bytes(header + b"1 2 3\n" * 3)
@@ -506,19 +565,24 @@ def test_bad_ply_headers(tmp_path, header, pattern):
 
 def test_header_only_ply_with_zero_vertices(tmp_path):
     path = tmp_path / "z.ply"
-    path.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 0\n"
-                     b"property float x\nproperty float y\nproperty float z\nend_header")
+    path.write_bytes(
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 0\n"
+        b"property float x\nproperty float y\nproperty float z\nend_header"
+    )
     assert load_points(path).shape == (0, 3)
 
 
-@pytest.mark.parametrize(("header", "pattern"), [
-    ("FIELDS x y\nSIZE 4 4\nTYPE F F\nCOUNT 1 1\nWIDTH 1\nPOINTS 1\nDATA ascii\n", "no z"),
-    ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F\nWIDTH 1\nPOINTS 1\nDATA ascii\n", "TYPE line"),
-    ("FIELDS x y z\nSIZE 4 4 3\nTYPE F F F\nWIDTH 1\nPOINTS 1\nDATA ascii\n", "SIZE 3"),
-    ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS -1\nDATA ascii\n", "POINTS line"),
-    ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\nDATA lzma\n", "DATA lzma"),
-    ("VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\n", "no 'DATA' line"),
-])
+@pytest.mark.parametrize(
+    ("header", "pattern"),
+    [
+        ("FIELDS x y\nSIZE 4 4\nTYPE F F\nCOUNT 1 1\nWIDTH 1\nPOINTS 1\nDATA ascii\n", "no z"),
+        ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F\nWIDTH 1\nPOINTS 1\nDATA ascii\n", "TYPE line"),
+        ("FIELDS x y z\nSIZE 4 4 3\nTYPE F F F\nWIDTH 1\nPOINTS 1\nDATA ascii\n", "SIZE 3"),
+        ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS -1\nDATA ascii\n", "POINTS line"),
+        ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\nDATA lzma\n", "DATA lzma"),
+        ("VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\n", "no 'DATA' line"),
+    ],
+)
 def test_bad_pcd_headers(tmp_path, header, pattern):
     path = tmp_path / "h.pcd"
     path.write_text(header + "1 2 3\n")
@@ -538,28 +602,37 @@ def test_pcd_width_height_mismatch_warns(tmp_path, pts):
 
 # --------------------------------------------------------------------------- sniffing
 
-@pytest.mark.parametrize(("head", "name", "expected"), [
-    (b"ply\r\nformat ascii 1.0\r\n", None, "ply"),
-    (b"ply\nformat binary_little_endian 1.0\n", "x.xyz", "ply"),  # magic beats extension
-    (b"\x93NUMPY\x01\x00", None, "npy"),
-    (b"# .PCD v0.7\nVERSION 0.7\n", None, "pcd"),
-    (b"VERSION .7\nFIELDS x y z\n", "scan.PCD", "pcd"),
-    (b"1 2 3\n4 5 6\n", "s.PTS", "pts"),
-    (b"1 2 3\n4 5 6\n", "s.csv", "csv"),
-    (b"# hi\n\n1,2,3\n", None, "csv"),
-    (b"12\n1 2 3\n", None, "pts"),
-    (b"1 2 3\n", "points.dat", "xyz"),
-])
+
+@pytest.mark.parametrize(
+    ("head", "name", "expected"),
+    [
+        (b"ply\r\nformat ascii 1.0\r\n", None, "ply"),
+        (b"ply\nformat binary_little_endian 1.0\n", "x.xyz", "ply"),  # magic beats extension
+        (b"\x93NUMPY\x01\x00", None, "npy"),
+        (b"# .PCD v0.7\nVERSION 0.7\n", None, "pcd"),
+        (b"VERSION .7\nFIELDS x y z\n", "scan.PCD", "pcd"),
+        (b"1 2 3\n4 5 6\n", "s.PTS", "pts"),
+        (b"1 2 3\n4 5 6\n", "s.csv", "csv"),
+        (b"# hi\n\n1,2,3\n", None, "csv"),
+        (b"12\n1 2 3\n", None, "pts"),
+        (b"1 2 3\n", "points.dat", "xyz"),
+    ],
+)
 def test_sniff_format(head, name, expected):
     assert sniff_format(head, name) == expected
     assert expected in SUPPORTED_FORMATS
 
 
-@pytest.mark.parametrize(("head", "what"), [
-    (b"PK\x03\x04....", "ZIP"), (b"\x89HDF\r\n", "HDF5"),
-    (b"solid part\n facet normal 0 0 1\n", "STL"), (b"\x1f\x8b\x08\x00", "gzip"),
-    (b"# Blender\nv 1 2 3\nv 4 5 6\n", "OBJ"),
-])
+@pytest.mark.parametrize(
+    ("head", "what"),
+    [
+        (b"PK\x03\x04....", "ZIP"),
+        (b"\x89HDF\r\n", "HDF5"),
+        (b"solid part\n facet normal 0 0 1\n", "STL"),
+        (b"\x1f\x8b\x08\x00", "gzip"),
+        (b"# Blender\nv 1 2 3\nv 4 5 6\n", "OBJ"),
+    ],
+)
 def test_sniff_names_foreign_formats(head, what):
     with pytest.raises(UnsupportedFormatError, match=what):
         sniff_format(head, "upload")
@@ -584,6 +657,7 @@ def test_explicit_format_overrides_and_unknown_format(tmp_path, pts):
 
 
 # --------------------------------------------------------------------------- read_point_cloud
+
 
 def test_read_point_cloud_maps_back_to_file_rows(tmp_path, pts):
     data = np.concatenate([pts, pts[[5, 9, 5]]])  # rows 200..202 repeat earlier rows

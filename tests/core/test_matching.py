@@ -64,9 +64,14 @@ def plane_cut(p: np.ndarray, fraction: float, seed: int) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def library():
-    clouds = {"cube": shapes.cube(3000, seed=0), "sphere": shapes.sphere(3000, seed=0),
-              "cylinder": shapes.cylinder(3000, seed=0), "torus": shapes.torus(3000, seed=0),
-              "box": shapes.box(3000, size=(2.0, 1.0, 1.0), seed=0), "L": l_part(3000, 0)}
+    clouds = {
+        "cube": shapes.cube(3000, seed=0),
+        "sphere": shapes.sphere(3000, seed=0),
+        "cylinder": shapes.cylinder(3000, seed=0),
+        "torus": shapes.torus(3000, seed=0),
+        "box": shapes.box(3000, size=(2.0, 1.0, 1.0), seed=0),
+        "L": l_part(3000, 0),
+    }
     out = {}
     for name, pts in clouds.items():
         res = analyze_points(noisy(pts, 0), PARAMS)
@@ -90,8 +95,9 @@ def test_limited_view_matches_the_full_cube(library):
     # measured: residual 0.06 (scan spacings), the next model 20x farther
     assert margin(d, "cube") > 5.0
     # the pose-free descriptor distance is kept (to shortlist); it is much weaker
-    dd = {name: partial_distance(f, full, method="descriptor")
-          for name, (_, full) in library.items()}
+    dd = {
+        name: partial_distance(f, full, method="descriptor") for name, (_, full) in library.items()
+    }
     assert all(np.isfinite(v) for v in dd.values())
 
 
@@ -208,7 +214,10 @@ def test_chebyshev_small_times_match_expm_multiply(sphere_analysis):
     S = sparse.diags(d) @ op.L @ sparse.diags(d)
     X = np.zeros((m.shape[0], c.shape[0]))
     X[c, np.arange(c.shape[0])] = 1.0
-    ref = np.column_stack([
-        np.log(4 * math.pi * tk * expm_multiply(-tk * S, X)[c, np.arange(c.shape[0])] / m[c])
-        for tk in t])
+    ref = np.column_stack(
+        [
+            np.log(4 * math.pi * tk * expm_multiply(-tk * S, X)[c, np.arange(c.shape[0])] / m[c])
+            for tk in t
+        ]
+    )
     np.testing.assert_allclose(got, ref, atol=1e-6)

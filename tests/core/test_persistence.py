@@ -78,8 +78,9 @@ def test_invariants_on_random_graphs(n, seed):
     order = np.lexsort((np.arange(n), -v))
     rank = np.empty(n, dtype=int)
     rank[order] = np.arange(n)
-    is_max = [all(rank[i] < rank[j] for j in g.indices[g.indptr[i]:g.indptr[i + 1]])
-              for i in range(n)]
+    is_max = [
+        all(rank[i] < rank[j] for j in g.indices[g.indptr[i] : g.indptr[i + 1]]) for i in range(n)
+    ]
     assert sorted(dg.maxima.tolist()) == np.flatnonzero(is_max).tolist()
     again = persistence_diagram(v, nb)
     np.testing.assert_array_equal(dg.maxima, again.maxima)

@@ -19,7 +19,7 @@ def path_graph(n: int) -> sparse.csr_matrix:
 
 def test_two_bumps_on_a_path():
     x = np.linspace(0, 1, 101)
-    v = np.exp(-((x - 0.25) / 0.08) ** 2) + 0.8 * np.exp(-((x - 0.75) / 0.08) ** 2)
+    v = np.exp(-(((x - 0.25) / 0.08) ** 2)) + 0.8 * np.exp(-(((x - 0.75) / 0.08) ** 2))
     seg = segment(v, path_graph(101))
     assert seg.n_segments == 2
     assert [s.seed_point for s in seg.segments] == [25, 75]
@@ -60,8 +60,10 @@ def test_labels_cover_every_point(cube_result):
 def test_threshold_monotone_and_n_segments(cube_result):
     res = cube_result
     v = res.signature[:, 10]
-    counts = [segment(v, res.neighbors, threshold=t, relative=True).n_segments
-              for t in (0.001, 0.01, 0.1, 0.5)]
+    counts = [
+        segment(v, res.neighbors, threshold=t, relative=True).n_segments
+        for t in (0.001, 0.01, 0.1, 0.5)
+    ]
     assert counts == sorted(counts, reverse=True)
     assert segment(v, res.neighbors, n_segments=3).n_segments == 3
     with pytest.raises(HKSError):
