@@ -547,8 +547,8 @@ def features_of(
         result.neighbors,
         result.cloud.points,
         operator=op,
-        **kwargs,
-    )  # type: ignore[arg-type]
+        **kwargs,  # type: ignore[arg-type]
+    )
 
 
 def common_times(
