@@ -42,6 +42,11 @@ log = logging.getLogger(__name__)
 
 HEADER = "x-api-key"
 OPEN_PATHS = frozenset({"/healthz", "/readyz", "/metrics", "/docs", "/redoc", "/openapi.json"})
+# the viewer page holds no data (its requests carry the key from the URL fragment,
+# which a browser cannot put in a header when it opens a page): served without a
+# key, but then without looking the cloud up (no unauthenticated existence check)
+VIEW_PATH = re.compile(r"^/v1/clouds/[A-Za-z0-9_]{1,64}/view$")
+UNAUTHENTICATED_VIEW = "unauthenticated_view"
 _NAME = re.compile(r"^[A-Za-z0-9_.@-]{1,64}$")
 _HEX = re.compile(r"^[0-9a-f]{64}$")
 #: keys longer than this are not ours; refused before hashing
@@ -129,6 +134,10 @@ class APIKeyMiddleware:
                 key = v.decode("latin-1")
                 break
         name = self.ring.identify(key)
+        if name is None and VIEW_PATH.match(scope["path"]):
+            scope.setdefault("state", {})[UNAUTHENTICATED_VIEW] = True
+            await self.app(scope, receive, send)
+            return
         if name is None:
             from .errors import problem
 

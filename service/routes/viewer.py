@@ -14,9 +14,10 @@ import json
 from functools import cache
 from importlib import resources
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse
 
+from ..auth import UNAUTHENTICATED_VIEW
 from ..errors import responses
 from ..state import State
 from ..views import get_cloud
@@ -30,9 +31,13 @@ def _template() -> str:
 
 
 @router.get("/{cloud_id}/view", response_class=HTMLResponse, responses=responses(404))
-def get_viewer(cloud_id: str, state: State) -> HTMLResponse:
-    """The viewer page (the page itself says when the analysis has not succeeded yet)."""
-    rec, _ = get_cloud(state, cloud_id)
+def get_viewer(cloud_id: str, state: State, request: Request) -> HTMLResponse:
+    """The viewer page (the page itself says when the analysis has not succeeded yet).
+
+    Without an API key (a browser opening the page cannot send one) the page is
+    served without looking the cloud up; its data requests carry ``#key=``."""
+    if not request.scope.get("state", {}).get(UNAUTHENTICATED_VIEW):
+        cloud_id = get_cloud(state, cloud_id)[0].cloud_id
     # ids are [a-z0-9_]; json.dumps keeps even a surprise from breaking out of the string
-    page = _template().replace("__CLOUD_ID__", json.dumps(rec.cloud_id).replace("<", "\\u003c"))
+    page = _template().replace("__CLOUD_ID__", json.dumps(cloud_id).replace("<", "\\u003c"))
     return HTMLResponse(page, headers={"Cache-Control": "no-cache"})

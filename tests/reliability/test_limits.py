@@ -85,6 +85,20 @@ def test_keys_are_required_and_never_logged(
     assert KEY_A not in caplog.text and "wrong" not in caplog.text
 
 
+def test_viewer_page_opens_without_a_key_but_reveals_nothing(keyed: TestClient) -> None:
+    # a browser cannot send X-API-Key when it opens a page: the page is served,
+    # its data requests need the key (from #key=), and an unknown id is not told apart
+    missing = keyed.get("/v1/clouds/cld_00000000000000000000000000/view")
+    assert missing.status_code == 200
+    assert "cld_00000000000000000000000000" in missing.text
+    assert_problem(keyed.get("/v1/clouds/cld_00000000000000000000000000"), 401)
+    # with the key the page looks the cloud up, as in open mode
+    r = keyed.get("/v1/clouds/cld_00000000000000000000000000/view", headers={"X-API-Key": KEY_A})
+    assert_problem(r, 404)
+    # only the page itself: the data behind it stays closed
+    assert_problem(keyed.get("/v1/clouds/cld_00000000000000000000000000/view/x"), 401)
+
+
 def test_the_settings_repr_hides_the_keys() -> None:
     s = Settings(API_KEYS=f"a:{hash_key(KEY_A)}")
     assert hash_key(KEY_A) not in repr(s)
