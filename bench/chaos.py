@@ -41,6 +41,7 @@ import numpy as np  # noqa: E402
 
 from hks.io import write_ply  # noqa: E402
 from jobs import keys, redis_server  # noqa: E402
+from service.run import api_command  # noqa: E402
 
 PARAMS = {"n_eigenpairs": 10, "n_scales": 8, "n_neighbors": 16}
 
@@ -56,19 +57,7 @@ def _ply(seed: int, n: int) -> bytes:
 
 def _start_api(port: int, env: dict[str, str], log: Any) -> subprocess.Popen[bytes]:
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "uvicorn",
-            "--factory",
-            "service.app:app_from_env",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-            "--log-level",
-            "warning",
-        ],
+        api_command("127.0.0.1", port),
         cwd=REPO,
         env=env,
         stdout=log,

@@ -43,6 +43,7 @@ from hks import shapes  # noqa: E402
 from hks.io import write_ply  # noqa: E402
 from hks.pipeline import analyze_file  # noqa: E402
 from jobs import redis_server  # noqa: E402
+from service.run import api_command  # noqa: E402
 
 
 def _wait_ready(base: str, proc: subprocess.Popen[bytes], timeout: float = 60) -> None:
@@ -85,17 +86,7 @@ def main() -> int:
             stderr=subprocess.STDOUT,
         ),
         subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "uvicorn",
-                "--factory",
-                "service.app:app_from_env",
-                "--port",
-                str(port),
-                "--log-level",
-                "warning",
-            ],
+            api_command("127.0.0.1", port),
             cwd=REPO,
             env=env,
             stdout=open(tmp / "http.log", "wb"),  # noqa: SIM115

@@ -46,6 +46,25 @@ class Child:
             self.proc.wait()
 
 
+def api_command(host: str, port: int, log_level: str = "warning") -> list[str]:
+    """The command line of one API process (uvicorn over ``app_from_env``).
+
+    ``make run``, the benches and the restart tests all start the API this way."""
+    return [
+        sys.executable,
+        "-m",
+        "uvicorn",
+        "--factory",
+        "service.app:app_from_env",
+        "--host",
+        host,
+        "--port",
+        str(port),
+        "--log-level",
+        log_level,
+    ]
+
+
 def main() -> int:
     settings = Settings()
     configure_logging("run", level="INFO")  # LOG_FORMAT=json: one JSON object a line
@@ -93,19 +112,7 @@ def main() -> int:
         else:
             log.warning("WORKERS=0: jobs will queue until a worker runs elsewhere")
         proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "uvicorn",
-                "--factory",
-                "service.app:app_from_env",
-                "--host",
-                settings.HOST,
-                "--port",
-                str(settings.PORT),
-                "--log-level",
-                settings.LOG_LEVEL,
-            ],
+            api_command(settings.HOST, settings.PORT, settings.LOG_LEVEL),
             env=env,
             start_new_session=True,
         )

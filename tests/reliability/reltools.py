@@ -12,6 +12,8 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from service.run import api_command
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -19,19 +21,7 @@ def start_api(port: int, env: dict[str, str], log: Path) -> subprocess.Popen[byt
     """uvicorn serving ``service.app:app_from_env`` on 127.0.0.1:port, once it is ready."""
     out = open(log, "ab")  # noqa: SIM115 (the child holds it)
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "uvicorn",
-            "--factory",
-            "service.app:app_from_env",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-            "--log-level",
-            "warning",
-        ],
+        api_command("127.0.0.1", port),
         cwd=REPO,
         env={**env, "PYTHONUNBUFFERED": "1"},
         stdout=out,
