@@ -39,25 +39,12 @@ set_thread_env(THREADS)
 import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 
+from bench._system import wait_ready  # noqa: E402
 from hks import shapes  # noqa: E402
 from hks.io import write_ply  # noqa: E402
 from hks.pipeline import analyze_file  # noqa: E402
 from jobs import redis_server  # noqa: E402
 from service.run import api_command  # noqa: E402
-
-
-def _wait_ready(base: str, proc: subprocess.Popen[bytes], timeout: float = 60) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError("uvicorn exited")
-        try:
-            if httpx.get(base + "/readyz", timeout=1).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    raise TimeoutError("service did not become ready")
 
 
 def _percentiles(ms: list[float]) -> tuple[float, float, float]:
@@ -96,7 +83,7 @@ def main() -> int:
     base = f"http://127.0.0.1:{port}"
     rows = []
     try:
-        _wait_ready(base, procs[1])
+        wait_ready(base, procs[1])
         with httpx.Client(base_url=base, timeout=600) as client:
             for n in sizes:
                 path = tmp / f"sphere-{n}.ply"

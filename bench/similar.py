@@ -35,6 +35,7 @@ import numpy as np  # noqa: E402
 from redis import Redis  # noqa: E402
 
 from api_schemas.jobs import JobStatus  # noqa: E402
+from bench._system import wait_ready  # noqa: E402
 from hks import shapes  # noqa: E402
 from hks.descriptors import descriptor_of  # noqa: E402
 from hks.pipeline import AnalysisParams, analyze_points  # noqa: E402
@@ -101,20 +102,6 @@ def _fill(redis: Redis, base: list[dict[str, object]], n: int, seed: int = 0) ->
     return out
 
 
-def _wait_ready(base: str, proc: subprocess.Popen[bytes], timeout: float = 60) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError("uvicorn exited")
-        try:
-            if httpx.get(base + "/readyz", timeout=1).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    raise TimeoutError("service did not become ready")
-
-
 def _pct(xs: list[float]) -> tuple[float, float, float]:
     a = np.asarray(xs) * 1e3
     return float(np.percentile(a, 50)), float(np.percentile(a, 95)), float(a.max())
@@ -157,7 +144,7 @@ def main() -> None:
         cids = _fill(redis, base_desc, args.clouds)
         print(f"{args.clouds} clouds inserted in {time.perf_counter() - t0:.1f} s", flush=True)
         base = f"http://127.0.0.1:{port}"
-        _wait_ready(base, http)
+        wait_ready(base, http)
         rng = np.random.default_rng(1)
         rows = []
         with httpx.Client(base_url=base, timeout=60) as client:
