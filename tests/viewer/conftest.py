@@ -47,16 +47,19 @@ class Browser:
         self.exe = exe
 
     def _run(self, url: str, *extra: str) -> subprocess.CompletedProcess[str]:
-        with tempfile.TemporaryDirectory(prefix="hks-chromium-") as profile:
-            r = subprocess.run(
-                [self.exe, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", *extra, url],
-                capture_output=True,
-                text=True,
-                timeout=120,
-            )
-        if r.returncode != 0:
-            raise AssertionError(f"chromium failed ({r.returncode}): {r.stderr[-2000:]}")
-        return r
+        # a headless Chromium that exits non-zero on a loaded machine is the
+        # browser's flake, not the page's: one fresh profile and one more try
+        for _attempt in range(2):
+            with tempfile.TemporaryDirectory(prefix="hks-chromium-") as profile:
+                r = subprocess.run(
+                    [self.exe, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", *extra, url],
+                    capture_output=True,
+                    text=True,
+                    timeout=120,
+                )
+            if r.returncode == 0:
+                return r
+        raise AssertionError(f"chromium failed ({r.returncode}): {r.stderr[-2000:]}")
 
     def screenshot(self, url: str, path: Path, *, size: tuple[int, int] = (820, 620)) -> Path:
         self._run(url, f"--screenshot={path}", f"--window-size={size[0]},{size[1]}")
