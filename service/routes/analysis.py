@@ -70,7 +70,7 @@ from worker.features import feature_set_from_record
 from ..errors import InvalidInput, ResultUnavailable, responses
 from ..state import AppState, State
 from ..views import get_cloud, ready_cloud
-from .results import nearest_scales
+from .results import nearest_scales, resolve_scale
 
 router = APIRouter(prefix="/v1/clouds", tags=["analysis"])
 root_router = APIRouter(prefix="/v1", tags=["analysis"])
@@ -338,16 +338,8 @@ def persistent_maxima(
     times = np.asarray(store.open_array(cid, Artifact.TIMES))
     cols = np.asarray(_open(store, cid, Artifact.PERSISTENT_SCALES, "persistence diagrams"))
     offsets = store.open_array(cid, Artifact.PERSISTENT_OFFSETS)
-    if scale is not None and t is not None:
-        raise InvalidInput("Give ?scale= or ?t=, not both.")
-    if scale is not None:
-        if not 0 <= scale < len(times):
-            raise InvalidInput(f"scale {scale} out of range 0..{len(times) - 1}.")
-        target = scale
-    elif t is not None:
-        target = nearest_scales(times, [t])[0]
-    else:
-        target = scale_of(times)  # large t, where the corners of a part stand out
+    # default: large t, where the corners of a part stand out
+    target = resolve_scale(times, scale, t, default=scale_of(times))
     s = int(np.argmin(np.abs(np.log(times[cols]) - math.log(times[target]))))
     rows = np.asarray(store.open_array(cid, Artifact.PERSISTENT)[offsets[s] : offsets[s + 1]])
     pers = rows["persistence"]

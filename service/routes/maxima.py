@@ -17,10 +17,10 @@ from api_schemas.analysis import MaximaCut
 from api_schemas.results import Maxima, MaximaKind, Maximum
 from jobs.store import Artifact, ArtifactStore
 
-from ..errors import InvalidInput, NotImplementedYet, responses
+from ..errors import NotImplementedYet, responses
 from ..state import State
 from ..views import ready_cloud
-from .results import nearest_scales
+from .results import resolve_scale
 
 router = APIRouter(prefix="/v1/clouds", tags=["results"])
 
@@ -86,12 +86,7 @@ def get_maxima(
             f"Maxima of kind {kind.value!r} are not available on this server yet."
         )
     times = state.store.open_array(cloud_id, Artifact.TIMES)
-    if scale is not None and t is not None:
-        raise InvalidInput("Give ?scale= or ?t=, not both.")
-    if scale is None:
-        scale = nearest_scales(times, [t])[0] if t is not None else len(times) // 2
-    if scale >= len(times):
-        raise InvalidInput(f"scale {scale} out of range 0..{len(times) - 1}.")
+    scale = resolve_scale(times, scale, t, default=len(times) // 2)
     idx, persistence = provider(state.store, cloud_id, scale, limit)
     sig = state.store.open_array(cloud_id, Artifact.SIGNATURE)
     values = sig[idx, scale]  # F-ordered: one column is contiguous, few pages touched

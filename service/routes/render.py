@@ -11,12 +11,12 @@ from fastapi.responses import Response
 from api_schemas.results import MaximaKind
 from jobs.store import Artifact
 
-from ..errors import InvalidInput, responses
+from ..errors import responses
 from ..render import MAX_SIDE, encode_png, render
 from ..state import State
 from ..views import ready_cloud
 from .maxima import PROVIDERS
-from .results import nearest_scales
+from .results import resolve_scale
 
 router = APIRouter(prefix="/v1/clouds", tags=["pictures"])
 
@@ -48,12 +48,7 @@ def get_render(
     """
     ready_cloud(state, cloud_id)
     times = state.store.open_array(cloud_id, Artifact.TIMES)
-    if scale is not None and t is not None:
-        raise InvalidInput("Give ?scale= or ?t=, not both.")
-    if scale is None:
-        scale = nearest_scales(times, [t])[0] if t is not None else len(times) // 2
-    if scale >= len(times):
-        raise InvalidInput(f"scale {scale} out of range 0..{len(times) - 1}.")
+    scale = resolve_scale(times, scale, t, default=len(times) // 2)
     pts = state.store.open_array(cloud_id, Artifact.POINTS)
     values = np.asarray(state.store.open_array(cloud_id, Artifact.SIGNATURE)[:, scale])
     markers = None

@@ -52,6 +52,18 @@ def nearest_scales(times: np.ndarray, wanted: list[float]) -> list[int]:
     return [int(np.argmin(np.abs(logt - np.log(t)))) for t in wanted]
 
 
+def resolve_scale(times: np.ndarray, scale: int | None, t: float | None, *, default: int) -> int:
+    """The one stored scale a query asks for: ``?scale=`` (checked), the scale
+    nearest ``?t=``, or ``default``; 422 for both or an index out of range."""
+    if scale is not None and t is not None:
+        raise InvalidInput("Give ?scale= or ?t=, not both.")
+    if scale is None:
+        return nearest_scales(times, [t])[0] if t is not None else default
+    if not 0 <= scale < len(times):
+        raise InvalidInput(f"scale {scale} out of range 0..{len(times) - 1}.")
+    return scale
+
+
 def select_scales(times: np.ndarray, scales: str | None, t: str | None) -> list[int]:
     if scales is not None and t is not None:
         raise InvalidInput("Give ?scales= or ?times=, not both.")
