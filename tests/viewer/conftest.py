@@ -11,6 +11,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
+from headless_chromium import FLAGS
 
 _CLIENT_TESTS = Path(__file__).resolve().parents[1] / "client"
 _spec = importlib.util.spec_from_file_location(
@@ -26,20 +27,7 @@ settings = _fixtures.settings
 client = _fixtures.client
 live_url = _fixtures.live_url
 
-CHROMIUM_FLAGS = (
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--hide-scrollbars",
-    "--force-device-scale-factor=1",
-    # the page's fetches run under virtual time: the snapshot waits for them
-    "--virtual-time-budget=15000",
-)
+CHROMIUM_FLAGS = (*FLAGS, "--virtual-time-budget=15000")
 
 
 class Browser:
