@@ -115,14 +115,21 @@ class Segments(BaseModel):
 
 
 class LabelsUpdate(BaseModel):
+    """``PATCH /v1/clouds/{id}``: labels, pinned, or both (at least one)."""
+
     model_config = ConfigDict(extra="forbid")
 
-    labels: list[str] = Field(max_length=MAX_LABELS)
+    labels: list[str] | None = Field(default=None, max_length=MAX_LABELS)
+    pinned: bool | None = Field(
+        default=None,
+        description="A pinned cloud is never removed by retention (the library's references).",
+    )
 
 
 class CloudLabels(BaseModel):
     cloud_id: str
     labels: list[str]
+    pinned: bool = False
 
 
 class EmbeddedCloud(BaseModel):

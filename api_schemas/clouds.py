@@ -64,6 +64,8 @@ class Cloud(BaseModel):
     format: str
     size_bytes: int
     params: AnalysisParams
+    tenant: str | None = Field(default=None, description="The tenant (factory) it belongs to.")
+    pinned: bool = Field(default=False, description="Kept by retention whatever its age.")
     n_points_input: int | None = None
     n_points: int | None = None
     bbox: BBox | None = None

@@ -15,6 +15,22 @@ QUEUE = "hks-analysis"
 #: lexicographic order is the creation order and a cursor is just the last id
 CLOUD_INDEX = f"{PREFIX}:clouds"
 
+#: set of the tenants that have (or had) clouds
+TENANTS = f"{PREFIX}:tenants"
+
+#: set once the records of before tenants have been given the default tenant
+TENANTS_MIGRATED = f"{PREFIX}:tenants:migrated"
+
+
+def tenant_clouds(tenant: str) -> str:
+    """Sorted set like ``CLOUD_INDEX``, of one tenant's clouds (its listing)."""
+    return f"{PREFIX}:tenant:{tenant}:clouds"
+
+
+def tenant_usage(tenant: str) -> str:
+    """Hash: ``bytes`` (uploads + results) and ``clouds`` a tenant stores (quotas)."""
+    return f"{PREFIX}:tenant:{tenant}:usage"
+
 
 def job(job_id: str) -> str:
     """Hash: the job record (status, stage, progress, attempts, error, times)."""

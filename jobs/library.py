@@ -49,10 +49,17 @@ def _set_if_cloud(redis: Redis, library_key: str, cloud_id: str, value: str) -> 
 
 
 def publish_descriptor(
-    redis: Redis, cloud_id: str, name: str | None, descriptor: dict[str, Any]
+    redis: Redis,
+    cloud_id: str,
+    name: str | None,
+    descriptor: dict[str, Any],
+    tenant: str | None = None,
 ) -> bool:
-    """Add a succeeded cloud's descriptor; False (and nothing written) if it was deleted."""
-    value = json.dumps({"name": name, "descriptor": descriptor})
+    """Add a succeeded cloud's descriptor; False (and nothing written) if it was deleted.
+
+    The entry carries the cloud's tenant: a caller's library is its tenant's
+    entries (an entry without one is of the default tenant)."""
+    value = json.dumps({"name": name, "descriptor": descriptor, "tenant": tenant})
     return _set_if_cloud(redis, keys.LIBRARY_DESCRIPTORS, cloud_id, value)
 
 

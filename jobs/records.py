@@ -8,7 +8,10 @@ state or recreating a record that a delete removed.
 
 The cloud index is a sorted set with all scores 0 over time-ordered ids: a page
 is one ``ZRANGE ... BYLEX REV LIMIT``, and the cursor is the last id returned,
-so pages stay stable while clouds are added or deleted.
+so pages stay stable while clouds are added or deleted.  Every cloud belongs to
+a tenant (``tenant`` on the cloud and job records; records written before
+tenants are given ``DEFAULT_TENANT`` once, by ``migrate_tenants``), and each
+tenant has an index of its own, which its listing reads.
 """
 
 from __future__ import annotations
@@ -25,6 +28,9 @@ from redis.client import Pipeline
 from api_schemas.jobs import JobStatus
 
 from . import keys, library
+
+#: the tenant of records made before tenants (and of an open API)
+DEFAULT_TENANT = "default"
 
 # KEYS[1] job hash, KEYS[2] (optional) another hash written in the same step.
 # ARGV[1] allowed current statuses, comma-separated; ARGV[2] a field to HINCRBY
@@ -45,6 +51,22 @@ if #KEYS > 1 and #ARGV > 3 + 2 * n and redis.call('EXISTS', KEYS[2]) == 1 then
   redis.call('HSET', KEYS[2], unpack(ARGV, 4 + 2 * n))
 end
 return 1
+"""
+
+
+# KEYS[1] a hash; ARGV field/value pairs, written only if the hash exists
+_SET_IF_EXISTS = """
+if redis.call('EXISTS', KEYS[1]) == 0 then return 0 end
+redis.call('HSET', KEYS[1], unpack(ARGV))
+return 1
+"""
+
+
+# KEYS[1] a hash; ARGV[1] field, ARGV[2] value: set if the hash exists and the
+# field does not; returns whether it did
+_SETNX_IF_EXISTS = """
+if redis.call('EXISTS', KEYS[1]) == 0 then return 0 end
+return redis.call('HSETNX', KEYS[1], ARGV[1], ARGV[2])
 """
 
 
@@ -79,6 +101,8 @@ class JobRecord:
     started_at: str | None
     finished_at: str | None
     worker: str | None
+    #: None for a job made before tenants (then the cloud's tenant decides)
+    tenant: str | None = None
 
     @property
     def terminal(self) -> bool:
@@ -102,6 +126,7 @@ class JobRecord:
             started_at=opt("started_at"),
             finished_at=opt("finished_at"),
             worker=opt("worker"),
+            tenant=opt("tenant"),
         )
 
 
@@ -118,6 +143,9 @@ class CloudRecord:
     params: dict[str, Any]
     summary: dict[str, Any] | None = None
     idempotency_key: str | None = None
+    tenant: str = DEFAULT_TENANT
+    #: kept by retention whatever its age (a reference cloud of the library)
+    pinned: bool = False
 
     @classmethod
     def from_hash(cls, h: Mapping[str, str]) -> CloudRecord:
@@ -133,6 +161,8 @@ class CloudRecord:
             params=json.loads(h["params"]),
             summary=json.loads(h["summary"]) if h.get("summary") else None,
             idempotency_key=h.get("idempotency_key") or None,
+            tenant=h.get("tenant") or DEFAULT_TENANT,
+            pinned=h.get("pinned") == "1",
         )
 
     def to_hash(self) -> dict[str, str]:
@@ -148,6 +178,8 @@ class CloudRecord:
             "params": json.dumps(self.params),
             "summary": json.dumps(self.summary) if self.summary is not None else None,
             "idempotency_key": self.idempotency_key,
+            "tenant": self.tenant,
+            "pinned": "1" if self.pinned else "0",
         }
         return {k: "" if v is None else str(v) for k, v in d.items()}
 
@@ -158,6 +190,8 @@ class Records:
     def __init__(self, redis: Redis) -> None:
         self.redis = redis
         self._transition = redis.register_script(_TRANSITION)
+        self._set_if_exists = redis.register_script(_SET_IF_EXISTS)
+        self._adopt = redis.register_script(_SETNX_IF_EXISTS)
 
     # -- creation and reads -------------------------------------------------
     def add(self, cloud: CloudRecord, pipe: Pipeline) -> None:
@@ -170,9 +204,14 @@ class Records:
             "progress": "0",
             "attempts": "0",
             "created_at": cloud.created_at,
+            "tenant": cloud.tenant,
         }
         pipe.hset(keys.job(cloud.job_id), mapping=job)  # type: ignore[arg-type]
         pipe.zadd(keys.CLOUD_INDEX, {cloud.cloud_id: 0})
+        pipe.zadd(keys.tenant_clouds(cloud.tenant), {cloud.cloud_id: 0})
+        pipe.sadd(keys.TENANTS, cloud.tenant)
+        pipe.hincrby(keys.tenant_usage(cloud.tenant), "clouds", 1)
+        pipe.hincrby(keys.tenant_usage(cloud.tenant), "bytes", cloud.size_bytes)
 
     def get_job(self, job_id: str) -> JobRecord | None:
         h = self.redis.hgetall(keys.job(job_id))
@@ -203,12 +242,14 @@ class Records:
             if h
         ]
 
-    def page(self, limit: int, cursor: str | None) -> tuple[list[str], str | None]:
-        """Cloud ids, newest first, after ``cursor``; and the cursor of the next page."""
+    def page(
+        self, limit: int, cursor: str | None, tenant: str | None = None
+    ) -> tuple[list[str], str | None]:
+        """Cloud ids, newest first, after ``cursor`` (of ``tenant``, or of all
+        tenants for None); and the cursor of the next page."""
         top = f"({cursor}" if cursor else "+"
-        raw = self.redis.zrange(
-            keys.CLOUD_INDEX, top, "-", bylex=True, desc=True, offset=0, num=limit + 1
-        )
+        index = keys.CLOUD_INDEX if tenant is None else keys.tenant_clouds(tenant)
+        raw = self.redis.zrange(index, top, "-", bylex=True, desc=True, offset=0, num=limit + 1)
         ids = [_s(x) for x in raw]  # type: ignore[arg-type]
         more = len(ids) > limit
         ids = ids[:limit]
@@ -252,11 +293,72 @@ class Records:
             job_id, None, allowed=[JobStatus.RUNNING], stage=stage, progress=f"{progress:.4f}"
         )
 
-    def delete(self, cloud: CloudRecord) -> None:
+    def delete(self, cloud: CloudRecord) -> bool:
+        """Remove a cloud's records; False when another caller removed them first
+        (then this one must not count the cloud out of its tenant's usage again)."""
         with self.redis.pipeline() as p:
             p.delete(keys.cloud(cloud.cloud_id), keys.job(cloud.job_id))
             if cloud.idempotency_key:
                 p.delete(cloud.idempotency_key)
             p.zrem(keys.CLOUD_INDEX, cloud.cloud_id)
+            p.zrem(keys.tenant_clouds(cloud.tenant), cloud.cloud_id)
             library.forget(p, cloud.cloud_id)
+            removed = p.execute()[0]
+        if removed:
+            self.add_usage(cloud.tenant, clouds=-1, nbytes=-self.stored_bytes(cloud))
+        return bool(removed)
+
+    def ids(self, tenant: str | None = None) -> list[str]:
+        """Every cloud id (of ``tenant``, or of all), newest first."""
+        index = keys.CLOUD_INDEX if tenant is None else keys.tenant_clouds(tenant)
+        raw = self.redis.zrange(index, "+", "-", bylex=True, desc=True)
+        return [_s(x) for x in raw]  # type: ignore[arg-type]
+
+    # -- tenants ------------------------------------------------------------
+    def stored_bytes(self, cloud: CloudRecord) -> int:
+        """What a cloud counts against its tenant's quota: upload + results."""
+        return cloud.size_bytes + int(((cloud.summary or {}).get("stored_bytes")) or 0)
+
+    def add_usage(self, tenant: str, *, clouds: int = 0, nbytes: int = 0) -> None:
+        with self.redis.pipeline(transaction=False) as p:
+            if clouds:
+                p.hincrby(keys.tenant_usage(tenant), "clouds", clouds)
+            if nbytes:
+                p.hincrby(keys.tenant_usage(tenant), "bytes", nbytes)
             p.execute()
+
+    def usage(self, tenant: str) -> tuple[int, int]:
+        """``(clouds, bytes)`` a tenant stores."""
+        h = self.redis.hmget(keys.tenant_usage(tenant), ["clouds", "bytes"])
+        return int(_s(h[0]) or 0), int(_s(h[1]) or 0)
+
+    def tenants(self) -> list[str]:
+        return sorted(_s(t) for t in self.redis.smembers(keys.TENANTS))
+
+    def set_pinned(self, cloud_id: str, pinned: bool) -> bool:
+        """Pin or unpin a cloud (only while its record exists)."""
+        value = "1" if pinned else "0"
+        return bool(self._set_if_exists(keys=[keys.cloud(cloud_id)], args=["pinned", value]))
+
+    def migrate_tenants(self) -> int:
+        """Give records made before tenants the default tenant (once; idempotent).
+
+        Their clouds go into the default tenant's index and usage; a second API
+        process doing the same at the same time changes nothing (HSETNX, ZADD)."""
+        if self.redis.exists(keys.TENANTS_MIGRATED):
+            return 0
+        n = 0
+        for cid in self.ids():
+            if self._adopt(keys=[keys.cloud(cid)], args=["tenant", DEFAULT_TENANT]):
+                rec = self.get_cloud(cid)
+                if rec is None:
+                    continue
+                with self.redis.pipeline() as p:
+                    p.hsetnx(keys.job(rec.job_id), "tenant", DEFAULT_TENANT)
+                    p.zadd(keys.tenant_clouds(DEFAULT_TENANT), {cid: 0})
+                    p.sadd(keys.TENANTS, DEFAULT_TENANT)
+                    p.execute()
+                self.add_usage(DEFAULT_TENANT, clouds=1, nbytes=self.stored_bytes(rec))
+                n += 1
+        self.redis.set(keys.TENANTS_MIGRATED, "1")
+        return n

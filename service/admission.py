@@ -16,6 +16,13 @@
   been canceled) instead of queueing the work again.
 * **Slow bodies**: a request body that stalls for ``BODY_IDLE_TIMEOUT_S`` or
   takes longer than ``UPLOAD_TIMEOUT_S`` in all is cut off with 408.
+* **Storage quotas** (per tenant, ``TENANT_MAX_CLOUDS`` / ``TENANT_MAX_BYTES``,
+  0 for none): a tenant at its quota gets 507 before the body is read (its
+  declared length counts), and again once the file's real size is known.
+* **Redis headroom**: above ``REDIS_ADMIT_FRACTION`` of Redis' ``maxmemory``,
+  uploads get 503 + ``Retry-After`` before anything is written, so that the
+  jobs already accepted keep the memory their remaining transitions need
+  (noeviction: a full Redis refuses writes).
 """
 
 from __future__ import annotations
@@ -35,8 +42,9 @@ from rq.registry import StartedJobRegistry
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from jobs import keys
+from jobs.retention import Policies, TenantPolicy
 
-from .errors import InvalidInput, RequestTimedOut, TooManyJobs
+from .errors import InvalidInput, QuotaExceeded, RequestTimedOut, StoreFull, TooManyJobs
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +86,8 @@ class Admission:
         retry_after_s: int,
         dedup: bool,
         dedup_ttl_s: int,
+        policies: Policies | None = None,
+        redis_admit_fraction: float = 0.9,
     ) -> None:
         self.redis = redis
         self.max_active = max_active
@@ -88,6 +98,9 @@ class Admission:
         self._count = redis.register_script(_COUNT_ACTIVE)
         self._queue_key = f"rq:queue:{queue_name}"
         self._started = StartedJobRegistry(queue_name, connection=redis)
+        self.policies = policies or Policies(TenantPolicy())
+        self.redis_admit_fraction = redis_admit_fraction
+        self._memory: tuple[float, bool] = (0.0, False)  # (checked at, full)
 
     def active(self) -> int:
         return int(self.redis.llen(self._queue_key)) + int(self._started.count)
@@ -105,6 +118,32 @@ class Admission:
             n = self.active()
             if n >= self.max_active:
                 raise TooManyJobs("global", n, self.max_active, self.retry_after_s)
+
+    def check_quota(self, tenant: str, adding_bytes: int) -> None:
+        """Raise QuotaExceeded when one more cloud of ``adding_bytes`` would not fit."""
+        pol = self.policies.of(tenant)
+        if not (pol.max_clouds or pol.max_bytes):
+            return
+        h = self.redis.hmget(keys.tenant_usage(tenant), ["clouds", "bytes"])
+        clouds, nbytes = (int(x or 0) for x in h)
+        if pol.max_clouds and clouds + 1 > pol.max_clouds:
+            raise QuotaExceeded(tenant, "clouds", clouds, pol.max_clouds, 1)
+        if pol.max_bytes and nbytes + adding_bytes > pol.max_bytes:
+            raise QuotaExceeded(tenant, "bytes", nbytes, pol.max_bytes, adding_bytes)
+
+    def check_redis_memory(self) -> None:
+        """503 (store full) above the admit fraction of maxmemory; read once a second."""
+        if self.redis_admit_fraction >= 1.0:
+            return
+        at, full = self._memory
+        now = time.monotonic()
+        if now - at > 1.0:
+            info = self.redis.info("memory")
+            limit = int(info.get("maxmemory") or 0)
+            full = bool(limit) and int(info["used_memory"]) > self.redis_admit_fraction * limit
+            self._memory = (now, full)
+        if full:
+            raise StoreFull()
 
     def track(self, client: str, job_id: str) -> None:
         k = client_jobs_key(client)

@@ -8,15 +8,18 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 from redis import Redis
+from redis.asyncio import Redis as AsyncRedis
 
 from jobs import keys, telemetry
 from jobs.queue import JobQueue, QueuePolicy
 from jobs.records import Records
+from jobs.retention import Policies
 from jobs.store import DirectoryStore
 
 from . import errors
 from .admission import Admission, BodyTimeoutMiddleware, capped_sniffer, sweep_stale_uploads
-from .auth import APIKeyMiddleware, load_ring
+from .auth import APIKeyMiddleware, load_source
+from .heavy import HeavyPool
 from .logging_config import LogContextMiddleware
 from .metrics import Metrics, MetricsMiddleware
 from .routes import ROUTERS
@@ -34,7 +37,10 @@ def create_app(settings: Settings, *, sniff: Sniffer | None = None) -> FastAPI:
 
         sniff = core_sniff
     # before anything else: no Redis connection for a server that may not start
-    ring = load_ring(settings.API_KEYS, settings.API_KEYS_FILE, require=settings.REQUIRE_API_KEYS)
+    keyring = load_source(
+        settings.API_KEYS, settings.API_KEYS_FILE, require=settings.REQUIRE_API_KEYS
+    )
+    policies = Policies.from_settings(settings)  # a bad TENANT_POLICY stops the start
     # RQ needs undecoded responses; records decode what they read
     redis = Redis.from_url(
         settings.require_redis_url(),
@@ -43,6 +49,11 @@ def create_app(settings: Settings, *, sniff: Sniffer | None = None) -> FastAPI:
         health_check_interval=30,
     )
     records = Records(redis)
+    # the probes' own client: /readyz answers from the event loop, never from a
+    # thread pool that expensive queries could fill (service/heavy.py)
+    probe_redis = AsyncRedis.from_url(
+        settings.require_redis_url(), socket_timeout=2, socket_connect_timeout=2
+    )
     metrics = Metrics()
     queue = JobQueue(
         redis, records, QueuePolicy(timeout_s=settings.JOB_TIMEOUT_S, retries=settings.JOB_RETRIES)
@@ -64,14 +75,25 @@ def create_app(settings: Settings, *, sniff: Sniffer | None = None) -> FastAPI:
             retry_after_s=settings.RETRY_AFTER_S,
             dedup=settings.DEDUP_UPLOADS,
             dedup_ttl_s=settings.IDEMPOTENCY_TTL_S,
+            policies=policies,
+            redis_admit_fraction=settings.REDIS_ADMIT_FRACTION,
         ),
+        heavy=HeavyPool(settings.HEAVY_QUERY_WORKERS, settings.HEAVY_QUERY_QUEUE),
+        probe_redis=probe_redis,
     )
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         # part files of uploads cut short by a killed API process
         sweep_stale_uploads(settings.DATA_DIR / "uploads", settings.BODY_IDLE_TIMEOUT_S)
+        try:  # records of before tenants join the default tenant (once)
+            if n := records.migrate_tenants():
+                log.info("gave %d cloud(s) of before tenants the tenant 'default'", n)
+        except Exception as e:  # Redis not up yet: the next start does it
+            log.warning("tenant migration not done: %s", e)
         yield
+        state.heavy.close()
+        await probe_redis.aclose()
         redis.close()
 
     app = FastAPI(
@@ -90,7 +112,7 @@ def create_app(settings: Settings, *, sniff: Sniffer | None = None) -> FastAPI:
         idle_s=settings.BODY_IDLE_TIMEOUT_S,
         total_s=settings.UPLOAD_TIMEOUT_S,
     )
-    app.add_middleware(APIKeyMiddleware, ring=ring)
+    app.add_middleware(APIKeyMiddleware, ring=keyring)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
     app.add_middleware(LogContextMiddleware)  # ids of the path on the request's logs
     return app

@@ -11,12 +11,17 @@
     ├── TooManyJobs               admission: too many active jobs (429, Retry-After)
     ├── RequestTimedOut           a request body that stalled or dragged on (408)
     ├── IdempotencyInProgress     the first request with the key has not finished (409)
+    ├── Forbidden                 the key's role may not do this (403; never about existence)
+    ├── QuotaExceeded             the tenant's storage quota is full (507)
+    ├── Busy                      the heavy-query pool is full (503, Retry-After)
+    ├── StoreFull                 Redis is (nearly) at maxmemory (503, Retry-After)
     └── NotImplementedYet         a feature of the contract this server does not have yet
 
 Deeper layers raise their own errors (``jobs.errors``) and never ``HTTPException``;
 ``PROBLEMS`` below decides the status of each, and the handlers answer
 ``application/problem+json`` (RFC 9457) for them, for request validation, for
-routing's 404/405, for an unreachable Redis (503) and for anything unexpected (500).
+routing's 404/405, for an unreachable or full Redis (503, Retry-After) and for
+anything unexpected (500).
 """
 
 from __future__ import annotations
@@ -29,6 +34,8 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from redis.exceptions import ConnectionError as RedisConnectionError
+from redis.exceptions import OutOfMemoryError as RedisOutOfMemory
+from redis.exceptions import ResponseError as RedisResponseError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -106,6 +113,54 @@ class IdempotencyInProgress(ServiceError):
         self.headers = {"Retry-After": "1"}
 
 
+class Forbidden(ServiceError):
+    pass
+
+
+class QuotaExceeded(ServiceError):
+    """A tenant at its storage quota (bytes or clouds): 507 Insufficient Storage."""
+
+    def __init__(self, tenant: str, what: str, used: int, limit: int, adding: int) -> None:
+        unit = " bytes" if what == "bytes" else " clouds"
+        super().__init__(
+            f"The storage quota of tenant {tenant!r} is full: {used}{unit} stored, "
+            f"limit {limit}{unit}, this upload needs {adding} more. Delete clouds "
+            "(or ask the operator for a larger quota) and retry.",
+            quota=what,
+            used=used,
+            limit=limit,
+        )
+
+
+class Busy(ServiceError):
+    """Too many expensive queries at once: 503 with Retry-After."""
+
+    def __init__(self, what: str, retry_after_s: int) -> None:
+        super().__init__(
+            f"Too many {what} queries are running or waiting; retry in {retry_after_s} s."
+        )
+        self.headers = {"Retry-After": str(retry_after_s)}
+
+
+#: Retry-After of a 503 for a full Redis: the workers free memory as jobs end,
+#: retention and the sweeper within a maintenance pass
+REDIS_FULL_RETRY_S = 30
+
+
+class StoreFull(ServiceError):
+    def __init__(self, nearly: bool = True) -> None:
+        super().__init__(
+            "The job store (Redis) is "
+            + (
+                "nearly full: uploads are refused until jobs end or retention frees memory"
+                if nearly
+                else "full: nothing was accepted"
+            )
+            + "; try again later."
+        )
+        self.headers = {"Retry-After": str(REDIS_FULL_RETRY_S)}
+
+
 #: error class -> (HTTP status, problem type slug); looked up along the MRO
 PROBLEMS: dict[type[Exception], tuple[int, str]] = {
     PayloadTooLarge: (413, "payload-too-large"),
@@ -118,6 +173,10 @@ PROBLEMS: dict[type[Exception], tuple[int, str]] = {
     TooManyJobs: (429, "too-many-jobs"),
     RequestTimedOut: (408, "request-timeout"),
     IdempotencyInProgress: (409, "idempotency-key-in-progress"),
+    Forbidden: (403, "forbidden"),
+    QuotaExceeded: (507, "storage-quota-exceeded"),
+    Busy: (503, "busy"),
+    StoreFull: (503, "store-full"),
     jobs_errors.NotFound: (404, "not-found"),
     jobs_errors.InvalidTransition: (409, "invalid-transition"),
     # a result file vanished under a succeeded job: ours to fix, not the client's
@@ -200,6 +259,23 @@ async def _redis_down(request: Request, exc: Exception) -> JSONResponse:
     )
 
 
+def redis_full(exc: BaseException) -> bool:
+    """Redis refused a write because it is at ``maxmemory`` (noeviction).
+
+    redis-py raises ``OutOfMemoryError`` for a plain command; inside a Lua script
+    the same refusal comes back as a ``ResponseError`` whose text carries OOM."""
+    return isinstance(exc, RedisOutOfMemory) or (
+        isinstance(exc, RedisResponseError) and "OOM command not allowed" in str(exc)
+    )
+
+
+async def _redis_error(request: Request, exc: Exception) -> JSONResponse:
+    if redis_full(exc):
+        log.error("redis is full on %s %s: %s", request.method, request.url.path, exc)
+        return await _layer_error(request, StoreFull(nearly=False))
+    return await _unexpected(request, exc)
+
+
 async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
     log.exception("unhandled error on %s %s", request.method, request.url.path)
     return problem(500, "An unexpected error occurred.", slug="internal")
@@ -212,6 +288,7 @@ def install(app: FastAPI) -> None:
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(RedisConnectionError, _redis_down)
     app.add_exception_handler(RedisTimeoutError, _redis_down)
+    app.add_exception_handler(RedisResponseError, _redis_error)
     app.add_exception_handler(Exception, _unexpected)
 
 

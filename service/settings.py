@@ -65,3 +65,16 @@ class Settings(CommonSettings):
     UPLOAD_TIMEOUT_S: float = Field(
         default=900.0, gt=0, description="Longest time a request body may take (408)."
     )
+    # -- expensive queries (service/heavy.py) and Redis headroom (service/admission.py)
+    HEAVY_QUERY_WORKERS: int = Field(
+        default=2, ge=1, le=64, description="Threads for embedding/partial/similarity queries."
+    )
+    HEAVY_QUERY_QUEUE: int = Field(
+        default=16, ge=0, description="Heavy queries that may wait for a thread (503 above)."
+    )
+    REDIS_ADMIT_FRACTION: float = Field(
+        default=0.9,
+        gt=0,
+        le=1,
+        description="Uploads get 503 above this fraction of Redis' maxmemory (1: no check).",
+    )

@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Annotated
 
 from fastapi import Depends, Request
 from redis import Redis
+from redis.asyncio import Redis as AsyncRedis
 
 from jobs.queue import JobQueue
 from jobs.records import Records
 from jobs.store import ArtifactStore
 
 from .admission import Admission
+from .auth import Caller, caller_of
+from .errors import Forbidden
+from .heavy import HeavyPool
 from .metrics import Metrics
 from .settings import Settings
 
@@ -26,11 +30,34 @@ class AppState:
     queue: JobQueue
     metrics: Metrics
     admission: Admission
+    heavy: HeavyPool
+    probe_redis: AsyncRedis
+    #: who sent the request (``get_state`` sets it; None only outside a request,
+    #: where nothing is scoped)
+    caller: Caller | None = None
 
 
-def get_state(request: Request) -> AppState:
-    state: AppState = request.app.state.hks
-    return state
+#: what a reader may send besides GET/HEAD: queries that write nothing
+READ_ONLY_POSTS = frozenset({"/v1/similarity"})
+
+
+async def get_state(request: Request) -> AppState:
+    """The shared state, with the request's caller; 403 for a reader's writes.
+
+    ``async`` (it does no I/O): resolved on the event loop, so even the probes'
+    dependency never waits for a thread."""
+    shared: AppState = request.app.state.hks
+    caller = caller_of(request.scope)
+    if (
+        request.method not in ("GET", "HEAD", "OPTIONS")
+        and request.url.path not in READ_ONLY_POSTS
+        and not caller.may_write()
+    ):
+        raise Forbidden(
+            f"The key {caller.client!r} has the role {caller.role or 'none'}: it may read, "
+            "not upload, change or delete."
+        )
+    return replace(shared, caller=caller)
 
 
 State = Annotated[AppState, Depends(get_state)]

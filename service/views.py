@@ -1,4 +1,10 @@
-"""Records -> wire models, and the lookups every route shares."""
+"""Records -> wire models, and the lookups every route shares.
+
+Every lookup is scoped to the caller's tenant (``visible``): a cloud or job of
+another tenant raises the same ``NotFound`` as one that does not exist, so that
+ids cannot be probed across tenants.  Routes never read a record by id
+themselves; they go through ``get_cloud`` / ``ready_cloud`` / ``get_job``.
+"""
 
 from __future__ import annotations
 
@@ -11,8 +17,21 @@ from jobs import ids
 from jobs.errors import CloudNotFound, JobNotFound
 from jobs.records import CloudRecord, JobRecord
 
+from .auth import Caller
 from .errors import ResultNotReady
 from .state import AppState
+
+
+def visible(caller: Caller | None, tenant: str) -> bool:
+    """May ``caller`` see a record of ``tenant``? (None: no request, unscoped.)"""
+    return caller is None or caller.admin or caller.tenant == tenant
+
+
+def scope_tenant(caller: Caller | None) -> str | None:
+    """The tenant a listing reads (None: every tenant's, for an admin)."""
+    if caller is None or caller.admin:
+        return None
+    return caller.tenant or "\x00none"  # NOBODY lists an index that cannot exist
 
 
 def _dt(value: str | None) -> datetime | None:
@@ -60,6 +79,8 @@ def cloud_view(c: CloudRecord, j: JobRecord) -> Cloud:
         format=c.format,
         size_bytes=c.size_bytes,
         params=AnalysisParams.model_validate(c.params),
+        tenant=c.tenant,
+        pinned=c.pinned,
         n_points_input=s.get("n_points_input"),
         n_points=s.get("n_points"),
         bbox=bbox,
@@ -76,12 +97,19 @@ def get_job(state: AppState, job_id: str) -> JobRecord:
     rec = state.records.get_job(job_id) if ids.is_valid(job_id, "job") else None
     if rec is None:
         raise JobNotFound(job_id)
+    if not visible(state.caller, rec.tenant or ""):
+        tenant = rec.tenant
+        if tenant is None:  # a job made before tenants: its cloud's tenant decides
+            cloud = state.records.get_cloud(rec.cloud_id)
+            tenant = cloud.tenant if cloud is not None else None
+        if tenant is None or not visible(state.caller, tenant):
+            raise JobNotFound(job_id)
     return state.queue.reconcile(rec)
 
 
 def get_cloud(state: AppState, cloud_id: str) -> tuple[CloudRecord, JobRecord]:
     rec = state.records.get_cloud(cloud_id) if ids.is_valid(cloud_id, "cld") else None
-    if rec is None:
+    if rec is None or not visible(state.caller, rec.tenant):
         raise CloudNotFound(cloud_id)
     job = state.records.get_job(rec.job_id)
     if job is None:  # deleted between the two reads

@@ -31,6 +31,7 @@ from rq.job import JobStatus as RQStatus
 from api_schemas.jobs import JobStatus
 from jobs.queue import failure_reason, record_failure
 from jobs.records import Records, now_iso
+from jobs.retention import Policies, maintain
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +45,26 @@ class AnalysisWorker(Worker):
     """
 
     heartbeat_slack_s = 60
+    #: set by worker.main: what the maintenance pass applies (jobs/retention.py)
+    store: Any = None
+    policies: Policies | None = None
+    sweep_grace_s: float = 600.0
+
+    def run_maintenance_tasks(self) -> None:
+        """RQ's (abandoned jobs, registries), then retention, usage and the sweeper."""
+        super().run_maintenance_tasks()
+        if self.store is None or self.policies is None:
+            return
+        try:
+            maintain(
+                self.connection,
+                self.store,
+                self.policies,
+                interval_s=float(self.maintenance_interval),
+                grace_s=self.sweep_grace_s,
+            )
+        except Exception:  # never let housekeeping crash the worker; the next pass retries
+            log.exception("maintenance pass (retention, sweeper) failed")
 
     def get_heartbeat_ttl(self, job: RQJob, working_time: float = 0.0) -> int:
         interval = float(self.job_monitoring_interval)

@@ -73,15 +73,17 @@ def run_worker(settings: WorkerSettings, name: str, burst: bool) -> None:
     from redis import Redis
 
     from jobs import keys
+    from jobs.retention import Policies
     from jobs.store import DirectoryStore
 
     from .hooks import AnalysisWorker, abandoned_job_handler
     from .tasks import TaskContext, install_context
 
     redis = Redis.from_url(settings.require_redis_url())
+    store = DirectoryStore(settings.DATA_DIR)
     install_context(
         TaskContext(
-            store=DirectoryStore(settings.DATA_DIR),
+            store=store,
             store_eigenvectors=settings.STORE_EIGENVECTORS,
             memory_limit_mb=settings.WORKER_MEMORY_LIMIT_MB or None,
         )
@@ -99,6 +101,8 @@ def run_worker(settings: WorkerSettings, name: str, burst: bool) -> None:
         exception_handlers=[abandoned_job_handler],
     )
     w.heartbeat_slack_s = settings.WORKER_HEARTBEAT_SLACK_S
+    w.store, w.policies = store, Policies.from_settings(settings)
+    w.sweep_grace_s = settings.SWEEP_GRACE_S
     w.work(burst=burst, logging_level="INFO", with_scheduler=False)
 
 

@@ -35,6 +35,11 @@ class WorkerSettings(CommonSettings):
         ge=0,
         description="Address space one job may add (RLIMIT_AS in the work-horse; 0: no cap).",
     )
+    SWEEP_GRACE_S: float = Field(
+        default=600.0,
+        ge=0,
+        description="Age before the sweeper removes an orphaned cloud directory or staging.",
+    )
     STORE_EIGENVECTORS: bool = Field(
         default=True,
         description="Keep the (n, k) eigenvectors (for later analyses); else drop them.",

@@ -122,6 +122,8 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
         }
         summary = _summary(result, arrays, timings)
         summary["extra"]["analysis"] = analysis.summary
+        # what the results add to the tenant's storage (its quota; jobs/retention.py)
+        summary["stored_bytes"] = int(sum(a.nbytes for a in arrays.values()))
     except HKSError as e:
         return _fail(records, job_id, e.code, e.detail)
     except JobTimeoutException as e:
@@ -141,10 +143,16 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
         cloud_id=cloud_id,
         cloud={"summary": _json(summary)},
     ):
+        rec = records.get_cloud(cloud_id)
+        if rec is not None:  # (a delete racing this is settled by the recount of usage)
+            records.add_usage(rec.tenant, nbytes=summary["stored_bytes"])
         if analysis.descriptor is not None:  # into the similarity library (if not deleted)
-            rec = records.get_cloud(cloud_id)
             publish_descriptor(
-                rq_job.connection, cloud_id, rec.name if rec else None, analysis.descriptor
+                rq_job.connection,
+                cloud_id,
+                rec.name if rec else None,
+                analysis.descriptor,
+                rec.tenant if rec else None,
             )
         telemetry.record_stages(rq_job.connection, clock.durations())
         telemetry.record_outcome(rq_job.connection, JobStatus.SUCCEEDED.value)

@@ -12,6 +12,7 @@ matching and the global descriptor.  The descriptors live in Redis
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import threading
@@ -63,13 +64,15 @@ from hks.persistence import SNAP_KINDS, largest_gap_count, scale_of
 from hks.segmentation import segment
 from jobs import library
 from jobs.errors import ArtifactMissing, CloudNotFound
-from jobs.records import CloudRecord
+from jobs.records import DEFAULT_TENANT, CloudRecord
 from jobs.store import Artifact, ArtifactStore
 from worker.features import feature_set_from_record
 
+from ..auth import Caller
 from ..errors import InvalidInput, ResultUnavailable, responses
+from ..heavy import LRU, heavy
 from ..state import AppState, State
-from ..views import get_cloud, ready_cloud
+from ..views import get_cloud, ready_cloud, scope_tenant
 from .results import nearest_scales, resolve_scale
 
 router = APIRouter(prefix="/v1/clouds", tags=["analysis"])
@@ -136,18 +139,30 @@ def clean_labels(labels: list[str]) -> list[str]:
 
 @router.patch("/{cloud_id}", response_model=CloudLabels, responses=responses(404, 422))
 def patch_cloud(cloud_id: str, body: LabelsUpdate, state: State) -> CloudLabels:
-    """Set a cloud's labels (replacing them; ``[]`` clears them).  Any job status."""
-    get_cloud(state, cloud_id)
-    labels = clean_labels(body.labels)
-    if not library.set_labels(state.redis, cloud_id, labels):
-        raise CloudNotFound(cloud_id)
-    return CloudLabels(cloud_id=cloud_id, labels=labels)
+    """Set a cloud's labels (replacing them; ``[]`` clears them) and/or pin it
+    (a pinned cloud is never removed by retention).  Any job status."""
+    rec, _ = get_cloud(state, cloud_id)
+    if body.labels is None and body.pinned is None:
+        raise InvalidInput("Give labels, pinned, or both.")
+    if body.labels is not None:
+        labels = clean_labels(body.labels)
+        if not library.set_labels(state.redis, cloud_id, labels):
+            raise CloudNotFound(cloud_id)
+    else:
+        labels = library.get_labels(state.redis, cloud_id)
+    pinned = rec.pinned
+    if body.pinned is not None:
+        if not state.records.set_pinned(cloud_id, body.pinned):
+            raise CloudNotFound(cloud_id)
+        pinned = body.pinned
+    return CloudLabels(cloud_id=cloud_id, labels=labels, pinned=pinned)
 
 
 @router.get("/{cloud_id}/labels", response_model=CloudLabels, responses=responses(404))
 def get_labels(cloud_id: str, state: State) -> CloudLabels:
-    get_cloud(state, cloud_id)
-    return CloudLabels(cloud_id=cloud_id, labels=library.get_labels(state.redis, cloud_id))
+    rec, _ = get_cloud(state, cloud_id)
+    labels = library.get_labels(state.redis, cloud_id)
+    return CloudLabels(cloud_id=cloud_id, labels=labels, pinned=rec.pinned)
 
 
 # --- the library cache --------------------------------------------------------------
@@ -168,7 +183,35 @@ class Snapshot:
     labels: dict[str, list[str]]
     descriptors: list[GlobalDescriptor]
     matrices: dict[bool, np.ndarray]  # scale_invariant -> (n, d)
-    derived: dict[tuple[Any, ...], Any] = field(default_factory=dict)  # embeddings
+    derived: dict[tuple[Any, ...], Any] = field(default_factory=dict)  # norms, views
+    tenants: list[str] = field(default_factory=list)
+
+    def view(self, caller: Caller | None) -> Snapshot:
+        """The part of the library ``caller`` may see: its tenant's rows (all, for
+        an admin or outside a request).  Cached on the snapshot, per tenant."""
+        tenant = scope_tenant(caller)
+        if tenant is None:
+            return self
+        key = ("view", tenant)
+        got = self.derived.get(key)
+        if got is None:
+            rows = [i for i, t in enumerate(self.tenants) if t == tenant]
+            ids = [self.ids[i] for i in rows]
+            got = Snapshot(
+                version=self.version,
+                ids=ids,
+                index={c: k for k, c in enumerate(ids)},
+                names=[self.names[i] for i in rows],
+                labels={c: self.labels[c] for c in ids if c in self.labels},
+                descriptors=[self.descriptors[i] for i in rows],
+                matrices={
+                    si: m[rows] if len(rows) else np.zeros((0, 0))
+                    for si, m in self.matrices.items()
+                },
+                tenants=[tenant] * len(rows),
+            )
+            self.derived[key] = got
+        return got
 
 
 @dataclass(frozen=True)
@@ -178,6 +221,7 @@ class _Entry:
     descriptor: GlobalDescriptor
     vector: np.ndarray
     vector_si: np.ndarray
+    tenant: str
 
 
 class LibraryCache:
@@ -199,6 +243,10 @@ class LibraryCache:
         self._parsed: dict[str, _Entry] = {}
 
     def snapshot(self, state: AppState) -> Snapshot:
+        """The library as the request's caller may see it (its tenant's clouds)."""
+        return self.full_snapshot(state).view(state.caller)
+
+    def full_snapshot(self, state: AppState) -> Snapshot:
         v = library.version(state.redis)
         snap = self._snap
         if snap is not None and snap.version == v:
@@ -227,7 +275,12 @@ class LibraryCache:
             if d.params != want or d.version != DESCRIPTOR_VERSION:
                 continue  # made by another version of the server: not comparable
             parsed[cid] = _Entry(
-                raw, entry.get("name"), d, d.vector(), d.vector(scale_invariant=True)
+                raw,
+                entry.get("name"),
+                d,
+                d.vector(),
+                d.vector(scale_invariant=True),
+                entry.get("tenant") or DEFAULT_TENANT,
             )
         self._parsed = parsed
         ids = sorted(parsed)
@@ -246,6 +299,7 @@ class LibraryCache:
             labels=data.labels,
             descriptors=[r.descriptor for r in rows],
             matrices=mats,
+            tenants=[r.tenant for r in rows],
         )
 
     def features(self, store: ArtifactStore, cloud_id: str) -> FeatureSet:
@@ -379,7 +433,14 @@ def persistent_maxima(
 # --- highlights ---------------------------------------------------------------------
 
 
-@router.get("/{cloud_id}/highlights", response_model=Highlights, responses=responses(404, 409, 422))
+#: most points a highlights answer lists (``?limit=``; ``count`` is the full number)
+MAX_HIGHLIGHTS = 100_000
+
+
+@router.get(
+    "/{cloud_id}/highlights", response_model=Highlights, responses=responses(404, 409, 422, 503)
+)
+@heavy("highlights")
 def get_highlights(
     cloud_id: str,
     state: State,
@@ -389,6 +450,10 @@ def get_highlights(
     interpolate: Annotated[
         bool, Query(description="Interpolate between the two stored scales around t (log t).")
     ] = False,
+    limit: Annotated[
+        int,
+        Query(ge=1, le=MAX_HIGHLIGHTS, description="Most points listed (the highest values)."),
+    ] = 10_000,
 ) -> Response:
     """Points whose HKS at ``t`` is above its ``quantile`` over the cloud (Figure 1)."""
     rec = ready_cloud(state, cloud_id)
@@ -412,6 +477,9 @@ def get_highlights(
         used, values, t_used, interp = [col], np.asarray(sig[:, col]), float(times[col]), False
     thr = float(np.quantile(values, quantile))
     idx = np.flatnonzero(values > thr)
+    count = int(idx.size)
+    if count > limit:  # the best ``limit`` first, then the same order as for all
+        idx = idx[np.argpartition(-values[idx], limit - 1)[:limit]]
     idx = idx[np.lexsort((idx, -values[idx]))]
     xyz = np.asarray(state.store.open_array(cloud_id, Artifact.POINTS)[idx]) + _offset(rec)
     inputs = np.asarray(state.store.open_array(cloud_id, Artifact.INPUT_INDEX)[idx])
@@ -421,7 +489,7 @@ def get_highlights(
         interpolated=interp,
         quantile=quantile,
         threshold=thr,
-        count=int(idx.size),
+        count=count,
         points=[],
     ).model_dump()
     vals = values[idx]
@@ -435,7 +503,15 @@ def get_highlights(
 # --- segments -----------------------------------------------------------------------
 
 
-@router.get("/{cloud_id}/segments", response_model=Segments, responses=responses(404, 409, 422))
+#: segmentations computed on request, per API process: (cloud, threshold, relative,
+#: n_segments) -> (labels, rows, threshold)
+_SEGMENTS: LRU[tuple[np.ndarray, list[tuple[int, int, int, float, float]], float]] = LRU(64)
+
+
+@router.get(
+    "/{cloud_id}/segments", response_model=Segments, responses=responses(404, 409, 422, 503)
+)
+@heavy("segmentation", when=lambda q: q["threshold"] is not None or q["n_segments"] is not None)
 def get_segments(
     cloud_id: str,
     state: State,
@@ -476,18 +552,28 @@ def get_segments(
         ]
         tau, source = float(info.get("threshold", float("nan"))), "precomputed"
     else:
-        fld = np.asarray(_open(store, cloud_id, Artifact.SEGMENT_FIELD, "segmentation"))
-        nb = np.asarray(store.open_array(cloud_id, Artifact.NEIGHBORS))
-        mass = np.asarray(store.open_array(cloud_id, Artifact.MASS))
-        try:
-            seg = segment(
-                fld, nb, threshold=threshold, relative=relative, n_segments=n_segments, mass=mass
-            )
-        except HKSError as e:
-            raise InvalidInput(str(e)) from None
-        labels = seg.labels
-        rows = [(s.label, s.seed_point, s.size, s.area, s.persistence) for s in seg.segments]
-        tau, source = seg.threshold, "computed"
+        key = (cloud_id, threshold, relative, n_segments)
+        cached = _SEGMENTS.get(key)
+        if cached is None:
+            fld = np.asarray(_open(store, cloud_id, Artifact.SEGMENT_FIELD, "segmentation"))
+            nb = np.asarray(store.open_array(cloud_id, Artifact.NEIGHBORS))
+            mass = np.asarray(store.open_array(cloud_id, Artifact.MASS))
+            try:
+                seg = segment(
+                    fld,
+                    nb,
+                    threshold=threshold,
+                    relative=relative,
+                    n_segments=n_segments,
+                    mass=mass,
+                )
+            except HKSError as e:
+                raise InvalidInput(str(e)) from None
+            rows = [(s.label, s.seed_point, s.size, s.area, s.persistence) for s in seg.segments]
+            cached = (seg.labels, rows, seg.threshold)
+            _SEGMENTS.put(key, cached)
+        labels, rows, tau = cached
+        source = "computed"
     seeds = np.asarray([r[1] for r in rows], dtype=np.int64)
     xyz = np.asarray(store.open_array(cloud_id, Artifact.POINTS)[seeds]) + _offset(rec)
     inputs = np.asarray(store.open_array(cloud_id, Artifact.INPUT_INDEX)[seeds])
@@ -518,7 +604,8 @@ def get_segments(
 # --- similar ------------------------------------------------------------------------
 
 
-@router.get("/{cloud_id}/similar", response_model=Similar, responses=responses(404, 409, 422))
+@router.get("/{cloud_id}/similar", response_model=Similar, responses=responses(404, 409, 422, 503))
+@heavy("partial similarity", when=lambda q: q["mode"] == MatchMode.PARTIAL)
 def get_similar(
     cloud_id: str,
     request: Request,
@@ -608,7 +695,8 @@ def _corr_rows(
     ]
 
 
-@root_router.post("/similarity", response_model=Similarity, responses=responses(404, 409, 422))
+@root_router.post("/similarity", response_model=Similarity, responses=responses(404, 409, 422, 503))
+@heavy("similarity")
 def post_similarity(body: SimilarityRequest, request: Request, state: State) -> Similarity:
     """Distance of two clouds and correspondences between their feature points.
 
@@ -644,7 +732,14 @@ def post_similarity(body: SimilarityRequest, request: Request, state: State) -> 
 # --- embedding and classification ---------------------------------------------------
 
 
-@root_router.get("/embedding", response_model=Embedding, responses=responses(422))
+#: embeddings per API process, keyed by what they are computed from: the rows'
+#: ids (a cloud's descriptor never changes) and the parameters; so a label PATCH
+#: or another tenant's upload does not drop them
+_EMBEDDINGS: LRU[np.ndarray] = LRU(32)
+
+
+@root_router.get("/embedding", response_model=Embedding, responses=responses(422, 503))
+@heavy("embedding")
 def get_embedding(
     request: Request,
     state: State,
@@ -655,8 +750,9 @@ def get_embedding(
 ) -> Embedding:
     """The library's clouds placed in 2-D or 3-D from their global descriptors."""
     snap = get_library(request).snapshot(state)
-    key = ("embedding", method.value, dim, scale_invariant, n_neighbors)
-    coords = snap.derived.get(key)
+    rows = hashlib.sha256("\n".join(snap.ids).encode()).hexdigest()
+    key = (rows, method.value, dim, scale_invariant, n_neighbors)
+    coords = _EMBEDDINGS.get(key)
     if coords is None:
         X = snap.matrices[scale_invariant]
         coords = (
@@ -664,7 +760,7 @@ def get_embedding(
             if len(snap.ids)
             else np.zeros((0, dim))
         )
-        snap.derived[key] = coords
+        _EMBEDDINGS.put(key, coords)
     return Embedding(
         method=method,
         dim=dim,

@@ -22,8 +22,8 @@ from jobs.records import CloudRecord, now_iso
 from ..auth import client_id
 from ..errors import IdempotencyInProgress, InvalidInput, responses
 from ..state import AppState, State
-from ..upload import ReceivedUpload, receive_upload
-from ..views import cloud_view, get_cloud, summary_view
+from ..upload import ENVELOPE_BYTES, ReceivedUpload, receive_upload
+from ..views import cloud_view, get_cloud, scope_tenant, summary_view
 from .analysis import parse_labels
 
 router = APIRouter(prefix="/v1/clouds", tags=["clouds"])
@@ -86,12 +86,19 @@ def _submit(
     params: AnalysisParams,
     name: str | None,
     idem_key: str | None,
+    client: str,
+    tenant: str,
 ) -> tuple[CloudCreated, bool]:
-    """Store and enqueue; or, for a repeated Idempotency-Key, the first request's answer."""
+    """Store and enqueue; or, for a repeated Idempotency-Key, the first request's answer.
+
+    Idempotency-Keys are per client: the same key from two stations names two
+    requests, so one cannot pre-claim another's (predictable) keys nor read its
+    uploads from the replies."""
     cloud_id, job_id = ids.new_cloud_id(), ids.new_job_id()
     idem = None
     if idem_key is not None:
-        idem = keys.idempotency(hashlib.sha256(f"POST /v1/clouds\n{idem_key}".encode()).hexdigest())
+        scoped_key = f"POST /v1/clouds\n{client}\n{idem_key}"
+        idem = keys.idempotency(hashlib.sha256(scoped_key.encode()).hexdigest())
         # the request's fingerprint: the same key with another file, name or
         # parameters is a client error, not a replay
         fingerprint = hashlib.sha256(
@@ -136,6 +143,7 @@ def _submit(
         sha256=up.sha256,
         params=params.model_dump(mode="json"),
         idempotency_key=idem,
+        tenant=tenant,
     )
     try:
         state.store.adopt_upload(cloud_id, up.path, up.format)
@@ -150,6 +158,14 @@ def _submit(
     return CloudCreated(cloud_id=cloud_id, job_id=job_id, status=JobStatus.QUEUED), False
 
 
+def _admit(state: AppState, client: str, tenant: str, declared_bytes: int) -> None:
+    state.admission.check_redis_memory()
+    state.admission.admit(client)
+    # the declared length is the file plus a little multipart framing: an
+    # upload that cannot fit is refused before it is sent
+    state.admission.check_quota(tenant, max(0, declared_bytes - ENVELOPE_BYTES))
+
+
 def _admitted(
     state: AppState, client: str, sha256: str, wire: dict[str, Any], created: CloudCreated
 ) -> None:
@@ -162,7 +178,7 @@ def _admitted(
     status_code=202,
     response_model=CloudCreated,
     openapi_extra=_UPLOAD_BODY,
-    responses=responses(401, 408, 409, 413, 415, 422, 429),
+    responses=responses(401, 403, 408, 409, 413, 415, 422, 429, 503, 507),
     summary="Upload a point cloud and queue its analysis",
 )
 async def upload_cloud(
@@ -175,8 +191,13 @@ async def upload_cloud(
     """Multipart ``file`` (+ ``name``, ``params`` as JSON).  The same Idempotency-Key
     with the same file answers the first request's ids instead of queueing again."""
     client = client_id(request.scope)
-    # refused before a byte of the body is read (429 + Retry-After)
-    await run_in_threadpool(state.admission.admit, client)
+    assert state.caller is not None and state.caller.tenant is not None  # may_write()
+    tenant = state.caller.tenant
+    declared = request.headers.get("content-length", "")
+    # refused before a byte of the body is read (429/503 + Retry-After, 507)
+    await run_in_threadpool(
+        _admit, state, client, tenant, int(declared) if declared.isdigit() else 0
+    )
     up = await receive_upload(
         request,
         state.store.new_upload_path(),
@@ -201,8 +222,10 @@ async def upload_cloud(
             headers = {"Location": f"/v1/jobs/{dup[1]}", "Deduplicated": "true"}
             body = CloudCreated(cloud_id=dup[0], job_id=dup[1], status=JobStatus(dup[2]))
             return JSONResponse(body.model_dump(mode="json"), status_code=202, headers=headers)
+        if idempotency_key is None:  # (a replay adds nothing)
+            await run_in_threadpool(state.admission.check_quota, tenant, up.size)
         created, replayed = await run_in_threadpool(
-            _submit, state, up, params, name, idempotency_key
+            _submit, state, up, params, name, idempotency_key, client, tenant
         )
         if labels and not replayed:
             await run_in_threadpool(library.set_labels, state.redis, created.cloud_id, labels)
@@ -224,7 +247,7 @@ def list_clouds(
     """Newest first.  ``next_cursor`` is null on the last page."""
     if cursor is not None and not ids.is_valid(cursor, "cld"):
         raise InvalidInput("cursor is not one this server returned.")
-    page, next_cursor = state.records.page(limit, cursor)
+    page, next_cursor = state.records.page(limit, cursor, scope_tenant(state.caller))
     rows = [summary_view(c, j) for c, j in state.records.get_many(page)]
     return CloudList(data=rows, next_cursor=next_cursor)
 

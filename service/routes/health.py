@@ -16,18 +16,19 @@ router = APIRouter(tags=["operations"])
 
 
 @router.get("/healthz", response_model=Health)
-def healthz() -> Health:
+async def healthz() -> Health:
     """The process is up (it checks nothing else, so that a Redis outage does not
-    get a healthy service restarted)."""
+    get a healthy service restarted).  ``async`` and the probes do no blocking
+    work: they answer from the event loop however busy the thread pools are."""
     return Health()
 
 
 @router.get("/readyz", response_model=Readiness, responses=responses(503))
-def readyz(state: State) -> Readiness | JSONResponse:
+async def readyz(state: State) -> Readiness | JSONResponse:
     """Redis answers and accepts writes, and the artifact store is writable."""
     checks: dict[str, str] = {}
     try:
-        state.redis.set(keys.READY_PROBE, "1", ex=10)
+        await state.probe_redis.set(keys.READY_PROBE, "1", ex=10)
         checks["redis"] = "ok"
     except Exception as e:
         checks["redis"] = f"error: {e}"
