@@ -35,6 +35,7 @@ import sys
 import time
 from multiprocessing.process import BaseProcess
 
+from jobs.redis_server import public_url
 from service.logging_config import configure as configure_logging
 from worker.settings import WorkerSettings
 
@@ -219,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
 
     log.info(
         "redis %s, data %s, %d worker(s) x %d thread(s)",
-        settings.REDIS_URL,
+        public_url(settings.REDIS_URL or ""),  # never the password
         settings.DATA_DIR.resolve(),
         n,
         threads,
