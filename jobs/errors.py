@@ -57,3 +57,19 @@ class IdempotencyConflict(JobsError):
             "This Idempotency-Key was already used for a different upload "
             "(another file, name or parameters)."
         )
+
+
+def redis_full(exc: BaseException) -> bool:
+    """Redis refused a write because it is at ``maxmemory`` (``noeviction``).
+
+    redis-py raises ``OutOfMemoryError`` for a plain command; inside a Lua script
+    or a MULTI the same refusal comes back as a ``ResponseError`` (or an
+    ``ExecAbortError``) whose text carries it."""
+    from redis.exceptions import OutOfMemoryError, ResponseError
+
+    if isinstance(exc, OutOfMemoryError):
+        return True
+    text = str(exc)
+    return isinstance(exc, ResponseError) and (
+        "OOM command not allowed" in text or "used memory > 'maxmemory'" in text
+    )

@@ -74,10 +74,16 @@ def get_labels(redis: Redis, cloud_id: str) -> list[str]:
 
 
 def forget(pipe: Pipeline, cloud_id: str) -> None:
-    """Queue the commands removing a cloud from the library (with its record's delete)."""
+    """Queue the commands removing a cloud from the library (with its record's
+    delete); ``bump`` the version after it.  Apart, because a delete must work
+    in a full Redis, and INCR is refused there (HDEL is not)."""
     pipe.hdel(keys.LIBRARY_DESCRIPTORS, cloud_id)
     pipe.hdel(keys.LIBRARY_LABELS, cloud_id)
-    pipe.incr(keys.LIBRARY_VERSION)
+
+
+def bump(redis: Redis) -> None:
+    """Tell the API caches the library changed."""
+    redis.incr(keys.LIBRARY_VERSION)
 
 
 def version(redis: Redis) -> int:

@@ -17,10 +17,12 @@ tenant has an index of its own, which its listing reads.
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Mapping
+import logging
+import time
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, TypeVar
 
 from redis import Redis
 from redis.client import Pipeline
@@ -28,6 +30,9 @@ from redis.client import Pipeline
 from api_schemas.jobs import JobStatus
 
 from . import keys, library
+from .errors import redis_full
+
+log = logging.getLogger(__name__)
 
 #: the tenant of records made before tenants (and of an open API)
 DEFAULT_TENANT = "default"
@@ -68,6 +73,24 @@ _SETNX_IF_EXISTS = """
 if redis.call('EXISTS', KEYS[1]) == 0 then return 0 end
 return redis.call('HSETNX', KEYS[1], ARGV[1], ARGV[2])
 """
+
+
+T = TypeVar("T")
+
+
+def when_not_full(call: Callable[[], T], wait_s: float) -> T:
+    """``call()``, retried for up to ``wait_s`` while Redis refuses it for being full."""
+    deadline = time.monotonic() + wait_s
+    pause = 0.2
+    while True:
+        try:
+            return call()
+        except Exception as e:
+            if not redis_full(e) or time.monotonic() + pause > deadline:
+                raise
+            log.warning("redis is full: a write waits %.1f s for memory", pause)
+            time.sleep(pause)
+            pause = min(pause * 2, 5.0)
 
 
 def now_iso() -> str:
@@ -185,10 +208,17 @@ class CloudRecord:
 
 
 class Records:
-    """Reads and writes job and cloud records; one instance per Redis client."""
+    """Reads and writes job and cloud records; one instance per Redis client.
 
-    def __init__(self, redis: Redis) -> None:
+    ``oom_wait_s``: how long a state change waits for a full Redis (at
+    ``maxmemory``, noeviction) to accept it again.  The API uses 0 (the client
+    gets a 503 at once); the workers wait, so that a job that computed its result
+    while Redis was full still records it once memory frees, instead of failing
+    or being left ``running``."""
+
+    def __init__(self, redis: Redis, *, oom_wait_s: float = 0.0) -> None:
         self.redis = redis
+        self.oom_wait_s = oom_wait_s
         self._transition = redis.register_script(_TRANSITION)
         self._set_if_exists = redis.register_script(_SET_IF_EXISTS)
         self._adopt = redis.register_script(_SETNX_IF_EXISTS)
@@ -286,7 +316,7 @@ class Records:
             assert cloud_id is not None
             keys_.append(keys.cloud(cloud_id))
             argv += _encode(cloud)
-        return bool(self._transition(keys=keys_, args=argv))
+        return bool(when_not_full(lambda: self._transition(keys=keys_, args=argv), self.oom_wait_s))
 
     def set_progress(self, job_id: str, stage: str, progress: float) -> bool:
         return self.transition(
@@ -296,6 +326,9 @@ class Records:
     def delete(self, cloud: CloudRecord) -> bool:
         """Remove a cloud's records; False when another caller removed them first
         (then this one must not count the cloud out of its tenant's usage again)."""
+        # only commands that free memory in the MULTI: a delete must work when
+        # Redis is full (that is how memory is freed); the counters after it may
+        # then fail, and the maintenance pass recounts usage
         with self.redis.pipeline() as p:
             p.delete(keys.cloud(cloud.cloud_id), keys.job(cloud.job_id))
             if cloud.idempotency_key:
@@ -304,8 +337,14 @@ class Records:
             p.zrem(keys.tenant_clouds(cloud.tenant), cloud.cloud_id)
             library.forget(p, cloud.cloud_id)
             removed = p.execute()[0]
-        if removed:
-            self.add_usage(cloud.tenant, clouds=-1, nbytes=-self.stored_bytes(cloud))
+        try:
+            library.bump(self.redis)
+            if removed:
+                self.add_usage(cloud.tenant, clouds=-1, nbytes=-self.stored_bytes(cloud))
+        except Exception as e:
+            if not redis_full(e):
+                raise
+            log.warning("redis is full: usage of %s recounted at the next pass", cloud.tenant)
         return bool(removed)
 
     def ids(self, tenant: str | None = None) -> list[str]:

@@ -34,13 +34,13 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from redis.exceptions import ConnectionError as RedisConnectionError
-from redis.exceptions import OutOfMemoryError as RedisOutOfMemory
 from redis.exceptions import ResponseError as RedisResponseError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from api_schemas.problems import PROBLEM_MEDIA_TYPE, Problem
 from jobs import errors as jobs_errors
+from jobs.errors import redis_full
 
 log = logging.getLogger(__name__)
 
@@ -256,16 +256,6 @@ async def _redis_down(request: Request, exc: Exception) -> JSONResponse:
         "The job store (Redis) is unavailable; try again shortly.",
         slug="unavailable",
         headers={"Retry-After": "5"},
-    )
-
-
-def redis_full(exc: BaseException) -> bool:
-    """Redis refused a write because it is at ``maxmemory`` (noeviction).
-
-    redis-py raises ``OutOfMemoryError`` for a plain command; inside a Lua script
-    the same refusal comes back as a ``ResponseError`` whose text carries OOM."""
-    return isinstance(exc, RedisOutOfMemory) or (
-        isinstance(exc, RedisResponseError) and "OOM command not allowed" in str(exc)
     )
 
 

@@ -21,6 +21,7 @@ to ``queued`` (with the attempt's error) while retries remain, else to
 from __future__ import annotations
 
 import logging
+import time
 from typing import Any
 
 from rq import Worker
@@ -29,6 +30,7 @@ from rq.job import Job as RQJob
 from rq.job import JobStatus as RQStatus
 
 from api_schemas.jobs import JobStatus
+from jobs.errors import redis_full
 from jobs.queue import failure_reason, record_failure
 from jobs.records import Records, now_iso
 from jobs.retention import Policies, maintain
@@ -49,6 +51,55 @@ class AnalysisWorker(Worker):
     store: Any = None
     policies: Policies | None = None
     sweep_grace_s: float = 600.0
+
+    #: how long the worker's own writes wait for a full Redis (records.Records.oom_wait_s)
+    oom_wait_s: float = 600.0
+    #: above this fraction of maxmemory a worker takes no new job (it would not be
+    #: able to record it): the jobs already running get the memory that is left
+    full_fraction: float = 0.98
+
+    def _redis_full_now(self) -> bool:
+        try:
+            info = self.connection.info("memory")
+        except Exception:
+            return False  # unreachable Redis: RQ's own dequeue handles it
+        limit = int(info.get("maxmemory") or 0)
+        return bool(limit) and int(info["used_memory"]) >= self.full_fraction * limit
+
+    def dequeue_job_and_maintain_ttl(self, timeout: Any, max_idle_time: Any = None) -> Any:
+        """RQ's dequeue, but none while Redis is full.
+
+        A job taken from the queue when Redis refuses writes cannot be marked
+        started: RQ's heartbeat fails and the worker dies with the job in its
+        intermediate queue (RQ gives it back only a minute later, as a failed
+        attempt).  So wait, keeping up the maintenance pass (retention frees
+        memory), until Redis accepts writes again."""
+        pause, warned = 1.0, False
+        while self._redis_full_now():
+            if not warned:
+                log.warning("redis is full: worker %s takes no job until it is not", self.name)
+                warned = True
+            if self.should_run_maintenance_tasks:
+                self.run_maintenance_tasks()
+            time.sleep(pause)
+            pause = min(pause * 2, 10.0)
+        return super().dequeue_job_and_maintain_ttl(timeout, max_idle_time)
+
+    def heartbeat(self, timeout: int | None = None, pipeline: Any = None) -> None:
+        """RQ's heartbeat, waiting out a full Redis instead of killing the worker
+        (which would abandon its job)."""
+        deadline = time.monotonic() + self.oom_wait_s
+        pause = 0.5
+        while True:
+            try:
+                super().heartbeat(timeout, pipeline)
+                return
+            except Exception as e:
+                if pipeline is not None or not redis_full(e) or time.monotonic() > deadline:
+                    raise
+                log.warning("redis is full: worker %s waits to send its heartbeat", self.name)
+                time.sleep(pause)
+                pause = min(pause * 2, 5.0)
 
     def run_maintenance_tasks(self) -> None:
         """RQ's (abandoned jobs, registries), then retention, usage and the sweeper."""
@@ -103,7 +154,7 @@ class AnalysisWorker(Worker):
             execution=execution,
         )
         try:  # RQ has persisted its decision: mirror it
-            records = Records(self.connection)
+            records = Records(self.connection, oom_wait_s=self.oom_wait_s)
             status = job.get_status(refresh=True)
             if status == RQStatus.STOPPED:
                 records.transition(
@@ -136,7 +187,7 @@ def abandoned_job_handler(
     if isinstance(exc_type, type) and issubclass(exc_type, AbandonedJobError):
         code, detail = failure_reason("AbandonedJobError")
         record_failure(
-            Records(job.connection),
+            Records(job.connection, oom_wait_s=AnalysisWorker.oom_wait_s),
             job.id,
             code,
             detail,

@@ -104,6 +104,13 @@ def run_worker(settings: WorkerSettings, name: str, burst: bool) -> None:
     w.heartbeat_slack_s = settings.WORKER_HEARTBEAT_SLACK_S
     w.store, w.policies = store, Policies.from_settings(settings)
     w.sweep_grace_s = settings.SWEEP_GRACE_S
+    # registering the worker writes to Redis: a full one would make it exit and be
+    # restarted in a loop, so wait here instead
+    pause = 1.0
+    while w._redis_full_now():
+        log.warning("redis is full: worker %s waits to start", name)
+        time.sleep(pause)
+        pause = min(pause * 2, 10.0)
     w.work(burst=burst, logging_level="INFO", with_scheduler=False)
 
 

@@ -32,7 +32,7 @@ from hks.errors import HKSError
 from hks.pipeline import AnalysisResult, analyze_file
 from jobs import telemetry
 from jobs.library import publish_descriptor
-from jobs.records import Records, now_iso
+from jobs.records import Records, now_iso, when_not_full
 from jobs.store import Artifact, ArtifactStore
 from service.logging_config import set_log_context
 
@@ -53,6 +53,8 @@ class TaskContext:
     store_eigenvectors: bool = True
     #: address space the work-horse may add to what it has at the start (None: no cap)
     memory_limit_mb: int | None = None
+    #: how long the job's record writes wait for a full Redis to accept them
+    oom_wait_s: float = 600.0
 
 
 _context: TaskContext | None = None
@@ -75,7 +77,9 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
     ctx = _ctx()
     rq_job = get_current_job()
     assert rq_job is not None, "run_analysis runs inside an RQ job"
-    records = Records(rq_job.connection)
+    # a full Redis (noeviction) refuses writes: the job waits to record its state
+    # rather than fail or stay "running" (the API refuses new uploads meanwhile)
+    records = Records(rq_job.connection, oom_wait_s=ctx.oom_wait_s)
     set_log_context(job_id=job_id, cloud_id=cloud_id)  # this work-horse runs this job only
     clock = telemetry.StageClock()
     worker = os.environ.get("RQ_WORKER_ID", "")
@@ -143,19 +147,23 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
         cloud_id=cloud_id,
         cloud={"summary": _json(summary)},
     ):
-        rec = records.get_cloud(cloud_id)
-        if rec is not None:  # (a delete racing this is settled by the recount of usage)
-            records.add_usage(rec.tenant, nbytes=summary["stored_bytes"])
-        if analysis.descriptor is not None:  # into the similarity library (if not deleted)
-            publish_descriptor(
-                rq_job.connection,
-                cloud_id,
-                rec.name if rec else None,
-                analysis.descriptor,
-                rec.tenant if rec else None,
-            )
-        telemetry.record_stages(rq_job.connection, clock.durations())
-        telemetry.record_outcome(rq_job.connection, JobStatus.SUCCEEDED.value)
+
+        def publish() -> None:  # all of it again if Redis was full part way
+            rec = records.get_cloud(cloud_id)
+            if rec is not None:  # (a delete racing this is settled by the recount of usage)
+                records.add_usage(rec.tenant, nbytes=summary["stored_bytes"])
+            if analysis.descriptor is not None:  # into the similarity library (if not deleted)
+                publish_descriptor(
+                    rq_job.connection,
+                    cloud_id,
+                    rec.name if rec else None,
+                    analysis.descriptor,
+                    rec.tenant if rec else None,
+                )
+            telemetry.record_stages(rq_job.connection, clock.durations())
+            telemetry.record_outcome(rq_job.connection, JobStatus.SUCCEEDED.value)
+
+        when_not_full(publish, ctx.oom_wait_s)
         return JobStatus.SUCCEEDED.value
     # canceled while we computed, or the cloud was deleted: in the latter case
     # nothing may stay behind on disk

@@ -94,14 +94,19 @@ def test_probes_answer_under_a_flood_of_partial_searches(
             t.join(300)
         flood_done.set()
         prober.join(30)
+        p99 = float(np.quantile(latencies, 0.99)) if latencies else float("inf")
+        print(
+            f"/healthz under 50 partial searches: p99 {p99 * 1000:.1f} ms over "
+            f"{len(latencies)} probes; answers {sorted(set(statuses))}: "
+            f"{statuses.count(200)} x 200, {statuses.count(503)} x 503"
+        )
+        assert p99 < 0.100, f"/healthz p99 {p99 * 1000:.0f} ms under the flood"
         assert len(statuses) == 50
         assert set(statuses) <= {200, 503}, statuses
         assert statuses.count(200) >= 2, statuses  # the pool did work
         assert statuses.count(503) >= 1, statuses  # and refused the excess at once
         assert all(ra for s, ra in zip(statuses, retry_after, strict=True) if s == 503)
         assert len(latencies) >= 20, latencies
-        p99 = float(np.quantile(latencies, 0.99))
-        assert p99 < 0.100, f"/healthz p99 {p99 * 1000:.0f} ms under the flood"
         # the service is fine afterwards
         r = httpx.get(f"{base}/v1/clouds/{ids[1]}/similar?mode=partial", timeout=60)
         assert r.status_code == 200, r.text
