@@ -127,9 +127,9 @@ def test_private_redis_has_a_password_and_survives_kill_9(tmp_path: Path) -> Non
                     r = httpx.get(base + f"/v1/jobs/{a['job_id']}", timeout=10)
                 except httpx.HTTPError:
                     r = None
-                if r is not None and r.status_code == 200:
-                    if r.json()["status"] in ("succeeded", "failed", "canceled"):
-                        break
+                ended = ("succeeded", "failed", "canceled")
+                if r is not None and r.status_code == 200 and r.json()["status"] in ended:
+                    break
                 assert time.monotonic() < deadline, f"{r and r.text}\n{log.read_text()[-4000:]}"
                 time.sleep(0.3)
             assert r.json()["status"] == "succeeded", r.json()
