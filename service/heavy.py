@@ -4,7 +4,9 @@
 ``highlights`` and ``segments`` with a threshold of the request's own can take
 from tens of milliseconds to seconds of CPU.  In the request thread pool they
 would queue in front of everything else; here they get ``HEAVY_QUERY_WORKERS``
-threads and at most ``HEAVY_QUERY_QUEUE`` waiting requests more.  Past that
+threads (default half the cores, at most 4), running at a lower scheduling
+priority than the event loop, and at most ``HEAVY_QUERY_QUEUE`` waiting
+requests more.  Past that
 the request is refused at once with 503 and ``Retry-After`` (``Busy``): a flood
 of them costs the server a counter increment each, not a thread and a queue
 slot held for seconds.  The probes (``/healthz``, ``/readyz``) are ``async``
@@ -27,6 +29,7 @@ from __future__ import annotations
 import asyncio
 import contextvars
 import functools
+import os
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Hashable
@@ -41,12 +44,33 @@ T = TypeVar("T")
 V = TypeVar("V")
 
 
+#: how much lower the heavy threads' scheduling priority is (Linux niceness is per
+#: thread): on a busy box the event loop, and so the probes, win the CPU
+NICE_INCREMENT = 5
+
+
+def default_workers() -> int:
+    """Half the cores (1 on 2 cores: the other one stays for the event loop), at most 4."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, min(4, (cores or 2) // 2))
+
+
+def _lower_priority() -> None:
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + NICE_INCREMENT)
+    except (AttributeError, OSError):  # not Linux, or not allowed: keep the priority
+        pass
+
+
 class HeavyPool:
-    def __init__(self, workers: int, queue: int, retry_after_s: int = 2) -> None:
-        self.workers = max(1, workers)
+    def __init__(self, workers: int | None, queue: int, retry_after_s: int = 2) -> None:
+        self.workers = max(1, workers or default_workers())
         self.capacity = self.workers + max(0, queue)
         self.retry_after_s = retry_after_s
-        self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="heavy-query")
+        self._pool = ThreadPoolExecutor(
+            self.workers, thread_name_prefix="heavy-query", initializer=_lower_priority
+        )
         self._admitted = 0  # running + waiting; touched on the event loop only
         self.refused = 0
 

@@ -66,8 +66,11 @@ class Settings(CommonSettings):
         default=900.0, gt=0, description="Longest time a request body may take (408)."
     )
     # -- expensive queries (service/heavy.py) and Redis headroom (service/admission.py)
-    HEAVY_QUERY_WORKERS: int = Field(
-        default=2, ge=1, le=64, description="Threads for embedding/partial/similarity queries."
+    HEAVY_QUERY_WORKERS: int | None = Field(
+        default=None,
+        ge=1,
+        le=64,
+        description="Threads for embedding/partial/similarity queries (default: cores // 2, <= 4).",
     )
     HEAVY_QUERY_QUEUE: int = Field(
         default=16, ge=0, description="Heavy queries that may wait for a thread (503 above)."
