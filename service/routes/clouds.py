@@ -132,6 +132,13 @@ def _submit(
         else:
             raise InvalidInput("Could not settle the Idempotency-Key; retry the request.")
 
+    # the file's real size against the tenant's quota (a replay above adds nothing)
+    try:
+        state.admission.check_quota(tenant, up.size)
+    except BaseException:
+        if idem is not None:
+            state.redis.delete(idem)
+        raise
     cloud = CloudRecord(
         cloud_id=cloud_id,
         job_id=job_id,
@@ -222,8 +229,6 @@ async def upload_cloud(
             headers = {"Location": f"/v1/jobs/{dup[1]}", "Deduplicated": "true"}
             body = CloudCreated(cloud_id=dup[0], job_id=dup[1], status=JobStatus(dup[2]))
             return JSONResponse(body.model_dump(mode="json"), status_code=202, headers=headers)
-        if idempotency_key is None:  # (a replay adds nothing)
-            await run_in_threadpool(state.admission.check_quota, tenant, up.size)
         created, replayed = await run_in_threadpool(
             _submit, state, up, params, name, idempotency_key, client, tenant
         )

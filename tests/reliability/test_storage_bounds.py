@@ -77,12 +77,12 @@ def c(own: tuple[Env, Any]) -> Iterator[TestClient]:
         yield client
 
 
-def _up(c: TestClient, tenant: str, seed: int, n: int = 800) -> Any:
+def _up(c: TestClient, tenant: str, seed: int, n: int = 800, **headers: str) -> Any:
     return c.post(
         "/v1/clouds",
         files={"file": ("p.ply", ply_bytes(shapes.sphere(n, seed=seed)))},
         data={"params": json.dumps(FAST)},
-        headers={"X-API-Key": KEYS[tenant]},
+        headers={"X-API-Key": KEYS[tenant], **headers},
     )
 
 
@@ -163,6 +163,9 @@ def test_quotas_answer_507(c: TestClient, own: tuple[Env, Any]) -> None:
     assert _done(c, "bytes", first.json()["job_id"], env)["status"] == "succeeded"
     body = assert_problem(_up(c, "bytes", 315, n=2000), 507)
     assert body["quota"] == "bytes" and body["limit"] == 60000
+    # an Idempotency-Key does not get around it
+    body = assert_problem(_up(c, "bytes", 315, n=2000, **{"Idempotency-Key": "fresh-1"}), 507)
+    assert body["quota"] == "bytes"
     # deleting frees the quota
     cid = first.json()["cloud_id"]
     assert c.delete(f"/v1/clouds/{cid}", headers={"X-API-Key": KEYS["bytes"]}).status_code == 204
