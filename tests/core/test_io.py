@@ -323,7 +323,7 @@ def test_npy_variants(tmp_path, pts, kind, monkeypatch):
     elif kind == "fortran":
         np.save(path, np.asfortranarray(np.column_stack([pts, pts[:, :1]])))
     else:
-        monkeypatch.setattr(hio, "_MMAP_BYTES", 100)
+        monkeypatch.setattr(hio.npy, "_MMAP_BYTES", 100)
         np.save(path, pts)
     got = load_points(path)
     assert got.flags.c_contiguous and got.dtype == np.float64
@@ -680,11 +680,12 @@ def test_read_point_cloud_passes_cleaning_errors_through(tmp_path):
 
 
 def test_io_does_not_import_open3d_at_module_level():
-    tree = ast.parse(Path(hio.__file__).read_text())
-    top = [n for n in tree.body if isinstance(n, ast.Import | ast.ImportFrom)]
-    names = [a.name for n in top if isinstance(n, ast.Import) for a in n.names]
-    names += [n.module or "" for n in top if isinstance(n, ast.ImportFrom)]
-    assert names and not any(name.startswith("open3d") for name in names)
+    for module in sorted(Path(hio.__file__).parent.glob("*.py")):  # every module of hks.io
+        tree = ast.parse(module.read_text())
+        top = [n for n in tree.body if isinstance(n, ast.Import | ast.ImportFrom)]
+        names = [a.name for n in top if isinstance(n, ast.Import) for a in n.names]
+        names += [n.module or "" for n in top if isinstance(n, ast.ImportFrom)]
+        assert names and not any(name.startswith("open3d") for name in names), module.name
 
 
 def test_multi_scan_pts_junk_names_the_line(tmp_path):
