@@ -16,8 +16,8 @@ Run ``python -m bench.matching`` (``--quick`` for a smaller, ~2 minute run).
      persistent maxima only -- the method before this bench existed;
    * ``descriptor``: the same with HKS minima as features too;
    * ``registration``: RANSAC over HKS feature triangles + trimmed
-     point-to-plane ICP (:func:`hks.matching.register`, the default of
-     :func:`hks.matching.partial_distance`).
+     point-to-plane ICP (:func:`hks.registration.register`, the default of
+     :func:`hks.partial.partial_distance`).
 
    Three conditions: the same part, another instance of the family (every
    dimension changed by up to +-8 %), and the same part with noise 1 % of the
@@ -41,7 +41,8 @@ import numpy as np
 
 from bench.partgen import FAMILIES, limited_view, part, plane_cut, sample_part
 from hks import AnalysisParams, analyze_points, shapes
-from hks.matching import FeatureSet, features_of, partial_distance
+from hks.feature_sets import FeatureSet, features_of
+from hks.partial import partial_distance
 from hks.persistence import Maxima, maxima_of
 from hks.pipeline import AnalysisResult
 

@@ -28,7 +28,7 @@ eigenpairs; leave-one-out): Shape-DNA alone top-1 0.95 / mAP 0.93 on clean
 clouds; the HKS block alone 1.00 / 0.995; both (the default, HKS weighted 2)
 1.00 / 0.965 clean, 1.00 / 0.973 with noise of 1 % of the bbox diagonal, and
 noisy queries against the clean library 1.00.  Neither block helps partial
-scans (0.2-0.3): see :mod:`hks.matching`.
+scans (0.2-0.3): see :mod:`hks.partial`.
 
 Scale: everything above is scale-invariant (``t`` and ``h`` are area-scaled).
 Size enters only through an extra coordinate ``size_weight * log sqrt(A)``,

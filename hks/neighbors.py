@@ -58,10 +58,7 @@ def local_frames(points: np.ndarray, k: int, tree: cKDTree | None = None) -> Loc
     dist, idx = tree.query(points, k=k + 1, workers=-1)
     # column 0 is the point itself (distance 0, duplicates were removed upstream)
     dist, idx = dist[:, 1:], idx[:, 1:].astype(np.int64)
-    nb = points[idx] - points[:, None, :]
-    centred = nb - nb.mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", centred, centred) / k
-    w, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
+    w, vecs = neighborhood_pca(points, idx, relative_to=points)
     normals = np.ascontiguousarray(vecs[:, :, 0])
     e2 = np.ascontiguousarray(vecs[:, :, 1])
     e1 = np.ascontiguousarray(vecs[:, :, 2])
@@ -72,6 +69,37 @@ def local_frames(points: np.ndarray, k: int, tree: cKDTree | None = None) -> Loc
             "the points are collinear or identical: no neighbourhood spans a surface",
         )
     return LocalFrames(idx, dist, normals, e1, e2, planarity)
+
+
+def neighborhood_pca(
+    points: np.ndarray, neighborhoods: np.ndarray, *, relative_to: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """PCA of each neighbourhood: the one normal estimator of the core.
+
+    Parameters
+    ----------
+    points : ndarray of shape (n, 3)
+    neighborhoods : ndarray of shape (m, k)
+        Row ``i``: the indices of neighbourhood ``i`` (with or without its centre).
+    relative_to : ndarray of shape (m, 3), optional
+        Subtract these (the neighbourhoods' centres) before centring: the same
+        covariance, with less cancellation far from the origin.
+
+    Returns
+    -------
+    eigenvalues : ndarray of shape (m, 3)
+        Of the covariance (divided by ``k``), ascending.
+    eigenvectors : ndarray of shape (m, 3, 3)
+        Column ``[:, :, 0]`` is the normal (least variance), ``[:, :, 2]`` the
+        direction of most variance.
+    """
+    nb = points[neighborhoods]
+    if relative_to is not None:
+        nb = nb - relative_to[:, None, :]
+    centred = nb - nb.mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", centred, centred) / neighborhoods.shape[1]
+    w, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
+    return w, vecs
 
 
 def radius_graph(

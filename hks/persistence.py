@@ -42,6 +42,7 @@ from scipy import sparse
 from scipy.spatial import cKDTree
 
 from .errors import HKSError
+from .neighbors import neighborhood_pca
 
 if TYPE_CHECKING:  # the pipeline does not import this module; avoid the cycle at run time
     from .cleaning import PointCloud
@@ -719,8 +720,7 @@ def _patch_normals(
     """PCA normal, planarity (smallest / middle eigenvalue) and normal spread of points."""
     k = min(int(k), points.shape[0] - 1)
     _, nb = tree.query(points[idx], k=k + 1)
-    Q = points[nb] - points[nb].mean(axis=1, keepdims=True)
-    ev, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", Q, Q) / (k + 1))
+    ev, vecs = neighborhood_pca(points, nb)
     with np.errstate(divide="ignore", invalid="ignore"):
         planarity = np.where(ev[:, 1] > 0, ev[:, 0] / ev[:, 1], np.inf)
     return vecs[:, :, 0], planarity, np.sqrt(np.maximum(ev[:, 0], 0.0))

@@ -23,11 +23,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 from scipy import sparse
 from scipy.spatial import cKDTree
 
 from .errors import HKSError
+from .farthest_points import farthest_point_sample
 from .neighbors import local_frames
 
 # support radius in units of the centre spacing: ~7 centres per point.  On the
@@ -35,37 +35,6 @@ from .neighbors import local_frames
 # eigenvalues in 5.9 s, 2.0 gives 0.11 % in 10.8 s (wider supports couple more
 # centres, so the reduced matrix is denser).
 DEFAULT_SUPPORT = 1.5
-
-
-@njit(cache=True)
-def farthest_point_sampling(points: np.ndarray, m: int, start: int) -> np.ndarray:
-    """Indices of ``m`` points chosen greedily, each farthest from those before.
-
-    Ties go to the lowest index, so the result is deterministic.
-    """
-    n = points.shape[0]
-    dmin = np.full(n, np.inf)
-    out = np.empty(m, dtype=np.int64)
-    cur = start
-    for i in range(m):
-        out[i] = cur
-        best = -1.0
-        bi = 0
-        px = points[cur, 0]
-        py = points[cur, 1]
-        pz = points[cur, 2]
-        for j in range(n):
-            dx = points[j, 0] - px
-            dy = points[j, 1] - py
-            dz = points[j, 2] - pz
-            dd = dx * dx + dy * dy + dz * dz
-            if dd < dmin[j]:
-                dmin[j] = dd
-            if dmin[j] > best:
-                best = dmin[j]
-                bi = j
-        cur = bi
-    return out
 
 
 def partition_of_unity_basis(
@@ -92,10 +61,7 @@ def partition_of_unity_basis(
     m = int(min(n_centres, n))
     if m < 4:
         raise HKSError("the reduced basis needs at least 4 centres")
-    start = int(
-        np.argmax(np.einsum("ij,ij->i", points - points.mean(axis=0), points - points.mean(axis=0)))
-    )
-    centres = farthest_point_sampling(np.ascontiguousarray(points), m, start)
+    centres = farthest_point_sample(points, m)
     cpts = points[centres]
     frames = local_frames(cpts, min(12, m - 1))
     rho = support * math.sqrt(float(areas.sum()) / m)

@@ -64,7 +64,7 @@ class Artifact(StrEnum):
     SEGMENT_FIELD = "segment_field"  # (n,) the smoothed column the segmentation cuts
     SEGMENT_LABELS = "segment_labels"  # (n,) int64, default segmentation
     SEGMENTS = "segments"  # one structured row per segment
-    FEATURES = "features"  # hks.matching.FeatureSet: uint8 bytes of an .npz of its fields
+    FEATURES = "features"  # hks.feature_sets.FeatureSet: uint8 bytes of an .npz of its fields
 
 
 class ArtifactStore(Protocol):

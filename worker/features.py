@@ -114,7 +114,7 @@ def persistence_columns(n_points: int, times: np.ndarray) -> np.ndarray:
 
 
 def feature_set_record(fs: Any) -> np.ndarray:
-    """A ``hks.matching.FeatureSet`` as one uint8 array (an .npz of its fields).
+    """A ``hks.feature_sets.FeatureSet`` as one uint8 array (an .npz of its fields).
 
     Generic over the dataclass's fields, so fields the core adds later (with
     defaults) are stored and read back without a change here.
@@ -131,7 +131,7 @@ def feature_set_from_record(blob: np.ndarray) -> Any:
     Fields the stored set lacks take the dataclass's defaults; stored fields the
     dataclass no longer has are ignored.
     """
-    from hks.matching import FeatureSet
+    from hks.feature_sets import FeatureSet
 
     with np.load(io.BytesIO(np.asarray(blob, dtype=np.uint8).tobytes()), allow_pickle=False) as z:
         stored = {k: z[k] for k in z.files}
@@ -162,7 +162,7 @@ def analysis_features(result: Any, signature: np.ndarray) -> AnalysisFeatures:
     """
     from hks.descriptors import InsufficientSpectrumError, descriptor_of
     from hks.errors import HKSError
-    from hks.matching import features_of
+    from hks.feature_sets import features_of
     from hks.persistence import (
         merge_sweep,
         persistence_diagram,

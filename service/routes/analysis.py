@@ -52,13 +52,10 @@ from hks.descriptors import (
 )
 from hks.embedding import embed, knn_predict
 from hks.errors import HKSError
-from hks.matching import (
-    FeatureSet,
-    match_features,
-    rank_partial,
-    register,
-    sample_correspondences,
-)
+from hks.feature_sets import FeatureSet
+from hks.correspondences import match_features
+from hks.partial import rank_partial, sample_correspondences
+from hks.registration import register
 from hks.persistence import SNAP_KINDS, largest_gap_count, scale_of
 from hks.segmentation import segment
 from jobs import library

@@ -12,17 +12,12 @@ from scipy.sparse.linalg import expm_multiply
 
 from hks import AnalysisParams, analyze_points, shapes
 from hks.errors import HKSError
-from hks.matching import (
-    FeatureSet,
-    farthest_point_sample,
-    features_of,
-    match_features,
-    partial_distance,
-    rank_partial,
-    register,
-    sample_correspondences,
-    small_time_signature,
-)
+from hks.feature_sets import FeatureSet, features_of
+from hks.farthest_points import farthest_point_sample
+from hks.correspondences import match_features
+from hks.partial import partial_distance, rank_partial, sample_correspondences
+from hks.registration import register
+from hks.small_time import small_time_signature
 
 PARAMS = AnalysisParams(n_eigenpairs=60)
 CORNERS = np.array(list(itertools.product([-1.0, 1.0], repeat=3)))

@@ -1,0 +1,338 @@
+"""Rigid registration of a partial scan onto a model (RANSAC over HKS
+correspondence triangles, then trimmed point-to-plane ICP)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .correspondences import Correspondences, descriptor_distances, pair_descriptors
+from .feature_sets import FeatureSet
+from .neighbors import neighborhood_pca
+
+if TYPE_CHECKING:
+    pass
+
+
+# --- rigid verification of partial matches ------------------------------------------
+#
+# Descriptor distances alone did not separate the parts: measured on 8 families of
+# engineering parts with 20-40 % cut away (bench/matching.py), the directed
+# feature distance ranked the right part first for 0.34 of the scans (small-time
+# HKS), 0.47 (small + spectral); dense small-time descriptors at 160-384 sample
+# points did no better (0.28-0.37), nor did their distributions (<= 0.50).  The
+# HKS is intrinsic, so straight sharp edges are invisible to it, and at the
+# scales a cut leaves intact its per-point noise (~0.05 in log units between two
+# samplings) is as large as the differences between parts.  What a partial scan
+# does share exactly with its complete model is its *shape*: the HKS gives
+# candidate correspondences, triples of them that preserve distances give rigid
+# poses (RANSAC over triangles), and the pose under which the scan's points lie
+# on the model's surface (trimmed point-to-plane ICP) decides.  A wrong part has
+# no pose that makes a 60-80 % piece of another part lie on it.
+
+REGISTRATION_KEEP = 0.8  # fraction of the scan's points scored (the rest: noise, the cut)
+REGISTRATION_SOURCE = 384  # scan points used by ICP (a farthest-point prefix)
+MAX_TRIANGLES = 4000
+
+
+@dataclass(frozen=True)
+class Registration:
+    """The rigid pose under which a (partial) scan best lies on a model, and its quality.
+
+    Attributes
+    ----------
+    rotation : ndarray of shape (3, 3)
+    translation : ndarray of shape (3,)
+        ``x_model = rotation @ x_scan + translation`` (analysed-cloud frames).
+    residual : float
+        Trimmed RMS point-to-plane distance of the scan's sample to the model's,
+        over the best REGISTRATION_KEEP of the points, in units of the scan's
+        sampling size (``inf`` when no pose was found).  Near 0.3-0.5 for the
+        right part with 0.3 % noise; several units for a wrong one.
+    overlap : float
+        Fraction of the scan's sample within two model sample spacings of the
+        model after alignment.
+    inliers : int
+        Scan features whose candidate match the pose confirms.
+    correspondences : Correspondences
+        Feature pairs (scan point index, model point index) within the matching
+        tolerance after alignment, scored ``exp(-(d / tol)^2)``.
+    """
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    residual: float
+    overlap: float
+    inliers: int
+    correspondences: Correspondences
+
+
+def _kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Batched least-squares rigid maps ``R a + t ~ b`` of point sets (h, k, 3)."""
+    ca, cb = A.mean(axis=1, keepdims=True), B.mean(axis=1, keepdims=True)
+    Hm = np.einsum("hki,hkj->hij", A - ca, B - cb)
+    U, _, Vt = np.linalg.svd(Hm)
+    V = np.swapaxes(Vt, 1, 2)
+    det = np.linalg.det(V @ np.swapaxes(U, 1, 2))
+    D = np.broadcast_to(np.eye(3), Hm.shape).copy()
+    D[:, 2, 2] = np.sign(det)
+    R = V @ D @ np.swapaxes(U, 1, 2)
+    t = cb[:, 0] - np.einsum("hij,hj->hi", R, ca[:, 0])
+    return R, t
+
+
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    th = float(np.linalg.norm(w))
+    if th < 1e-15:
+        return np.eye(3)
+    k = w / th
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(th) * K + (1.0 - math.cos(th)) * (K @ K)
+
+
+def _normals(points: np.ndarray, tree: cKDTree, k: int = 12) -> np.ndarray:
+    """PCA normals over each point's ``k`` nearest neighbours and itself."""
+    k = min(k, points.shape[0] - 1)
+    _, nb = tree.query(points, k=k + 1)
+    return neighborhood_pca(points, nb)[1][:, :, 0]
+
+
+def _icp(
+    src: np.ndarray,
+    dst: np.ndarray,
+    tree: cKDTree,
+    normals: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    gate: float,
+    iterations: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Trimmed point-to-plane ICP; returns the pose and the final per-point errors.
+
+    Each step keeps the REGISTRATION_KEEP closest pairs, linearises the rotation
+    and solves the 6x6 normal equations; it stops when a step moves the points
+    by less than 1e-4 of ``gate``.  A point farther than ``gate`` from every
+    model point counts ``gate``.
+    """
+    extent = float(np.linalg.norm(np.ptp(src, axis=0))) if src.shape[0] else 1.0
+    keep = max(6, int(REGISTRATION_KEEP * src.shape[0]))
+    for _ in range(iterations):
+        X = src @ R.T + t
+        d, j = tree.query(X)
+        o = np.argsort(d, kind="stable")[:keep]
+        n, q, x = normals[j[o]], dst[j[o]], X[o]
+        J = np.hstack([np.cross(x, n), n])
+        r = np.einsum("ij,ij->i", n, q - x)
+        step = np.linalg.lstsq(J.T @ J + 1e-12 * np.eye(6), J.T @ r, rcond=None)[0]
+        dR = _rodrigues(step[:3])
+        R, t = dR @ R, dR @ t + step[3:]
+        if float(np.linalg.norm(step[:3])) * extent + float(np.linalg.norm(step[3:])) < 1e-4 * gate:
+            break
+    X = src @ R.T + t
+    d, j = tree.query(X)
+    err = np.where(d <= gate, np.abs(np.einsum("ij,ij->i", normals[j], X - dst[j])), gate)
+    return R, t, err
+
+
+def register(
+    partial: FeatureSet,
+    full: FeatureSet,
+    *,
+    candidates: int = 5,
+    tolerance: float = 4.0,
+    hypotheses: int = 8,
+    iterations: int = 30,
+) -> Registration:
+    """Rigidly align a (partial) scan to a complete model through its HKS features.
+
+    1. Candidate matches: each scan feature away from the scan boundary (all of
+       them when fewer than 3 are) with its ``candidates`` nearest model features
+       of the same sign in small-time HKS descriptor space.
+    2. Poses: every triangle of candidate matches whose three pairwise distances
+       agree within ``tolerance`` spacings (and is not degenerate) gives a rigid
+       pose (Kabsch); poses are ranked by how many scan features they confirm.
+    3. The ``hypotheses`` best poses are refined by trimmed point-to-plane ICP of
+       the scan's sample onto the model's; the lowest residual wins.
+
+    Parameters
+    ----------
+    partial, full : FeatureSet
+        Made by :func:`feature_set` (they need their ``sample``).
+    candidates : int
+    tolerance : float
+        Feature localisation tolerance in units of the larger of the two clouds'
+        spacings.
+    hypotheses : int
+    iterations : int
+        ICP steps per pose.
+
+    Returns
+    -------
+    Registration
+        ``residual = inf`` with fewer than three features on either side.  When
+        no triangle agrees (features too few or too coarse), ICP starts from the
+        four principal-axes alignments instead.
+    """
+    none = Registration(np.eye(3), np.zeros(3), math.inf, 0.0, 0, _no_correspondences())
+    if len(partial) < 3 or len(full) < 3 or partial.sample.shape[0] < 6 or full.sample.shape[0] < 6:
+        return none
+    A, B = pair_descriptors(partial, full, scales="small")
+    D = descriptor_distances(A, B)
+    D[partial.sign[:, None] != full.sign[None, :]] = np.inf
+    # every scan feature proposes candidates, those on the cut too: a real feature
+    # near the cut keeps its position even where its descriptor is perturbed, and
+    # the spurious ones the cut creates only add triangles that the ICP residual
+    # rejects (using only features away from the cut left too few on 5 of 32 scans)
+    rows = np.arange(len(partial))
+    kk = min(int(candidates), len(full))
+    order = np.argsort(D[rows], axis=1, kind="stable")[:, :kk]
+    ci = np.repeat(rows, kk)
+    cj = order.ravel()
+    ok = np.isfinite(D[ci, cj])
+    ci, cj = ci[ok], cj[ok]
+    # best descriptor matches first, so that the triangle cap keeps the likeliest
+    first = np.argsort(D[ci, cj], kind="stable")
+    ci, cj = ci[first], cj[first]
+    spacing = max(
+        _finite(partial.spacing, partial.sample_spacing), _finite(full.spacing, full.sample_spacing)
+    )
+    tol = float(tolerance) * spacing
+    pa, pb = partial.xyz[ci], full.xyz[cj]
+    da = np.linalg.norm(pa[:, None] - pa[None], axis=2)
+    db = np.linalg.norm(pb[:, None] - pb[None], axis=2)
+    cons = (
+        (np.abs(da - db) < tol)
+        & (ci[:, None] != ci[None])
+        & (cj[:, None] != cj[None])
+        & (da > 2.0 * tol)
+    )
+    tri = _triangles(cons, pa, 2.0 * tol * tol)
+    if tri.shape[0]:
+        R, t = _kabsch(pa[tri], pb[tri])
+        X = np.einsum("hij,nj->hni", R, pa) + t[:, None]
+        hit = np.linalg.norm(X - pb[None], axis=2) < tol
+        score = np.array([np.unique(ci[h]).size for h in hit])
+    else:  # too few or too coarse features (a sphere of 300 points): principal axes
+        R, t = _principal_poses(partial.sample, full.sample)
+        score = np.zeros(R.shape[0], dtype=np.int64)
+    best = np.argsort(-score, kind="stable")[: max(int(hypotheses), 1)]
+    src = partial.sample[:REGISTRATION_SOURCE]
+    dst = full.sample
+    tree = cKDTree(dst)
+    normals = _normals(dst, tree)
+    gate = 2.0 * full.sample_spacing
+    # coarse to fine: every pose a few steps on a third of the points, the two best
+    # to convergence on all of them (the same ranking at a quarter of the cost)
+    coarse = []
+    for h in best.tolist():
+        Rh, th, err = _icp(
+            src[: REGISTRATION_SOURCE // 3],
+            dst,
+            tree,
+            normals,
+            R[h],
+            t[h],
+            gate,
+            max(iterations // 4, 1),
+        )
+        coarse.append((_trimmed_rms(err), h, Rh, th))
+    coarse.sort(key=lambda c: (c[0], c[1]))
+    found: tuple[float, np.ndarray, np.ndarray, np.ndarray, int] | None = None
+    for _, h, Rh, th in coarse[:2]:
+        Rh, th, err = _icp(src, dst, tree, normals, Rh, th, gate, iterations)
+        res = _trimmed_rms(err)
+        if found is None or res < found[0]:
+            found = (res, Rh, th, err, int(score[h]))
+    assert found is not None
+    res, Rb, tb, err, n_in = found
+    unit = _finite(partial.sample_spacing, spacing)
+    # correspondences: each scan feature with its nearest same-sign model feature
+    Xf = partial.xyz @ Rb.T + tb
+    dd = np.linalg.norm(Xf[:, None] - full.xyz[None], axis=2)
+    dd[partial.sign[:, None] != full.sign[None, :]] = np.inf
+    j = np.argmin(dd, axis=1)
+    d = dd[np.arange(len(partial)), j]
+    m = d < tol
+    sc = np.exp(-((d[m] / tol) ** 2))
+    o = np.lexsort((partial.points[m], -sc))
+    corr = Correspondences(
+        a_index=partial.points[m][o], b_index=full.points[j[m]][o], score=sc[o], distance=d[m][o]
+    )
+    return Registration(
+        rotation=Rb,
+        translation=tb,
+        residual=res / unit,
+        overlap=float(np.mean(err < gate)),
+        inliers=n_in,
+        correspondences=corr,
+    )
+
+
+def _principal_poses(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The 4 proper rotations aligning the principal axes of two point sets, centroids
+    matched: starting poses when no feature triangle agrees (exact for complete
+    copies, a rough start for a partial scan)."""
+
+    def frame(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c = P.mean(axis=0)
+        return c, np.linalg.eigh((P - c).T @ (P - c))[1]
+
+    cs, Fs = frame(src)
+    cd, Fd = frame(dst)
+    Rs, ts = [], []
+    for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+        S = np.diag([sx, sy, sx * sy * np.linalg.det(Fd) * np.linalg.det(Fs)])
+        R = Fd @ S @ Fs.T
+        Rs.append(R)
+        ts.append(cd - R @ cs)
+    return np.asarray(Rs), np.asarray(ts)
+
+
+def _trimmed_rms(err: np.ndarray) -> float:
+    kept = np.sort(err)[: max(1, int(REGISTRATION_KEEP * err.shape[0]))]
+    return float(np.sqrt(np.mean(kept**2)))
+
+
+def _finite(x: float, fallback: float) -> float:
+    return float(x) if math.isfinite(x) and x > 0 else float(fallback)
+
+
+def _no_correspondences() -> Correspondences:
+    empty = np.zeros(0, dtype=np.int64)
+    return Correspondences(empty, empty.copy(), np.zeros(0), np.zeros(0))
+
+
+def _triangles(cons: np.ndarray, pts: np.ndarray, min_area2: float) -> np.ndarray:
+    """Triangles ``u < v < w`` of a consistency graph, first by ``u``, at most MAX_TRIANGLES.
+
+    Degenerate ones (twice the area squared below ``min_area2``, e.g. three
+    features on one line of a shaft) give no stable rotation and are skipped.
+    """
+    out: list[np.ndarray] = []
+    total = 0
+    n = cons.shape[0]
+    upper = np.triu(cons, 1)
+    for u in range(n):
+        nb = np.flatnonzero(upper[u])
+        if nb.size < 2:
+            continue
+        sub = np.triu(cons[np.ix_(nb, nb)], 1)
+        vi, wi = np.nonzero(sub)
+        if vi.size == 0:
+            continue
+        tri = np.column_stack([np.full(vi.size, u), nb[vi], nb[wi]])
+        e1 = pts[tri[:, 1]] - pts[tri[:, 0]]
+        e2 = pts[tri[:, 2]] - pts[tri[:, 0]]
+        area2 = np.einsum("ij,ij->i", np.cross(e1, e2), np.cross(e1, e2))
+        tri = tri[area2 > min_area2**2]
+        out.append(tri)
+        total += tri.shape[0]
+        if total >= MAX_TRIANGLES:
+            break
+    if not out:
+        return np.zeros((0, 3), dtype=np.int64)
+    return np.concatenate(out)[:MAX_TRIANGLES]
