@@ -43,8 +43,8 @@ from bench.partgen import FAMILIES, limited_view, part, plane_cut, sample_part
 from hks import AnalysisParams, analyze_points, shapes
 from hks.feature_sets import FeatureSet, features_of
 from hks.partial import partial_distance
-from hks.persistence import Maxima, maxima_of
 from hks.pipeline import AnalysisResult
+from hks.shape_analysis import MaximaAtScale, maxima_of
 
 PARAMS = AnalysisParams(n_eigenpairs=60)
 N_POINTS = 5000
@@ -171,7 +171,7 @@ def cube_table(seeds: range) -> None:
     )
 
 
-def _maxima(res: AnalysisResult, refine: bool, snap: bool) -> Maxima:
+def _maxima(res: AnalysisResult, refine: bool, snap: bool) -> MaximaAtScale:
     return maxima_of(res, refine=refine, snap=snap, track=False)
 
 

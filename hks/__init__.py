@@ -23,9 +23,9 @@ from .errors import (
     TooFewPointsError,
     UnsupportedFormatError,
 )
-from .features import one_ring_maxima
 from .io import read_point_cloud
 from .laplacian import LaplacianOperator, estimate_operator, point_cloud_laplacian
+from .one_ring import one_ring_maxima
 from .pipeline import AnalysisParams, AnalysisResult, analyze_cloud, analyze_file, analyze_points
 from .signature import default_times, heat_kernel_signature, scale_invariant_signature
 from .spectrum import Spectrum, SpectrumDiagnostics, laplacian_spectrum

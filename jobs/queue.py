@@ -1,7 +1,8 @@
 """Analysis jobs on RQ: enqueue, cancel, and reconcile a record with RQ's view.
 
-The service enqueues by the task's dotted name (``TASK``), so it never imports
-the worker.  The job record (``records``) is what clients see; RQ's own job is
+The service enqueues by the task's dotted name (``TASK``, the contract's
+``jobs.artifacts.ANALYSIS_TASK``, which the worker checks at start-up), so it
+never imports the worker.  The job record (``records``) is what clients see; RQ's own job is
 the delivery mechanism (queue, started registry, retries, timeouts).  Both are
 created in one MULTI so that no reader can see one without the other.
 """
@@ -21,12 +22,13 @@ from rq.job import JobStatus as RQStatus
 from api_schemas.jobs import JobStatus
 
 from . import keys, telemetry
+from .artifacts import ANALYSIS_TASK
 from .records import CloudRecord, JobRecord, Records, now_iso
 
 log = logging.getLogger(__name__)
 
 #: dotted path of the job function, resolved by RQ inside the worker
-TASK = "worker.tasks.run_analysis"
+TASK = ANALYSIS_TASK
 
 _ACTIVE = (JobStatus.QUEUED, JobStatus.RUNNING)
 

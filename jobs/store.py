@@ -5,7 +5,7 @@ Layout under ``DATA_DIR``::
     uploads/<random>.part          an upload being received (same filesystem as
                                    clouds/, so adopting it is a rename)
     clouds/<cloud_id>/input.<fmt>  the file as uploaded
-    clouds/<cloud_id>/results/     one .npy per artifact, see ``Artifact``
+    clouds/<cloud_id>/results/     one .npy per artifact, see ``jobs.artifacts.Artifact``
 
 Results are written as a set: every file goes into a fresh staging directory,
 is fsynced, and the directory is renamed to ``results`` in one step, so a
@@ -27,44 +27,12 @@ import os
 import shutil
 import uuid
 from collections.abc import Mapping
-from enum import StrEnum
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
 from .errors import ArtifactMissing
-
-
-class Artifact(StrEnum):
-    """Names of the stored arrays (file stem = value)."""
-
-    POINTS = "points"  # (n, 3) float64, centred (add offset for input coordinates)
-    INPUT_INDEX = "input_index"  # (n,) int64, row of each point in the uploaded file
-    # (n_input,) int64: for every row of the uploaded file, the analysed point that
-    # represents it (itself, or the nearest kept point if it was dropped/thinned)
-    INPUT_MAP = "input_map"
-    EIGENVALUES = "eigenvalues"  # (k,) float64
-    EIGENVECTORS = "eigenvectors"  # (n, k) float64, M-orthonormal
-    MASS = "mass"  # (n,) float64, per-point area
-    TIMES = "times"  # (T,) float64
-    # (n, T) float64 stored in Fortran order: one scale (a column) is contiguous,
-    # which is what every per-scale query and maxima lookup reads
-    SIGNATURE = "signature"
-    NEIGHBORS = "neighbors"  # (n, k_nn) int64, the graph one-ring maxima are taken over
-    # one-ring maxima at every stored scale, ragged: indices of scale j are
-    # ONE_RING_INDEX[ONE_RING_OFFSETS[j]:ONE_RING_OFFSETS[j+1]], by decreasing value
-    ONE_RING_INDEX = "maxima_one_ring_index"
-    ONE_RING_OFFSETS = "maxima_one_ring_offsets"
-    # shape analysis (worker/features.py documents the dtypes): persistent maxima of
-    # the smoothed HKS at the columns PERSISTENT_SCALES, ragged like the one-ring ones
-    PERSISTENT_SCALES = "maxima_persistent_scales"
-    PERSISTENT_OFFSETS = "maxima_persistent_offsets"
-    PERSISTENT = "maxima_persistent"
-    SEGMENT_FIELD = "segment_field"  # (n,) the smoothed column the segmentation cuts
-    SEGMENT_LABELS = "segment_labels"  # (n,) int64, default segmentation
-    SEGMENTS = "segments"  # one structured row per segment
-    FEATURES = "features"  # hks.feature_sets.FeatureSet: uint8 bytes of an .npz of its fields
 
 
 class ArtifactStore(Protocol):

@@ -17,7 +17,7 @@ from jobs.store import DirectoryStore
 from . import errors
 from .admission import Admission, BodyTimeoutMiddleware, capped_sniffer, sweep_stale_uploads
 from .auth import APIKeyMiddleware, load_ring
-from .logging_config import LogContextMiddleware
+from .log_context import LogContextMiddleware
 from .metrics import Metrics, MetricsMiddleware
 from .routes import ROUTERS
 from .settings import Settings
@@ -98,7 +98,7 @@ def create_app(settings: Settings, *, sniff: Sniffer | None = None) -> FastAPI:
 
 def app_from_env() -> FastAPI:
     """Factory for ``uvicorn --factory service.app:app_from_env`` (settings from the env)."""
-    from .logging_config import configure
+    from jobs.log_config import configure
 
     settings = Settings()
     configure("api", level=settings.LOG_LEVEL)  # LOG_FORMAT=json: JSON lines, uvicorn's too

@@ -22,8 +22,8 @@ import sys
 import time
 
 from jobs import redis_server
+from jobs.log_config import configure as configure_logging
 
-from .logging_config import configure as configure_logging
 from .settings import Settings
 
 log = logging.getLogger("service.run")

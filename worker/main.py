@@ -35,7 +35,7 @@ import sys
 import time
 from multiprocessing.process import BaseProcess
 
-from service.logging_config import configure as configure_logging
+from jobs.log_config import configure as configure_logging
 from worker.settings import WorkerSettings
 
 THREAD_VARS = (
@@ -76,8 +76,9 @@ def run_worker(settings: WorkerSettings, name: str, burst: bool) -> None:
     from jobs.store import DirectoryStore
 
     from .hooks import AnalysisWorker, abandoned_job_handler
-    from .tasks import TaskContext, install_context
+    from .tasks import TaskContext, check_task_path, install_context
 
+    check_task_path()  # the path the service enqueues (jobs.artifacts) names our task
     redis = Redis.from_url(settings.require_redis_url())
     install_context(
         TaskContext(

@@ -30,13 +30,14 @@ from rq.timeouts import JobTimeoutException
 from api_schemas.jobs import JobStatus
 from hks.errors import HKSError
 from hks.pipeline import AnalysisResult, analyze_file
+from hks.shape_analysis import analyse_shape
 from jobs import telemetry
+from jobs.artifacts import ANALYSIS_TASK, AnalysisSummary, Artifact, shape_analysis_arrays
 from jobs.library import publish_descriptor
+from jobs.log_config import set_log_context
 from jobs.records import Records, now_iso
-from jobs.store import Artifact, ArtifactStore
-from service.logging_config import set_log_context
+from jobs.store import ArtifactStore
 
-from .features import analysis_features, one_ring_all_scales
 from .params import to_core
 from .sandbox import limit_memory, memory_error_detail
 
@@ -71,7 +72,10 @@ def _ctx() -> TaskContext:
 
 
 def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | None) -> str:
-    """Analyse the uploaded file of ``cloud_id``; returns the final status."""
+    """Analyse the uploaded file of ``cloud_id``; returns the final status.
+
+    RQ calls it by the path ``jobs.artifacts.ANALYSIS_TASK`` (checked by
+    :func:`check_task_path`); what it stores is ``jobs.artifacts``' contract."""
     ctx = _ctx()
     rq_job = get_current_job()
     assert rq_job is not None, "run_analysis runs inside an RQ job"
@@ -108,9 +112,9 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
         )
         t1 = time.perf_counter()
         arrays = _arrays(result, keep_eigenvectors=ctx.store_eigenvectors)
-        # persistent maxima, segments, feature set, descriptor (worker/features.py)
-        analysis = analysis_features(result, arrays[Artifact.SIGNATURE])
-        arrays.update(analysis.arrays)
+        # one-ring and persistent maxima, segments, feature set, descriptor
+        analysis = analyse_shape(result, arrays[Artifact.SIGNATURE])
+        arrays.update(shape_analysis_arrays(analysis))
         t2 = time.perf_counter()
         progress("storing", _STORING_AT)
         ctx.store.write_results(cloud_id, arrays)
@@ -121,7 +125,7 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
             "storing_s": time.perf_counter() - t2,
         }
         summary = _summary(result, arrays, timings)
-        summary["extra"]["analysis"] = analysis.summary
+        summary["extra"][AnalysisSummary.KEY] = AnalysisSummary.of_analysis(analysis).as_dict()
     except HKSError as e:
         return _fail(records, job_id, e.code, e.detail)
     except JobTimeoutException as e:
@@ -144,7 +148,10 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
         if analysis.descriptor is not None:  # into the similarity library (if not deleted)
             rec = records.get_cloud(cloud_id)
             publish_descriptor(
-                rq_job.connection, cloud_id, rec.name if rec else None, analysis.descriptor
+                rq_job.connection,
+                cloud_id,
+                rec.name if rec else None,
+                analysis.descriptor.as_dict(),
             )
         telemetry.record_stages(rq_job.connection, clock.durations())
         telemetry.record_outcome(rq_job.connection, JobStatus.SUCCEEDED.value)
@@ -154,6 +161,15 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
     if records.get_cloud(cloud_id) is None:
         ctx.store.delete(cloud_id)
     return "discarded"
+
+
+def check_task_path() -> None:
+    """Refuse to work if the service would enqueue a path that is not this function."""
+    here = f"{run_analysis.__module__}.{run_analysis.__qualname__}"
+    if here != ANALYSIS_TASK:
+        raise RuntimeError(
+            f"jobs.artifacts.ANALYSIS_TASK is {ANALYSIS_TASK!r}, the task is {here!r}"
+        )
 
 
 def _fail(records: Records, job_id: str, code: str, detail: str) -> str:
@@ -185,7 +201,6 @@ def _arrays(r: AnalysisResult, *, keep_eigenvectors: bool) -> dict[str, np.ndarr
         Artifact.TIMES: np.asarray(r.times, dtype=np.float64),
         Artifact.SIGNATURE: sig,
         Artifact.NEIGHBORS: np.asarray(r.neighbors, dtype=np.int64),
-        **one_ring_all_scales(sig, r.neighbors),
     }
     if keep_eigenvectors:
         arrays[Artifact.EIGENVECTORS] = np.asarray(r.eigenvectors, dtype=np.float64)

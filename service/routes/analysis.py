@@ -44,6 +44,7 @@ from api_schemas.analysis import (
     SimilarResult,
 )
 from api_schemas.results import Maxima, MaximaKind, Maximum
+from hks.correspondences import match_features
 from hks.descriptors import (
     DESCRIPTOR_VERSION,
     DescriptorParams,
@@ -53,15 +54,16 @@ from hks.descriptors import (
 from hks.embedding import embed, knn_predict
 from hks.errors import HKSError
 from hks.feature_sets import FeatureSet
-from hks.correspondences import match_features
 from hks.partial import rank_partial, sample_correspondences
+from hks.persistence import largest_gap_count, scale_of
+from hks.refinement import SNAP_KINDS
 from hks.registration import register
-from hks.persistence import SNAP_KINDS, largest_gap_count, scale_of
 from hks.segmentation import segment
 from jobs import library
+from jobs.artifacts import Artifact
 from jobs.errors import ArtifactMissing, CloudNotFound
 from jobs.records import CloudRecord
-from jobs.store import Artifact, ArtifactStore
+from jobs.store import ArtifactStore
 from worker.features import feature_set_from_record
 
 from ..errors import InvalidInput, ResultUnavailable, responses

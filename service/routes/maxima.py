@@ -15,7 +15,8 @@ from fastapi import APIRouter, Query
 
 from api_schemas.analysis import MaximaCut
 from api_schemas.results import Maxima, MaximaKind, Maximum
-from jobs.store import Artifact, ArtifactStore
+from jobs.artifacts import Artifact
+from jobs.store import ArtifactStore
 
 from ..errors import NotImplementedYet, responses
 from ..state import State

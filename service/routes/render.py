@@ -9,7 +9,7 @@ from fastapi import APIRouter, Query
 from fastapi.responses import Response
 
 from api_schemas.results import MaximaKind
-from jobs.store import Artifact
+from jobs.artifacts import Artifact
 
 from ..errors import responses
 from ..render import MAX_SIDE, encode_png, render

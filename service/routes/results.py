@@ -10,7 +10,7 @@ from fastapi import APIRouter, Query
 from fastapi.responses import FileResponse, StreamingResponse
 
 from api_schemas.results import Points, Signature
-from jobs.store import Artifact
+from jobs.artifacts import Artifact
 
 from ..errors import InvalidInput, responses
 from ..state import State

@@ -11,7 +11,7 @@ import re
 from service_testkit import FAST_PARAMS, analyse, ply_bytes, upload, wait_job
 
 from hks import shapes
-from service.logging_config import (
+from jobs.log_config import (
     ContextFilter,
     JsonFormatter,
     clear_log_context,
@@ -93,7 +93,7 @@ def test_json_formatter_and_context() -> None:
 def test_request_logs_carry_the_ids_of_the_path(client, caplog) -> None:  # type: ignore[no-untyped-def]
     import asyncio
 
-    from service.logging_config import LogContextMiddleware
+    from service.log_context import LogContextMiddleware
 
     seen: list[dict[str, object]] = []
 

@@ -11,10 +11,10 @@ from scipy import sparse
 from scipy.sparse.linalg import expm_multiply
 
 from hks import AnalysisParams, analyze_points, shapes
-from hks.errors import HKSError
-from hks.feature_sets import FeatureSet, features_of
-from hks.farthest_points import farthest_point_sample
 from hks.correspondences import match_features
+from hks.errors import HKSError
+from hks.farthest_points import farthest_point_sample
+from hks.feature_sets import FeatureSet, features_of
 from hks.partial import partial_distance, rank_partial, sample_correspondences
 from hks.registration import register
 from hks.small_time import small_time_signature

@@ -17,15 +17,15 @@ from hks import AnalysisParams, analyze_points, shapes
 from hks.errors import HKSError
 from hks.persistence import (
     largest_gap_count,
-    maxima_of,
     merge_sweep,
     persistence_diagram,
     persistent_maxima,
-    refine_maxima,
     smooth_on_graph,
     symmetric_graph,
     track_maxima,
 )
+from hks.refinement import refine_maxima
+from hks.shape_analysis import maxima_of
 
 CORNERS = np.array(list(itertools.product([-1.0, 1.0], repeat=3)))
 

@@ -7,8 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from jobs.artifacts import Artifact
 from jobs.errors import ArtifactMissing
-from jobs.store import Artifact, DirectoryStore
+from jobs.store import DirectoryStore
 
 
 @pytest.fixture()

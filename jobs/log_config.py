@@ -1,4 +1,5 @@
-"""Logging of the API, the workers and ``make run``: text for people, or one JSON
+"""Logging of the API, the workers and ``make run`` (below both: the service and the
+worker import it, it imports neither): text for people, or one JSON
 object a line (``LOG_FORMAT=json``) for log collectors, with the job and cloud
 ids of the work in hand.
 
@@ -17,7 +18,6 @@ import contextvars
 import json
 import logging
 import os
-import re
 import sys
 import time
 from collections.abc import Iterator
@@ -48,27 +48,6 @@ def log_context(**ids: str | None) -> Iterator[None]:
         yield
     finally:
         _context.reset(token)
-
-
-_IDS_IN_PATH = re.compile(r"\b(cld|job)_[0-9a-z]+")
-
-
-class LogContextMiddleware:
-    """ASGI middleware: the cloud and job ids in a request's path are on every
-    record logged while it is handled (each request runs in its own context)."""
-
-    def __init__(self, app: Any) -> None:
-        self.app = app
-
-    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
-        if scope.get("type") != "http":
-            await self.app(scope, receive, send)
-            return
-        ids: dict[str, str | None] = {}
-        for m in _IDS_IN_PATH.finditer(scope.get("path", "")):
-            ids["cloud_id" if m.group(1) == "cld" else "job_id"] = m.group(0)
-        with log_context(**ids):
-            await self.app(scope, receive, send)
 
 
 class ContextFilter(logging.Filter):
