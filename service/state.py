@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Annotated
 
 from fastapi import Depends, Request
@@ -13,6 +13,7 @@ from jobs.records import Records
 from jobs.store import ArtifactStore
 
 from .admission import Admission
+from .library_cache import LibraryCache
 from .metrics import Metrics
 from .settings import Settings
 
@@ -26,6 +27,8 @@ class AppState:
     queue: JobQueue
     metrics: Metrics
     admission: Admission
+    #: this process's copy of the similarity library (analysis queries)
+    library: LibraryCache = field(default_factory=LibraryCache)
 
 
 def get_state(request: Request) -> AppState:

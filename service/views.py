@@ -2,17 +2,29 @@
 
 from __future__ import annotations
 
+import math
 from datetime import datetime
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import orjson
+from fastapi import Response
 
 from api_schemas.clouds import BBox, Cloud, CloudSummary, Diagnostics
 from api_schemas.jobs import Job, JobError, JobStatus
 from api_schemas.params import AnalysisParams
 from jobs import ids
-from jobs.errors import CloudNotFound, JobNotFound
+from jobs.errors import ArtifactMissing, CloudNotFound, JobNotFound
 from jobs.records import CloudRecord, JobRecord
+from jobs.store import ArtifactStore
 
-from .errors import ResultNotReady
+from .errors import ResultNotReady, ResultUnavailable
 from .state import AppState
+
+if TYPE_CHECKING:
+    from .library_cache import Snapshot
+
+JSON = "application/json"
 
 
 def _dt(value: str | None) -> datetime | None:
@@ -95,3 +107,46 @@ def ready_cloud(state: AppState, cloud_id: str) -> CloudRecord:
     if job.status != JobStatus.SUCCEEDED or rec.summary is None:
         raise ResultNotReady(cloud_id, job.job_id, job.status.value)
     return rec
+
+
+def json_response(body: Any) -> Response:
+    """orjson straight to bytes: label arrays of 1e5 points would be slow through pydantic."""
+    return Response(orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY), media_type=JSON)
+
+
+def finite_or_none(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+def cloud_offset(rec: CloudRecord) -> np.ndarray:
+    """What to add to the analysed (centred) points for the client's coordinates."""
+    return np.asarray((rec.summary or {}).get("offset", [0.0, 0.0, 0.0]), dtype=np.float64)
+
+
+def open_artifact(store: ArtifactStore, cloud_id: str, name: str, what: str) -> np.ndarray:
+    """A stored array of the shape analysis, or 409 saying why the cloud has none."""
+    try:
+        return store.open_array(cloud_id, name)
+    except ArtifactMissing:
+        raise no_artifact(cloud_id, what) from None
+
+
+def no_artifact(cloud_id: str, what: str) -> ResultUnavailable:
+    return ResultUnavailable(
+        f"Cloud {cloud_id!r} has no {what}: see extra.analysis.feature_warnings of "
+        "the cloud (too large for it), or it was analysed before this server computed it."
+    )
+
+
+def library_row(state: AppState, snap: Snapshot, cloud_id: str) -> int:
+    """The cloud's row in the library; 404 / 409 (not ready) / 409 (no descriptor)."""
+    from hks.descriptors import DescriptorParams
+
+    i = snap.index.get(cloud_id)
+    if i is not None:
+        return i
+    ready_cloud(state, cloud_id)
+    raise ResultUnavailable(
+        f"Cloud {cloud_id!r} has no global descriptor: it needs at least "
+        f"{DescriptorParams().n_eigenvalues + 1} eigenpairs (re-upload with more)."
+    )

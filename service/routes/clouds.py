@@ -24,7 +24,7 @@ from ..errors import IdempotencyInProgress, InvalidInput, responses
 from ..state import AppState, State
 from ..upload import ReceivedUpload, receive_upload
 from ..views import cloud_view, get_cloud, summary_view
-from .analysis import parse_labels
+from .labels import parse_labels
 
 router = APIRouter(prefix="/v1/clouds", tags=["clouds"])
 

@@ -1,12 +1,16 @@
 """Maxima of the signature at one scale.
 
-Each kind reads what the worker stored for it: ``one_ring`` is a provider here;
-``persistent`` (persistence, refined positions, scale ranges, cuts) is answered
-by ``routes/analysis.py`` from the diagrams ``worker/features.py`` stores.
+Each kind reads what the worker stored for it (``hks.shape_analysis`` computed it,
+``jobs.artifacts`` names it): ``one_ring`` is a slice of the maxima of every
+scale; ``persistent`` (persistence, refined positions, scale ranges, cuts) reads
+the rows of the stored diagram nearest the asked scale.  The default scale is
+the kind's (``hks.scales.DEFAULT_SCALE``: the middle for one-ring, large t for
+persistent maxima).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Annotated
 
@@ -15,12 +19,16 @@ from fastapi import APIRouter, Query
 
 from api_schemas.analysis import MaximaCut
 from api_schemas.results import Maxima, MaximaKind, Maximum
+from hks.persistence import largest_gap_count
+from hks.refinement import SNAP_KINDS
+from hks.scales import DEFAULT_SCALE, nearest_scales
 from jobs.artifacts import Artifact
+from jobs.records import CloudRecord
 from jobs.store import ArtifactStore
 
 from ..errors import NotImplementedYet, responses
-from ..state import State
-from ..views import ready_cloud
+from ..state import AppState, State
+from ..views import cloud_offset, finite_or_none, open_artifact, ready_cloud
 from .results import resolve_scale
 
 router = APIRouter(prefix="/v1/clouds", tags=["results"])
@@ -32,12 +40,67 @@ Provider = Callable[[ArtifactStore, str, int, int], tuple[np.ndarray, np.ndarray
 def one_ring(
     store: ArtifactStore, cloud_id: str, scale: int, limit: int
 ) -> tuple[np.ndarray, np.ndarray | None]:
-    """Precomputed by the worker (worker/features.py): a slice, no graph pass here."""
+    """Precomputed by the worker (hks.shape_analysis): a slice, no graph pass here."""
     offsets = store.open_array(cloud_id, Artifact.ONE_RING_OFFSETS)
     index = store.open_array(cloud_id, Artifact.ONE_RING_INDEX)
     start = int(offsets[scale])
     stop = min(int(offsets[scale + 1]), start + limit)
     return np.asarray(index[start:stop]), None
+
+
+def persistent_maxima(
+    state: AppState,
+    rec: CloudRecord,
+    *,
+    scale: int | None,
+    t: float | None,
+    limit: int,
+    min_persistence: float | None,
+    relative: bool,
+    cut: MaximaCut,
+) -> Maxima:
+    """Rows of the stored diagram nearest the asked scale, cut, best first."""
+    cid = rec.cloud_id
+    store = state.store
+    times = np.asarray(store.open_array(cid, Artifact.TIMES))
+    cols = np.asarray(open_artifact(store, cid, Artifact.PERSISTENT_SCALES, "persistence diagrams"))
+    offsets = store.open_array(cid, Artifact.PERSISTENT_OFFSETS)
+    # default: large t, where the corners of a part stand out (hks.scales.DEFAULT_SCALE)
+    target = resolve_scale(times, scale, t, default=DEFAULT_SCALE[MaximaKind.PERSISTENT.value])
+    s = nearest_scales(times[cols], [float(times[target])])[0]
+    rows = np.asarray(store.open_array(cid, Artifact.PERSISTENT)[offsets[s] : offsets[s + 1]])
+    pers = rows["persistence"]
+    if cut == MaximaCut.GAP:
+        count = largest_gap_count(pers)
+    elif min_persistence is not None:
+        key = rows["relative"] if relative else pers
+        count = int(np.count_nonzero(key >= min_persistence))
+    else:
+        count = rows.shape[0]
+    rows = rows[: min(count, limit)]
+    idx = rows["point"]
+    offset = cloud_offset(rec)
+    xyz = np.asarray(store.open_array(cid, Artifact.POINTS)[idx]) + offset
+    inputs = np.asarray(store.open_array(cid, Artifact.INPUT_INDEX)[idx])
+    out: list[Maximum] = []
+    for k, r in enumerate(rows):
+        refined = int(r["snap"]) >= 0
+        t0, t1 = float(r["t_first"]), float(r["t_last"])
+        out.append(
+            Maximum(
+                point_index=int(r["point"]),
+                input_index=int(inputs[k]),
+                xyz=tuple(xyz[k].tolist()),
+                value=float(r["value"]),
+                persistence=finite_or_none(float(r["persistence"])),
+                relative_persistence=finite_or_none(float(r["relative"])),
+                refined_xyz=tuple((r["position"] + offset).tolist()) if refined else None,
+                refinement=SNAP_KINDS[int(r["snap"]) + 1],
+                scale_range=(t0, t1) if math.isfinite(t0) and math.isfinite(t1) else None,
+            )
+        )
+    col = int(cols[s])
+    return Maxima(t=float(times[col]), scale=col, kind=MaximaKind.PERSISTENT, maxima=out)
 
 
 PROVIDERS: dict[MaximaKind, Provider] = {MaximaKind.ONE_RING: one_ring}
@@ -69,8 +132,6 @@ def get_maxima(
     """
     rec = ready_cloud(state, cloud_id)
     if kind == MaximaKind.PERSISTENT:
-        from .analysis import persistent_maxima
-
         return persistent_maxima(
             state,
             rec,
@@ -87,7 +148,7 @@ def get_maxima(
             f"Maxima of kind {kind.value!r} are not available on this server yet."
         )
     times = state.store.open_array(cloud_id, Artifact.TIMES)
-    scale = resolve_scale(times, scale, t, default=len(times) // 2)
+    scale = resolve_scale(times, scale, t, default=DEFAULT_SCALE[kind.value])
     idx, persistence = provider(state.store, cloud_id, scale, limit)
     sig = state.store.open_array(cloud_id, Artifact.SIGNATURE)
     values = sig[idx, scale]  # F-ordered: one column is contiguous, few pages touched

@@ -48,7 +48,7 @@ def get_render(
     """
     ready_cloud(state, cloud_id)
     times = state.store.open_array(cloud_id, Artifact.TIMES)
-    scale = resolve_scale(times, scale, t, default=len(times) // 2)
+    scale = resolve_scale(times, scale, t, default="middle")
     pts = state.store.open_array(cloud_id, Artifact.POINTS)
     values = np.asarray(state.store.open_array(cloud_id, Artifact.SIGNATURE)[:, scale])
     markers = None

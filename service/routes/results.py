@@ -10,6 +10,8 @@ from fastapi import APIRouter, Query
 from fastapi.responses import FileResponse, StreamingResponse
 
 from api_schemas.results import Points, Signature
+from hks import scales
+from hks.scales import ScaleDefault, ScaleError, nearest_scales
 from jobs.artifacts import Artifact
 
 from ..errors import InvalidInput, responses
@@ -45,23 +47,17 @@ def _floats(raw: str, what: str) -> list[float]:
     return vals
 
 
-def nearest_scales(times: np.ndarray, wanted: list[float]) -> list[int]:
-    """Index of the stored time nearest each wanted one, on a log scale (the
-    times are log-spaced, so this is the perceptually nearest scale)."""
-    logt = np.log(np.asarray(times))
-    return [int(np.argmin(np.abs(logt - np.log(t)))) for t in wanted]
-
-
-def resolve_scale(times: np.ndarray, scale: int | None, t: float | None, *, default: int) -> int:
-    """The one stored scale a query asks for: ``?scale=`` (checked), the scale
-    nearest ``?t=``, or ``default``; 422 for both or an index out of range."""
-    if scale is not None and t is not None:
-        raise InvalidInput("Give ?scale= or ?t=, not both.")
-    if scale is None:
-        return nearest_scales(times, [t])[0] if t is not None else default
-    if not 0 <= scale < len(times):
-        raise InvalidInput(f"scale {scale} out of range 0..{len(times) - 1}.")
-    return scale
+def resolve_scale(
+    times: np.ndarray, scale: int | None, t: float | None, *, default: ScaleDefault
+) -> int:
+    """:func:`hks.scales.resolve_scale` (the one stored scale a query asks for: ``?scale=``,
+    the scale nearest ``?t=``, or the named default), its refusals as 422."""
+    try:
+        return scales.resolve_scale(times, scale=scale, t=t, default=default)
+    except ScaleError as e:
+        if e.data.get("reason") == "both":
+            raise InvalidInput("Give ?scale= or ?t=, not both.") from None
+        raise InvalidInput(f"{e.detail}.") from None
 
 
 def select_scales(times: np.ndarray, scales: str | None, t: str | None) -> list[int]:

@@ -1,0 +1,176 @@
+"""The similarity library of one API process: descriptor matrices, rebuilt when the
+Redis version moves, and the feature sets read so far.
+
+The descriptors live in Redis (``jobs/library.py``); each API process keeps them
+as a matrix and checks one version counter per request, so ``similar`` over
+1,000 clouds is a matrix-vector product.  One :class:`LibraryCache` per process,
+held by the service state (``AppState.library``).
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from redis import Redis
+
+from hks.descriptors import DESCRIPTOR_VERSION, DescriptorParams, GlobalDescriptor
+from hks.feature_sets import FeatureSet
+from jobs import library
+from jobs.artifacts import Artifact, decode_feature_set
+from jobs.errors import ArtifactMissing
+from jobs.store import ArtifactStore
+
+
+class FeaturesUnavailable(Exception):
+    """The cloud has no (readable) feature set: too large, or analysed by another version."""
+
+    def __init__(self, cloud_id: str) -> None:
+        super().__init__(cloud_id)
+        self.cloud_id = cloud_id
+
+
+@dataclass
+class Snapshot:
+    """The library at one version: descriptor matrices and what ranks need to name rows."""
+
+    version: int
+    ids: list[str]
+    index: dict[str, int]
+    names: list[str | None]
+    labels: dict[str, list[str]]
+    descriptors: list[GlobalDescriptor]
+    matrices: dict[bool, np.ndarray]  # scale_invariant -> (n, d)
+    derived: dict[tuple[Any, ...], Any] = field(default_factory=dict)  # embeddings
+
+    def distances(self, scale_invariant: bool, i: int) -> np.ndarray:
+        """Descriptor distance from row ``i`` to every row: one matrix-vector product."""
+        L = self.matrices[scale_invariant]
+        key = ("sqnorms", scale_invariant)
+        sq = self.derived.get(key)
+        if sq is None:
+            sq = self.derived[key] = np.einsum("ij,ij->i", L, L)
+        d2 = sq - 2.0 * (L @ L[i]) + sq[i]
+        d2[i] = 0.0
+        return np.sqrt(np.maximum(d2, 0.0))
+
+    def nearest(self, scale_invariant: bool, i: int, limit: int) -> tuple[np.ndarray, np.ndarray]:
+        """The ``limit`` rows nearest row ``i`` (itself excluded), nearest first, ties by row.
+
+        Same order as ``hks.descriptors.rank_descriptors``, with a partial sort: ~0.1 ms
+        for 1,000 clouds against ~1 ms for the full sort."""
+        d = self.distances(scale_invariant, i)
+        d[i] = np.inf
+        k = min(limit, d.shape[0] - 1)
+        if k <= 0:
+            return np.zeros(0, dtype=np.int64), np.zeros(0)
+        part = np.argpartition(d, k - 1)[:k] if k < d.shape[0] else np.arange(d.shape[0])
+        # rows tied with the k-th distance outside the partition lose to lower indices
+        # only in exact ties, which the lexsort below settles among the kept ones
+        part = part[np.lexsort((part, d[part]))]
+        return part.astype(np.int64), d[part]
+
+
+@dataclass(frozen=True)
+class _Entry:
+    raw: bytes
+    name: str | None
+    descriptor: GlobalDescriptor
+    vector: np.ndarray
+    vector_si: np.ndarray
+
+
+class LibraryCache:
+    """Per API process: the library as matrices, rebuilt when the Redis version moves.
+
+    A rebuild (after any add, delete or label change) reads the whole hash (~3 kB
+    of JSON a cloud) but parses only the entries that changed; any other request
+    costs one ``GET`` of the version.  Feature sets for partial
+    matching are read from the store on first use and kept while their cloud is in
+    the library.
+    """
+
+    def __init__(self) -> None:
+        self._snap: Snapshot | None = None
+        self._lock = threading.Lock()
+        self._features: dict[str, FeatureSet] = {}
+        # cloud id -> (raw entry, name, descriptor, vector, scale-invariant vector):
+        # a rebuild parses only new or changed entries
+        self._parsed: dict[str, _Entry] = {}
+
+    def snapshot(self, redis: Redis) -> Snapshot:
+        v = library.version(redis)
+        snap = self._snap
+        if snap is not None and snap.version == v:
+            return snap
+        with self._lock:
+            if self._snap is not None and self._snap.version == v:
+                return self._snap
+            snap = self._build(library.load(redis))
+            self._snap = snap
+            self._features = {k: f for k, f in self._features.items() if k in snap.index}
+            return snap
+
+    def _build(self, data: library.LibraryData) -> Snapshot:
+        want = DescriptorParams()
+        parsed: dict[str, _Entry] = {}
+        for cid, raw in data.entries.items():
+            old = self._parsed.get(cid)
+            if old is not None and old.raw == raw:
+                parsed[cid] = old
+                continue
+            try:
+                entry = library.parse_entry(raw)
+                d = GlobalDescriptor.from_dict(entry["descriptor"])
+            except (KeyError, TypeError, ValueError):
+                continue
+            if d.params != want or d.version != DESCRIPTOR_VERSION:
+                continue  # made by another version of the server: not comparable
+            parsed[cid] = _Entry(
+                raw, entry.get("name"), d, d.vector(), d.vector(scale_invariant=True)
+            )
+        self._parsed = parsed
+        ids = sorted(parsed)
+        rows = [parsed[c] for c in ids]
+        mats = {
+            si: np.vstack([r.vector_si if si else r.vector for r in rows])
+            if rows
+            else np.zeros((0, 0))
+            for si in (False, True)
+        }
+        return Snapshot(
+            version=data.version,
+            ids=ids,
+            index={c: i for i, c in enumerate(ids)},
+            names=[r.name for r in rows],
+            labels=data.labels,
+            descriptors=[r.descriptor for r in rows],
+            matrices=mats,
+        )
+
+    def features(self, store: ArtifactStore, cloud_id: str) -> FeatureSet:
+        fs = self._features.get(cloud_id)
+        if fs is None:
+            fs = load_features(store, cloud_id)
+            self._features[cloud_id] = fs
+        return fs
+
+
+def load_features(store: ArtifactStore, cloud_id: str) -> FeatureSet:
+    """The stored feature set of a cloud (the contract's codec).
+
+    Raises
+    ------
+    FeaturesUnavailable
+        None stored, or one another version of the core wrote.
+    """
+    try:
+        blob = store.open_array(cloud_id, Artifact.FEATURES)
+    except ArtifactMissing:
+        raise FeaturesUnavailable(cloud_id) from None
+    fs = decode_feature_set(blob)
+    if fs is None:
+        raise FeaturesUnavailable(cloud_id)
+    return fs
