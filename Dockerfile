@@ -20,6 +20,7 @@ COPY api_schemas ./api_schemas
 COPY jobs ./jobs
 COPY service ./service
 COPY worker ./worker
+COPY synthetic ./synthetic
 RUN pip install .
 
 # non-root; /data is the artifact store (a named volume copies this ownership)
@@ -33,7 +34,7 @@ ENV NUMBA_CACHE_DIR=/app/numba-cache \
     DATA_DIR=/data \
     HOST=0.0.0.0 \
     PORT=8000
-RUN python -c "from hks import shapes; from hks.pipeline import AnalysisParams, analyze_points; analyze_points(shapes.sphere(1500), AnalysisParams(n_eigenpairs=8, n_scales=4))"
+RUN python -c "from synthetic import shapes; from hks.pipeline import AnalysisParams, analyze_points; analyze_points(shapes.sphere(1500), AnalysisParams(n_eigenpairs=8, n_scales=4))"
 VOLUME ["/data"]
 EXPOSE 8000
 

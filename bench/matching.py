@@ -3,7 +3,7 @@
 Run ``python -m bench.matching`` (``--quick`` for a smaller, ~2 minute run).
 
 1. **Partial matching.**  A library of 8 complete parts, one per family of
-   :mod:`bench.partgen` (5k points, density varying 2x across the part, noise
+   :mod:`synthetic.csg` (5k points, density varying 2x across the part, noise
    0.3 % of the bounding-box diagonal, random pose).  Each part is scanned again
    (a new sampling, a new pose) and cut: a limited view (``x > -0.3`` of the
    half-extent along a random direction, ~35 % removed) and random plane cuts
@@ -39,12 +39,14 @@ from collections.abc import Callable
 
 import numpy as np
 
-from bench.partgen import FAMILIES, limited_view, part, plane_cut, sample_part
-from hks import AnalysisParams, analyze_points, shapes
+from hks import AnalysisParams, analyze_points
 from hks.feature_sets import FeatureSet, features_of
 from hks.partial import partial_distance
 from hks.pipeline import AnalysisResult
 from hks.shape_analysis import MaximaAtScale, maxima_of
+from synthetic import shapes
+from synthetic.csg import FAMILIES, part, sample_part
+from synthetic.scans import limited_view, plane_cut
 
 PARAMS = AnalysisParams(n_eigenpairs=60)
 N_POINTS = 5000
@@ -180,7 +182,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="2 cuts, 2 conditions, 5 cube seeds")
     args = ap.parse_args()
     t0 = time.perf_counter()
-    print("Partial matching: 8 engineering-part families (bench/partgen.py)")
+    print("Partial matching: 8 engineering-part families (synthetic/csg.py)")
     partial_table(args.quick)
     print(
         "\nCube of edge 2, 10k points, noise 0.02: worst corner error of the 8 most "

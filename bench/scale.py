@@ -26,7 +26,8 @@ import itertools
 
 from bench._measure import measure
 from bench.spectrum import errors, run_robust
-from hks import AnalysisParams, analyze_points, shapes
+from hks import AnalysisParams, analyze_points
+from synthetic import shapes
 
 
 def run_pipeline(n: int) -> dict[str, float]:

@@ -40,11 +40,11 @@ import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bench._system import wait_ready  # noqa: E402
-from hks import shapes  # noqa: E402
 from hks.io import write_ply  # noqa: E402
 from hks.pipeline import analyze_file  # noqa: E402
 from jobs import redis_server  # noqa: E402
 from service.run import api_command  # noqa: E402
+from synthetic import shapes  # noqa: E402
 
 
 def _percentiles(ms: list[float]) -> tuple[float, float, float]:

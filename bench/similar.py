@@ -36,11 +36,11 @@ from redis import Redis  # noqa: E402
 
 from api_schemas.jobs import JobStatus  # noqa: E402
 from bench._system import wait_ready  # noqa: E402
-from hks import shapes  # noqa: E402
 from hks.descriptors import descriptor_of  # noqa: E402
 from hks.pipeline import AnalysisParams, analyze_points  # noqa: E402
 from jobs import ids, library, redis_server  # noqa: E402
 from jobs.records import CloudRecord, Records, now_iso  # noqa: E402
+from synthetic import shapes  # noqa: E402
 
 
 def _shapes(count: int) -> list[np.ndarray]:

@@ -23,11 +23,12 @@ import numpy as np
 import scipy.sparse.linalg as sla
 
 from bench._measure import measure
-from hks import default_times, estimate_operator, heat_kernel_signature, shapes
+from hks import default_times, estimate_operator, heat_kernel_signature
 from hks.pipeline import CENTRES_PER_EIGENPAIR, AnalysisParams, use_reduced_basis
 from hks.reduced_basis import partition_of_unity_basis
-from hks.shapes import SPHERE_EIGENVALUES
 from hks.spectrum import Spectrum, SpectrumDiagnostics, laplacian_spectrum
+from synthetic import shapes
+from synthetic.shapes import SPHERE_EIGENVALUES
 
 FIRST_24 = SPHERE_EIGENVALUES[1:25]
 

@@ -27,11 +27,11 @@ sys.path.insert(0, str(REPO))
 
 from fastapi.testclient import TestClient  # noqa: E402
 
-from hks import shapes  # noqa: E402
 from hks.io import write_ply  # noqa: E402
 from jobs import redis_server  # noqa: E402
 from service.app import create_app  # noqa: E402
 from service.settings import Settings  # noqa: E402
+from synthetic import shapes  # noqa: E402
 
 
 def run(n_workers: int, n_jobs: int, n_points: int) -> dict[str, float]:

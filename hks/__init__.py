@@ -13,7 +13,6 @@ own::
     H = heat_kernel_signature(spec, times)        # (n_points, n_times)
 """
 
-from . import shapes
 from .cleaning import PointCloud, clean_points
 from .errors import (
     DegenerateGeometryError,
@@ -55,5 +54,4 @@ __all__ = [
     "point_cloud_laplacian",
     "read_point_cloud",
     "scale_invariant_signature",
-    "shapes",
 ]

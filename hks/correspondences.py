@@ -73,7 +73,7 @@ def local_descriptors(
     raise HKSError(f"unknown normalize {normalize!r}; use local or heat_trace")
 
 
-def descriptor_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def local_descriptor_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """RMS difference (over times) of every pair of local descriptors.
 
     Returns
@@ -190,7 +190,7 @@ def match_features(
     if len(a) == 0 or len(b) == 0:
         empty = np.zeros(0, dtype=np.int64)
         return Correspondences(empty, empty.copy(), np.zeros(0), np.zeros(0))
-    D = descriptor_distances(
+    D = local_descriptor_distances(
         *pair_descriptors(a, b, scales=scales, normalize=normalize, times=times)
     )
     j = np.argmin(D, axis=1)  # first minimum: deterministic ties

@@ -24,7 +24,7 @@ from .correspondences import (
     LocalNormalization,
     Scales,
     common_times,
-    descriptor_distances,
+    local_descriptor_distances,
     pair_descriptors,
 )
 from .errors import HKSError
@@ -91,7 +91,7 @@ def partial_distance(
         raise HKSError("trim must be in (0, 1]", trim=trim)
     if len(partial) == 0 or len(full) == 0:
         return math.inf
-    D = descriptor_distances(
+    D = local_descriptor_distances(
         *pair_descriptors(partial, full, scales=scales, normalize=normalize, times=times)
     )
     D[partial.sign[:, None] != full.sign[None, :]] = np.inf

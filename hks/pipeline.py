@@ -27,7 +27,7 @@ from .laplacian import (
 )
 from .neighbors import local_frames
 from .reduced_basis import partition_of_unity_basis
-from .sampling import sampling_criterion
+from .sampling_criterion import sampling_criterion
 from .signature import default_times, heat_kernel_signature
 from .spectrum import laplacian_spectrum
 

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .correspondences import Correspondences, descriptor_distances, pair_descriptors
+from .correspondences import Correspondences, local_descriptor_distances, pair_descriptors
 from .feature_sets import FeatureSet
 from .neighbors import neighborhood_pca
 
@@ -181,7 +181,7 @@ def register(
     if len(partial) < 3 or len(full) < 3 or partial.sample.shape[0] < 6 or full.sample.shape[0] < 6:
         return none
     A, B = pair_descriptors(partial, full, scales="small")
-    D = descriptor_distances(A, B)
+    D = local_descriptor_distances(A, B)
     D[partial.sign[:, None] != full.sign[None, :]] = np.inf
     # every scan feature proposes candidates, those on the cut too: a real feature
     # near the cut keeps its position even where its descriptor is perturbed, and

@@ -46,9 +46,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C
 
 import hks
-from hks import parts
 from hks.neighbors import local_frames
-from hks.sampling import sampling_criterion
+from hks.sampling_criterion import sampling_criterion
+from synthetic import parts
 
 
 @dataclass(frozen=True)

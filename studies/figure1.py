@@ -2,7 +2,7 @@
 
 A small cube (edge 1) stands centred on a big one (edge 2), once with sharp edges
 and once with every edge blended with a fillet of radius r (0.2 by default;
-convex edges rounded, the concave junction filleted, see :mod:`hks.parts`),
+convex edges rounded, the concave junction filleted, see :mod:`synthetic.parts`),
 sampled uniformly with isotropic Gaussian noise.  Each cloud goes through the
 service's own analysis (:func:`hks.analyze_points`, default parameters: SPCL,
 100 eigenpairs); the HKS is then evaluated at three *large* times common to all
@@ -23,7 +23,7 @@ fillets change the area):
   likeliest reading of the paper's figure).
 
 To tell geometry from numerics, the sharp part is also solved exactly: the
-cotangent Laplacian of its polycube mesh (:func:`hks.parts.union_of_cubes_mesh`)
+cotangent Laplacian of its polycube mesh (:func:`synthetic.parts.union_of_cubes_mesh`)
 gives the true HKS, and the highlighted *area fraction* of the mesh is compared
 with the highlighted point fraction of the clouds.  Each highlighted point is
 classified by where it lies: at a convex or concave corner, on a convex or
@@ -56,8 +56,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C
 
 import hks
-from hks import parts
-from hks.sampling import sampling_criterion
+from hks.sampling_criterion import sampling_criterion
+from synthetic import parts
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,8 @@ import functools
 import numpy as np
 import pytest
 
-from hks import AnalysisParams, analyze_points, shapes
+from hks import AnalysisParams, analyze_points
+from synthetic import shapes
 
 
 @functools.lru_cache(maxsize=8)

@@ -14,10 +14,10 @@ from click.testing import CliRunner
 from service_testkit import ply_bytes
 
 from api_schemas.jobs import STAGES
-from hks import shapes
 from hks.io import write_ply
 from hks_client import errors as E
 from hks_client.cli import cli
+from synthetic import shapes
 
 FAST = ["--eigenpairs", "30", "--scales", "24"]
 

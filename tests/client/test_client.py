@@ -10,9 +10,9 @@ import pytest
 from service_testkit import FAST_PARAMS, ply_bytes
 
 from api_schemas.jobs import JobStatus
-from hks import shapes
 from hks_client import HKSClient
 from hks_client import errors as E
+from synthetic import shapes
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,6 @@ import re
 
 from service_testkit import FAST_PARAMS, analyse, ply_bytes, upload, wait_job
 
-from hks import shapes
 from jobs.log_config import (
     ContextFilter,
     JsonFormatter,
@@ -18,6 +17,7 @@ from jobs.log_config import (
     log_context,
     set_log_context,
 )
+from synthetic import shapes
 
 
 def _samples(text: str, name: str) -> dict[str, float]:

@@ -7,7 +7,7 @@ import functools
 import numpy as np
 import pytest
 
-from hks import AnalysisParams, analyze_points, shapes
+from hks import AnalysisParams, analyze_points
 from hks.descriptors import (
     DescriptorParams,
     GlobalDescriptor,
@@ -20,6 +20,7 @@ from hks.descriptors import (
     rank_descriptors,
     weighted_quantiles,
 )
+from synthetic import scans, shapes
 
 PARAMS = AnalysisParams(n_eigenpairs=32)
 FAMILIES = {
@@ -41,7 +42,7 @@ def variant(name: str, *, n: int, seed: int, noise: float = 0.0, scale: float = 
     p = FAMILIES[name](n, seed)
     diag = float(np.linalg.norm(np.ptp(p, axis=0)))
     p = p + rng.normal(0.0, noise * diag, p.shape)
-    p = scale * p @ shapes.random_rotation(seed).T + rng.uniform(-50, 50, 3)
+    p = scale * p @ scans.random_rotation(seed).T + rng.uniform(-50, 50, 3)
     return p[rng.permutation(n)]
 
 

@@ -12,9 +12,9 @@ from hks import (
     TooFewPointsError,
     estimate_operator,
     point_cloud_laplacian,
-    shapes,
 )
 from hks.laplacian import resolve_time
+from synthetic import shapes
 
 
 @pytest.fixture(scope="module")

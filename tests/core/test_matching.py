@@ -10,7 +10,7 @@ import pytest
 from scipy import sparse
 from scipy.sparse.linalg import expm_multiply
 
-from hks import AnalysisParams, analyze_points, shapes
+from hks import AnalysisParams, analyze_points
 from hks.correspondences import match_features
 from hks.errors import HKSError
 from hks.farthest_points import farthest_point_sample
@@ -18,6 +18,8 @@ from hks.feature_sets import FeatureSet, features_of
 from hks.partial import partial_distance, rank_partial, sample_correspondences
 from hks.registration import register
 from hks.small_time import small_time_signature
+from synthetic import scans, shapes
+from synthetic.scans import add_noise, plane_cut
 
 PARAMS = AnalysisParams(n_eigenpairs=60)
 CORNERS = np.array(list(itertools.product([-1.0, 1.0], repeat=3)))
@@ -48,13 +50,7 @@ def l_part(n: int, seed: int) -> np.ndarray:
 
 
 def noisy(p: np.ndarray, seed: int) -> np.ndarray:
-    return p + np.random.default_rng(seed + 99).normal(0.0, NOISE, p.shape)
-
-
-def plane_cut(p: np.ndarray, fraction: float, seed: int) -> np.ndarray:
-    d = np.random.default_rng(seed).standard_normal(3)
-    s = p @ d
-    return p[s > np.quantile(s, fraction)]
+    return add_noise(p, NOISE, seed=seed + 99)
 
 
 @pytest.fixture(scope="module")
@@ -81,7 +77,7 @@ def margin(d: dict[str, float], name: str) -> float:
 
 def test_limited_view_matches_the_full_cube(library):
     p = shapes.cube(4500, seed=1)
-    p = noisy(p[p[:, 0] > -0.3], 1) @ shapes.random_rotation(1).T
+    p = noisy(p[p[:, 0] > -0.3], 1) @ scans.random_rotation(1).T
     f = features_of(analyze_points(p, PARAMS))
     assert f.near_boundary.any()  # the cut is seen
     d = {name: partial_distance(f, full) for name, (_, full) in library.items()}
@@ -98,8 +94,8 @@ def test_limited_view_matches_the_full_cube(library):
 
 @pytest.mark.parametrize("seed", [1, 2])
 def test_plane_cut_part_matches_its_model(library, seed):
-    p = noisy(l_part(4000, seed), seed) @ shapes.random_rotation(seed).T
-    f = features_of(analyze_points(plane_cut(p, 0.3, seed), PARAMS))
+    p = noisy(l_part(4000, seed), seed) @ scans.random_rotation(seed).T
+    f = features_of(analyze_points(plane_cut(p, 0.3, seed=seed), PARAMS))
     d = {name: partial_distance(f, full) for name, (_, full) in library.items()}
     assert min(d, key=d.__getitem__) == "L"
     print(f"cut L seed {seed}: residual {d['L']:.2f}, margin {margin(d, 'L'):.2f}")
@@ -114,7 +110,7 @@ def test_plane_cut_part_matches_its_model(library, seed):
 def test_partial_correspondences_on_a_cropped_copy(library):
     res_full, full = library["L"]
     P = res_full.cloud.points
-    rot = shapes.random_rotation(7)
+    rot = scans.random_rotation(7)
     shift = np.array([3.0, -1.0, 0.5])
     s = P @ np.random.default_rng(7).standard_normal(3)
     keep = np.flatnonzero(s > np.quantile(s, 0.35))
@@ -145,7 +141,7 @@ def test_partial_correspondences_on_a_cropped_copy(library):
 
 def test_corners_map_to_corners_on_a_rotated_resampled_copy(library):
     res_a, fa = library["cube"]
-    rot = shapes.random_rotation(4)
+    rot = scans.random_rotation(4)
     res_b = analyze_points(noisy(shapes.cube(3500, seed=4), 4) @ rot.T, PARAMS)
     fb = features_of(res_b)
     fa_max = _maxima_only(fa)
@@ -185,13 +181,13 @@ def test_coarse_clouds_still_register():
     p = shapes.sphere(300, seed=1)
     coarse = AnalysisParams(n_eigenpairs=20)
     f = features_of(analyze_points(p, coarse))
-    g = features_of(analyze_points(p @ shapes.random_rotation(2).T, coarse))
+    g = features_of(analyze_points(p @ scans.random_rotation(2).T, coarse))
     assert register(f, g).residual < 0.1
 
 
 def test_farthest_point_sample_is_pose_free():
     p = shapes.torus(600, seed=2)
-    rot = shapes.random_rotation(3)
+    rot = scans.random_rotation(3)
     a = farthest_point_sample(p, 50)
     b = farthest_point_sample(p @ rot.T + 5.0, 50)
     np.testing.assert_array_equal(a, b)

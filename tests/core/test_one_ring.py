@@ -30,9 +30,9 @@ def test_constant_field_on_a_ring_has_one_maximum():
 
 
 def test_all_scales_matches_per_scale(rng):
-    from hks import shapes
     from hks.neighbors import local_frames
     from hks.one_ring import one_ring_maxima_all_scales
+    from synthetic import shapes
 
     pts = shapes.sphere(2000, seed=3)
     nb = local_frames(pts, 12).neighbors

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from hks import HKSError, parts
+from hks import HKSError
+from synthetic import parts
 
 
 def _box_sdf(p: np.ndarray, centre: np.ndarray, half: np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
-from hks import AnalysisParams, analyze_points, shapes
+from hks import AnalysisParams, analyze_points
 from hks.errors import HKSError
 from hks.persistence import (
     largest_gap_count,
@@ -26,6 +26,7 @@ from hks.persistence import (
 )
 from hks.refinement import refine_maxima
 from hks.shape_analysis import maxima_of
+from synthetic import shapes
 
 CORNERS = np.array(list(itertools.product([-1.0, 1.0], repeat=3)))
 

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hks import AnalysisParams, InvalidCloudError, analyze_file, analyze_points, shapes
+from hks import AnalysisParams, InvalidCloudError, analyze_file, analyze_points
 from hks.io import write_ply
 from hks.pipeline import STAGES
+from synthetic import shapes
 
 
 def test_analyze_file_maps_every_input_point(tmp_path):

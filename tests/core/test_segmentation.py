@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 from scipy import sparse
 
-from hks import AnalysisParams, analyze_points, shapes
+from hks import AnalysisParams, analyze_points
 from hks.errors import HKSError
 from hks.persistence import symmetric_graph
 from hks.segmentation import segment
+from synthetic import shapes
 
 
 def path_graph(n: int) -> sparse.csr_matrix:

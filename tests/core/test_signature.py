@@ -14,9 +14,9 @@ from hks import (
     default_times,
     heat_kernel_signature,
     scale_invariant_signature,
-    shapes,
 )
-from hks.shapes import SPHERE_EIGENVALUES
+from synthetic import scans, shapes
+from synthetic.shapes import SPHERE_EIGENVALUES
 
 
 def test_default_times_span(sphere_analysis):
@@ -54,7 +54,7 @@ def test_rigid_motion_and_permutation_invariance():
     pts = shapes.cube(3000, seed=11, noise=0.005)
     params = AnalysisParams(n_eigenpairs=40)
     base = analyze_points(pts, params)
-    R = shapes.random_rotation(3)
+    R = scans.random_rotation(3)
     perm = np.random.default_rng(4).permutation(pts.shape[0])
     moved = pts[perm] @ R.T + np.array([100.0, -50.0, 3.0])
     other = analyze_points(moved, params)

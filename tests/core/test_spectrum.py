@@ -6,15 +6,10 @@ import numpy as np
 import pytest
 from scipy import sparse
 
-from hks import (
-    AnalysisParams,
-    analyze_points,
-    estimate_operator,
-    laplacian_spectrum,
-    shapes,
-)
+from hks import AnalysisParams, analyze_points, estimate_operator, laplacian_spectrum
 from hks.reduced_basis import partition_of_unity_basis
-from hks.shapes import SPHERE_EIGENVALUES
+from synthetic import shapes
+from synthetic.shapes import SPHERE_EIGENVALUES
 
 FIRST_24 = SPHERE_EIGENVALUES[1:25]  # l = 1..4
 

@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from hks import shapes
 from hks.io import write_ply
+from synthetic import shapes
 
 #: small analyses: the corpus is about input handling, not accuracy
 FAST = {"n_eigenpairs": 12, "n_scales": 8}

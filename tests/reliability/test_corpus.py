@@ -12,7 +12,7 @@ import pytest
 from make_corpus import FAST, Case, cases
 from service_testkit import Env, assert_problem, ply_bytes, wait_job
 
-from hks import shapes
+from synthetic import shapes
 
 CASES = cases()
 BY_NAME = {c.name: c for c in CASES}

@@ -112,7 +112,7 @@ def test_result_queries_of_a_real_cloud_conform(env: Any, workers: Any) -> None:
     from make_corpus import FAST
     from service_testkit import ply_bytes, wait_job
 
-    from hks import shapes
+    from synthetic import shapes
 
     app = create_app(Settings(REDIS_URL=env.redis_url, DATA_DIR=env.data_dir))
     with TestClient(app) as c:

@@ -14,10 +14,10 @@ from fastapi.testclient import TestClient
 from make_corpus import FAST
 from service_testkit import Env, assert_problem, ply_bytes, wait_job
 
-from hks import shapes
 from service.app import create_app
 from service.auth import KeyRing, hash_key, load_ring
 from service.settings import Settings
+from synthetic import shapes
 
 KEY_A = "hks_test-key-of-station-a-0123456789abcdef"
 KEY_B = "hks_test-key-of-station-b-0123456789abcdef"

@@ -25,10 +25,10 @@ from make_corpus import FAST
 from reltools import results_complete, start_api, start_workers, stop
 from service_testkit import Env, assert_problem, ply_bytes, wait_job, worker_env
 
-from hks import shapes
 from jobs import keys, redis_server
 from service.app import create_app
 from service.settings import Settings
+from synthetic import shapes
 
 pytestmark = pytest.mark.slow
 

@@ -22,10 +22,10 @@ from redis import Redis
 from rq import Worker
 from service_testkit import MAX_UPLOAD, OFFSET, Env, Finished, analyse, worker_env
 
-from hks import shapes
 from jobs import redis_server
 from service.app import create_app
 from service.settings import Settings
+from synthetic import shapes
 
 REPO = Path(__file__).resolve().parents[2]
 N_WORKERS = 2

@@ -16,7 +16,7 @@ import pytest
 from fastapi.testclient import TestClient
 from service_testkit import Env, assert_problem, ply_bytes, upload, wait_job
 
-from hks import shapes
+from synthetic import shapes
 
 #: a global descriptor needs 30 non-zero eigenvalues
 PARAMS = {"n_eigenpairs": 40, "n_scales": 24}

@@ -38,7 +38,7 @@ def test_upload_runs_to_succeeded(shape: str, request: pytest.FixtureRequest) ->
 
 
 def test_progress_is_reported_while_running(client, env) -> None:
-    from hks import shapes
+    from synthetic import shapes
 
     f = analyse(client, shapes.sphere(12000, seed=1), env=env)
     assert f.job["status"] == "succeeded"
@@ -49,7 +49,7 @@ def test_progress_is_reported_while_running(client, env) -> None:
 
 
 def test_upload_answers_202_with_location(client) -> None:
-    from hks import shapes
+    from synthetic import shapes
 
     r = upload(client, ply_bytes(shapes.sphere(500, seed=2)))
     assert r.status_code == 202
@@ -165,7 +165,7 @@ def test_maxima_are_valid_points(client, cube: Finished) -> None:
 
 
 def test_list_is_cursor_paginated(client) -> None:
-    from hks import shapes
+    from synthetic import shapes
 
     mine = set()
     for seed in range(3):
@@ -196,7 +196,7 @@ def test_list_is_cursor_paginated(client) -> None:
 
 
 def test_delete_removes_records_and_files(client, env) -> None:
-    from hks import shapes
+    from synthetic import shapes
 
     f = analyse(client, shapes.sphere(600, seed=5), env=env)
     assert f.job["status"] == "succeeded"
@@ -214,7 +214,7 @@ def test_delete_removes_records_and_files(client, env) -> None:
 
 
 def test_idempotency_key_returns_the_same_job(client) -> None:
-    from hks import shapes
+    from synthetic import shapes
 
     data = ply_bytes(shapes.sphere(500, seed=11))
     a = upload(client, data, headers={"Idempotency-Key": "scan-42"})

@@ -7,7 +7,7 @@ import json
 import pytest
 from service_testkit import MAX_UPLOAD, Finished, assert_problem, ply_bytes, upload, wait_job
 
-from hks import shapes
+from synthetic import shapes
 
 
 def test_upload_over_the_limit_is_413_and_leaves_nothing(client, env) -> None:

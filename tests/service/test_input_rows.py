@@ -7,7 +7,7 @@ import io
 import numpy as np
 from service_testkit import OFFSET, analyse
 
-from hks import shapes
+from synthetic import shapes
 
 
 def test_signature_for_every_input_row(client, env) -> None:

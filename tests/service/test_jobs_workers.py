@@ -16,8 +16,8 @@ import pytest
 from rq import Worker
 from service_testkit import Env, ply_bytes, upload, wait_job, worker_env
 
-from hks import shapes
 from jobs import keys
+from synthetic import shapes
 
 pytestmark = pytest.mark.slow
 

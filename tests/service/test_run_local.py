@@ -15,8 +15,8 @@ import httpx
 import pytest
 from service_testkit import FAST_PARAMS, ply_bytes
 
-from hks import shapes
 from jobs.redis_server import free_port
+from synthetic import shapes
 
 REPO = Path(__file__).resolve().parents[2]
 

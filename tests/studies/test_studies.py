@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 import hks
-from hks import parts
-from hks.sampling import sampling_criterion
+from hks.sampling_criterion import sampling_criterion
+from synthetic import parts
 
 ROOT = Path(__file__).resolve().parents[2]
 MAX_PNG_BYTES = 300_000

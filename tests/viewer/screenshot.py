@@ -30,12 +30,12 @@ from headless_chromium import FLAGS as CHROMIUM_FLAGS  # noqa: E402
 from redis import Redis  # noqa: E402
 from rq import Worker  # noqa: E402
 
-from hks import parts  # noqa: E402
 from hks.io import write_ply  # noqa: E402
 from hks_client import HKSClient  # noqa: E402
 from jobs import redis_server  # noqa: E402
 from service.app import create_app  # noqa: E402
 from service.settings import Settings  # noqa: E402
+from synthetic import parts  # noqa: E402
 
 FLAGS = [*CHROMIUM_FLAGS, "--virtual-time-budget=20000"]
 

@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 from service_testkit import FAST_PARAMS, analyse
 
-from hks import shapes
+from synthetic import shapes
 
 
 @pytest.fixture(scope="module")

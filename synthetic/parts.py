@@ -44,7 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import HKSError
+from hks.errors import HKSError
 
 FACE, EDGE, CORNER = 0, 1, 2
 """Values of :attr:`PartSample.kind`: flat face, edge blend (or sharp-edge strip

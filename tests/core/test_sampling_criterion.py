@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from hks import HKSError, parts, shapes
-from hks.sampling import SamplingReport, sampling_criterion
+from hks import HKSError
+from hks.sampling_criterion import SamplingReport, sampling_criterion
+from synthetic import parts, scans, shapes
 
 
 def test_sphere_holds_and_measures_its_radius() -> None:
@@ -86,7 +87,7 @@ def test_report_is_json_ready_and_deterministic() -> None:
     again = sampling_criterion(pts)
     assert again.as_dict() == d
     # point order and rigid motion do not change the verdict or the numbers (much)
-    rot = shapes.random_rotation(4)
+    rot = scans.random_rotation(4)
     perm = np.random.default_rng(5).permutation(pts.shape[0])
     moved = sampling_criterion(pts[perm] @ rot.T + np.array([10.0, -3.0, 2.0]))
     assert moved.verdict == rep.verdict

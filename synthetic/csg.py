@@ -14,7 +14,7 @@ join (no coincident faces, which would leave internal sheets).
 
 ``part(family, seed)`` draws an instance with dimensions jittered by +-8 %;
 ``sample_part`` places it in a random pose with optional non-uniform density
-and noise; ``plane_cut`` and ``limited_view`` make partial scans.
+and noise; :mod:`synthetic.scans` makes partial scans of it.
 """
 
 from __future__ import annotations
@@ -24,6 +24,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from .scans import random_rotation
+from .shapes import torus_tube
 
 FAMILIES = (
     "l_bracket",
@@ -189,19 +192,7 @@ class TorusSector(Solid):
         return 4 * math.pi**2 * self.major * self.minor * self.sweep / (2 * math.pi)
 
     def _sample_local(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        R, r = self.major, self.minor
-        out: list[np.ndarray] = []
-        have = 0
-        while have < n:
-            m = 2 * (n - have) + 16
-            u = rng.random(m) * self.sweep
-            v = rng.random(m) * 2 * math.pi
-            keep = rng.random(m) < (R + r * np.cos(v)) / (R + r)
-            u, v = u[keep], v[keep]
-            rho = R + r * np.cos(v)
-            out.append(np.column_stack([rho * np.cos(u), rho * np.sin(u), r * np.sin(v)]))
-            have += u.size
-        return np.concatenate(out)[:n] if out else np.zeros((0, 3))
+        return torus_tube(rng, n, major=self.major, minor=self.minor, sweep=self.sweep)
 
     def _inside_local(self, x: np.ndarray) -> np.ndarray:
         phi = np.arctan2(x[:, 1], x[:, 0])
@@ -427,27 +418,5 @@ def sample_part(
     if noise > 0:
         pts = pts + rng.normal(0.0, noise * diag, pts.shape)
     if pose:
-        q, r = np.linalg.qr(rng.standard_normal((3, 3)))
-        q *= np.sign(np.diag(r))
-        if np.linalg.det(q) < 0:
-            q[:, 0] *= -1
-        pts = pts @ q.T + rng.uniform(-5, 5, 3)
+        pts = pts @ random_rotation(rng).T + rng.uniform(-5, 5, 3)
     return pts
-
-
-def plane_cut(points: np.ndarray, fraction: float, *, seed: int = 0) -> np.ndarray:
-    """Remove ``fraction`` of the points on one side of a random plane (a partial scan)."""
-    rng = np.random.default_rng(seed)
-    d = rng.standard_normal(3)
-    s = points @ (d / np.linalg.norm(d))
-    return points[s > np.quantile(s, fraction)]
-
-
-def limited_view(points: np.ndarray, *, seed: int = 0, keep_above: float = -0.3) -> np.ndarray:
-    """Points seen from one side: ``x > keep_above`` in units of the half-extent along a
-    random direction (``-0.3`` keeps about 65 % of a box)."""
-    rng = np.random.default_rng(seed)
-    d = rng.standard_normal(3)
-    s = points @ (d / np.linalg.norm(d))
-    mid, half = 0.5 * (s.max() + s.min()), 0.5 * float(np.ptp(s))
-    return points[(s - mid) / half > keep_above]

@@ -1,10 +1,14 @@
-"""Seeded samplings of analytic shapes: ground truth for tests, studies and benches.
+"""Seeded samplings of analytic shapes, with their ground truth (areas, the sphere's
+spectrum): for tests, studies and benches.
 
 Every sampler draws points uniformly by area from ``numpy.random.default_rng(seed)``
 and returns an ndarray of shape (n, 3).
 """
 
 from __future__ import annotations
+
+import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -45,18 +49,40 @@ def cube(n: int, *, edge: float = 2.0, noise: float = 0.0, seed: int = 0) -> np.
 
 def torus(n: int, *, major: float = 1.0, minor: float = 0.35, seed: int = 0) -> np.ndarray:
     """Uniform-by-area points on a torus (rejection sampling on the tube angle)."""
-    rng = np.random.default_rng(seed)
+    return torus_tube(
+        np.random.default_rng(seed), n, major=major, minor=minor, batch=lambda _: 2 * n
+    )
+
+
+def torus_tube(
+    rng: np.random.Generator,
+    n: int,
+    *,
+    major: float,
+    minor: float,
+    sweep: float = 2 * math.pi,
+    batch: Callable[[int], int] | None = None,
+) -> np.ndarray:
+    """``n`` points uniform by area on the tube of radius ``minor`` around the circle of
+    radius ``major`` (xy plane), for angles ``[0, sweep]``: the one torus sampler.
+
+    Rejection on the tube angle ``v`` (the area element is ``R + r cos v``), in
+    rounds of ``batch(missing)`` candidates (default ``2 * missing + 16``).
+    """
+    R, r = major, minor
+    size = batch or (lambda missing: 2 * missing + 16)
     out: list[np.ndarray] = []
     have = 0
     while have < n:
-        u = rng.random(2 * n) * 2 * np.pi
-        v = rng.random(2 * n) * 2 * np.pi
-        keep = rng.random(2 * n) < (major + minor * np.cos(v)) / (major + minor)
+        m = size(n - have)
+        u = rng.random(m) * sweep
+        v = rng.random(m) * 2 * math.pi
+        keep = rng.random(m) < (R + r * np.cos(v)) / (R + r)
         u, v = u[keep], v[keep]
-        r = major + minor * np.cos(v)
-        out.append(np.stack([r * np.cos(u), r * np.sin(u), minor * np.sin(v)], axis=1))
+        rho = R + r * np.cos(v)
+        out.append(np.column_stack([rho * np.cos(u), rho * np.sin(u), r * np.sin(v)]))
         have += u.size
-    return np.concatenate(out)[:n]
+    return np.concatenate(out)[:n] if out else np.zeros((0, 3))
 
 
 def cylinder(n: int, *, radius: float = 0.5, height: float = 2.0, seed: int = 0) -> np.ndarray:
@@ -77,15 +103,6 @@ def cylinder(n: int, *, radius: float = 0.5, height: float = 2.0, seed: int = 0)
         th = rng.random(c.sum()) * 2 * np.pi
         pts[c] = np.stack([r * np.cos(th), r * np.sin(th), np.full(c.sum(), z)], axis=1)
     return pts
-
-
-def random_rotation(seed: int = 0) -> np.ndarray:
-    """A uniformly random rotation matrix of shape (3, 3), det +1."""
-    q, r = np.linalg.qr(np.random.default_rng(seed).standard_normal((3, 3)))
-    q *= np.sign(np.diag(r))
-    if np.linalg.det(q) < 0:
-        q[:, 0] *= -1
-    return q
 
 
 SPHERE_EIGENVALUES = np.concatenate([[l * (l + 1.0)] * (2 * l + 1) for l in range(0, 30)])
