@@ -18,7 +18,7 @@ Methods
     ``M = diag(A)``.  Symmetric, rows sum to zero, off-diagonals <= 0, PSD
     (it is a weighted graph Laplacian), and ``M^-1 L`` is exactly the PCL with
     consistent areas.  Averaging the PCL across the diagonal without
-    re-deriving the diagonal breaks the zero row sums (see DESIGN.md).
+    re-deriving the diagonal breaks the zero row sums (docs/architecture.md, "SPCL: the weak form").
 ``"spcl_average"``
     The literal cross-diagonal average ``(P + P^T) / 2`` of the PCL with the
     diagonal kept from P, for comparison only.  Not a true Laplacian.
@@ -51,9 +51,10 @@ DEFAULT_AREA_NEIGHBORS = 24
 DEFAULT_T_FACTOR = 2.0
 # Gaussian truncation in units of sigma = sqrt(2 t).  With the flat-space
 # normalisation the kernel must reach ~4 sigma or every eigenvalue is biased low
-# (DESIGN.md); the moment normalisation is computed from the truncated kernel
-# itself, so 2 sigma suffices (sphere, 20k points, t = 2 eps^2: 0.54 % mean error
-# at 2 sigma / 50 neighbours a row, 0.43 % at 2.5 sigma / 79 a row).
+# (docs/architecture.md, "Kernel truncation and moment normalisation"); the moment
+# normalisation is computed from the truncated kernel itself, so 2 sigma suffices
+# (sphere, 20k points, t = 2 eps^2: 0.54 % mean error at 2 sigma / 50 neighbours a
+# row, 0.43 % at 2.5 sigma / 79 a row).
 DEFAULT_KERNEL_RADIUS = {"moment": 2.0, "analytic": 4.0}
 MIN_POINTS = 30
 

@@ -157,10 +157,10 @@ def _surface_point(points: np.ndarray, tree: cKDTree, x: np.ndarray, k: int) -> 
     """
     k = min(int(k), points.shape[0])
     _, nb = tree.query(x, k=k)
-    Q = points[np.atleast_1d(nb)]
+    nb = np.atleast_1d(nb)
+    Q = points[nb]
     mu = Q.mean(axis=0)
-    _, vecs = np.linalg.eigh((Q - mu).T @ (Q - mu))
-    frame = vecs[:, ::-1]  # u, v (tangent), w (normal)
+    frame = neighborhood_pca(points, nb[None, :])[1][0][:, ::-1]  # u, v (tangent), w (normal)
     uvw = (Q - mu) @ frame
     u, v = uvw[:, 0], uvw[:, 1]
     cols = [np.ones(k), u, v]

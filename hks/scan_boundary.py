@@ -38,12 +38,11 @@ def boundary_points(
     ndarray of shape (n,), bool
     """
     pts = np.asarray(points, dtype=np.float64)
-    nb = local_frames(pts, min(int(n_neighbors), pts.shape[0] - 1)).neighbors
-    d = pts[nb] - pts[:, None, :]
-    centred = d - d.mean(axis=1, keepdims=True)
-    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))
-    u = np.einsum("nkj,nj->nk", d, vecs[:, :, 2])
-    v = np.einsum("nkj,nj->nk", d, vecs[:, :, 1])
+    frames = local_frames(pts, min(int(n_neighbors), pts.shape[0] - 1))
+    d = pts[frames.neighbors] - pts[:, None, :]
+    # angles of the neighbours in the PCA tangent plane (the frames' e1, e2)
+    u = np.einsum("nkj,nj->nk", d, frames.e1)
+    v = np.einsum("nkj,nj->nk", d, frames.e2)
     ang = np.sort(np.arctan2(v, u), axis=1)
     gaps = np.diff(np.concatenate([ang, ang[:, :1] + 2.0 * math.pi], axis=1), axis=1)
     return np.asarray(gaps.max(axis=1) > max_gap)

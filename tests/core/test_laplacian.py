@@ -1,4 +1,4 @@
-"""Invariants of the point-cloud Laplacians (DESIGN.md, pipeline step 3-4)."""
+"""Invariants of the point-cloud Laplacians (docs/architecture.md, "SPCL: the weak form")."""
 
 from __future__ import annotations
 
@@ -49,7 +49,7 @@ def test_pcl_is_asymmetric_with_zero_row_sums(sphere_3k):
 
 def test_spcl_average_breaks_zero_row_sums(sphere_3k):
     # the literal average keeps the PCL's diagonal: rows no longer sum to zero,
-    # which is why it is kept for comparison only (DESIGN.md)
+    # which is why it is kept for comparison only (docs/architecture.md, "SPCL: the weak form")
     L, _ = point_cloud_laplacian(sphere_3k, method="spcl_average")
     assert abs(L - L.T).max() == 0.0
     row_sums = np.asarray(L.sum(axis=1)).ravel()
