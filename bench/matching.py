@@ -26,7 +26,7 @@ Run ``python -m bench.matching`` (``--quick`` for a smaller, ~2 minute run).
 2. **Cube corners.**  Cube of edge 2, 10k random points, noise sigma 0.02 (1 % of
    the edge), 10 seeds: the worst distance of the 8 most persistent large-t
    maxima to their corners, for the graph maximum (the sample), the HKS peak fit
-   alone and the refined position (:func:`hks.persistence.maxima_of`).  The
+   alone and the refined position (:func:`hks.shape_analysis.maxima_of`).  The
    acceptance bound is 0.06 (3 % of the edge).
 """
 
