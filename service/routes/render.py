@@ -9,7 +9,7 @@ from fastapi import APIRouter, Query
 from fastapi.responses import Response
 
 from api_schemas.results import MaximaKind
-from jobs.store import Artifact
+from jobs.artifacts import Artifact
 
 from ..errors import responses
 from ..render import MAX_SIDE, encode_png, render
@@ -48,7 +48,7 @@ def get_render(
     """
     ready_cloud(state, cloud_id)
     times = state.store.open_array(cloud_id, Artifact.TIMES)
-    scale = resolve_scale(times, scale, t, default=len(times) // 2)
+    scale = resolve_scale(times, scale, t, default="middle")
     pts = state.store.open_array(cloud_id, Artifact.POINTS)
     values = np.asarray(state.store.open_array(cloud_id, Artifact.SIGNATURE)[:, scale])
     markers = None
