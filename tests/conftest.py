@@ -1,14 +1,29 @@
-"""Shared fixtures: seeded shapes and cached analyses (they cost seconds each)."""
+"""Shared fixtures: seeded shapes and cached analyses (they cost seconds each), the
+integration fixtures (``tests/fixtures/service_fixtures.py``, a plugin: ``env``,
+``workers``, ``settings``, ``client``, ``sphere``, ``cube``, ``live_url``) and a
+deterministic Hypothesis (the ``derandomized`` profile: the same examples every run).
+"""
 
 from __future__ import annotations
 
 import functools
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import settings as hypothesis_settings
+
+# the fixtures' modules (service_testkit, service_fixtures) import by name
+sys.path.insert(0, str(Path(__file__).resolve().parent / "fixtures"))
 
 from hks import AnalysisParams, analyze_points
 from synthetic import shapes
+
+pytest_plugins = ["service_fixtures"]
+
+hypothesis_settings.register_profile("derandomized", derandomize=True, database=None)
+hypothesis_settings.load_profile("derandomized")
 
 
 @functools.lru_cache(maxsize=8)

@@ -1,10 +1,9 @@
-"""Fixtures of the viewer tests: the client tests' live server (real uvicorn,
-redis-server and workers) and a headless Chromium (Debian's ``chromium``,
+"""Fixtures of the viewer tests: the live server of ``tests/fixtures/service_fixtures.py``
+(real uvicorn, redis-server and workers) and a headless Chromium (Debian's ``chromium``,
 installed by ``make setup``)."""
 
 from __future__ import annotations
 
-import importlib.util
 import shutil
 import subprocess
 import tempfile
@@ -12,20 +11,10 @@ from pathlib import Path
 
 import pytest
 from headless_chromium import FLAGS
+from service_fixtures import client, cube, env, live_url, settings, sphere, workers
 
-_CLIENT_TESTS = Path(__file__).resolve().parents[1] / "client"
-_spec = importlib.util.spec_from_file_location(
-    "hks_client_test_fixtures", _CLIENT_TESTS / "conftest.py"
-)
-assert _spec is not None and _spec.loader is not None
-_fixtures = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(_fixtures)
-
-env = _fixtures.env
-workers = _fixtures.workers
-settings = _fixtures.settings
-client = _fixtures.client
-live_url = _fixtures.live_url
+# instances of this directory's own (one Redis, one set of workers, one server)
+__all__ = ["client", "cube", "env", "live_url", "settings", "sphere", "workers"]
 
 CHROMIUM_FLAGS = (*FLAGS, "--virtual-time-budget=15000")
 
