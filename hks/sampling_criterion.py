@@ -55,6 +55,7 @@ from numba import njit, prange
 from scipy.spatial import cKDTree
 
 from .errors import HKSError
+from .neighbors import neighborhood_pca
 
 Verdict = Literal["holds", "fails_at_sharp_features", "fails"]
 
@@ -327,13 +328,15 @@ def _low_quantile(values: np.ndarray, q: float) -> float:
 
 @njit(cache=True, parallel=True)
 def _fit_quadrics(
-    pts: np.ndarray, idx: np.ndarray, reach: np.ndarray
+    pts: np.ndarray, idx: np.ndarray, reach: np.ndarray, frames: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Quadric fit at every point: curvature, its variance factor, residual.
 
     Row ``i`` of ``idx`` lists the point itself and its neighbours.  Coordinates
-    are taken in the neighbourhood's PCA frame and scaled by ``reach[i]`` so that
-    the 6 x 6 normal equations are well conditioned in any units.
+    are taken in the neighbourhood's PCA frame (``frames[i]``, eigenvectors by
+    ascending eigenvalue, from :func:`hks.neighbors.neighborhood_pca`) and scaled
+    by ``reach[i]`` so that the 6 x 6 normal equations are well conditioned in any
+    units.
 
     Returns
     -------
@@ -353,31 +356,7 @@ def _fit_quadrics(
     for i in prange(n):
         R = reach[i] if reach[i] > 0 else 1.0
         px, py, pz = pts[i, 0], pts[i, 1], pts[i, 2]
-        cx = cy = cz = 0.0
-        for j in range(k):
-            q = idx[i, j]
-            cx += pts[q, 0] - px
-            cy += pts[q, 1] - py
-            cz += pts[q, 2] - pz
-        cx /= k
-        cy /= k
-        cz /= k
-        cov = np.zeros((3, 3))
-        for j in range(k):
-            q = idx[i, j]
-            d0 = pts[q, 0] - px - cx
-            d1 = pts[q, 1] - py - cy
-            d2 = pts[q, 2] - pz - cz
-            cov[0, 0] += d0 * d0
-            cov[0, 1] += d0 * d1
-            cov[0, 2] += d0 * d2
-            cov[1, 1] += d1 * d1
-            cov[1, 2] += d1 * d2
-            cov[2, 2] += d2 * d2
-        cov[1, 0] = cov[0, 1]
-        cov[2, 0] = cov[0, 2]
-        cov[2, 1] = cov[1, 2]
-        _, vec = np.linalg.eigh(cov)  # ascending: normal, second, first tangent
+        vec = frames[i]  # columns: normal, second, first tangent
         A = np.zeros((6, 6))
         rhs = np.zeros(6)
         f = np.empty(6)
@@ -450,7 +429,8 @@ def _scale_radii(
     dist, idx = tree.query(pts, k=k + 1, workers=-1)
     idx = np.ascontiguousarray(idx, dtype=np.int64)
     reach = np.ascontiguousarray(dist[:, -1])
-    kmax, var, rms = _fit_quadrics(pts, idx, reach)
+    frames = np.ascontiguousarray(neighborhood_pca(pts, idx, relative_to=pts)[1])
+    kmax, var, rms = _fit_quadrics(pts, idx, reach, frames)
     # the noise is a property of the scan, not of the point: a per-point residual
     # would also contain the misfit of a quadric to a sharp edge and hide it
     sigma = float(np.median(rms))

@@ -1,6 +1,6 @@
 """Restarts with real processes: redis-server killed between enqueue and claim, and
 the API process killed during uploads.  (A work-horse SIGKILLed mid-eigensolve and a
-whole worker SIGKILLed are in tests/service/test_jobs_workers.py; bench/chaos.py
+whole worker SIGKILLed are in tests/worker/test_jobs_workers.py; bench/chaos.py
 kills workers at random under load.)
 
 Bounds stated and checked here: after Redis comes back, every job accepted
