@@ -27,13 +27,15 @@ from __future__ import annotations
 import io
 from dataclasses import asdict, dataclass, field
 from enum import StrEnum
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from hks.errors import HKSError
 from hks.feature_sets import FeatureSet
-from hks.shape_analysis import MaximaAtScale, ShapeAnalysis
+
+if TYPE_CHECKING:  # read by attribute only: the queue and the API need not import it
+    from hks.shape_analysis import MaximaAtScale, ShapeAnalysis
 
 #: dotted path of the analysis job function (``worker.tasks.run_analysis``), which RQ
 #: imports inside the worker; ``worker.main`` refuses to start if it moved
