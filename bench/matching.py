@@ -3,7 +3,7 @@
 Run ``python -m bench.matching`` (``--quick`` for a smaller, ~2 minute run).
 
 1. **Partial matching.**  A library of 8 complete parts, one per family of
-   :mod:`bench.partgen` (5k points, density varying 2x across the part, noise
+   :mod:`synthetic.csg` (5k points, density varying 2x across the part, noise
    0.3 % of the bounding-box diagonal, random pose).  Each part is scanned again
    (a new sampling, a new pose) and cut: a limited view (``x > -0.3`` of the
    half-extent along a random direction, ~35 % removed) and random plane cuts
@@ -16,8 +16,8 @@ Run ``python -m bench.matching`` (``--quick`` for a smaller, ~2 minute run).
      persistent maxima only -- the method before this bench existed;
    * ``descriptor``: the same with HKS minima as features too;
    * ``registration``: RANSAC over HKS feature triangles + trimmed
-     point-to-plane ICP (:func:`hks.matching.register`, the default of
-     :func:`hks.matching.partial_distance`).
+     point-to-plane ICP (:func:`hks.registration.register`, the default of
+     :func:`hks.partial.partial_distance`).
 
    Three conditions: the same part, another instance of the family (every
    dimension changed by up to +-8 %), and the same part with noise 1 % of the
@@ -26,7 +26,7 @@ Run ``python -m bench.matching`` (``--quick`` for a smaller, ~2 minute run).
 2. **Cube corners.**  Cube of edge 2, 10k random points, noise sigma 0.02 (1 % of
    the edge), 10 seeds: the worst distance of the 8 most persistent large-t
    maxima to their corners, for the graph maximum (the sample), the HKS peak fit
-   alone and the refined position (:func:`hks.persistence.maxima_of`).  The
+   alone and the refined position (:func:`hks.shape_analysis.maxima_of`).  The
    acceptance bound is 0.06 (3 % of the edge).
 """
 
@@ -39,11 +39,14 @@ from collections.abc import Callable
 
 import numpy as np
 
-from bench.partgen import FAMILIES, limited_view, part, plane_cut, sample_part
-from hks import AnalysisParams, analyze_points, shapes
-from hks.matching import FeatureSet, features_of, partial_distance
-from hks.persistence import Maxima, maxima_of
+from hks import AnalysisParams, analyze_points
+from hks.feature_sets import FeatureSet, features_of
+from hks.partial import partial_distance
 from hks.pipeline import AnalysisResult
+from hks.shape_analysis import MaximaAtScale, maxima_of
+from synthetic import shapes
+from synthetic.csg import FAMILIES, part, sample_part
+from synthetic.scans import limited_view, plane_cut
 
 PARAMS = AnalysisParams(n_eigenpairs=60)
 N_POINTS = 5000
@@ -170,7 +173,7 @@ def cube_table(seeds: range) -> None:
     )
 
 
-def _maxima(res: AnalysisResult, refine: bool, snap: bool) -> Maxima:
+def _maxima(res: AnalysisResult, refine: bool, snap: bool) -> MaximaAtScale:
     return maxima_of(res, refine=refine, snap=snap, track=False)
 
 
@@ -179,7 +182,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="2 cuts, 2 conditions, 5 cube seeds")
     args = ap.parse_args()
     t0 = time.perf_counter()
-    print("Partial matching: 8 engineering-part families (bench/partgen.py)")
+    print("Partial matching: 8 engineering-part families (synthetic/csg.py)")
     partial_table(args.quick)
     print(
         "\nCube of edge 2, 10k points, noise 0.02: worst corner error of the 8 most "

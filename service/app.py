@@ -20,7 +20,7 @@ from . import errors
 from .admission import Admission, BodyTimeoutMiddleware, capped_sniffer, sweep_stale_uploads
 from .auth import APIKeyMiddleware, load_source
 from .heavy import HeavyPool
-from .logging_config import LogContextMiddleware
+from .log_context import LogContextMiddleware
 from .metrics import Metrics, MetricsMiddleware
 from .routes import ROUTERS
 from .settings import Settings
@@ -120,7 +120,7 @@ def create_app(settings: Settings, *, sniff: Sniffer | None = None) -> FastAPI:
 
 def app_from_env() -> FastAPI:
     """Factory for ``uvicorn --factory service.app:app_from_env`` (settings from the env)."""
-    from .logging_config import configure
+    from jobs.log_config import configure
 
     settings = Settings()
     configure("api", level=settings.LOG_LEVEL)  # LOG_FORMAT=json: JSON lines, uvicorn's too

@@ -27,8 +27,8 @@ import time
 from pathlib import Path
 
 from jobs import redis_server
+from jobs.log_config import configure as configure_logging
 
-from .logging_config import configure as configure_logging
 from .settings import Settings
 
 log = logging.getLogger("service.run")

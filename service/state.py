@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Annotated
 
 from fastapi import Depends, Request
@@ -17,6 +17,7 @@ from .admission import Admission
 from .auth import Caller, caller_of
 from .errors import Forbidden
 from .heavy import HeavyPool
+from .library_cache import LibraryCache
 from .metrics import Metrics
 from .settings import Settings
 
@@ -32,6 +33,8 @@ class AppState:
     admission: Admission
     heavy: HeavyPool
     probe_redis: AsyncRedis
+    #: this process's copy of the similarity library (analysis queries)
+    library: LibraryCache = field(default_factory=LibraryCache)
     #: who sent the request (``get_state`` sets it; None only outside a request,
     #: where nothing is scoped)
     caller: Caller | None = None

@@ -22,9 +22,9 @@ from fastapi.testclient import TestClient
 from reltools import start_api, stop
 from service_testkit import Env, analyse, ply_bytes, worker_env
 
-from hks import shapes
 from jobs.redis_server import free_port
-from service.routes import analysis
+from service.routes import embedding, segments
+from synthetic import shapes
 
 PARAMS = {"n_eigenpairs": 40, "n_scales": 16}
 
@@ -130,18 +130,18 @@ def test_caches_and_caps(rclient: TestClient, env: Env) -> None:
     assert values[0] == full["points"][0]["value"]  # the best ones are kept
     assert client.get(f"/v1/clouds/{cid}/highlights?limit=100001").status_code == 422
     # segments computed on request: the second call is the cached one, same answer
-    hits = analysis._SEGMENTS.hits
+    hits = segments._SEGMENTS.hits
     a = client.get(f"/v1/clouds/{cid}/segments", params={"n_segments": 4}).json()
     b = client.get(f"/v1/clouds/{cid}/segments", params={"n_segments": 4}).json()
-    assert a == b and analysis._SEGMENTS.hits == hits + 1
+    assert a == b and segments._SEGMENTS.hits == hits + 1
     # the embedding is kept across a label change (its coordinates do not depend
     # on labels), and the answer still shows the new label
     e1 = client.get("/v1/embedding")
     assert e1.status_code == 200, e1.text
-    hits = analysis._EMBEDDINGS.hits
+    hits = embedding._EMBEDDINGS.hits
     assert client.patch(f"/v1/clouds/{cid}", json={"labels": ["box-x"]}).status_code == 200
     e2 = client.get("/v1/embedding").json()
-    assert analysis._EMBEDDINGS.hits == hits + 1
+    assert embedding._EMBEDDINGS.hits == hits + 1
     row = next(p for p in e2["points"] if p["cloud_id"] == cid)
     assert row["labels"] == ["box-x"]
     assert client.patch(f"/v1/clouds/{cid}", json={"labels": []}).status_code == 200

@@ -25,8 +25,8 @@ from redis import Redis
 from redis.exceptions import AuthenticationError, ResponseError
 from service_testkit import ply_bytes
 
-from hks import shapes
 from jobs.redis_server import free_port
+from synthetic import shapes
 
 REPO = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.slow

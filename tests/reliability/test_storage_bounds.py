@@ -27,11 +27,11 @@ from redis import Redis
 from reltools import start_workers, stop
 from service_testkit import Env, assert_problem, ply_bytes, wait_job, worker_env
 
-from hks import shapes
 from jobs import redis_server
 from service.app import create_app
 from service.auth import hash_key
 from service.settings import Settings
+from synthetic import shapes
 
 pytestmark = pytest.mark.slow
 

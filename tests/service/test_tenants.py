@@ -21,10 +21,10 @@ import pytest
 from fastapi.testclient import TestClient
 from service_testkit import MAX_UPLOAD, Env, assert_problem, ply_bytes, wait_job
 
-from hks import shapes
 from service.app import create_app
 from service.auth import KeyRing, hash_key
 from service.settings import Settings
+from synthetic import shapes
 
 REPO = Path(__file__).resolve().parents[2]
 #: enough eigenpairs for a global descriptor (similar, embedding, classify)
