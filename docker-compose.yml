@@ -28,7 +28,8 @@ services:
       JOB_TIMEOUT_S: ${JOB_TIMEOUT_S:-3600}
       JOB_RETRIES: ${JOB_RETRIES:-2}
       # the deployment refuses to start without station keys (service/auth.py):
-      # API_KEYS="station-1:<sha256>,..." from `python -m service.auth new station-1`
+      # API_KEYS="station-1:<sha256>:<tenant>:station,..." from
+      # `python -m service.auth new station-1 --tenant <factory> --role station`
       REQUIRE_API_KEYS: "true"
       API_KEYS: ${API_KEYS:?set API_KEYS (python -m service.auth new <station>)}
       MAX_ACTIVE_JOBS: ${MAX_ACTIVE_JOBS:-1000}
