@@ -68,9 +68,10 @@ class HeavyPool:
         self.workers = max(1, workers or default_workers())
         self.capacity = self.workers + max(0, queue)
         self.retry_after_s = retry_after_s
-        self._pool = ThreadPoolExecutor(
-            self.workers, thread_name_prefix="heavy-query", initializer=_lower_priority
-        )
+        # made on first use, and again after close(): an app may be served again
+        # after its lifespan ended (tests, ASGI tools that skip the lifespan)
+        self._pool: ThreadPoolExecutor | None = None
+        self._pool_lock = threading.Lock()
         self._admitted = 0  # running + waiting; touched on the event loop only
         self.refused = 0
 
@@ -82,12 +83,23 @@ class HeavyPool:
         try:
             ctx = contextvars.copy_context()  # the request's log context goes along
             call = functools.partial(ctx.run, fn, **kwargs)
-            return await asyncio.get_running_loop().run_in_executor(self._pool, call)
+            return await asyncio.get_running_loop().run_in_executor(self._executor(), call)
         finally:
             self._admitted -= 1
 
+    def _executor(self) -> ThreadPoolExecutor:
+        with self._pool_lock:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(
+                    self.workers, thread_name_prefix="heavy-query", initializer=_lower_priority
+                )
+            return self._pool
+
     def close(self) -> None:
-        self._pool.shutdown(wait=False, cancel_futures=True)
+        with self._pool_lock:
+            pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
 
 
 def heavy(
