@@ -1,6 +1,13 @@
-"""Spectrum bench: the SPCL pipeline beside robust-laplacian + eigsh, same points, same run.
+"""Spectrum bench: the README's core API beside robust-laplacian + eigsh, same points, same run.
 
     python bench/spectrum.py [--sizes 5000,20000,100000,300000] [--k 100]
+
+The "spcl" rows time exactly the calls the README shows (``point_cloud_laplacian``,
+``laplacian_spectrum`` on the operator it returns, ``default_times``,
+``heat_kernel_signature``); the "robust" rows time robust-laplacian's
+``point_cloud_laplacian`` and ``scipy.sparse.linalg.eigsh`` (shift-invert, SuperLU).
+Both are warmed once on a small cloud first (numba compiles our kernels at the first
+call of a process, ~10 s, cached on disk after that), so the rows are steady-state.
 
 For each N (uniform points on the unit sphere) it prints the Laplacian build
 time, the eigensolve time for k eigenpairs, the HKS time (100 default scales),
@@ -23,11 +30,15 @@ import numpy as np
 import scipy.sparse.linalg as sla
 
 from bench._measure import measure
-from hks import default_times, estimate_operator, heat_kernel_signature, shapes
-from hks.pipeline import CENTRES_PER_EIGENPAIR, AnalysisParams, use_reduced_basis
-from hks.reduced_basis import partition_of_unity_basis
+from hks import (
+    default_times,
+    heat_kernel_signature,
+    laplacian_spectrum,
+    point_cloud_laplacian,
+    shapes,
+)
 from hks.shapes import SPHERE_EIGENVALUES
-from hks.spectrum import Spectrum, SpectrumDiagnostics, laplacian_spectrum
+from hks.spectrum import Spectrum, SpectrumDiagnostics
 
 FIRST_24 = SPHERE_EIGENVALUES[1:25]
 
@@ -43,12 +54,9 @@ def run_spcl(pts: np.ndarray, k: int) -> dict[str, float]:
     out: dict[str, float] = {}
     with measure() as total:
         with measure() as m_build:
-            op = estimate_operator(pts)
+            op = point_cloud_laplacian(pts, method="spcl")
         with measure() as m_eig:
-            basis = None
-            if use_reduced_basis(pts.shape[0], AnalysisParams(n_eigenpairs=k)):
-                basis = partition_of_unity_basis(pts, op.areas, n_centres=CENTRES_PER_EIGENPAIR * k)
-            spec = laplacian_spectrum(op.L, op.M, n_eigenpairs=k, basis=basis)
+            spec = laplacian_spectrum(op, n_eigenpairs=k, seed=0)
         with measure() as m_hks:
             heat_kernel_signature(spec, default_times(spec, 100))
     out.update(
@@ -102,8 +110,11 @@ def main() -> None:
     ap.add_argument("--no-robust", action="store_true", help="skip the baseline")
     args = ap.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
-    # warm numba's compiled kernels so that the first row is not a compile time
+    # warm both once (numba's compiled kernels, imports) so that the first row is
+    # not a compile time
     run_spcl(shapes.sphere(2000, seed=99), 20)
+    if not args.no_robust:
+        run_robust(shapes.sphere(2000, seed=99), 20)
     head = (
         f"{'N':>7} {'pipeline':<8} {'build s':>8} {'eig s':>7} {'hks s':>6} {'total s':>8} "
         f"{'peak MB':>8} {'area':>6} {'mean err':>9} {'max err':>8} {'time ratio':>10}"

@@ -39,8 +39,27 @@ import numpy as np
 
 from .cleaning import PointCloud, clean_points
 from .errors import InvalidCloudError, UnsupportedFormatError
+from .mesh_io import (
+    MESH_FORMATS,
+    is_binary_stl,
+    looks_like_ascii_stl,
+    looks_like_obj,
+    looks_like_off,
+)
 
-SUPPORTED_FORMATS = ("ply", "pcd", "xyz", "pts", "csv", "npy", "txt", "las", "laz", "e57")
+SUPPORTED_FORMATS = (
+    "ply",
+    "pcd",
+    "xyz",
+    "pts",
+    "csv",
+    "npy",
+    "txt",
+    "las",
+    "laz",
+    "e57",
+    *MESH_FORMATS,
+)
 TEXT_FORMATS = ("xyz", "pts", "csv", "txt")
 
 # bytes read for sniffing; also how far a text header row / count line is looked for
@@ -61,7 +80,6 @@ _FOREIGN_MAGIC: tuple[tuple[bytes, str], ...] = (
     (b"%PDF", "a PDF document"),
     (b"\x89PNG", "a PNG image"),
     (b"\xff\xd8\xff", "a JPEG image"),
-    (b"solid ", "an ASCII STL mesh"),
     (b"ISO-10303", "a STEP CAD file"),
 )
 
@@ -134,6 +152,10 @@ def sniff_format(head: bytes, filename: str | os.PathLike[str] | None = None) ->
         return _las_or_laz(head, ext)
     if head.startswith(b"ASTM-E57"):
         return "e57"
+    if looks_like_ascii_stl(head):
+        return "stl"
+    if looks_like_off(head):
+        return "off"
     if head.startswith((b"\xff\xfe", b"\xfe\xff")):
         raise UnsupportedFormatError(
             "the file is UTF-16 text; save it as UTF-8 or ASCII text", detected="utf-16"
@@ -145,8 +167,11 @@ def sniff_format(head: bytes, filename: str | os.PathLike[str] | None = None) ->
                 f"(supported: {', '.join(SUPPORTED_FORMATS)})",
                 detected=what,
             )
-    if ext in ("ply", "pcd", "npy", "las", "laz", "e57"):
+    if ext == "stl" or (_is_binary(head) and is_binary_stl(head, None)):
+        return "stl"  # binary STL has no magic; the reader checks 84 + 50 n == size
+    if ext in ("ply", "pcd", "npy", "las", "laz", "e57", "off"):
         expected = {
+            "off": "the line 'OFF'",
             "ply": "the line 'ply'",
             "pcd": "a PCD header",
             "npy": "the NumPy magic '\\x93NUMPY'",
@@ -168,14 +193,11 @@ def sniff_format(head: bytes, filename: str | os.PathLike[str] | None = None) ->
         )
     if ext in TEXT_FORMATS:
         return ext
-    first = _first_content_line(head.decode("utf-8", errors="replace"))
+    text = head.decode("utf-8", errors="replace")
+    if ext == "obj" or looks_like_obj(text):
+        return "obj"
+    first = _first_content_line(text)
     tokens = first.replace(",", " ").split()
-    if tokens and tokens[0] in ("v", "vn", "vt", "f", "o", "g", "mtllib", "usemtl"):
-        raise UnsupportedFormatError(
-            "the file looks like a Wavefront OBJ mesh, which is not a supported point-cloud "
-            f"format (supported: {', '.join(SUPPORTED_FORMATS)})",
-            detected="obj",
-        )
     if "," in first:
         return "csv"
     if len(tokens) == 1 and tokens[0].isdigit():
@@ -339,11 +361,16 @@ def write_ply(
 
 @dataclass
 class LoadedPoints:
-    """Raw points as read (file order, uncleaned), the format, the reader's warnings."""
+    """Raw points as read (file order, uncleaned), the format, the reader's warnings.
+
+    For a mesh (STL, OBJ, OFF, a PLY with faces) ``points`` are its vertices (for
+    STL every triangle's corners, not yet welded) and ``faces`` its triangles.
+    """
 
     points: np.ndarray
     format: str
     warnings: list[str]
+    faces: np.ndarray | None = None
 
 
 class _Source:
@@ -402,8 +429,12 @@ def _load(
                     format=format,
                 )
         warn: list[str] = []
+        faces = None
         if fmt == "ply":
             pts = _read_ply(src, max_points)
+            faces = _read_ply_faces(src, pts.shape[0], max_points)
+        elif fmt in MESH_FORMATS:
+            pts, faces = _read_mesh(src, fmt, max_points)
         elif fmt == "pcd":
             pts = _read_pcd(src, max_points, warn)
         elif fmt == "npy":
@@ -416,13 +447,42 @@ def _load(
             pts = _read_text(src, fmt, max_points, warn)
     finally:
         src.close()
-    if max_points is not None and pts.shape[0] > max_points:
+    # an STL's rows are triangle corners, about six per vertex: its limit is on
+    # the triangles (mesh_io) and on the welded vertices (mesh.clean_mesh)
+    if max_points is not None and pts.shape[0] > max_points and fmt != "stl":
         raise InvalidCloudError(
             f"the file has {pts.shape[0]} points; the limit is {max_points}",
             n_points=int(pts.shape[0]),
             max_points=max_points,
         )
-    return LoadedPoints(np.ascontiguousarray(pts, dtype=np.float64), fmt, warn)
+    return LoadedPoints(np.ascontiguousarray(pts, dtype=np.float64), fmt, warn, faces)
+
+
+def _read_mesh(src: _Source, fmt: str, max_points: int | None) -> tuple[np.ndarray, np.ndarray]:
+    from . import mesh_io
+
+    reader = {"stl": mesh_io.read_stl, "obj": mesh_io.read_obj, "off": mesh_io.read_off}[fmt]
+    return reader(src, max_points)
+
+
+def _read_ply_faces(src: _Source, n_vertices: int, max_points: int | None) -> np.ndarray | None:
+    """The PLY's triangles (:mod:`hks.mesh_io`), or None for a point cloud."""
+    from .mesh_io import read_ply_faces
+
+    data, m = _read_header(src, _PLY_END, "PLY", "end_header")
+    lines = data[: m.start()].decode("ascii", errors="replace").splitlines()
+    fmt, elements = _parse_ply_header(lines)
+    sizes = [
+        (
+            e.name,
+            e.count,
+            None
+            if any(code == "list" for _, code in e.props)
+            else sum(np.dtype(code).itemsize for _, code in e.props),
+        )
+        for e in elements
+    ]
+    return read_ply_faces(src, lines, m.end(), fmt, sizes, n_vertices, max_points)
 
 
 def _check_declared(n: int, max_points: int | None) -> None:

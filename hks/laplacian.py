@@ -30,6 +30,7 @@ Methods
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -79,6 +80,12 @@ class LaplacianOperator:
         Points whose local star is open (on a scan boundary or a thin part).
     mean_degree : float
         Average neighbours per row.
+    points : ndarray of shape (n, 3), optional
+        The points the operator was built on: :func:`hks.laplacian_spectrum`
+        builds its reduced basis on them (the fast path for large clouds).
+
+    An operator unpacks as ``L, M = op`` (the older tuple form of
+    :func:`point_cloud_laplacian`).
     """
 
     L: sparse.csr_matrix
@@ -90,10 +97,14 @@ class LaplacianOperator:
     n_boundary: int
     mean_degree: float
     warnings: list[str] = field(default_factory=list)
+    points: np.ndarray | None = None
 
     @property
     def total_area(self) -> float:
         return float(self.areas.sum())
+
+    def __iter__(self) -> Iterator[sparse.spmatrix]:
+        return iter((self.L, self.M))
 
 
 def resolve_time(spacing: float, *, t: float | None, t_factor: float, t_rule: TimeRule) -> float:
@@ -237,15 +248,21 @@ def estimate_operator(
         n_boundary=int(boundary.sum()),
         mean_degree=mean_degree,
         warnings=warnings,
+        points=pts,
     )
 
 
 def point_cloud_laplacian(
     points: np.ndarray, *, method: Method = "spcl", **kwargs: object
-) -> tuple[sparse.csr_matrix, sparse.dia_matrix]:
-    """``(L, M)`` of ``points``; see :func:`estimate_operator` for the parameters."""
-    op = estimate_operator(points, method=method, **kwargs)  # type: ignore[arg-type]
-    return op.L, op.M
+) -> LaplacianOperator:
+    """The Laplacian of ``points``; see :func:`estimate_operator` for the parameters.
+
+    Pass the result to :func:`hks.laplacian_spectrum` whole: it carries the
+    points and areas that the fast (reduced-basis) eigensolve needs.  It still
+    unpacks as ``L, M = point_cloud_laplacian(points)``, but ``(L, M)`` alone
+    can only be solved exactly, which is slower for large clouds.
+    """
+    return estimate_operator(points, method=method, **kwargs)  # type: ignore[arg-type]
 
 
 def _moment_scale(
@@ -330,6 +347,7 @@ def _robust(
         method="robust",
         n_boundary=n_boundary,
         mean_degree=float(L.nnz / pts.shape[0] - 1),
+        points=pts,
     )
 
 

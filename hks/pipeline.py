@@ -26,7 +26,7 @@ from .laplacian import (
     estimate_operator,
 )
 from .neighbors import local_frames
-from .reduced_basis import partition_of_unity_basis
+from .reduced_basis import CENTRES_PER_EIGENPAIR, reduced_basis_centres
 from .sampling import sampling_criterion
 from .signature import default_times, heat_kernel_signature
 from .spectrum import laplacian_spectrum
@@ -116,25 +116,20 @@ class AnalysisResult:
     input_map: np.ndarray | None = None
 
 
-# Reduced-basis eigensolve (hks.reduced_basis) above this many points per centre.
-# Sphere, 100 eigenpairs, same run: at 100k points 1000 centres gave 0.034 % mean /
-# 0.081 % max error on the first 24 eigenvalues with a 3.5 s solve, 2000 centres
-# 0.092 % / 0.184 % in 16 s, and shift-invert on the full SPCL 0.11 % in ~40 s; at
-# 1M points 1000 centres give 0.07 % / 0.14 %.
-CENTRES_PER_EIGENPAIR = 10
-REDUCED_MIN_POINTS_PER_CENTRE = 8
-
-
 def use_reduced_basis(n_points: int, params: AnalysisParams) -> bool:
-    """Whether the pipeline solves in the reduced basis (``eigensolver="auto"``)."""
+    """Whether the pipeline solves in the reduced basis."""
+    return _basis_centres(n_points, params) is not None
+
+
+def _basis_centres(n_points: int, params: AnalysisParams) -> int | None:
+    """Centres of the reduced basis (``eigensolver``: auto, exact or reduced), or None."""
     if params.eigensolver == "exact":
-        return False
+        return None
     if params.eigensolver == "reduced":
-        return True
+        return params.n_centres or CENTRES_PER_EIGENPAIR * params.n_eigenpairs
     if params.eigensolver != "auto":
         raise HKSError(f"unknown eigensolver {params.eigensolver!r}; use auto, exact or reduced")
-    n_centres = params.n_centres or CENTRES_PER_EIGENPAIR * params.n_eigenpairs
-    return n_points >= REDUCED_MIN_POINTS_PER_CENTRE * n_centres
+    return reduced_basis_centres(n_points, params.n_eigenpairs, params.n_centres)
 
 
 def _noop(stage: str, fraction: float) -> None:
@@ -162,11 +157,14 @@ def analyze_cloud(
     timings["laplacian"] = time.perf_counter() - t0
     progress("eigensolve", _STAGE_START["eigensolve"])
     t1 = time.perf_counter()
-    basis = None
-    if use_reduced_basis(cloud.points.shape[0], p):
-        n_centres = p.n_centres or CENTRES_PER_EIGENPAIR * p.n_eigenpairs
-        basis = partition_of_unity_basis(cloud.points, op.areas, n_centres=n_centres)
-    spec = laplacian_spectrum(op.L, op.M, n_eigenpairs=p.n_eigenpairs, seed=p.seed, basis=basis)
+    n_centres = _basis_centres(cloud.points.shape[0], p)
+    spec = laplacian_spectrum(
+        op,
+        n_eigenpairs=p.n_eigenpairs,
+        seed=p.seed,
+        basis=None if n_centres is None else "auto",
+        n_centres=n_centres,
+    )
     timings["eigensolve"] = time.perf_counter() - t1
     progress("signature", _STAGE_START["signature"])
     t2 = time.perf_counter()

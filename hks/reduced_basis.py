@@ -126,3 +126,48 @@ def partition_of_unity_basis(
     U = sparse.csr_matrix((vals[mask], (rows[mask], cols[mask])), shape=(n, 3 * m))
     U.sort_indices()
     return U
+
+
+# When the eigensolve uses the reduced basis, and with how many centres.
+# Sphere, 100 eigenpairs, same run: at 100k points 1000 centres gave 0.034 % mean /
+# 0.081 % max error on the first 24 eigenvalues with a 3.5 s solve, 2000 centres
+# 0.092 % / 0.184 % in 16 s, and shift-invert on the full SPCL 0.11 % in ~40 s; at
+# 1M points 1000 centres give 0.07 % / 0.14 %.
+CENTRES_PER_EIGENPAIR = 10
+REDUCED_MIN_POINTS_PER_CENTRE = 8
+# Smaller clouds get fewer centres, one per POINTS_PER_SMALL_CENTRE points, down
+# to MIN_CENTRES_PER_EIGENPAIR: for many eigenpairs of a few thousand points the
+# exact shift-invert is dominated by ARPACK's n k^2 work, and the basis error
+# stays far below the operator's own.  Sphere, 100 eigenpairs, same run: at 5k
+# points 400 centres are 0.15 % (mean over all 100) from the exact solve of the same
+# operator, whose own error against l(l+1) is 6.2 %, in half the time (0.56 s
+# against 1.17 s); at 8k, 600 centres 0.15 % against 4.1 %.
+POINTS_PER_SMALL_CENTRE = 12
+MIN_CENTRES_PER_EIGENPAIR = 4
+# below this many eigenpairs the exact solve of a small cloud is cheap anyway
+SMALL_CLOUD_MIN_EIGENPAIRS = 50
+
+
+def reduced_basis_centres(
+    n_points: int, n_eigenpairs: int, n_centres: int | None = None
+) -> int | None:
+    """Centres of the reduced basis the eigensolve uses, or None for the exact solve.
+
+    With ``n_centres`` given: that many, if there are at least
+    ``REDUCED_MIN_POINTS_PER_CENTRE`` points per centre.  Otherwise
+    ``CENTRES_PER_EIGENPAIR`` per eigenpair for large clouds, fewer (one per
+    ``POINTS_PER_SMALL_CENTRE`` points, at least ``MIN_CENTRES_PER_EIGENPAIR``
+    per eigenpair) for clouds of a few thousand points and many eigenpairs.
+    """
+    if n_centres is not None:
+        return n_centres if n_points >= REDUCED_MIN_POINTS_PER_CENTRE * n_centres else None
+    full = CENTRES_PER_EIGENPAIR * n_eigenpairs
+    if n_points >= REDUCED_MIN_POINTS_PER_CENTRE * full:
+        return full
+    small = n_points // POINTS_PER_SMALL_CENTRE
+    if (
+        n_eigenpairs >= SMALL_CLOUD_MIN_EIGENPAIRS
+        and small >= MIN_CENTRES_PER_EIGENPAIR * n_eigenpairs
+    ):
+        return small
+    return None

@@ -15,13 +15,15 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from scipy import sparse
 from scipy.sparse import linalg as sla
 
 from .errors import HKSError, SolverError
+from .laplacian import LaplacianOperator
+from .reduced_basis import partition_of_unity_basis, reduced_basis_centres
 
 try:  # CHOLMOD is optional at import time; the fallback is SuperLU
     from sksparse.cholmod import CholmodError, CholmodNotPositiveDefiniteError
@@ -99,23 +101,28 @@ class Spectrum:
 
 
 def laplacian_spectrum(
-    L: sparse.spmatrix,
+    L: LaplacianOperator | sparse.spmatrix,
     M: sparse.spmatrix | None = None,
     *,
     n_eigenpairs: int = 100,
     seed: int = 0,
     solver: str = "auto",
     tol: float = 0.0,
-    basis: sparse.spmatrix | None = None,
+    basis: sparse.spmatrix | Literal["auto"] | None = "auto",
+    n_centres: int | None = None,
 ) -> Spectrum:
     """Smallest ``n_eigenpairs`` eigenpairs of ``L phi = lambda M phi``.
 
     Parameters
     ----------
-    L : sparse matrix of shape (n, n)
-        Symmetric positive semi-definite.
+    L : LaplacianOperator, or sparse matrix of shape (n, n)
+        The operator of :func:`hks.point_cloud_laplacian` (or
+        :func:`hks.estimate_operator`, or a mesh's): then ``M`` comes from it and,
+        for large clouds, the solve is the pipeline's fast one, in the reduced
+        basis built on its points (see ``basis``).  Or a bare symmetric
+        positive semi-definite matrix, solved exactly.
     M : sparse diagonal matrix of shape (n, n), optional
-        Mass matrix; identity if omitted.
+        Mass matrix; identity if omitted.  Not with an operator.
     n_eigenpairs : int
         Number of eigenpairs k (capped below the problem size).
     seed : int
@@ -124,13 +131,32 @@ def laplacian_spectrum(
         ``"auto"`` tries CHOLMOD, then SuperLU, then LOBPCG.
     tol : float
         ARPACK relative tolerance (0 = machine precision).
-    basis : sparse matrix of shape (n, r), optional
-        Solve in the span of its columns (Rayleigh-Ritz): eigenpairs of
+    basis : "auto", sparse matrix of shape (n, r), or None
+        A matrix: solve in the span of its columns (Rayleigh-Ritz): eigenpairs of
         ``U^T L U y = lambda U^T M U y``, returned as ``phi = U y``.  See
         :mod:`hks.reduced_basis`.  The residuals in the diagnostics are then those
         of the reduced problem; ``full_residual`` measures the approximation.
+        ``"auto"`` (default): for an operator that carries its points, the
+        partition-of-unity basis the pipeline uses when the cloud is large enough
+        (:func:`hks.reduced_basis.reduced_basis_centres`), else the exact solve.
+        ``None``: always the exact solve.
+    n_centres : int, optional
+        With ``"auto"``: solve in a basis of this many centres, whatever the
+        cloud's size (default: the pipeline's rule, 10 per eigenpair, fewer for a
+        few thousand points, none below).
     """
     t0 = time.perf_counter()
+    if isinstance(L, LaplacianOperator):
+        if M is not None:
+            raise HKSError("pass either an operator or (L, M), not both")
+        op = L
+        L, M = op.L, op.M
+        if isinstance(basis, str) and basis == "auto":
+            basis = _auto_basis(op, n_eigenpairs, n_centres)
+    if isinstance(basis, str):
+        if basis != "auto":
+            raise HKSError(f"unknown basis {basis!r}; use 'auto', None or a sparse matrix")
+        basis = None  # a bare matrix has no geometry to build a basis on
     L = sparse.csr_matrix(L, dtype=np.float64)
     n = L.shape[0]
     if L.shape != (n, n):
@@ -175,6 +201,18 @@ def laplacian_spectrum(
     diag = _diagnostics(m, vals, phi, res, full_res, name, time.perf_counter() - t0, errors)
     vals = np.where(np.abs(vals) <= ZERO_TOL * max(abs(vals[-1]), 1e-300), 0.0, vals)
     return Spectrum(eigenvalues=vals, eigenvectors=phi, mass=m, diagnostics=diag)
+
+
+def _auto_basis(
+    op: LaplacianOperator, n_eigenpairs: int, n_centres: int | None
+) -> sparse.csr_matrix | None:
+    """The pipeline's reduced basis for ``op``, or None when the exact solve is used."""
+    if op.points is None:
+        return None
+    m = n_centres or reduced_basis_centres(op.points.shape[0], n_eigenpairs)
+    if m is None:
+        return None
+    return partition_of_unity_basis(op.points, op.areas, n_centres=m)
 
 
 _SOLVER_ORDER = {
