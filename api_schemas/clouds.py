@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -71,6 +71,11 @@ class Cloud(BaseModel):
         default=None, description="Centre subtracted before the analysis (points + offset = input)."
     )
     spacing: float | None = Field(default=None, description="Sampling size epsilon.")
+    source: Literal["points", "mesh"] | None = Field(
+        default=None,
+        description="What was analysed: a point cloud, or a mesh's own triangles (STL, OBJ, "
+        "OFF, PLY with faces).",
+    )
     eigenvalues: list[float] | None = None
     times: list[float] | None = None
     diagnostics: Diagnostics | None = None

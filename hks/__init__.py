@@ -7,8 +7,8 @@ own::
                      default_times, heat_kernel_signature)
 
     cloud = read_point_cloud("part.ply")
-    L, M = point_cloud_laplacian(cloud.points, method="spcl")
-    spec = laplacian_spectrum(L, M, n_eigenpairs=100, seed=0)
+    op = point_cloud_laplacian(cloud.points, method="spcl")   # L, M = op also works
+    spec = laplacian_spectrum(op, n_eigenpairs=100, seed=0)   # the pipeline's fast solve
     times = default_times(spec, n_scales=100)
     H = heat_kernel_signature(spec, times)        # (n_points, n_times)
 """
@@ -24,9 +24,18 @@ from .errors import (
     UnsupportedFormatError,
 )
 from .features import one_ring_maxima
-from .io import read_point_cloud
+from .io import read_mesh, read_point_cloud
 from .laplacian import LaplacianOperator, estimate_operator, point_cloud_laplacian
-from .pipeline import AnalysisParams, AnalysisResult, analyze_cloud, analyze_file, analyze_points
+from .mesh import TriangleMesh
+from .mesh_laplacian import mesh_laplacian
+from .pipeline import (
+    AnalysisParams,
+    AnalysisResult,
+    analyze_cloud,
+    analyze_file,
+    analyze_mesh,
+    analyze_points,
+)
 from .signature import default_times, heat_kernel_signature, scale_invariant_signature
 from .spectrum import Spectrum, SpectrumDiagnostics, laplacian_spectrum
 
@@ -42,17 +51,21 @@ __all__ = [
     "Spectrum",
     "SpectrumDiagnostics",
     "TooFewPointsError",
+    "TriangleMesh",
     "UnsupportedFormatError",
     "analyze_cloud",
     "analyze_file",
+    "analyze_mesh",
     "analyze_points",
     "clean_points",
     "default_times",
     "estimate_operator",
     "heat_kernel_signature",
     "laplacian_spectrum",
+    "mesh_laplacian",
     "one_ring_maxima",
     "point_cloud_laplacian",
+    "read_mesh",
     "read_point_cloud",
     "scale_invariant_signature",
     "shapes",

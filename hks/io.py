@@ -39,6 +39,7 @@ import numpy as np
 
 from .cleaning import PointCloud, clean_points
 from .errors import InvalidCloudError, UnsupportedFormatError
+from .mesh import TriangleMesh
 from .mesh_io import (
     MESH_FORMATS,
     is_binary_stl,
@@ -273,8 +274,41 @@ def read_point_cloud(
     """
     loaded = load_file(path, format=format, max_points=max_points)
     cloud = clean_points(loaded.points, max_points=max_points, **clean_kwargs)
-    return dataclasses.replace(
-        cloud, format=loaded.format, warnings=(*loaded.warnings, *cloud.warnings)
+    warn = list(loaded.warnings)
+    if loaded.faces is not None:
+        warn.append(
+            f"the file is a mesh of {loaded.faces.shape[0]} triangles: these are its vertices; "
+            "hks.read_mesh reads the triangles and hks.analyze_file analyses them"
+        )
+    return dataclasses.replace(cloud, format=loaded.format, warnings=(*warn, *cloud.warnings))
+
+
+def read_mesh(
+    path: str | os.PathLike[str] | BinaryIO,
+    *,
+    format: str | None = None,
+    max_points: int | None = None,
+) -> TriangleMesh:
+    """Read a mesh file (STL, OBJ, OFF, or a PLY with faces) as it is (not welded).
+
+    See :mod:`hks.mesh_io` for the formats and :func:`hks.mesh.clean_mesh` for
+    welding; :func:`hks.pipeline.analyze_mesh` analyses it.
+
+    Raises
+    ------
+    InvalidCloudError
+        The file has no faces (a point cloud), or is not a valid mesh file.
+    """
+    loaded = load_file(path, format=format, max_points=max_points)
+    if loaded.faces is None:
+        raise InvalidCloudError(
+            f"the {loaded.format.upper()} file has no faces: it is a point cloud, not a mesh"
+        )
+    return TriangleMesh(
+        vertices=loaded.points,
+        faces=loaded.faces,
+        format=loaded.format,
+        warnings=tuple(loaded.warnings),
     )
 
 

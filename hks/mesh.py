@@ -34,7 +34,7 @@ DEFAULT_MESH_VERTICES = 20000
 # longest-edge bisection down to a longest edge h leaves edges between h/2 and h
 # and about area / (0.4 h^2) vertices (measured on boxes and cylinders):
 # h = EDGE_PER_SPACING * sqrt(area / n_vertices)
-EDGE_PER_SPACING = 1.6
+EDGE_PER_SPACING = 1.9
 # refinement stops here whatever the target (a safety net against tiny targets)
 MAX_REFINE_ROUNDS = 40
 

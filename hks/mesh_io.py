@@ -164,7 +164,6 @@ def read_stl(src: _Source, max_points: int | None) -> tuple[np.ndarray, np.ndarr
 
 def _read_stl_binary(src: _Source, max_points: int | None) -> tuple[np.ndarray, np.ndarray]:
     n = int.from_bytes(src.read_at(80, 4), "little")
-    _check_faces(n, max_points)
     _check_vertices(n, max_points, "triangles")  # at least n/2 vertices once welded
     data = src.read_at(_STL_HEADER, _STL_RECORD * n)
     if len(data) != _STL_RECORD * n:  # the stream shrank under us
@@ -190,7 +189,6 @@ def _read_stl_ascii(src: _Source, max_points: int | None) -> tuple[np.ndarray, n
             "does not fit a binary STL either (84 + 50 bytes a triangle)"
         )
     n_facets = len(_STL_FACET.findall(data))
-    _check_faces(n_facets, max_points)
     _check_vertices(n_facets, max_points, "triangles")
     matches = _STL_VERTEX.findall(data)
     if len(matches) != 3 * n_facets:

@@ -25,6 +25,7 @@ from .laplacian import (
     TimeRule,
     estimate_operator,
 )
+from .mesh import DEFAULT_MESH_VERTICES, TriangleMesh, clean_mesh, refine_mesh, target_edge_length
 from .neighbors import local_frames
 from .reduced_basis import CENTRES_PER_EIGENPAIR, reduced_basis_centres
 from .sampling import sampling_criterion
@@ -69,6 +70,9 @@ class AnalysisParams:
     remove_outliers: bool = False
     voxel_size: float | None = None
     max_points: int | None = None
+    # a mesh is refined until about this many vertices (its longest edge below
+    # hks.mesh.target_edge_length); None analyses its own vertices only
+    mesh_vertices: int | None = DEFAULT_MESH_VERTICES
 
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -141,7 +145,6 @@ def analyze_cloud(
 ) -> AnalysisResult:
     """Run Laplacian, eigensolve and HKS on a cleaned cloud."""
     p = params or AnalysisParams()
-    timings: dict[str, float] = {}
     t0 = time.perf_counter()
     progress("laplacian", _STAGE_START["laplacian"])
     op = estimate_operator(
@@ -154,7 +157,89 @@ def analyze_cloud(
         kernel_radius=p.kernel_radius,
         normalization=p.normalization,
     )
-    timings["laplacian"] = time.perf_counter() - t0
+    return _analyze(cloud, op, p, progress, {"laplacian": time.perf_counter() - t0}, "points")
+
+
+def analyze_mesh(
+    mesh: TriangleMesh, params: AnalysisParams | None = None, *, progress: Progress = _noop
+) -> AnalysisResult:
+    """The same analysis on a triangle mesh's own surface (a CAD model of the part).
+
+    The mesh is welded and cleaned (:func:`hks.mesh.clean_mesh`), refined until
+    about ``params.mesh_vertices`` vertices (:func:`hks.mesh.refine_mesh`), and
+    its intrinsic Delaunay cotan Laplacian (:mod:`hks.mesh_laplacian`) takes the
+    place of the point-cloud operator; spectrum, times, HKS and everything after
+    are those of a cloud, on the vertices.  ``diagnostics["source"]`` is
+    ``"mesh"``, and ``diagnostics["mesh"]`` says what cleaning and refinement did.
+    ``cloud.input_index`` is -1 for the vertices that refinement added.
+    """
+    from .mesh_laplacian import mesh_operator
+
+    p = params or AnalysisParams()
+    progress("cleaning", _STAGE_START["cleaning"])
+    cleaned = clean_mesh(mesh, max_points=p.max_points, min_vertices=3)
+    refined = cleaned
+    if p.mesh_vertices is not None:
+        h = target_edge_length(cleaned.area, p.mesh_vertices)
+        refined = refine_mesh(cleaned, h)
+    if p.max_points is not None and refined.n_vertices > p.max_points:
+        raise HKSError(
+            f"the mesh refined to {refined.n_vertices} vertices, over the point limit "
+            f"{p.max_points}; ask for fewer with mesh_vertices",
+            n_points=refined.n_vertices,
+            max_points=p.max_points,
+        )
+    t0 = time.perf_counter()
+    progress("laplacian", _STAGE_START["laplacian"])
+    op = mesh_operator(refined)
+    cloud = PointCloud(
+        points=refined.vertices,
+        input_index=np.asarray(refined.input_index, dtype=np.int64),
+        n_input=refined.n_input,
+        offset=refined.offset,
+        n_duplicates=int(refined.stats.get("n_vertices_welded", 0)),
+        n_outliers=0,
+        format=mesh.format,
+        warnings=refined.warnings,
+    )
+    result = _analyze(cloud, op, p, progress, {"laplacian": time.perf_counter() - t0}, "mesh")
+    result.diagnostics["mesh"] = {
+        **{k: v for k, v in refined.stats.items()},
+        "n_faces": refined.n_faces,
+        "n_vertices": refined.n_vertices,
+        "area": refined.area,
+    }
+    result.input_map = _mesh_input_map(mesh, refined)
+    return result
+
+
+def _mesh_input_map(raw: TriangleMesh, refined: TriangleMesh) -> np.ndarray:
+    """For every vertex row of the file, the analysed vertex that stands for it."""
+    rep = np.full(raw.n_input, -1, dtype=np.int64)
+    idx = np.asarray(refined.input_index)
+    own = idx >= 0
+    rep[idx[own]] = np.flatnonzero(own)
+    missing = np.flatnonzero(rep < 0)
+    if missing.size:  # welded duplicates and vertices no face used: the nearest vertex
+        from scipy.spatial import cKDTree
+
+        pts = np.asarray(raw.vertices, dtype=np.float64)[missing] - refined.offset
+        bad = ~np.all(np.isfinite(pts), axis=1)
+        pts[bad] = 0.0
+        _, nearest = cKDTree(refined.vertices).query(pts, workers=-1)
+        rep[missing] = nearest
+    return rep
+
+
+def _analyze(
+    cloud: PointCloud,
+    op: LaplacianOperator,
+    p: AnalysisParams,
+    progress: Progress,
+    timings: dict[str, float],
+    source: str,
+) -> AnalysisResult:
+    """Eigensolve, HKS and diagnostics of ``op`` on ``cloud`` (points or mesh vertices)."""
     progress("eigensolve", _STAGE_START["eigensolve"])
     t1 = time.perf_counter()
     n_centres = _basis_centres(cloud.points.shape[0], p)
@@ -186,6 +271,7 @@ def analyze_cloud(
     if sampling.warning:
         warnings.append(sampling.warning)
     diagnostics: dict[str, Any] = {
+        "source": source,
         "spacing": op.spacing,
         "t": op.t,
         "method": op.method,
@@ -235,12 +321,23 @@ def analyze_file(
     format: str | None = None,
     progress: Progress = _noop,
 ) -> AnalysisResult:
-    """Read and clean a point-cloud file, then :func:`analyze_cloud` (input indices kept)."""
+    """Read and clean a point-cloud file, then :func:`analyze_cloud` (input indices kept).
+
+    A mesh file (STL, OBJ, OFF, a PLY with faces) goes to :func:`analyze_mesh`.
+    """
     from .io import load_file
 
     p = params or AnalysisParams()
     progress("reading", _STAGE_START["reading"])
     loaded = load_file(path, format=format, max_points=p.max_points)
+    if loaded.faces is not None:
+        mesh = TriangleMesh(
+            vertices=loaded.points,
+            faces=loaded.faces,
+            format=loaded.format,
+            warnings=tuple(loaded.warnings),
+        )
+        return analyze_mesh(mesh, p, progress=progress)
     progress("cleaning", _STAGE_START["cleaning"])
     cloud = _clean(loaded.points, p)
     cloud = replace(cloud, format=loaded.format, warnings=(*loaded.warnings, *cloud.warnings))

@@ -65,6 +65,7 @@ def cloud_view(c: CloudRecord, j: JobRecord) -> Cloud:
         bbox=bbox,
         offset=s.get("offset"),
         spacing=s.get("spacing"),
+        source=s.get("source"),
         eigenvalues=s.get("eigenvalues"),
         times=s.get("times"),
         diagnostics=diag,

@@ -207,6 +207,7 @@ def _summary(
         },
         "offset": offset.tolist(),
         "spacing": r.diagnostics.get("spacing"),
+        "source": r.diagnostics.get("source", "points"),
         "eigenvalues": np.asarray(r.eigenvalues).tolist(),
         "times": np.asarray(r.times).tolist(),
         "diagnostics": r.diagnostics,
