@@ -150,7 +150,10 @@ def test_ply_with_polygons_takes_the_general_path():
 
 
 def test_ply_without_faces_is_not_a_mesh():
-    data = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n"
+    data = (
+        b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
+        b"property float z\nend_header\n0 0 0\n"
+    )
     with pytest.raises(InvalidCloudError, match="no faces: it is a point cloud"):
         read(data, "p.ply")
 
