@@ -628,14 +628,26 @@ def test_sniff_format(head, name, expected):
     [
         (b"PK\x03\x04....", "ZIP"),
         (b"\x89HDF\r\n", "HDF5"),
-        (b"solid part\n facet normal 0 0 1\n", "STL"),
+        (b"ISO-10303-21;\nHEADER;\n", "STEP"),
         (b"\x1f\x8b\x08\x00", "gzip"),
-        (b"# Blender\nv 1 2 3\nv 4 5 6\n", "OBJ"),
     ],
 )
 def test_sniff_names_foreign_formats(head, what):
     with pytest.raises(UnsupportedFormatError, match=what):
         sniff_format(head, "upload")
+
+
+@pytest.mark.parametrize(
+    ("head", "expected"),
+    [
+        (b"solid part\n facet normal 0 0 1\n", "stl"),
+        (b"# Blender\nv 1 2 3\nv 4 5 6\n", "obj"),
+        (b"OFF\n3 1 0\n", "off"),
+    ],
+)
+def test_sniff_knows_mesh_formats(head, expected):
+    # they were refused as foreign until meshes were analysed (issue 12)
+    assert sniff_format(head, "upload") == expected
 
 
 def test_sniff_rejects_text_named_as_binary_format():
@@ -650,8 +662,8 @@ def test_explicit_format_overrides_and_unknown_format(tmp_path, pts):
     path.write_text("".join(f"{p[0]!r},{p[1]!r},{p[2]!r}\n" for p in pts.tolist()))
     np.testing.assert_array_equal(load_points(path, format=".CSV"), pts)
     assert read_point_cloud(path, format="csv").format == "csv"
-    with pytest.raises(UnsupportedFormatError, match=r"'stl' is not supported"):
-        load_points(path, format="stl")
+    with pytest.raises(UnsupportedFormatError, match=r"'dxf' is not supported"):
+        load_points(path, format="dxf")
     with pytest.raises(InvalidCloudError, match=r"not a PLY file"):
         load_points(path, format="ply")
 

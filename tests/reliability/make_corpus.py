@@ -107,8 +107,28 @@ def cases() -> list[Case]:
     add(Case("zip_archive", 415, zbuf.getvalue(), "part.zip"))
     add(Case("png_named_ply", 415, b"\x89PNG\r\n\x1a\n" + r.bytes(200), "part.ply"))
     add(Case("pdf", 415, b"%PDF-1.7\n" + r.bytes(200), "scan.pdf"))
-    add(Case("stl_ascii", 415, b"solid part\n facet normal 0 0 1\n", "part.stl"))
-    add(Case("obj_mesh", 415, b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "part.obj"))
+    # meshes are accepted (issue 12); a broken one fails its job with the reason
+    add(
+        Case(
+            "stl_ascii_broken",
+            "failed",
+            b"solid part\n facet normal 0 0 1\n",
+            "part.stl",
+            code="invalid_cloud",
+            note="one facet without vertices",
+        )
+    )
+    add(
+        Case(
+            "obj_points_only",
+            "failed",
+            b"v 0 0 0\nv 1 0 0\nv 0 1 0\n",
+            "part.obj",
+            code="invalid_cloud",
+            note="an OBJ without faces",
+        )
+    )
+    add(Case("step_cad", 415, b"ISO-10303-21;\nHEADER;\n", "part.step"))
     add(Case("utf16_text", 415, "0 0 0\n1 1 1\n".encode("utf-16"), "part.xyz"))
     las = b"LASF" + r.bytes(400)
     # LAS is read by the core when laspy is there: then the worker judges the garbage.

@@ -35,7 +35,7 @@ def test_413_from_content_length_before_reading(client) -> None:
     [
         (b"PK\x03\x04" + b"\0" * 100, "scan.zip"),
         (b"\x89PNG\r\n\x1a\n" + b"\0" * 100, "photo.png"),
-        (b"solid part\n facet normal 0 0 1\n", "part.stl"),
+        (b"ISO-10303-21;\nHEADER;\n", "part.step"),  # STL is a mesh format now (issue 12)
         (b"this is not a ply file\n", "part.ply"),
     ],
 )
