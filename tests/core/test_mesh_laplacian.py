@@ -10,6 +10,7 @@ from scipy import sparse
 from scipy.spatial import ConvexHull
 
 from hks import AnalysisParams, TriangleMesh, analyze_mesh, analyze_points, mesh_laplacian
+from hks.descriptors import descriptor_distance, descriptor_of
 
 
 def hemisphere_with_slivers_and_fins() -> tuple[np.ndarray, np.ndarray]:
@@ -69,3 +70,10 @@ def test_box_mesh_spectrum_converges_and_matches_a_scan_of_the_part():
     scan = analyze_points(box_samples(20000, seed=1), AnalysisParams(n_eigenpairs=40))
     err = relative_errors(scan.eigenvalues, fine.eigenvalues)
     assert err.mean() <= 0.04, err
+    # the signature is intrinsic and area-weighted, so the mesh's global descriptor
+    # finds the scan of its part closer than a scan of a thinner box
+    other = analyze_points(box_samples(20000, seed=3, dz=0.25), AnalysisParams(n_eigenpairs=40))
+    d_mesh, d_scan, d_other = (descriptor_of(r) for r in (coarse, scan, other))
+    same = descriptor_distance(d_mesh, d_scan)
+    assert same < descriptor_distance(d_mesh, d_other)
+    assert same < descriptor_distance(d_scan, d_other)
