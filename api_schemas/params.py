@@ -73,6 +73,13 @@ class AnalysisParams(BaseModel):
     max_points: int | None = Field(
         default=None, ge=30, description="Upper bound on points kept (the server caps it)."
     )
+    mesh_vertices: int | None = Field(
+        default=20000,
+        ge=100,
+        le=10_000_000,
+        description="A mesh upload (STL, OBJ, OFF, PLY with faces) is refined until about this "
+        "many vertices (never above max_points); null analyses its own vertices only.",
+    )
 
     @field_validator("times")
     @classmethod

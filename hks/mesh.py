@@ -235,8 +235,13 @@ def target_edge_length(area: float, n_vertices: int) -> float:
     return EDGE_PER_SPACING * math.sqrt(area / max(n_vertices, 1))
 
 
-def refine_mesh(mesh: TriangleMesh, max_edge: float) -> TriangleMesh:
+def refine_mesh(
+    mesh: TriangleMesh, max_edge: float, *, max_vertices: int | None = None
+) -> TriangleMesh:
     """Split every edge longer than ``max_edge`` at its midpoint until none is.
+
+    With ``max_vertices``, refinement stops before a round that would exceed it
+    (some edges then stay longer than ``max_edge``; ``stats["refinement_capped"]``).
 
     Each round splits all long edges at once; a face with one, two or three
     split edges becomes two, three or four triangles (with two, the quad is cut
@@ -249,6 +254,7 @@ def refine_mesh(mesh: TriangleMesh, max_edge: float) -> TriangleMesh:
     v = np.asarray(mesh.vertices, dtype=np.float64)
     f = np.asarray(mesh.faces, dtype=np.int64)
     n0 = v.shape[0]
+    capped = False
     for _ in range(MAX_REFINE_ROUNDS):
         edges = np.sort(np.stack([f[:, [1, 2]], f[:, [2, 0]], f[:, [0, 1]]], axis=1), axis=2)
         flat = edges.reshape(-1, 2)
@@ -258,12 +264,19 @@ def refine_mesh(mesh: TriangleMesh, max_edge: float) -> TriangleMesh:
         long = length > max_edge
         if not long.any():
             break
+        if max_vertices is not None and v.shape[0] + int(long.sum()) > max_vertices:
+            capped = True
+            break
         mid_id = np.full(uniq.shape[0], -1, dtype=np.int64)
         mid_id[long] = v.shape[0] + np.arange(int(long.sum()))
         v = np.vstack([v, 0.5 * (v[uniq[long, 0]] + v[uniq[long, 1]])])
         m = mid_id[inv]  # (faces, 3): midpoint of the edge opposite each corner, or -1
         f = _split_faces(f, m, v)
-    stats = {**mesh.stats, "n_vertices_added": int(v.shape[0] - n0)}
+    stats = {
+        **mesh.stats,
+        "n_vertices_added": int(v.shape[0] - n0),
+        "refinement_capped": int(capped),
+    }
     idx = np.concatenate([np.asarray(mesh.input_index), np.full(v.shape[0] - n0, -1)])
     return TriangleMesh(
         vertices=v,

@@ -181,13 +181,12 @@ def analyze_mesh(
     refined = cleaned
     if p.mesh_vertices is not None:
         h = target_edge_length(cleaned.area, p.mesh_vertices)
-        refined = refine_mesh(cleaned, h)
-    if p.max_points is not None and refined.n_vertices > p.max_points:
-        raise HKSError(
-            f"the mesh refined to {refined.n_vertices} vertices, over the point limit "
-            f"{p.max_points}; ask for fewer with mesh_vertices",
-            n_points=refined.n_vertices,
-            max_points=p.max_points,
+        refined = refine_mesh(cleaned, h, max_vertices=p.max_points)
+    warnings = list(refined.warnings)
+    if refined.stats.get("refinement_capped"):
+        warnings.append(
+            f"mesh refinement stopped at {refined.n_vertices} vertices (the point limit "
+            f"{p.max_points}): some edges are longer than {h:.3g}"
         )
     t0 = time.perf_counter()
     progress("laplacian", _STAGE_START["laplacian"])
@@ -200,7 +199,7 @@ def analyze_mesh(
         n_duplicates=int(refined.stats.get("n_vertices_welded", 0)),
         n_outliers=0,
         format=mesh.format,
-        warnings=refined.warnings,
+        warnings=tuple(warnings),
     )
     result = _analyze(cloud, op, p, progress, {"laplacian": time.perf_counter() - t0}, "mesh")
     result.diagnostics["mesh"] = {

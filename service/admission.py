@@ -34,6 +34,7 @@ from redis import Redis
 from rq.registry import StartedJobRegistry
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from hks.mesh_io import looks_like_ascii_stl
 from jobs import keys
 
 from .errors import InvalidInput, RequestTimedOut, TooManyJobs
@@ -142,12 +143,22 @@ class Admission:
 # -- declared point counts, from the sniffed head ----------------------------
 _PLY_VERTEX = re.compile(rb"^element\s+vertex\s+(\d+)\s*$", re.M)
 _PCD_POINTS = re.compile(rb"^POINTS\s+(\d+)\s*$", re.M)
+_OFF_COUNTS = re.compile(rb"\A\s*\S*OFF\s+(?:#[^\n]*\n\s*)*(\d+)\s+\d+")
 
 Sniffer = Callable[[bytes, "str | None"], str]
 
 
 def declared_points(head: bytes, fmt: str) -> int | None:
-    """The point count a PLY/PCD header declares within ``head`` (None if not seen)."""
+    """The point count a PLY/PCD/OFF header declares within ``head`` (None if not seen).
+
+    For a binary STL, its triangle count (the core bounds triangles by the point limit).
+    """
+    if fmt == "stl":
+        binary = len(head) >= 84 and not looks_like_ascii_stl(head)
+        return int.from_bytes(head[80:84], "little") if binary else None
+    if fmt == "off":
+        m = _OFF_COUNTS.search(head)
+        return int(m.group(1)) if m else None
     if fmt == "ply":
         end = head.find(b"end_header")
         m = _PLY_VERTEX.search(head if end < 0 else head[:end])
@@ -166,7 +177,8 @@ def capped_sniffer(sniff: Sniffer, max_points: int) -> Sniffer:
         n = declared_points(head, fmt)
         if n is not None and n > max_points:
             raise InvalidInput(
-                f"The file declares {n} points; this server accepts at most {max_points}.",
+                f"The file declares {n} {'triangles' if fmt == 'stl' else 'points'}; "
+                f"this server accepts at most {max_points}.",
                 declared_points=n,
                 max_points=max_points,
             )

@@ -37,3 +37,23 @@ def test_mesh_upload_is_analysed_as_a_mesh_and_agrees_with_a_scan(client, env, c
     assert err.mean() <= 0.04, err
     # and a point cloud says so
     assert client.get(f"/v1/clouds/{cube.cloud_id}").json()["source"] == "points"
+
+
+def test_mesh_files_that_lie_are_refused_with_the_reason(client, env):
+    v, f = box_mesh()
+    good = binary_stl_bytes(v, f)
+    # a header that declares more triangles than the server's point limit: 422 at once
+    huge = good[:80] + (10**9).to_bytes(4, "little") + good[84:]
+    r = upload(client, huge, filename="huge.stl")
+    assert r.status_code == 422, r.text
+    assert "declares 1000000000 triangles" in r.json()["detail"]
+    # a count that does not fit the size: the job fails with the reason, no retry
+    r = upload(client, good[:-7], filename="cut.stl")
+    assert r.status_code == 202, r.text
+    job, _ = wait_job(client, r.json()["job_id"], env=env)
+    assert job["status"] == "failed"
+    assert job["error"]["code"] == "invalid_cloud"
+    assert (
+        "declares 12 triangles, which needs 684 bytes, but the file has 677"
+        in (job["error"]["detail"])
+    )
