@@ -35,10 +35,10 @@ from hks import (
     heat_kernel_signature,
     laplacian_spectrum,
     point_cloud_laplacian,
-    shapes,
 )
-from hks.shapes import SPHERE_EIGENVALUES
 from hks.spectrum import Spectrum, SpectrumDiagnostics
+from synthetic import shapes
+from synthetic.shapes import SPHERE_EIGENVALUES
 
 FIRST_24 = SPHERE_EIGENVALUES[1:25]
 

@@ -13,7 +13,6 @@ own::
     H = heat_kernel_signature(spec, times)        # (n_points, n_times)
 """
 
-from . import shapes
 from .cleaning import PointCloud, clean_points
 from .errors import (
     DegenerateGeometryError,
@@ -23,11 +22,11 @@ from .errors import (
     TooFewPointsError,
     UnsupportedFormatError,
 )
-from .features import one_ring_maxima
 from .io import read_mesh, read_point_cloud
 from .laplacian import LaplacianOperator, estimate_operator, point_cloud_laplacian
 from .mesh import TriangleMesh
 from .mesh_laplacian import mesh_laplacian
+from .one_ring import one_ring_maxima
 from .pipeline import (
     AnalysisParams,
     AnalysisResult,
@@ -68,5 +67,4 @@ __all__ = [
     "read_mesh",
     "read_point_cloud",
     "scale_invariant_signature",
-    "shapes",
 ]

@@ -28,7 +28,7 @@ from .laplacian import (
 from .mesh import DEFAULT_MESH_VERTICES, TriangleMesh, clean_mesh, refine_mesh, target_edge_length
 from .neighbors import local_frames
 from .reduced_basis import CENTRES_PER_EIGENPAIR, reduced_basis_centres
-from .sampling import sampling_criterion
+from .sampling_criterion import sampling_criterion
 from .signature import default_times, heat_kernel_signature
 from .spectrum import laplacian_spectrum
 

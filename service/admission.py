@@ -34,7 +34,7 @@ from redis import Redis
 from rq.registry import StartedJobRegistry
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from hks.mesh_io import looks_like_ascii_stl
+from hks.io.mesh import looks_like_ascii_stl
 from jobs import keys
 
 from .errors import InvalidInput, RequestTimedOut, TooManyJobs

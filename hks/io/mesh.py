@@ -1,7 +1,7 @@
 """Mesh readers: STL (binary and ASCII), Wavefront OBJ, OFF, and the faces of a PLY.
 
-Like the point-cloud readers of :mod:`hks.io` (which sniff the format and call
-these), they are numpy and pure Python, check every count a header declares
+Like the point-cloud readers of :mod:`hks.io` (:mod:`.sniff` knows the formats,
+:mod:`.load` calls these), they are numpy and pure Python, check every count a header declares
 against the file's size before allocating, and refuse bad files with an
 :class:`~hks.errors.InvalidCloudError` sentence that names the problem.
 
@@ -33,10 +33,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .errors import InvalidCloudError
+from ..errors import InvalidCloudError
 
-if TYPE_CHECKING:  # the Source type of hks.io, which imports this module lazily
-    from .io import _Source
+if TYPE_CHECKING:
+    from .source import _Source
 
 MESH_FORMATS = ("stl", "obj", "off")
 FACES_PER_VERTEX = 4
