@@ -238,15 +238,22 @@ def target_edge_length(area: float, n_vertices: int) -> float:
 def refine_mesh(
     mesh: TriangleMesh, max_edge: float, *, max_vertices: int | None = None
 ) -> TriangleMesh:
-    """Split every edge longer than ``max_edge`` at its midpoint until none is.
+    """Split edges longer than ``max_edge`` at their midpoints until none is.
+
+    Longest-edge bisection (Rivara): each round marks the longest edge of every
+    face whose longest edge exceeds ``max_edge``, then, until nothing changes,
+    the longest edge of every face that has a marked edge; a face is cut from
+    its longest edge's midpoint to its opposite corner and to the midpoints of
+    its other marked edges (2, 3 or 4 triangles), so angles stay bounded below
+    by half the mesh's smallest.  The mesh stays conforming (an edge, manifold
+    or not, gets one midpoint for all its faces) and every original vertex stays.
+    Measured (``bench/mesh.py``): a 12-triangle box asked for 20k vertices gets
+    16k; a 64-sided cylinder (cap fans, long side strips) gets 53k, because
+    conformity keeps splitting the rim edges where strips and fans meet (it got
+    69k when every edge above ``max_edge`` was split in each round).
 
     With ``max_vertices``, refinement stops before a round that would exceed it
     (some edges then stay longer than ``max_edge``; ``stats["refinement_capped"]``).
-
-    Each round splits all long edges at once; a face with one, two or three
-    split edges becomes two, three or four triangles (with two, the quad is cut
-    along its shorter diagonal).  An edge shared by several faces (non-manifold)
-    gets one midpoint for all of them, so the mesh stays connected as it was.
     Added vertices have ``input_index`` -1.
     """
     if not max_edge > 0:
@@ -257,21 +264,29 @@ def refine_mesh(
     capped = False
     for _ in range(MAX_REFINE_ROUNDS):
         edges = np.sort(np.stack([f[:, [1, 2]], f[:, [2, 0]], f[:, [0, 1]]], axis=1), axis=2)
-        flat = edges.reshape(-1, 2)
-        uniq, inv = np.unique(flat, axis=0, return_inverse=True)
+        uniq, inv = np.unique(edges.reshape(-1, 2), axis=0, return_inverse=True)
         inv = inv.ravel().reshape(-1, 3)  # edge i of a face is opposite its corner i
         length = np.linalg.norm(v[uniq[:, 0]] - v[uniq[:, 1]], axis=1)
-        long = length > max_edge
-        if not long.any():
+        # ties between equal lengths go to the lower edge id, the same in every face
+        key = length[inv] - 1e-12 * max_edge * (inv / max(uniq.shape[0], 1))
+        longest = inv[np.arange(f.shape[0]), np.argmax(key, axis=1)]
+        marked = np.zeros(uniq.shape[0], dtype=bool)
+        marked[longest[length[longest] > max_edge]] = True
+        if not marked.any():
             break
-        if max_vertices is not None and v.shape[0] + int(long.sum()) > max_vertices:
+        while True:
+            need = longest[marked[inv].any(axis=1)]
+            if marked[need].all():
+                break
+            marked[need] = True
+        if max_vertices is not None and v.shape[0] + int(marked.sum()) > max_vertices:
             capped = True
             break
         mid_id = np.full(uniq.shape[0], -1, dtype=np.int64)
-        mid_id[long] = v.shape[0] + np.arange(int(long.sum()))
-        v = np.vstack([v, 0.5 * (v[uniq[long, 0]] + v[uniq[long, 1]])])
+        mid_id[marked] = v.shape[0] + np.arange(int(marked.sum()))
+        v = np.vstack([v, 0.5 * (v[uniq[marked, 0]] + v[uniq[marked, 1]])])
         m = mid_id[inv]  # (faces, 3): midpoint of the edge opposite each corner, or -1
-        f = _split_faces(f, m, v)
+        f = _bisect_faces(f, m, np.argmax(key, axis=1))
     stats = {
         **mesh.stats,
         "n_vertices_added": int(v.shape[0] - n0),
@@ -290,48 +305,25 @@ def refine_mesh(
     )
 
 
-def _split_faces(f: np.ndarray, m: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Sub-triangles of each face given the midpoints of its split edges (-1: not split).
+def _bisect_faces(f: np.ndarray, m: np.ndarray, longest: np.ndarray) -> np.ndarray:
+    """Sub-triangles of each face from the midpoints of its marked edges (-1: not marked).
 
-    Orientation is kept: corners (a, b, c) in order, m[i] on the edge opposite i.
+    ``longest[k]`` is the corner of face k opposite its longest edge, which is
+    marked whenever any edge is.  Orientation is kept: corners (a, b, c) rotated
+    so that a is opposite the longest edge bc (midpoint ma), mb on ca, mc on ab.
     """
-    n_split = (m >= 0).sum(axis=1)
-    out = [f[n_split == 0]]
-    # rotate every face so that its split edges come first in a fixed pattern
-    for k in (1, 2, 3):
-        sel = np.flatnonzero(n_split == k)
-        if sel.size == 0:
-            continue
-        ff, mm = f[sel], m[sel]
-        if k == 1:
-            r = np.argmax(mm >= 0, axis=1)  # the corner opposite the split edge
-        elif k == 2:
-            r = np.argmax(mm < 0, axis=1)  # the corner opposite the unsplit edge
-        else:
-            r = np.zeros(sel.size, dtype=np.int64)
-        rows = np.arange(sel.size)[:, None]
-        rot = (r[:, None] + np.arange(3)[None, :]) % 3
-        a, b, c = (ff[rows, rot][:, i] for i in range(3))
-        ma, mb, mc = (mm[rows, rot][:, i] for i in range(3))
-        if k == 1:  # edge bc split at ma
-            out += [np.stack([a, b, ma], 1), np.stack([a, ma, c], 1)]
-        elif k == 2:  # edges ca (mb) and ab (mc) split, bc kept
-            out.append(np.stack([a, mc, mb], 1))
-            # quad mc, b, c, mb: cut along the shorter diagonal
-            d1 = np.linalg.norm(v[mc] - v[c], axis=1)
-            d2 = np.linalg.norm(v[b] - v[mb], axis=1)
-            s = d1 <= d2
-            out += [
-                np.stack([mc[s], b[s], c[s]], 1),
-                np.stack([mc[s], c[s], mb[s]], 1),
-                np.stack([mc[~s], b[~s], mb[~s]], 1),
-                np.stack([b[~s], c[~s], mb[~s]], 1),
-            ]
-        else:
-            out += [
-                np.stack([a, mc, mb], 1),
-                np.stack([mc, b, ma], 1),
-                np.stack([mb, ma, c], 1),
-                np.stack([ma, mb, mc], 1),
-            ]
+    split = (m >= 0).any(axis=1)
+    out = [f[~split]]
+    ff, mm, r = f[split], m[split], longest[split]
+    rows = np.arange(ff.shape[0])[:, None]
+    rot = (r[:, None] + np.arange(3)[None, :]) % 3
+    a, b, c = (ff[rows, rot][:, i] for i in range(3))
+    ma, mb, mc = (mm[rows, rot][:, i] for i in range(3))
+    has_b, has_c = mb >= 0, mc >= 0
+    # the half on ab: (a, b, ma), cut again from ma to mc when ab is marked
+    out.append(np.stack([a, b, ma], 1)[~has_c])
+    out += [np.stack([a, mc, ma], 1)[has_c], np.stack([mc, b, ma], 1)[has_c]]
+    # the half on ca: (a, ma, c), cut again from ma to mb when ca is marked
+    out.append(np.stack([a, ma, c], 1)[~has_b])
+    out += [np.stack([a, ma, mb], 1)[has_b], np.stack([mb, ma, c], 1)[has_b]]
     return np.concatenate(out).astype(np.int64)
