@@ -7,8 +7,9 @@ persistence fields); everything else of the analysis issue is here.
 from __future__ import annotations
 
 from enum import StrEnum
+from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
 MAX_LABELS = 32
 MAX_LABEL_LENGTH = 100
@@ -114,10 +115,14 @@ class Segments(BaseModel):
     segments: list[SegmentInfo] = Field(description="By decreasing persistence (label order).")
 
 
+#: one label: 1 to MAX_LABEL_LENGTH characters, not only blanks (it is stored stripped)
+Label = Annotated[str, StringConstraints(min_length=1, max_length=MAX_LABEL_LENGTH, pattern=r"\S")]
+
+
 class LabelsUpdate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    labels: list[str] = Field(max_length=MAX_LABELS)
+    labels: list[Label] = Field(max_length=MAX_LABELS)
 
 
 class CloudLabels(BaseModel):

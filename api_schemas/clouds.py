@@ -74,6 +74,10 @@ class Cloud(BaseModel):
     eigenvalues: list[float] | None = None
     times: list[float] | None = None
     diagnostics: Diagnostics | None = None
+    labels: list[str] = Field(
+        default_factory=list,
+        description="The cloud's labels (upload field `labels`, PATCH, GET .../labels).",
+    )
     extra: dict[str, Any] = Field(
         default_factory=dict, description="Further summaries (e.g. maxima counts)."
     )

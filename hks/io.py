@@ -28,6 +28,7 @@ import os
 import re
 import tempfile
 import warnings
+from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -166,8 +167,6 @@ def sniff_format(head: bytes, filename: str | os.PathLike[str] | None = None) ->
             f"(it starts with {_preview(head)}); supported formats: "
             f"{', '.join(SUPPORTED_FORMATS)}"
         )
-    if ext in TEXT_FORMATS:
-        return ext
     first = _first_content_line(head.decode("utf-8", errors="replace"))
     tokens = first.replace(",", " ").split()
     if tokens and tokens[0] in ("v", "vn", "vt", "f", "o", "g", "mtllib", "usemtl"):
@@ -176,6 +175,9 @@ def sniff_format(head: bytes, filename: str | os.PathLike[str] | None = None) ->
             f"format (supported: {', '.join(SUPPORTED_FORMATS)})",
             detected="obj",
         )
+    _check_text_table(head)
+    if ext in TEXT_FORMATS:
+        return ext
     if "," in first:
         return "csv"
     if len(tokens) == 1 and tokens[0].isdigit():
@@ -1213,6 +1215,45 @@ def _parse_text_slow(
                 line=lineno,
             ) from None
     return np.array(out, dtype=np.float64).reshape(-1, 3), declared
+
+
+def _check_text_table(head: bytes) -> None:
+    """Refuse text that is not a table of points, from its first bytes.
+
+    A text cloud has one point a line, x y z first: at least one row of >= 3
+    numbers, and its rows of numbers mostly of one width >= 3.  (A row of
+    another width among them is left to the reader, which names its line.)
+    Count lines (one integer, PTS) and header rows are not rows of numbers.
+    """
+    text = _decode(head)
+    lines = [line for _, line in _content_lines(text)]
+    if len(lines) > 1 and not text.endswith(("\n", "\r")):
+        lines.pop()  # cut by the end of the head
+    widths: Counter[int] = Counter()
+    for line in lines:
+        delimiter = "," if "," in line else (";" if ";" in line else None)
+        tokens = _split(line, delimiter)
+        if len(tokens) == 1 and tokens[0].isdigit():
+            continue
+        if tokens and all(_NUMBER.fullmatch(t) for t in tokens):
+            widths[len(tokens)] += 1
+    if widths and max(widths) >= 3:
+        # the commonest width; on a tie the widest
+        width = max(widths, key=lambda w: (widths[w], w))
+        if width >= 3:
+            return
+        reason = f"its rows hold {width} numbers, not 3 (x y z)"
+    elif widths:
+        reason = (
+            f"its rows hold {max(widths)} number{'s' if max(widths) > 1 else ''}, not 3 (x y z)"
+        )
+    else:
+        reason = "no line holds 3 numbers (x y z)"
+    raise UnsupportedFormatError(
+        f"the file is text but not a point cloud: {reason}; it starts with {_preview(head)}",
+        detected="text",
+        reason=reason,
+    )
 
 
 def _split(line: str, delimiter: str | None) -> list[str]:

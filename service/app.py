@@ -14,7 +14,7 @@ from jobs.queue import JobQueue, QueuePolicy
 from jobs.records import Records
 from jobs.store import DirectoryStore
 
-from . import errors
+from . import docs, errors
 from .admission import Admission, BodyTimeoutMiddleware, capped_sniffer, sweep_stale_uploads
 from .auth import APIKeyMiddleware, load_ring
 from .logging_config import LogContextMiddleware
@@ -79,10 +79,13 @@ def create_app(settings: Settings, *, sniff: Sniffer | None = None) -> FastAPI:
         summary="Heat Kernel Signatures of point clouds of engineering parts.",
         version="1",
         lifespan=lifespan,
+        docs_url=None,  # docs.install serves them from local assets
+        redoc_url=None,
     )
     app.state.hks = state
     app.state.sniff = capped_sniffer(sniff, settings.MAX_POINTS)
     errors.install(app)
+    docs.install(app)
     for r in ROUTERS:
         app.include_router(r)
     app.add_middleware(

@@ -42,6 +42,8 @@ log = logging.getLogger(__name__)
 
 HEADER = "x-api-key"
 OPEN_PATHS = frozenset({"/healthz", "/readyz", "/metrics", "/docs", "/redoc", "/openapi.json"})
+#: the docs pages' scripts and styles (service/docs.py), as open as the pages
+OPEN_PREFIX = "/docs/assets/"
 # the viewer page holds no data (its requests carry the key from the URL fragment,
 # which a browser cannot put in a header when it opens a page): served without a
 # key, but then without looking the cloud up (no unauthenticated existence check)
@@ -125,7 +127,13 @@ class APIKeyMiddleware:
         self.ring = ring
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or not self.ring or scope["path"] in OPEN_PATHS:
+        path = scope["path"]
+        if (
+            scope["type"] != "http"
+            or not self.ring
+            or path in OPEN_PATHS
+            or path.startswith(OPEN_PREFIX)
+        ):
             await self.app(scope, receive, send)
             return
         key: str | None = None

@@ -22,6 +22,7 @@ routing's 404/405, for an unreachable Redis (503) and for anything unexpected (5
 from __future__ import annotations
 
 import logging
+import re
 from http import HTTPStatus
 from typing import Any
 
@@ -180,14 +181,45 @@ async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
     return problem(422, detail, slug="invalid-input", errors=errors)
 
 
+#: FastAPI's detail when a body it should parse as JSON cannot be read (e.g. not UTF-8)
+_BODY_PARSE_ERROR = "There was an error parsing the body"
+
+
 async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     detail = exc.detail if isinstance(exc.detail, str) else None
+    headers = dict(exc.headers or {})
+    if exc.status_code == 400 and detail == _BODY_PARSE_ERROR:
+        # the framework's bare 400: the same invalid-input problem as a JSON syntax error
+        msg = "The body is not JSON (it could not be decoded as UTF-8 JSON)."
+        errors = [{"loc": ["body"], "msg": msg, "type": "json_invalid"}]
+        return problem(422, f"body: {msg}", slug="invalid-input", errors=errors)
     if exc.status_code == 404 and detail == "Not Found":
         detail = f"No route {request.url.path!r}."
     elif exc.status_code == 405:
         detail = f"Method {request.method} is not allowed on {request.url.path!r}."
-    return problem(exc.status_code, detail, headers=dict(exc.headers or {}))
+        allowed = allowed_methods(request)
+        if allowed:
+            headers["Allow"] = ", ".join(allowed)
+    return problem(exc.status_code, detail, headers=headers)
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method the API documents on this path.  Starlette's 405 names only the
+    first route's, and a resource here has one route per method (often in several
+    routers), so the paths of the OpenAPI schema decide."""
+    table = getattr(request.app.state, "allowed_methods", None)
+    if table is None:
+        table = []
+        for template, ops in request.app.openapi().get("paths", {}).items():
+            regex = re.compile("^" + re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(template)) + "$")
+            table.append((regex, sorted(m.upper() for m in ops if m in _HTTP_METHODS)))
+        request.app.state.allowed_methods = table
+    path = request.url.path
+    return sorted({m for regex, methods in table if regex.match(path) for m in methods})
+
+
+_HTTP_METHODS = frozenset({"get", "put", "post", "delete", "options", "head", "patch", "trace"})
 
 
 async def _redis_down(request: Request, exc: Exception) -> JSONResponse:

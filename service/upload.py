@@ -23,9 +23,8 @@ from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.requests import Request
 
 from .errors import InvalidInput, PayloadTooLarge, UnsupportedMediaType
+from .formats import SNIFF_BYTES
 
-#: bytes the format sniffer sees (a PLY/PCD header line, or the first text rows)
-SNIFF_BYTES = 16 * 1024
 #: text fields (name, params JSON) are small; anything larger is not one of ours
 MAX_FIELD_BYTES = 64 * 1024
 #: multipart framing and the text fields, on top of the file itself
@@ -69,10 +68,15 @@ class _Receiver:
         self._part: str | None = None  # field name of the current part
         self._is_file = False
         self._text = bytearray()
+        #: every part, as a person would name it (for the error when 'file' is missing)
+        self.parts: list[str] = []
+        self.part_names: list[str] = []
+        self._foreign_file = False  # a file sent in a part not named 'file'
 
     # -- parser callbacks ---------------------------------------------------
     def on_part_begin(self) -> None:
         self._headers, self._part, self._is_file, self._text = {}, None, False, bytearray()
+        self._foreign_file = False
 
     def on_header_field(self, data: bytes, start: int, end: int) -> None:
         self._hname += data[start:end]
@@ -88,6 +92,11 @@ class _Receiver:
         _, opts = parse_options_header(self._headers.get(b"content-disposition", b""))
         name = opts.get(b"name", b"").decode("utf-8", "replace")
         self._part = name
+        raw_filename = opts.get(b"filename")
+        shown = raw_filename.decode("utf-8", "replace") if raw_filename else None
+        self.parts.append(f"{name!r} (a file, {shown!r})" if shown else repr(name))
+        self.part_names.append(name)
+        self._foreign_file = name != FILE_FIELD and raw_filename is not None
         if name == FILE_FIELD:
             if self.got_file:
                 raise InvalidInput("Send exactly one 'file' part.")
@@ -98,10 +107,15 @@ class _Receiver:
 
     def on_part_data(self, data: bytes, start: int, end: int) -> None:
         chunk = data[start:end]
+        if self._foreign_file:
+            return  # not ours: told in the missing-'file' error (the body limit still counts it)
         if not self._is_file:
             self._text += chunk
             if len(self._text) > MAX_FIELD_BYTES:
-                raise InvalidInput(f"Form field {self._part!r} is over {MAX_FIELD_BYTES} bytes.")
+                hint = "" if self.got_file else " (the point cloud goes in a part named 'file')"
+                raise InvalidInput(
+                    f"Form field {self._part!r} is over {MAX_FIELD_BYTES} bytes{hint}."
+                )
             return
         self.size += len(chunk)
         if self.size > self.max_bytes:
@@ -123,7 +137,7 @@ class _Receiver:
             assert self.file is not None
             self.file.close()
             self.file = None
-        elif self._part:
+        elif self._part and not self._foreign_file:
             try:
                 self.fields[self._part] = self._text.decode("utf-8")
             except UnicodeDecodeError:
@@ -175,7 +189,12 @@ async def receive_upload(
             parser.write(chunk)
         parser.finalize()
         if not rx.got_file:
-            raise InvalidInput("The multipart body has no 'file' part.")
+            received = ", ".join(rx.parts) if rx.parts else "none"
+            raise InvalidInput(
+                "The multipart body has no 'file' part: the point cloud goes in a part named "
+                f"'file' (curl -F file=@part.ply). Parts received: {received}.",
+                parts_received=rx.part_names,
+            )
         if rx.file is not None:
             raise InvalidInput("The multipart body ended inside the 'file' part.")
     except BaseException:

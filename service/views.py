@@ -47,7 +47,7 @@ def summary_view(c: CloudRecord, j: JobRecord) -> CloudSummary:
     )
 
 
-def cloud_view(c: CloudRecord, j: JobRecord) -> Cloud:
+def cloud_view(c: CloudRecord, j: JobRecord, labels: list[str] | None = None) -> Cloud:
     s = c.summary or {}
     bbox = BBox(min=s["bbox"]["min"], max=s["bbox"]["max"]) if "bbox" in s else None
     diag = Diagnostics.model_validate(s["diagnostics"]) if "diagnostics" in s else None
@@ -68,6 +68,7 @@ def cloud_view(c: CloudRecord, j: JobRecord) -> Cloud:
         eigenvalues=s.get("eigenvalues"),
         times=s.get("times"),
         diagnostics=diag,
+        labels=labels or [],
         extra=s.get("extra", {}),
     )
 

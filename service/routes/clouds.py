@@ -29,6 +29,8 @@ from .analysis import parse_labels
 router = APIRouter(prefix="/v1/clouds", tags=["clouds"])
 
 MAX_NAME = 200
+#: a cursor is a cloud id (jobs.ids), or empty for the first page
+CURSOR_PATTERN = r"^(cld_[0-9a-f]{22})?$"
 MAX_IDEMPOTENCY_KEY = 255
 #: an Idempotency-Key whose first request made no record in this long was orphaned
 IDEMPOTENCY_ORPHAN_S = 10.0
@@ -219,9 +221,19 @@ async def upload_cloud(
 
 @router.get("", response_model=CloudList, responses=responses(422))
 def list_clouds(
-    state: State, limit: Annotated[int, Query(ge=1, le=500)] = 50, cursor: str | None = None
+    state: State,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    cursor: Annotated[
+        str | None,
+        Query(
+            pattern=CURSOR_PATTERN,
+            description="A next_cursor of an earlier page; empty or absent: the first page.",
+        ),
+    ] = None,
 ) -> CloudList:
-    """Newest first.  ``next_cursor`` is null on the last page."""
+    """Newest first.  ``next_cursor`` is null on the last page (an empty ``cursor``:
+    the first page)."""
+    cursor = cursor or None
     if cursor is not None and not ids.is_valid(cursor, "cld"):
         raise InvalidInput("cursor is not one this server returned.")
     page, next_cursor = state.records.page(limit, cursor)
@@ -232,7 +244,7 @@ def list_clouds(
 @router.get("/{cloud_id}", response_model=Cloud, responses=responses(404))
 def get_cloud_metadata(cloud_id: str, state: State) -> Cloud:
     rec, job = get_cloud(state, cloud_id)
-    return cloud_view(rec, job)
+    return cloud_view(rec, job, library.get_labels(state.redis, cloud_id))
 
 
 @router.delete("/{cloud_id}", status_code=204, responses=responses(404))

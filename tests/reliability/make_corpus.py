@@ -221,8 +221,8 @@ def cases() -> list[Case]:
             code="invalid_cloud",
         )
     )
-    add(Case("xyz_two_columns", "failed", b"0 0\n1 1\n2 2\n" * 50, "part.xyz"))
-    add(Case("csv_header_only", "failed", b"x,y,z\n", "part.csv"))
+    add(Case("xyz_two_columns", 415, b"0 0\n1 1\n2 2\n" * 50, "part.xyz"))
+    add(Case("csv_header_only", 415, b"x,y,z\n", "part.csv"))
     npy_obj = io.BytesIO()
     np.save(npy_obj, np.array([{"a": 1}], dtype=object), allow_pickle=True)
     add(Case("npy_pickled_objects", "failed", npy_obj.getvalue(), "part.npy"))
