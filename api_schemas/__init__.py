@@ -12,12 +12,13 @@ One module per concept: ``params`` (analysis parameters), ``jobs``, ``clouds``,
 
 from .clouds import BBox, Cloud, CloudCreated, CloudList, CloudSummary, Diagnostics
 from .health import Health, Readiness
-from .jobs import STAGES, TERMINAL_STATUSES, Job, JobError, JobStatus
+from .jobs import FINAL_STAGE, STAGES, TERMINAL_STATUSES, Job, JobError, JobStatus
 from .params import AnalysisParams
 from .problems import Problem
 from .results import Maxima, MaximaKind, Maximum, Points, Signature
 
 __all__ = [
+    "FINAL_STAGE",
     "STAGES",
     "TERMINAL_STATUSES",
     "AnalysisParams",

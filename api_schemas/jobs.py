@@ -23,8 +23,21 @@ class JobStatus(StrEnum):
 
 TERMINAL_STATUSES = frozenset({JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELED})
 
-#: stages a running job reports, in order (the pipeline's, plus the worker's storing)
-STAGES = ("reading", "cleaning", "laplacian", "eigensolve", "signature", "features", "storing")
+#: the stage of a succeeded job (a failed one keeps the stage it failed in)
+FINAL_STAGE = "done"
+#: stages a job reports, in order: queued, the pipeline's and the worker's storing
+#: while it runs, then FINAL_STAGE once it succeeded
+STAGES = (
+    "queued",
+    "reading",
+    "cleaning",
+    "laplacian",
+    "eigensolve",
+    "signature",
+    "features",
+    "storing",
+    FINAL_STAGE,
+)
 
 
 class JobError(BaseModel):
@@ -38,7 +51,11 @@ class Job(BaseModel):
     job_id: str
     cloud_id: str
     status: JobStatus
-    stage: str | None = Field(default=None, description="One of the stages while running.")
+    stage: str | None = Field(
+        default=None,
+        description="'queued', then one of the stages while running; 'done' once "
+        "succeeded; a failed job's is the stage it failed in.",
+    )
     progress: float = Field(default=0.0, ge=0.0, le=1.0)
     error: JobError | None = Field(
         default=None,

@@ -43,7 +43,34 @@ Exit codes:
 
 
 class _Group(click.Group):
-    """Turns the client's errors into one line on stderr and their exit code."""
+    """Turns the client's errors, and click's usage errors, into one line on stderr
+    (``hks: error: ...``) and their exit code."""
+
+    def main(
+        self,
+        args: Any = None,
+        prog_name: str | None = None,
+        complete_var: str | None = None,
+        standalone_mode: bool = True,
+        **extra: Any,
+    ) -> Any:
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.UsageError as e:
+            where = e.ctx.command_path if e.ctx is not None else "hks"
+            click.echo(
+                f"hks: error: {e.format_message().rstrip('.')} (see '{where} --help')", err=True
+            )
+            sys.exit(e.exit_code)
+        except click.ClickException as e:
+            click.echo(f"hks: error: {e.format_message()}", err=True)
+            sys.exit(e.exit_code)
+        except click.Abort:
+            click.echo("hks: error: aborted", err=True)
+            sys.exit(E.EXIT_ERROR)
+        sys.exit(rv if isinstance(rv, int) else E.EXIT_OK)
 
     def invoke(self, ctx: click.Context) -> Any:
         try:
@@ -56,6 +83,19 @@ class _Group(click.Group):
 
 class _LocalInputError(Exception):
     pass
+
+
+def _readable(file: Path) -> Path:
+    """The local file to read, or exit 7 (the table's "unreadable local file")."""
+    if not file.is_file():
+        why = "is a directory" if file.is_dir() else "no such file"
+        raise _LocalInputError(f"{file}: {why}")
+    try:
+        with open(file, "rb"):
+            pass
+    except OSError as e:
+        raise _LocalInputError(f"{file}: {e.strerror or e}") from None
+    return file
 
 
 def _fail(ctx: click.Context, message: str, code: int) -> None:
@@ -134,7 +174,7 @@ def cli() -> None:
 
 
 @cli.command(epilog=EXIT_CODES_HELP)
-@click.argument("file", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.argument("file", type=click.Path(dir_okay=False, path_type=Path))
 @click.option(
     "-o",
     "--output",
@@ -165,6 +205,7 @@ def analyze(
     from hks import pipeline
     from hks.errors import HKSError
 
+    _readable(file)
     p = _params(params_json, eigenpairs, scales, max_points)
     d = p.model_dump()
     d["times"] = tuple(d["times"]) if d["times"] is not None else None
@@ -249,7 +290,7 @@ class _Stage:
 
 
 @cli.command(epilog=EXIT_CODES_HELP)
-@click.argument("file", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.argument("file", type=click.Path(dir_okay=False, path_type=Path))
 @_server_options
 @click.option("--name", help="Name of the cloud (default: none).")
 @_analysis_options
@@ -284,6 +325,7 @@ def submit(
     With --wait, follows the job with a progress bar (stage and progress) and
     exits 0 only when it succeeded.
     """
+    _readable(file)
     p = _params(params_json, eigenpairs, scales, max_points)
     with _client(server, api_key) as c:
         created = c.upload(file, name=name, params=p, idempotency_key=idempotency_key)
@@ -300,6 +342,21 @@ def submit(
         click.echo(created.cloud_id)
 
 
+def _status_line(job: Job) -> str:
+    """``running eigensolve 25%``, ``queued 0%``, ``succeeded 100%``,
+    ``failed in reading: too_few_points: ...``."""
+    status = job.status.value
+    if status == "running":
+        return f"running {job.stage or '-'} {job.progress:.0%}"
+    if status == "failed":
+        where = f" in {job.stage}" if job.stage else ""
+        err = f": {job.error.code}: {job.error.detail}" if job.error else ""
+        return f"failed{where}{err}"
+    if status == "canceled":
+        return f"canceled at {job.progress:.0%}"
+    return f"{status} {job.progress:.0%}"
+
+
 @cli.command(epilog=EXIT_CODES_HELP)
 @click.argument("job_id")
 @_server_options
@@ -311,8 +368,7 @@ def status(job_id: str, server: str, api_key: str | None, as_json: bool) -> None
     if as_json:
         click.echo(job.model_dump_json())
     else:
-        err = f" {job.error.code}: {job.error.detail}" if job.error else ""
-        click.echo(f"{job.job_id} {job.status.value} {job.stage or '-'} {job.progress:.0%}{err}")
+        click.echo(f"{job.job_id} {_status_line(job)}")
     if job.status.value in ("failed", "canceled"):
         sys.exit(E.EXIT_JOB_FAILED)
 

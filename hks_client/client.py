@@ -25,22 +25,39 @@ from typing import IO, Any, TypeVar
 
 import httpx
 import numpy as np
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 
-from api_schemas.clouds import Cloud, CloudCreated, CloudList, CloudSummary
-from api_schemas.health import Health, Readiness
-from api_schemas.jobs import Job, JobStatus
-from api_schemas.params import AnalysisParams
-from api_schemas.results import Maxima, MaximaKind
+from api_schemas.analysis import EmbeddingMethod, MatchMode
+from api_schemas.jobs import JobStatus
+from api_schemas.problems import Problem
+from api_schemas.results import MaximaKind
 
 from .errors import (
+    InvalidInput,
     JobCanceled,
     JobFailed,
     TransportError,
     WaitTimeout,
     error_from_response,
 )
-from .models import Segments, Similar, Similarity
+from .wire import (
+    AnalysisParams,
+    Classification,
+    Cloud,
+    CloudCreated,
+    CloudLabels,
+    CloudList,
+    CloudSummary,
+    Embedding,
+    Health,
+    Highlights,
+    Job,
+    Maxima,
+    Readiness,
+    Segments,
+    Similar,
+    Similarity,
+)
 
 __all__ = ["API_KEY_ENV", "DEFAULT_SERVER", "HKSClient"]
 
@@ -54,6 +71,30 @@ Source = str | os.PathLike[str] | bytes | IO[bytes]
 
 def _csv(values: Sequence[float] | Sequence[int] | None) -> str | None:
     return None if values is None else ",".join(str(v) for v in values)
+
+
+def _checked_params(params: Mapping[str, Any]) -> AnalysisParams:
+    """``params`` as AnalysisParams, or :class:`InvalidInput` as the server would say it
+    (``errors`` with ``loc`` ``["params", key]``), before anything is uploaded."""
+    try:
+        return AnalysisParams.model_validate(dict(params))
+    except ValidationError as e:
+        errors = [
+            {"loc": ["params", *err["loc"]], "msg": err["msg"], "type": err["type"]}
+            for err in e.errors()
+        ]
+        first = errors[0]
+        detail = f"{'.'.join(map(str, first['loc']))}: {first['msg']}"
+        problem = Problem.model_validate(
+            {
+                "type": "urn:hks:problem:invalid-input",
+                "title": "Unprocessable Entity",
+                "status": 422,
+                "detail": detail,
+                "errors": errors,
+            }
+        )
+        raise InvalidInput(problem) from None
 
 
 class HKSClient:
@@ -153,7 +194,7 @@ class HKSClient:
         if name is not None:
             form["name"] = name
         if params is not None:
-            p = params if isinstance(params, AnalysisParams) else AnalysisParams(**params)
+            p = params if isinstance(params, AnalysisParams) else _checked_params(params)
             form["params"] = json.dumps(p.model_dump(exclude_defaults=True))
         headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
         if isinstance(source, bytes):
@@ -288,15 +329,88 @@ class HKSClient:
             params={"limit": limit, **params},
         )
 
-    def similarity(self, a: str, b: str, *, mode: str = "global") -> Similarity:
-        """Distance of two clouds (``global`` or ``partial``) and their correspondences."""
-        return self._model(
-            Similarity, "POST", "/v1/similarity", json={"a": a, "b": b, "mode": mode}
-        )
+    def similarity(
+        self,
+        a: str,
+        b: str,
+        *,
+        mode: MatchMode | str = MatchMode.GLOBAL,
+        scale_invariant: bool = False,
+    ) -> Similarity:
+        """Distance of two clouds (``global`` or ``partial``) and their correspondences.
+
+        ``distance`` is None when a side has no features (partial mode)."""
+        body = {"a": a, "b": b, "mode": str(MatchMode(mode)), "scale_invariant": scale_invariant}
+        return self._model(Similarity, "POST", "/v1/similarity", json=body)
 
     def segments(self, cloud_id: str, **params: Any) -> Segments:
         """Per-point segment labels and the segments (extra query parameters pass through)."""
         return self._model(Segments, "GET", f"/v1/clouds/{cloud_id}/segments", params=params)
+
+    def highlights(
+        self,
+        cloud_id: str,
+        *,
+        t: float | None = None,
+        scale: int | None = None,
+        quantile: float = 0.9,
+        interpolate: bool = False,
+    ) -> Highlights:
+        """Points whose HKS at ``t`` (or ``scale``) is above its ``quantile``."""
+        return self._model(
+            Highlights,
+            "GET",
+            f"/v1/clouds/{cloud_id}/highlights",
+            params={
+                "t": t,
+                "scale": scale,
+                "quantile": quantile,
+                "interpolate": "true" if interpolate else "false",
+            },
+        )
+
+    def labels(self, cloud_id: str) -> list[str]:
+        """The cloud's labels."""
+        return self._model(CloudLabels, "GET", f"/v1/clouds/{cloud_id}/labels").labels
+
+    def set_labels(self, cloud_id: str, labels: Sequence[str]) -> list[str]:
+        """Replace the cloud's labels (``[]`` clears them); returns them as stored
+        (stripped, duplicates dropped)."""
+        return self._model(
+            CloudLabels, "PATCH", f"/v1/clouds/{cloud_id}", json={"labels": list(labels)}
+        ).labels
+
+    def classify(
+        self, cloud_id: str, *, k: int = 5, scale_invariant: bool = False
+    ) -> Classification:
+        """A label for the cloud from its ``k`` nearest labelled clouds (None if none is)."""
+        return self._model(
+            Classification,
+            "GET",
+            f"/v1/clouds/{cloud_id}/classify",
+            params={"k": k, "scale_invariant": "true" if scale_invariant else "false"},
+        )
+
+    def embedding(
+        self,
+        *,
+        dim: int = 2,
+        method: EmbeddingMethod | str = EmbeddingMethod.MDS,
+        scale_invariant: bool = False,
+        n_neighbors: int | None = None,
+    ) -> Embedding:
+        """Every library cloud placed in ``dim``-D from its global descriptor."""
+        return self._model(
+            Embedding,
+            "GET",
+            "/v1/embedding",
+            params={
+                "dim": dim,
+                "method": str(EmbeddingMethod(method)),
+                "scale_invariant": "true" if scale_invariant else "false",
+                "n_neighbors": n_neighbors,
+            },
+        )
 
     def render_png(
         self,

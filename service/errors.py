@@ -56,7 +56,15 @@ class UnsupportedMediaType(ServiceError):
 
 
 class InvalidInput(ServiceError):
-    pass
+    """Always carries ``errors`` (``loc``, ``msg``, ``type``), as request validation does:
+    the one given, or one made of the detail and ``loc`` (e.g. ``["query", "scale"]``)."""
+
+    def __init__(
+        self, detail: str, *, loc: list[str | int] | None = None, **extensions: Any
+    ) -> None:
+        if "errors" not in extensions:
+            extensions["errors"] = [{"loc": list(loc or []), "msg": detail, "type": "value_error"}]
+        super().__init__(detail, **extensions)
 
 
 class ResultNotReady(ServiceError):

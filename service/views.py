@@ -25,7 +25,8 @@ def job_view(j: JobRecord) -> Job:
         job_id=j.job_id,
         cloud_id=j.cloud_id,
         status=j.status,
-        stage=j.stage,
+        # a queued job (new, or waiting for a retry) is in the "queued" stage
+        stage="queued" if j.status == JobStatus.QUEUED else j.stage,
         progress=j.progress,
         error=err,
         attempts=j.attempts,

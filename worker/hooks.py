@@ -35,6 +35,26 @@ from jobs.records import Records, now_iso
 log = logging.getLogger(__name__)
 
 
+class JobOutcomeLogFilter(logging.Filter):
+    """RQ logs "Job OK" for every job function that returned, and ours returns after
+    recording a failed analysis (bad input is a result, not a crash): name the outcome
+    instead, so "job ... failed: invalid_cloud" is not followed by "Job OK"."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        args = record.args
+        if isinstance(args, tuple) and len(args) == 4 and "Job OK" in str(args[2]):
+            from .tasks import OUTCOMES
+
+            outcome = OUTCOMES.pop(str(args[3]), JobStatus.SUCCEEDED.value)
+            if outcome != JobStatus.SUCCEEDED.value:
+                record.msg = "Worker %s: %s: job ended %s (%s)"
+                record.args = (args[0], args[1], outcome, args[3])
+        return True
+
+
+logging.getLogger("rq.worker").addFilter(JobOutcomeLogFilter())
+
+
 class AnalysisWorker(Worker):
     """An RQ worker that mirrors failures and retries into our job records.
 

@@ -27,7 +27,7 @@ import numpy as np
 from rq import get_current_job
 from rq.timeouts import JobTimeoutException
 
-from api_schemas.jobs import JobStatus
+from api_schemas.jobs import FINAL_STAGE, JobStatus
 from hks.errors import HKSError
 from hks.pipeline import AnalysisResult, analyze_file
 from jobs import telemetry
@@ -45,6 +45,9 @@ log = logging.getLogger(__name__)
 # where our storing stage starts on the 0..1 progress scale (the pipeline
 # reports its own stages, "features" included, before it returns)
 _STORING_AT = 0.95
+
+#: RQ job id -> what run_analysis returned, in this work-horse (read by the log filter)
+OUTCOMES: dict[str, str] = {}
 
 
 @dataclass(frozen=True)
@@ -72,6 +75,14 @@ def _ctx() -> TaskContext:
 
 def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | None) -> str:
     """Analyse the uploaded file of ``cloud_id``; returns the final status."""
+    outcome = _run_analysis(job_id, cloud_id, params, fmt)
+    rq_job = get_current_job()
+    if rq_job is not None:  # for RQ's "Job OK" line (worker.hooks.JobOutcomeLogFilter)
+        OUTCOMES[rq_job.id] = outcome
+    return outcome
+
+
+def _run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | None) -> str:
     ctx = _ctx()
     rq_job = get_current_job()
     assert rq_job is not None, "run_analysis runs inside an RQ job"
@@ -135,7 +146,7 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
         job_id,
         JobStatus.SUCCEEDED,
         allowed=(JobStatus.RUNNING,),
-        stage="storing",
+        stage=FINAL_STAGE,
         progress="1",
         finished_at=now_iso(),
         cloud_id=cloud_id,

@@ -56,11 +56,13 @@ def resolve_scale(times: np.ndarray, scale: int | None, t: float | None, *, defa
     """The one stored scale a query asks for: ``?scale=`` (checked), the scale
     nearest ``?t=``, or ``default``; 422 for both or an index out of range."""
     if scale is not None and t is not None:
-        raise InvalidInput("Give ?scale= or ?t=, not both.")
+        raise InvalidInput("Give ?scale= or ?t=, not both.", loc=["query", "scale"])
     if scale is None:
         return nearest_scales(times, [t])[0] if t is not None else default
     if not 0 <= scale < len(times):
-        raise InvalidInput(f"scale {scale} out of range 0..{len(times) - 1}.")
+        raise InvalidInput(
+            f"scale {scale} out of range 0..{len(times) - 1}.", loc=["query", "scale"]
+        )
     return scale
 
 
@@ -71,7 +73,9 @@ def select_scales(times: np.ndarray, scales: str | None, t: str | None) -> list[
         sel = _ints(scales, "scales")
         bad = [s for s in sel if not 0 <= s < len(times)]
         if bad:
-            raise InvalidInput(f"scales {bad} out of range 0..{len(times) - 1}.")
+            raise InvalidInput(
+                f"scales {bad} out of range 0..{len(times) - 1}.", loc=["query", "scales"]
+            )
     elif t is not None:
         sel = nearest_scales(times, _floats(t, "times"))
     else:
