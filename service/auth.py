@@ -127,12 +127,11 @@ class APIKeyMiddleware:
         self.ring = ring
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        path = scope["path"]
         if (
             scope["type"] != "http"
             or not self.ring
-            or path in OPEN_PATHS
-            or path.startswith(OPEN_PREFIX)
+            or scope["path"] in OPEN_PATHS
+            or scope["path"].startswith(OPEN_PREFIX)
         ):
             await self.app(scope, receive, send)
             return
