@@ -54,8 +54,8 @@ class Browser:
         assert path.exists() and path.stat().st_size > 0, f"no screenshot of {url}"
         return path
 
-    def dom(self, url: str) -> str:
-        return self._run(url, "--dump-dom").stdout
+    def dom(self, url: str, *flags: str) -> str:
+        return self._run(url, *flags, "--dump-dom").stdout
 
 
 @pytest.fixture(scope="session")
