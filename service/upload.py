@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
 
+from python_multipart.exceptions import MultipartParseError
 from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.requests import Request
 
@@ -154,6 +155,18 @@ class _Receiver:
             self.file = None
 
 
+def _feed(parser: MultipartParser, chunk: bytes | None) -> None:
+    """Write a chunk to the parser (None: the end); a body that is not multipart as
+    it says is the client's error, not ours."""
+    try:
+        if chunk is None:
+            parser.finalize()
+        else:
+            parser.write(chunk)
+    except MultipartParseError as e:
+        raise InvalidInput(f"The multipart body is malformed: {e}.", loc=["body"]) from None
+
+
 async def receive_upload(
     request: Request, dest: Path, *, max_bytes: int, sniff: Sniffer
 ) -> ReceivedUpload:
@@ -186,8 +199,8 @@ async def receive_upload(
                 raise PayloadTooLarge(max_bytes)
             # writes of one chunk (<= 64 KiB) go to the page cache in microseconds:
             # not worth a thread hop per chunk
-            parser.write(chunk)
-        parser.finalize()
+            _feed(parser, chunk)
+        _feed(parser, None)
         if not rx.got_file:
             received = ", ".join(rx.parts) if rx.parts else "none"
             raise InvalidInput(
