@@ -86,8 +86,14 @@ def test_analysis_endpoints_or_unavailable(hc: HKSClient, cube: str) -> None:
         except (E.EndpointUnavailable, E.NotImplementedOnServer, E.Conflict) as e:
             # 409: a cloud this small may have no global descriptor
             assert e.status in (404, 405, 409, 501) and e.problem.title
+            # this server has every endpoint: only the missing descriptor may refuse
+            assert e.status == 409 and e.type.endswith(":result-unavailable"), e.problem
         else:
             assert out.model_dump()
+    # segments need no descriptor: always answered, and parsed in full
+    # (tests/client/test_contract.py checks every method's answer field by field)
+    seg = hc.segments(cube)
+    assert len(seg.labels) == hc.cloud(cube).n_points and seg.segments
 
 
 def test_errors_are_typed_problems(hc: HKSClient, cube: str) -> None:
