@@ -249,3 +249,54 @@ def test_the_readme_counts_the_diagram_scales_right() -> None:
     assert n == 17
     said = f"clouds above {PERSISTENCE_BUDGET // 100:,} points get diagrams at {n} of the stored"
     assert said in readme
+
+
+# --------------------------------------------------------------- 8: what schemathesis found
+
+
+def test_an_empty_cursor_is_the_first_page(hc: HKSClient, live_url: str, files: Path) -> None:
+    status, body = curl(f"{live_url}/v1/clouds?cursor=&limit=2", cwd=files)
+    assert status == 200 and body == hc.clouds(limit=2).model_dump(mode="json")
+
+
+@pytest.mark.parametrize(
+    ("path", "allow"),
+    [
+        ("/v1/clouds", "GET, POST"),
+        ("/v1/clouds/cld_x", "DELETE, GET, PATCH"),
+        ("/v1/jobs/job_x", "DELETE, GET"),
+        ("/v1/clouds/cld_x/maxima", "GET"),
+    ],
+)
+def test_a_405_names_every_method_of_the_resource(
+    live_url: str, files: Path, path: str, allow: str
+) -> None:
+    r = subprocess.run(
+        ["curl", "-si", "-X", "PUT", f"{live_url}{path}"],
+        capture_output=True, text=True, timeout=30, check=True,
+    )  # fmt: skip
+    head = r.stdout.split("\r\n\r\n", 1)[0].lower()
+    assert " 405 " in head.splitlines()[0]
+    assert f"allow: {allow.lower()}" in head.splitlines(), head
+    assert "content-type: application/problem+json" in head
+
+
+def test_a_body_that_is_not_json_text_is_a_422_problem(
+    live_url: str, files: Path, library: dict[str, str]
+) -> None:
+    (files / "body.bin").write_bytes(b"\x80")
+    status, body = curl(
+        "-X", "PATCH", "-H", "content-type: application/json", "--data-binary", "@body.bin",
+        f"{live_url}/v1/clouds/{library['query']}", cwd=files,
+    )  # fmt: skip
+    assert status == 422 and body["type"].endswith(":invalid-input")
+    assert body["errors"][0]["loc"] == ["body"] and body["errors"][0]["type"] == "json_invalid"
+
+
+def test_a_malformed_multipart_body_is_a_422_not_a_500(client) -> None:  # type: ignore[no-untyped-def]
+    body = b'--b\r\nContent-Disposition: form-data; name="file"\r\nX\r: y\r\n\r\n1 2 3\r\n--b--\r\n'
+    r = client.post(
+        "/v1/clouds", content=body, headers={"content-type": "multipart/form-data; boundary=b"}
+    )
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"].startswith("The multipart body is malformed")
