@@ -202,10 +202,10 @@ async def receive_upload(
             _feed(parser, chunk)
         _feed(parser, None)
         if not rx.got_file:
-            received = ", ".join(rx.parts) if rx.parts else "none"
+            parts = ", ".join(rx.parts) if rx.parts else "none"
             raise InvalidInput(
                 "The multipart body has no 'file' part: the point cloud goes in a part named "
-                f"'file' (curl -F file=@part.ply). Parts received: {received}.",
+                f"'file' (curl -F file=@part.ply). Parts received: {parts}.",
                 parts_received=rx.part_names,
             )
         if rx.file is not None:

@@ -22,9 +22,9 @@ from pydantic import BaseModel
 from service_testkit import ply_bytes
 
 from api_schemas.jobs import FINAL_STAGE, JobStatus
-from hks import shapes
 from hks_client import HKSClient, wire
 from hks_client import errors as E
+from synthetic import shapes
 
 #: analyses with a global descriptor and a feature set (n_eigenpairs >= 31)
 DESCRIBED = {"n_eigenpairs": 40, "n_scales": 24}

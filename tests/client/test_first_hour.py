@@ -15,11 +15,11 @@ from service_testkit import FAST_PARAMS, ply_bytes
 
 import hks_client
 from api_schemas.jobs import FINAL_STAGE, STAGES
-from hks import shapes
 from hks.io import write_ply
 from hks_client import HKSClient, InvalidInput
 from hks_client import errors as E
 from hks_client.cli import cli
+from synthetic import shapes
 
 #: analyses with a global descriptor (it needs n_eigenpairs >= 31)
 DESCRIBED = {"n_eigenpairs": 40, "n_scales": 24}
@@ -241,7 +241,7 @@ def test_submit_of_a_missing_file_exits_7(tmp_path: Path, live_url: str) -> None
 
 
 def test_the_readme_counts_the_diagram_scales_right() -> None:
-    from worker.features import PERSISTENCE_BUDGET, persistence_columns
+    from hks.shape_analysis import PERSISTENCE_BUDGET, persistence_columns
 
     times = np.geomspace(1e-3, 1.0, 100)
     n = len(persistence_columns(PERSISTENCE_BUDGET // 100 + 1, times))

@@ -28,9 +28,9 @@ from fastapi.testclient import TestClient
 from make_corpus import FAST
 from service_testkit import MAX_UPLOAD, ply_bytes, wait_job
 
-from hks import shapes
 from service.app import create_app
 from service.settings import Settings
+from synthetic import shapes
 
 pytestmark = pytest.mark.slow
 

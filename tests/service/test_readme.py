@@ -339,8 +339,8 @@ def wait_idle(url: str, timeout: float = 240) -> None:
 
 
 def test_readme_walkthrough_runs_as_written(live: str, tmp_path: Path) -> None:
-    from hks import shapes
     from hks.io import write_ply
+    from synthetic import shapes
 
     blocks = readme_blocks(README.read_text())
     assert set(BLOCKS) <= set(blocks), f"README lacks marked blocks: {set(BLOCKS) - set(blocks)}"
