@@ -35,7 +35,8 @@ Exit codes:
   {E.EXIT_NOT_FOUND}   unknown cloud or job, or an endpoint the server lacks
   {E.EXIT_JOB_FAILED}   the job failed or was canceled
   {E.EXIT_TIMEOUT}   waiting timed out (--timeout)
-  {E.EXIT_BAD_INPUT}   the file or the parameters were refused (400/413/415/422)
+  {E.EXIT_BAD_INPUT}   the file or the parameters were refused (400/413/415/422),
+      or the local file is missing or unreadable
   {E.EXIT_AUTH}   missing or wrong API key (401/403)
   {E.EXIT_NOT_READY}   the result is not ready yet (409)
   {E.EXIT_SERVER}  the server failed or is overloaded (5xx, 429): try again
