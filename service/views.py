@@ -37,7 +37,8 @@ def job_view(j: JobRecord) -> Job:
         job_id=j.job_id,
         cloud_id=j.cloud_id,
         status=j.status,
-        stage=j.stage,
+        # a queued job (new, or waiting for a retry) is in the "queued" stage
+        stage="queued" if j.status == JobStatus.QUEUED else j.stage,
         progress=j.progress,
         error=err,
         attempts=j.attempts,
@@ -59,7 +60,7 @@ def summary_view(c: CloudRecord, j: JobRecord) -> CloudSummary:
     )
 
 
-def cloud_view(c: CloudRecord, j: JobRecord) -> Cloud:
+def cloud_view(c: CloudRecord, j: JobRecord, labels: list[str] | None = None) -> Cloud:
     s = c.summary or {}
     bbox = BBox(min=s["bbox"]["min"], max=s["bbox"]["max"]) if "bbox" in s else None
     diag = Diagnostics.model_validate(s["diagnostics"]) if "diagnostics" in s else None
@@ -80,6 +81,7 @@ def cloud_view(c: CloudRecord, j: JobRecord) -> Cloud:
         eigenvalues=s.get("eigenvalues"),
         times=s.get("times"),
         diagnostics=diag,
+        labels=labels or [],
         extra=s.get("extra", {}),
     )
 

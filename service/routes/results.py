@@ -56,8 +56,8 @@ def resolve_scale(
         return scales.resolve_scale(times, scale=scale, t=t, default=default)
     except ScaleError as e:
         if e.data.get("reason") == "both":
-            raise InvalidInput("Give ?scale= or ?t=, not both.") from None
-        raise InvalidInput(f"{e.detail}.") from None
+            raise InvalidInput("Give ?scale= or ?t=, not both.", loc=["query", "scale"]) from None
+        raise InvalidInput(f"{e.detail}.", loc=["query", "scale"]) from None
 
 
 def select_scales(times: np.ndarray, scales: str | None, t: str | None) -> list[int]:
@@ -67,7 +67,9 @@ def select_scales(times: np.ndarray, scales: str | None, t: str | None) -> list[
         sel = _ints(scales, "scales")
         bad = [s for s in sel if not 0 <= s < len(times)]
         if bad:
-            raise InvalidInput(f"scales {bad} out of range 0..{len(times) - 1}.")
+            raise InvalidInput(
+                f"scales {bad} out of range 0..{len(times) - 1}.", loc=["query", "scales"]
+            )
     elif t is not None:
         sel = nearest_scales(times, _floats(t, "times"))
     else:
