@@ -4,9 +4,9 @@ The readers are our own, in numpy: they check every count a header declares
 against the file's size *before* allocating anything (an upload that claims 10^9
 vertices in 100 bytes must fail at once, not after a 24 GB allocation), and
 their errors are :class:`~hks.errors.InvalidCloudError` sentences that name the
-problem (and, for text, the line).  Open3D is used only for the one variant we
-do not decode, ``binary_compressed`` PCD, and is imported only then (it is slow
-to import).
+problem (and, for text, the line).  ``binary_compressed`` PCD is decoded here
+too (:mod:`hks.lzf`, its sizes checked against the header first): Open3D's
+decoder read past its buffers on a lying header.
 
 Scanner formats use their reference libraries, imported only when such a file
 is read (the optional ``scanners`` extra): LAS and LAZ with laspy (LAZ through
@@ -26,6 +26,7 @@ import io
 import math
 import os
 import re
+import struct
 import tempfile
 import warnings
 from collections.abc import Iterator
@@ -37,6 +38,7 @@ from typing import IO, Any, BinaryIO, Literal
 
 import numpy as np
 
+from . import lzf
 from .cleaning import PointCloud, clean_points
 from .errors import InvalidCloudError, UnsupportedFormatError
 
@@ -687,6 +689,12 @@ def _read_pcd(src: _Source, max_points: int | None, warn: list[str]) -> np.ndarr
         n = width * height
     else:
         raise InvalidCloudError("the PCD header has neither POINTS nor WIDTH")
+    twice = sorted({f for f in fields if f != "_" and fields.count(f) > 1})
+    if twice:  # PCL pads with fields named "_"; any other name must be unique
+        raise InvalidCloudError(
+            f"the PCD header's FIELDS line names {', '.join(twice)} more than once "
+            f"({' '.join(fields)})"
+        )
     missing = [c for c in "xyz" if c not in fields]
     if missing:
         raise InvalidCloudError(
@@ -756,7 +764,7 @@ def _read_pcd(src: _Source, max_points: int | None, warn: list[str]) -> np.ndarr
             raise _truncated(n, "points", dtype.itemsize, len(body))
         return _xyz_from_records(np.frombuffer(body, dtype=dtype, count=n))
     if data_kind == "binary_compressed":
-        return _read_pcd_open3d(src, n)
+        return _read_pcd_compressed(src, body_start, n, fields, codes, counts)
     raise UnsupportedFormatError(
         f"PCD 'DATA {data_kind}' is not supported (expected ascii, binary or binary_compressed)"
     )
@@ -776,34 +784,53 @@ def _pcd_ints(h: dict[str, list[str]], key: str, n: int, default: int | None) ->
     return [int(v) for v in vals]
 
 
-def _read_pcd_open3d(src: _Source, n: int) -> np.ndarray:
-    """binary_compressed PCD (LZF): decoded by Open3D, which needs a real path."""
-    # the compressed body holds at least its two size words; anything smaller is cut off
-    import open3d as o3d  # slow import, only for this rare variant
+def _read_pcd_compressed(
+    src: _Source,
+    body_start: int,
+    n: int,
+    fields: list[str],
+    codes: list[str],
+    counts: list[int],
+) -> np.ndarray:
+    """binary_compressed PCD: two little-endian uint32 (compressed and uncompressed
+    size), then LZF of the fields one after the other (all x, then all y, ...).
 
-    tmp: str | None = None
-    path = src.path
-    try:
-        if path is None:
-            fd, tmp = tempfile.mkstemp(suffix=".pcd")
-            with os.fdopen(fd, "wb") as f:
-                f.write(src.read_at(0))
-            path = tmp
-        pcd = o3d.io.read_point_cloud(
-            Path(path), format="pcd", remove_nan_points=False, remove_infinite_points=False
-        )
-        pts = np.asarray(pcd.points, dtype=np.float64)
-    finally:
-        if tmp is not None:
-            os.unlink(tmp)
-    if pts.shape[0] != n:
+    Both sizes are checked against the header and the file before decoding, and
+    the decoder (:mod:`hks.lzf`) checks every run against its buffers.
+    """
+    point_bytes = sum(int(c[1:]) * k for c, k in zip(codes, counts, strict=True))
+    available = src.size - body_start
+    if available < 8:
+        raise _truncated(n, "points", point_bytes, max(available, 0))
+    compressed, uncompressed = struct.unpack("<II", src.read_at(body_start, 8))
+    if uncompressed != n * point_bytes:
         raise InvalidCloudError(
-            f"could not decode the binary_compressed PCD body: the header declares {n} points, "
-            f"{pts.shape[0]} were decoded (the file may be truncated or corrupt)",
+            f"the binary_compressed PCD body declares {uncompressed} bytes uncompressed; "
+            f"the header's {n} points of {point_bytes} bytes need {n * point_bytes}",
             declared=n,
-            found=int(pts.shape[0]),
+            uncompressed=uncompressed,
         )
-    return pts.copy()
+    if compressed > available - 8:
+        raise InvalidCloudError(
+            f"truncated: the binary_compressed PCD body declares {compressed} compressed "
+            f"bytes, the file has {available - 8}",
+            compressed=compressed,
+            available=available - 8,
+        )
+    if n == 0:
+        return np.empty((0, 3))
+    try:
+        raw = lzf.decompress(src.read_at(body_start + 8, compressed), uncompressed)
+    except lzf.LZFError as exc:
+        raise InvalidCloudError(f"the binary_compressed PCD body is corrupt: {exc}") from None
+    out = np.empty((n, 3), dtype=np.float64)
+    offset = 0
+    for name, code, cnt in zip(fields, codes, counts, strict=True):
+        if name in ("x", "y", "z"):
+            col = np.frombuffer(raw, dtype="<" + code, count=n, offset=offset)
+            out[:, "xyz".index(name)] = col
+        offset += n * int(code[1:]) * cnt
+    return out
 
 
 # --------------------------------------------------------------------------- NPY
@@ -822,6 +849,8 @@ def _read_npy(src: _Source, max_points: int | None) -> np.ndarray:
     except (ValueError, OSError, SyntaxError) as exc:
         raise InvalidCloudError(f"the NPY header is not valid: {exc}") from exc
     offset = src.f.tell()
+    if any(not isinstance(d, int) or d < 0 for d in shape):
+        raise InvalidCloudError(f"the NPY header declares an impossible shape {shape}")
     if dtype.hasobject:
         raise InvalidCloudError(
             "the NPY file holds Python objects, which are not loaded (only numeric arrays)"
@@ -1061,7 +1090,8 @@ def _read_text(src: _Source, fmt: str, max_points: int | None, warn: list[str]) 
             delimiter=delimiter,
             skiprows=skiprows,
             usecols=cols,
-            max_rows=None,
+            # one row past the limit is enough to refuse: never parse the rest
+            max_rows=None if max_points is None else max_points + 1,
             first_lineno=1,
             comments="#",
             min_tokens=min_tokens,
@@ -1070,10 +1100,26 @@ def _read_text(src: _Source, fmt: str, max_points: int | None, warn: list[str]) 
         if fmt != "pts" and declared is None:
             raise
         # multi-scan PTS: several blocks, each with its own count line
-        pts, declared = _read_pts_blocks(text, delimiter, cols, skiprows)
+        pts, declared = _read_pts_blocks(text, delimiter, cols, skiprows, max_points)
+    if max_points is not None and pts.shape[0] > max_points:
+        # the parse stopped one row past the limit; the count is of the file's lines
+        # that are neither blank nor comments (memchr-fast, nothing allocated per row)
+        n = max(_count_rows(data), max_points + 1)
+        raise InvalidCloudError(
+            f"the file has {n} points; the limit is {max_points}",
+            n_points=n,
+            max_points=max_points,
+        )
     if declared is not None and declared != pts.shape[0]:
         warn.append(f"the count line declares {declared} points but the file has {pts.shape[0]}")
     return pts
+
+
+def _count_rows(data: bytes) -> int:
+    """Lines of a text file less the blank ones and those starting with ``#``."""
+    seam = b"\n" + data
+    ends = data.count(b"\n") + (0 if data.endswith(b"\n") else 1)
+    return ends - seam.count(b"\n#") - seam.count(b"\n\n") - seam.count(b"\n\r\n")
 
 
 def _loadtxt(
@@ -1143,7 +1189,11 @@ def _find_bad_line(
 
 
 def _read_pts_blocks(
-    text: str, delimiter: str | None, cols: tuple[int, ...], skiprows: int
+    text: str,
+    delimiter: str | None,
+    cols: tuple[int, ...],
+    skiprows: int,
+    max_points: int | None = None,
 ) -> tuple[np.ndarray, int]:
     """Points of a text file whose blocks each start with a count line; (points, sum of counts)."""
     counts: list[int] = []
@@ -1166,6 +1216,7 @@ def _read_pts_blocks(
                 usecols=cols,
                 comments="#",
                 ndmin=2,
+                max_rows=None if max_points is None else max_points + 1,
             )
     except ValueError as exc:
         _parse_text_slow(text, delimiter, cols, skiprows)  # raises naming the line

@@ -9,6 +9,7 @@ progress and errors to stderr; an error is one line, ``hks: error: ...``.
 from __future__ import annotations
 
 import json
+import re
 import sys
 import time
 from collections.abc import Callable
@@ -58,8 +59,17 @@ class _LocalInputError(Exception):
     pass
 
 
+_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f\u2028\u2029\u202a-\u202e\u2066-\u2069]")
+
+
+def _safe(text: str) -> str:
+    """Text from the server as one inert line: control characters escaped (a cloud's
+    name is another station's input, and must not drive this terminal)."""
+    return _CONTROL.sub(lambda m: m.group(0).encode("unicode_escape").decode("ascii"), text)
+
+
 def _fail(ctx: click.Context, message: str, code: int) -> None:
-    click.echo(f"hks: error: {message}", err=True)
+    click.echo(f"hks: error: {_safe(message)}", err=True)
     ctx.exit(code)
 
 
@@ -311,7 +321,7 @@ def status(job_id: str, server: str, api_key: str | None, as_json: bool) -> None
     if as_json:
         click.echo(job.model_dump_json())
     else:
-        err = f" {job.error.code}: {job.error.detail}" if job.error else ""
+        err = f" {job.error.code}: {_safe(job.error.detail)}" if job.error else ""
         click.echo(f"{job.job_id} {job.status.value} {job.stage or '-'} {job.progress:.0%}{err}")
     if job.status.value in ("failed", "canceled"):
         sys.exit(E.EXIT_JOB_FAILED)
@@ -375,7 +385,7 @@ def similar(
         return
     click.echo("cloud_id\tdistance\tname")
     for r in s.results:
-        click.echo(f"{r.cloud_id}\t{r.distance:.6g}\t{r.name or ''}")
+        click.echo(f"{r.cloud_id}\t{r.distance:.6g}\t{_safe(r.name or '')}")
 
 
 @cli.command(epilog=EXIT_CODES_HELP)

@@ -5,7 +5,8 @@
     JobsError                  base
     ├── NotFound               an id that names nothing (carries kind, id)
     │   ├── CloudNotFound
-    │   └── JobNotFound
+    │   ├── JobNotFound
+    │   └── CloudGone      the cloud was deleted while its job was storing results
     ├── InvalidTransition      a job cannot go to the asked state (carries status)
     ├── ArtifactMissing        a stored array is not there (carries cloud_id, name)
     └── IdempotencyConflict    an Idempotency-Key reused for a different upload
@@ -36,6 +37,10 @@ class CloudNotFound(NotFound):
 
 class JobNotFound(NotFound):
     kind = "job"
+
+
+class CloudGone(CloudNotFound):
+    """The cloud's directory vanished (a DELETE) while a job was storing its results."""
 
 
 class InvalidTransition(JobsError):

@@ -10,7 +10,7 @@ import re
 import secrets
 import time
 
-_ID = re.compile(r"^(cld|job)_[0-9a-f]{22}$")
+_ID = re.compile(r"(cld|job)_[0-9a-f]{22}")
 
 
 def new_id(kind: str) -> str:
@@ -27,5 +27,5 @@ def new_job_id() -> str:
 
 def is_valid(value: str, kind: str) -> bool:
     """True when ``value`` is an id of ``kind`` ("cld" or "job")."""
-    m = _ID.match(value)
+    m = _ID.fullmatch(value)  # not match + "$": "$" also matches before a final newline
     return m is not None and m.group(1) == kind

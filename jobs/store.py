@@ -33,7 +33,7 @@ from typing import Protocol
 
 import numpy as np
 
-from .errors import ArtifactMissing
+from .errors import ArtifactMissing, CloudGone
 
 
 class Artifact(StrEnum):
@@ -109,6 +109,7 @@ class DirectoryStore:
     def adopt_upload(self, cloud_id: str, part: Path, fmt: str) -> Path:
         d = self._dir(cloud_id)
         d.mkdir(parents=True, exist_ok=True)
+        _fsync_dir(self.clouds)  # the new directory's entry, before the 202 that names it
         dest = d / f"input.{fmt}"
         os.replace(part, dest)
         _fsync_dir(d)
@@ -123,12 +124,23 @@ class DirectoryStore:
 
     # -- results ------------------------------------------------------------
     def write_results(self, cloud_id: str, arrays: Mapping[str, np.ndarray]) -> None:
+        """Raises ``CloudGone`` (and leaves nothing behind) when the cloud's directory
+        was deleted before or while the set was written: never recreates it."""
         d = self._dir(cloud_id)
-        d.mkdir(parents=True, exist_ok=True)
+        if not d.is_dir():
+            raise CloudGone(cloud_id)
         for stale in d.glob(".results-*"):  # left by an attempt that died while storing
             shutil.rmtree(stale, ignore_errors=True)
         staging = d / f".results-{uuid.uuid4().hex}"
-        staging.mkdir()
+        try:
+            self._write_set(d, staging, arrays)
+        except FileNotFoundError:
+            if d.is_dir():
+                raise
+            raise CloudGone(cloud_id) from None  # deleted (renamed away) while we wrote
+
+    def _write_set(self, d: Path, staging: Path, arrays: Mapping[str, np.ndarray]) -> None:
+        staging.mkdir()  # not parents=True: a deleted cloud's directory stays deleted
         for name, arr in arrays.items():
             with open(staging / f"{name}.npy", "wb") as f:
                 # np.save keeps Fortran order when given an F-contiguous array

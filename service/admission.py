@@ -6,8 +6,18 @@
   ``Retry-After`` *before reading the body*.  The global count is RQ's queue
   plus its started registry (two O(1) reads); the per-client count is a set of
   job ids per client, pruned of ended jobs in the same Lua call that counts
-  it.  The check and the later ``track`` are two steps, so concurrent uploads
-  of one client can overshoot its bound by at most their number.
+  it.
+* **Uploads in flight**: before a byte of the body is read, one Lua call
+  takes a *reservation* (a token in a per-client and a global sorted set,
+  scored by its expiry) if the client has fewer than
+  ``MAX_UPLOADS_IN_FLIGHT_PER_CLIENT`` bodies in flight, the service fewer
+  than ``MAX_UPLOADS_IN_FLIGHT``, and active jobs *plus* reservations stay
+  within both job bounds; so N parallel uploads cannot all pass a bound that
+  only the first of them has counted.  On submit the reservation becomes the
+  job's slot (one MULTI: the job id joins the client's set, the token leaves);
+  every other exit (refusal, duplicate, error, client disconnect) releases it,
+  and a reservation of a killed API process expires after
+  ``UPLOAD_TIMEOUT_S`` + 60 s.
 * **Declared size**: a PLY or PCD header names its point count in the first
   bytes; above ``MAX_POINTS`` the upload is refused with 422 while streaming
   (the worker checks again, against the file size too, when it parses).
@@ -25,6 +35,7 @@ import hashlib
 import json
 import logging
 import re
+import secrets
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -36,7 +47,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from jobs import keys
 
-from .errors import InvalidInput, RequestTimedOut, TooManyJobs
+from .errors import InvalidInput, RequestTimedOut, TooManyJobs, TooManyUploads
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +64,47 @@ def dedup_key(client: str, sha256: str, params: dict[str, Any]) -> str:
     h = hashlib.sha256(json.dumps([client, sha256, params], sort_keys=True).encode()).hexdigest()
     return f"{PREFIX}:dedup:{h}"
 
+
+def client_inflight_key(client: str) -> str:
+    """Sorted set: reservation tokens of the client's uploads in flight, by expiry."""
+    return f"{PREFIX}:inflight:{hashlib.sha256(client.encode()).hexdigest()[:32]}"
+
+
+INFLIGHT_KEY = f"{PREFIX}:inflight"
+
+# KEYS: client job set, client reservations, all reservations, RQ queue list, RQ
+# started registry. ARGV: job hash prefix, now, expiry, token, then the bounds
+# (0: none): jobs per client, jobs in all, uploads per client, uploads in all.
+# Returns {0} when reserved, else {reason, count}: 1/2 uploads (client/all),
+# 3/4 jobs (client/all).
+_RESERVE = """
+local now = tonumber(ARGV[2])
+redis.call('ZREMRANGEBYSCORE', KEYS[2], '-inf', now)
+redis.call('ZREMRANGEBYSCORE', KEYS[3], '-inf', now)
+local ci = redis.call('ZCARD', KEYS[2])
+local gi = redis.call('ZCARD', KEYS[3])
+local per_client, all, up_client, up_all =
+  tonumber(ARGV[5]), tonumber(ARGV[6]), tonumber(ARGV[7]), tonumber(ARGV[8])
+if up_client > 0 and ci >= up_client then return {1, ci} end
+if up_all > 0 and gi >= up_all then return {2, gi} end
+if per_client > 0 then
+  local n = 0
+  for _, id in ipairs(redis.call('SMEMBERS', KEYS[1])) do
+    local s = redis.call('HGET', ARGV[1] .. id, 'status')
+    if s == 'queued' or s == 'running' then n = n + 1
+    else redis.call('SREM', KEYS[1], id) end
+  end
+  if n + ci >= per_client then return {3, n + ci} end
+end
+if all > 0 then
+  local n = redis.call('LLEN', KEYS[4]) + redis.call('ZCARD', KEYS[5]) + gi
+  if n >= all then return {4, n} end
+end
+redis.call('ZADD', KEYS[2], ARGV[3], ARGV[4])
+redis.call('ZADD', KEYS[3], ARGV[3], ARGV[4])
+redis.call('PEXPIRE', KEYS[2], math.ceil((tonumber(ARGV[3]) - now) * 1000))
+return {0}
+"""
 
 # KEYS[1] the client's job set; ARGV[1] the job hash prefix. Drops ended or
 # deleted jobs and returns how many remain.
@@ -78,14 +130,21 @@ class Admission:
         retry_after_s: int,
         dedup: bool,
         dedup_ttl_s: int,
+        max_uploads: int = 0,
+        max_uploads_per_client: int = 0,
+        reservation_ttl_s: float = 960.0,
     ) -> None:
         self.redis = redis
+        self.max_uploads = max_uploads
+        self.max_uploads_per_client = max_uploads_per_client
+        self.reservation_ttl_s = reservation_ttl_s
         self.max_active = max_active
         self.max_per_client = max_active_per_client
         self.retry_after_s = retry_after_s
         self.dedup = dedup
         self.dedup_ttl_s = dedup_ttl_s
         self._count = redis.register_script(_COUNT_ACTIVE)
+        self._reserve = redis.register_script(_RESERVE)
         self._queue_key = f"rq:queue:{queue_name}"
         self._started = StartedJobRegistry(queue_name, connection=redis)
 
@@ -105,6 +164,63 @@ class Admission:
             n = self.active()
             if n >= self.max_active:
                 raise TooManyJobs("global", n, self.max_active, self.retry_after_s)
+
+    # -- reservations: uploads in flight, counted atomically -------------------
+    def reserve(self, client: str) -> str:
+        """A reservation token for one upload, or TooManyUploads / TooManyJobs."""
+        token = secrets.token_hex(8)
+        now = time.time()
+        got = self._reserve(
+            keys=[
+                client_jobs_key(client),
+                client_inflight_key(client),
+                INFLIGHT_KEY,
+                self._queue_key,
+                self._started.key,
+            ],
+            args=[
+                keys.job(""),
+                now,
+                now + self.reservation_ttl_s,
+                token,
+                self.max_per_client,
+                self.max_active,
+                self.max_uploads_per_client,
+                self.max_uploads,
+            ],
+        )
+        reason = int(got[0])
+        if reason == 0:
+            return token
+        n = int(got[1])
+        if reason == 1:
+            raise TooManyUploads("client", n, self.max_uploads_per_client, self.retry_after_s)
+        if reason == 2:
+            raise TooManyUploads("global", n, self.max_uploads, self.retry_after_s)
+        if reason == 3:
+            raise TooManyJobs("client", n, self.max_per_client, self.retry_after_s)
+        raise TooManyJobs("global", n, self.max_active, self.retry_after_s)
+
+    def release(self, client: str, token: str) -> None:
+        """Give a reservation back (the upload ended without a new job)."""
+        with self.redis.pipeline() as p:
+            p.zrem(client_inflight_key(client), token)
+            p.zrem(INFLIGHT_KEY, token)
+            p.execute()
+
+    def convert(self, client: str, token: str, job_id: str) -> None:
+        """The reservation becomes the job's slot, in one step."""
+        k = client_jobs_key(client)
+        with self.redis.pipeline(transaction=True) as p:
+            p.sadd(k, job_id)
+            p.expire(k, 7 * 24 * 3600)
+            p.zrem(client_inflight_key(client), token)
+            p.zrem(INFLIGHT_KEY, token)
+            p.execute()
+
+    def in_flight(self, client: str | None = None) -> int:
+        key = INFLIGHT_KEY if client is None else client_inflight_key(client)
+        return int(self.redis.zcount(key, time.time(), "+inf"))
 
     def track(self, client: str, job_id: str) -> None:
         k = client_jobs_key(client)

@@ -17,6 +17,7 @@ from jobs.store import DirectoryStore
 from . import errors
 from .admission import Admission, BodyTimeoutMiddleware, capped_sniffer, sweep_stale_uploads
 from .auth import APIKeyMiddleware, load_ring
+from .limits import RequestLimitsMiddleware
 from .logging_config import LogContextMiddleware
 from .metrics import Metrics, MetricsMiddleware
 from .routes import ROUTERS
@@ -64,6 +65,9 @@ def create_app(settings: Settings, *, sniff: Sniffer | None = None) -> FastAPI:
             retry_after_s=settings.RETRY_AFTER_S,
             dedup=settings.DEDUP_UPLOADS,
             dedup_ttl_s=settings.IDEMPOTENCY_TTL_S,
+            max_uploads=settings.MAX_UPLOADS_IN_FLIGHT,
+            max_uploads_per_client=settings.MAX_UPLOADS_IN_FLIGHT_PER_CLIENT,
+            reservation_ttl_s=settings.UPLOAD_TIMEOUT_S + 60,
         ),
     )
 
@@ -85,6 +89,12 @@ def create_app(settings: Settings, *, sniff: Sniffer | None = None) -> FastAPI:
     errors.install(app)
     for r in ROUTERS:
         app.include_router(r)
+    app.add_middleware(
+        RequestLimitsMiddleware,
+        max_url=settings.MAX_URL_BYTES,
+        max_body=settings.MAX_JSON_BODY_BYTES,
+        max_depth=settings.MAX_JSON_DEPTH,
+    )
     app.add_middleware(
         BodyTimeoutMiddleware,
         idle_s=settings.BODY_IDLE_TIMEOUT_S,

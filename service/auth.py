@@ -45,10 +45,10 @@ OPEN_PATHS = frozenset({"/healthz", "/readyz", "/metrics", "/docs", "/redoc", "/
 # the viewer page holds no data (its requests carry the key from the URL fragment,
 # which a browser cannot put in a header when it opens a page): served without a
 # key, but then without looking the cloud up (no unauthenticated existence check)
-VIEW_PATH = re.compile(r"^/v1/clouds/[A-Za-z0-9_]{1,64}/view$")
+VIEW_PATH = re.compile(r"/v1/clouds/[A-Za-z0-9_]{1,64}/view")
 UNAUTHENTICATED_VIEW = "unauthenticated_view"
-_NAME = re.compile(r"^[A-Za-z0-9_.@-]{1,64}$")
-_HEX = re.compile(r"^[0-9a-f]{64}$")
+_NAME = re.compile(r"[A-Za-z0-9_.@-]{1,64}")
+_HEX = re.compile(r"[0-9a-f]{64}")
 #: keys longer than this are not ours; refused before hashing
 MAX_KEY_CHARS = 256
 
@@ -79,9 +79,9 @@ class KeyRing:
             name, digest = name.strip(), digest.strip().lower()
             # the error names the entry by position only: a pasted raw key must
             # not end up in a log
-            if not sep or not _NAME.match(name):
+            if not sep or not _NAME.fullmatch(name):
                 raise ValueError(f"API key entry {i + 1}: expected name:sha256hex")
-            if not _HEX.match(digest):
+            if not _HEX.fullmatch(digest):
                 raise ValueError(
                     f"API key entry {i + 1} ({name}): the hash must be 64 hex digits "
                     "(the SHA-256 of the key; see `python -m service.auth new`)"
@@ -134,7 +134,7 @@ class APIKeyMiddleware:
                 key = v.decode("latin-1")
                 break
         name = self.ring.identify(key)
-        if name is None and VIEW_PATH.match(scope["path"]):
+        if name is None and VIEW_PATH.fullmatch(scope["path"]):
             scope.setdefault("state", {})[UNAUTHENTICATED_VIEW] = True
             await self.app(scope, receive, send)
             return
@@ -182,7 +182,7 @@ def _new(name: str) -> tuple[str, str]:
 
 def main(argv: Iterable[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
-    if len(args) != 2 or args[0] != "new" or not _NAME.match(args[1]):
+    if len(args) != 2 or args[0] != "new" or not _NAME.fullmatch(args[1]):
         print("usage: python -m service.auth new <station-name>", file=sys.stderr)
         return 2
     key, entry = _new(args[1])

@@ -9,6 +9,8 @@
     ├── ResultNotReady            the cloud's job has not succeeded (carries job status)
     ├── JobAlreadyEnded           cancel of a job that ended (carries job status)
     ├── TooManyJobs               admission: too many active jobs (429, Retry-After)
+    ├── TooManyUploads            admission: too many upload bodies in flight (429)
+    ├── UriTooLong                path + query over MAX_URL_BYTES (414)
     ├── RequestTimedOut           a request body that stalled or dragged on (408)
     ├── IdempotencyInProgress     the first request with the key has not finished (409)
     └── NotImplementedYet         a feature of the contract this server does not have yet
@@ -94,6 +96,28 @@ class TooManyJobs(ServiceError):
         self.headers = {"Retry-After": str(retry_after_s)}
 
 
+class TooManyUploads(ServiceError):
+    def __init__(self, scope: str, in_flight: int, limit: int, retry_after_s: int) -> None:
+        who = "this client has" if scope == "client" else "the service has"
+        super().__init__(
+            f"Too many uploads in progress: {who} {in_flight} being received "
+            f"(limit {limit}). Retry later.",
+            limit_scope=scope,
+            uploads_in_flight=in_flight,
+            limit=limit,
+        )
+        self.headers = {"Retry-After": str(retry_after_s)}
+
+
+class UriTooLong(ServiceError):
+    def __init__(self, length: int, limit: int) -> None:
+        super().__init__(
+            f"The request's path and query are {length} bytes; at most {limit} are accepted.",
+            length=length,
+            limit_bytes=limit,
+        )
+
+
 class RequestTimedOut(ServiceError):
     pass
 
@@ -116,6 +140,8 @@ PROBLEMS: dict[type[Exception], tuple[int, str]] = {
     NotImplementedYet: (501, "not-implemented"),
     ResultUnavailable: (409, "result-unavailable"),
     TooManyJobs: (429, "too-many-jobs"),
+    TooManyUploads: (429, "too-many-uploads"),
+    UriTooLong: (414, "uri-too-long"),
     RequestTimedOut: (408, "request-timeout"),
     IdempotencyInProgress: (409, "idempotency-key-in-progress"),
     jobs_errors.NotFound: (404, "not-found"),
@@ -154,15 +180,22 @@ def _lookup(exc: Exception) -> tuple[int, str] | None:
     return None
 
 
-async def _layer_error(request: Request, exc: Exception) -> JSONResponse:
+def problem_response(exc: Exception) -> JSONResponse:
+    """The problem+json answer of an error of the table (for middleware, outside routing)."""
     found = _lookup(exc)
-    assert found is not None
+    assert found is not None, f"{type(exc).__name__} is not in PROBLEMS"
     status, slug = found
-    if status >= 500:
-        log.error("%s on %s %s: %s", type(exc).__name__, request.method, request.url.path, exc)
     ext = exc.extensions if isinstance(exc, ServiceError) else {}
     headers = getattr(exc, "headers", None)
     return problem(status, getattr(exc, "detail", str(exc)), slug=slug, headers=headers, **ext)
+
+
+async def _layer_error(request: Request, exc: Exception) -> JSONResponse:
+    found = _lookup(exc)
+    assert found is not None
+    if found[0] >= 500:
+        log.error("%s on %s %s: %s", type(exc).__name__, request.method, request.url.path, exc)
+    return problem_response(exc)
 
 
 async def _validation_error(request: Request, exc: Exception) -> JSONResponse:

@@ -106,6 +106,14 @@ class JsonFormatter(logging.Formatter):
         return json.dumps(out, default=str)
 
 
+_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f\u2028\u2029\u202a-\u202e\u2066-\u2069]")
+
+
+def escape_control(text: str) -> str:
+    """``text`` with control characters as escapes (``\\n``, ``\\x1b``, ``\\u202e``)."""
+    return _CONTROL.sub(lambda m: m.group(0).encode("unicode_escape").decode("ascii"), text)
+
+
 class TextFormatter(logging.Formatter):
     """``<time> <component>[pid] LEVEL message [job_id=.. cloud_id=..]``."""
 
@@ -115,6 +123,13 @@ class TextFormatter(logging.Formatter):
         )
 
     def format(self, record: logging.LogRecord) -> str:
+        # one record, one line: control characters of the message (a percent-encoded
+        # newline in a path, an escape sequence in a name) are written escaped, so no
+        # request can forge a log line or drive the terminal that reads the log
+        msg = record.getMessage()
+        safe = escape_control(msg)
+        if safe != msg:
+            record = logging.makeLogRecord({**record.__dict__, "msg": safe, "args": None})
         line = super().format(record)
         ids = " ".join(f"{k}={getattr(record, k)}" for k in ID_FIELDS if getattr(record, k, None))
         return f"{line} [{ids}]" if ids else line

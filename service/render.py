@@ -48,6 +48,13 @@ _TAB10 = np.array(
     dtype=np.float64,
 )
 MAX_SIDE = 2048
+#: the work of one render: points drawn x point_size^2 pixels written.  Over it,
+#: a deterministic subset (every k-th point) is drawn: at that density the
+#: splats overlap anyway, and the cost of a request stays bounded whatever the
+#: cloud's size and the asked point size (2M points at 16 px would be 512M splats)
+MAX_SPLATS = 8_000_000
+#: splats resolved at once; bounds the temporaries of the z-buffer to ~40 MB
+CHUNK_SPLATS = 1 << 20
 
 
 def colormap(values: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
@@ -99,6 +106,7 @@ def render(
     height: int = 480,
     point_size: int | None = None,
     background: tuple[int, int, int] = (255, 255, 255),
+    max_splats: int = MAX_SPLATS,
 ) -> np.ndarray:
     """An (height, width, 3) uint8 image of the cloud; see the module docstring.
 
@@ -119,28 +127,14 @@ def render(
     sx = width / 2 + q[:, 0] * scale
     sy = height / 2 - q[:, 1] * scale
     depth = q[:, 2]
-    if point_size is None:
-        # enough that a surface sampled at n points closes up at this size
-        point_size = int(np.clip(round(2.2 * min(width, height) / np.sqrt(n)), 1, 8))
+    point_size = effective_point_size(n, width, height, point_size)
     # shading: nearer is brighter (0.55..1)
     dspan = float(depth.max() - depth.min()) or 1.0
     shade = 0.55 + 0.45 * (depth - depth.min()) / dspan
     rgb = np.clip(colors * shade[:, None], 0, 255).astype(np.uint8)
 
-    ox, oy = np.meshgrid(np.arange(point_size), np.arange(point_size))
-    off = point_size // 2
-    px = (np.floor(sx)[:, None] + (ox.ravel() - off)[None, :]).astype(np.int64).ravel()
-    py = (np.floor(sy)[:, None] + (oy.ravel() - off)[None, :]).astype(np.int64).ravel()
-    owner = np.repeat(np.arange(n), point_size * point_size)
-    ok = (px >= 0) & (px < width) & (py >= 0) & (py < height)
-    flat = py[ok] * width + px[ok]
-    owner = owner[ok]
-    # z-buffer: per pixel, the sample nearest the viewer (largest depth)
-    order = np.lexsort((-depth[owner], flat))
-    flat, owner = flat[order], owner[order]
-    first = np.ones(flat.shape[0], dtype=bool)
-    first[1:] = flat[1:] != flat[:-1]
-    img.reshape(-1, 3)[flat[first]] = rgb[owner[first]]
+    drawn = splat_subset(n, point_size, max_splats)
+    _splat(img, sx, sy, depth, rgb, drawn, point_size)
 
     if markers is not None and len(markers):
         m = np.asarray(markers, dtype=np.int64)
@@ -149,6 +143,62 @@ def render(
             _ring(img, cx, cy, r_out, (0, 0, 0), width=3.0)
             _ring(img, cx, cy, r_out, (255, 40, 40), width=1.6)
     return img
+
+
+def effective_point_size(n: int, width: int, height: int, point_size: int | None) -> int:
+    """``point_size``, or by default enough that a surface sampled at n points
+    closes up at this image size."""
+    if point_size is not None:
+        return point_size
+    return int(np.clip(round(2.2 * min(width, height) / np.sqrt(max(n, 1))), 1, 8))
+
+
+def splat_subset(n: int, point_size: int, max_splats: int = MAX_SPLATS) -> np.ndarray:
+    """Indices of the points a render draws: all, or every k-th so that at most
+    ``max_splats`` pixels are written (deterministic: the same cloud gives the
+    same picture)."""
+    step = max(1, -(-n * point_size * point_size // max(max_splats, 1)))
+    return np.arange(0, n, step)
+
+
+def _splat(
+    img: np.ndarray,
+    sx: np.ndarray,
+    sy: np.ndarray,
+    depth: np.ndarray,
+    rgb: np.ndarray,
+    drawn: np.ndarray,
+    point_size: int,
+) -> None:
+    """Squares of ``point_size`` px with a z-buffer (nearest wins; on equal depth the
+    lower index), in chunks of ``CHUNK_SPLATS`` so that no array is n x s^2."""
+    height, width = img.shape[:2]
+    zbuf = np.full(height * width, -np.inf)
+    owner = np.full(height * width, -1, dtype=np.int64)
+    s2 = point_size * point_size
+    ox, oy = np.meshgrid(np.arange(point_size), np.arange(point_size))
+    off = point_size // 2
+    dx, dy = (ox.ravel() - off)[None, :], (oy.ravel() - off)[None, :]
+    per_chunk = max(1, CHUNK_SPLATS // s2)
+    for c0 in range(0, drawn.shape[0], per_chunk):
+        idx = drawn[c0 : c0 + per_chunk]
+        px = (np.floor(sx[idx])[:, None] + dx).astype(np.int64).ravel()
+        py = (np.floor(sy[idx])[:, None] + dy).astype(np.int64).ravel()
+        who = np.repeat(idx, s2)
+        ok = (px >= 0) & (px < width) & (py >= 0) & (py < height)
+        flat, who = py[ok] * width + px[ok], who[ok]
+        # per pixel of this chunk: the nearest sample (lexsort is stable: lower index first)
+        order = np.lexsort((-depth[who], flat))
+        flat, who = flat[order], who[order]
+        first = np.ones(flat.shape[0], dtype=bool)
+        first[1:] = flat[1:] != flat[:-1]
+        flat, who = flat[first], who[first]
+        # against earlier chunks (lower indices): strictly nearer wins
+        nearer = depth[who] > zbuf[flat]
+        zbuf[flat[nearer]] = depth[who[nearer]]
+        owner[flat[nearer]] = who[nearer]
+    hit = owner >= 0
+    img.reshape(-1, 3)[hit] = rgb[owner[hit]]
 
 
 def _ring(

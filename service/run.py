@@ -47,15 +47,14 @@ class Child:
 
 
 def api_command(host: str, port: int, log_level: str = "warning") -> list[str]:
-    """The command line of one API process (uvicorn over ``app_from_env``).
+    """The command line of one API process (uvicorn over ``app_from_env``, with the
+    bounded HTTP protocol of ``service.serve``).
 
     ``make run``, the benches and the restart tests all start the API this way."""
     return [
         sys.executable,
         "-m",
-        "uvicorn",
-        "--factory",
-        "service.app:app_from_env",
+        "service.serve",
         "--host",
         host,
         "--port",

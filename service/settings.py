@@ -16,6 +16,30 @@ class Settings(CommonSettings):
         default=512 * 2**20, ge=1024, description="Largest upload (413 above)."
     )
     MAX_POINTS: int = Field(default=2_000_000, ge=30, description="Cap on points kept per cloud.")
+    # -- bounds of one request (issue 13; see service/limits.py)
+    MAX_JSON_BODY_BYTES: int = Field(
+        default=64 * 1024, ge=1024, description="Largest JSON request body (413 above)."
+    )
+    MAX_JSON_DEPTH: int = Field(
+        default=32, ge=2, le=1000, description="Deepest nesting of a JSON body or field (422)."
+    )
+    MAX_URL_BYTES: int = Field(
+        default=8 * 1024, ge=256, description="Longest path + query string (414 above)."
+    )
+    MAX_SIGNATURE_COLUMNS: int = Field(
+        default=256, ge=1, description="Most scales one signature request selects (422 above)."
+    )
+    RENDER_MAX_SPLATS: int = Field(
+        default=8_000_000,
+        ge=10_000,
+        description="Work of one render.png (points x point_size^2); above: every k-th point.",
+    )
+    MAX_UPLOADS_IN_FLIGHT: int = Field(
+        default=64, ge=0, description="Upload bodies received at once, in all (429; 0: none)."
+    )
+    MAX_UPLOADS_IN_FLIGHT_PER_CLIENT: int = Field(
+        default=8, ge=0, description="Upload bodies received at once per client (429; 0: none)."
+    )
     JOB_TIMEOUT_S: int = Field(default=3600, ge=10, description="Hard time limit of one analysis.")
     JOB_RETRIES: int = Field(
         default=2,

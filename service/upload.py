@@ -8,6 +8,13 @@ first bytes decide the format (415 at once if we cannot read it), and the size
 limit is enforced while counting (413 at once), so a bad upload costs neither
 memory nor a full transfer.  The SHA-256 of the file is computed on the way,
 for Idempotency-Key checks.
+
+Everything besides the file is bounded too: at most ``MAX_PARTS`` parts, of
+which only the text fields in ``TEXT_FIELDS`` are kept (others are counted
+and dropped), each at most ``MAX_FIELD_BYTES``; at most ``MAX_PART_HEADERS``
+headers of ``MAX_PART_HEADER_BYTES`` in all per part.  The file is fsynced
+(off the event loop) before the upload is answered, so a 202 never points at
+a file a power loss could truncate.
 """
 
 from __future__ import annotations
@@ -20,9 +27,15 @@ from pathlib import Path
 from typing import BinaryIO
 
 from python_multipart.multipart import MultipartParser, parse_options_header
+from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 
 from .errors import InvalidInput, PayloadTooLarge, UnsupportedMediaType
+
+#: formats read as text lines (hks.io.TEXT_FORMATS): their rows are counted as they arrive
+TEXT_FORMATS = frozenset({"xyz", "pts", "csv", "txt"})
+#: lines of a text file that may be no point: a header row, count lines of PTS blocks
+TEXT_SLACK_LINES = 1000
 
 #: bytes the format sniffer sees (a PLY/PCD header line, or the first text rows)
 SNIFF_BYTES = 16 * 1024
@@ -31,6 +44,12 @@ MAX_FIELD_BYTES = 64 * 1024
 #: multipart framing and the text fields, on top of the file itself
 ENVELOPE_BYTES = 256 * 1024
 FILE_FIELD = "file"
+#: the text fields an upload may carry (others are dropped unread)
+TEXT_FIELDS = frozenset({"name", "params", "labels"})
+#: parts of one multipart body: the file, the text fields and a little slack
+MAX_PARTS = 8
+MAX_PART_HEADERS = 16
+MAX_PART_HEADER_BYTES = 8 * 1024
 
 Sniffer = Callable[[bytes, "str | None"], str]
 
@@ -51,13 +70,21 @@ class ReceivedUpload:
 class _Receiver:
     """Callbacks of the streaming parser; raises ServiceErrors from inside them."""
 
-    def __init__(self, dest: Path, max_bytes: int, sniff: Sniffer) -> None:
+    def __init__(
+        self, dest: Path, max_bytes: int, sniff: Sniffer, max_rows: int | None = None
+    ) -> None:
         self.dest = dest
         self.max_bytes = max_bytes
+        self.max_rows = max_rows
+        # text rows so far: line ends, less lines that start a comment or are empty
+        self.rows = 0
+        self._last = b"\n"  # the byte before the current chunk
         self.sniff = sniff
         self.fields: dict[str, str] = {}
         self.file: BinaryIO | None = None
+        self.in_file = False  # inside the file part (begun, not ended)
         self.got_file = False
+        self.parts = 0
         self.filename: str | None = None
         self.format: str | None = None
         self.size = 0
@@ -69,18 +96,38 @@ class _Receiver:
         self._part: str | None = None  # field name of the current part
         self._is_file = False
         self._text = bytearray()
+        self._header_bytes = 0
 
     # -- parser callbacks ---------------------------------------------------
     def on_part_begin(self) -> None:
+        self.parts += 1
+        if self.parts > MAX_PARTS:
+            raise InvalidInput(
+                f"The multipart body has more than {MAX_PARTS} parts; an upload has a "
+                f"'file' part and the text fields {', '.join(sorted(TEXT_FIELDS))}.",
+                max_parts=MAX_PARTS,
+            )
         self._headers, self._part, self._is_file, self._text = {}, None, False, bytearray()
+        self._header_bytes = 0
+
+    def _count_header(self, n: int) -> None:
+        self._header_bytes += n
+        if self._header_bytes > MAX_PART_HEADER_BYTES:
+            raise InvalidInput(
+                f"A multipart part has over {MAX_PART_HEADER_BYTES} bytes of headers."
+            )
 
     def on_header_field(self, data: bytes, start: int, end: int) -> None:
+        self._count_header(end - start)
         self._hname += data[start:end]
 
     def on_header_value(self, data: bytes, start: int, end: int) -> None:
+        self._count_header(end - start)
         self._hvalue += data[start:end]
 
     def on_header_end(self) -> None:
+        if len(self._headers) >= MAX_PART_HEADERS:
+            raise InvalidInput(f"A multipart part has over {MAX_PART_HEADERS} headers.")
         self._headers[bytes(self._hname).lower()] = bytes(self._hvalue)
         self._hname, self._hvalue = bytearray(), bytearray()
 
@@ -91,7 +138,7 @@ class _Receiver:
         if name == FILE_FIELD:
             if self.got_file:
                 raise InvalidInput("Send exactly one 'file' part.")
-            self.got_file = self._is_file = True
+            self.got_file = self._is_file = self.in_file = True
             raw = opts.get(b"filename")
             self.filename = os.path.basename(raw.decode("utf-8", "replace")) if raw else None
             self.file = open(self.dest, "wb")  # noqa: SIM115 (closed in on_part_end / close)
@@ -99,9 +146,10 @@ class _Receiver:
     def on_part_data(self, data: bytes, start: int, end: int) -> None:
         chunk = data[start:end]
         if not self._is_file:
-            self._text += chunk
-            if len(self._text) > MAX_FIELD_BYTES:
+            if len(self._text) + len(chunk) > MAX_FIELD_BYTES:
                 raise InvalidInput(f"Form field {self._part!r} is over {MAX_FIELD_BYTES} bytes.")
+            if self._part in TEXT_FIELDS:
+                self._text += chunk
             return
         self.size += len(chunk)
         if self.size > self.max_bytes:
@@ -110,6 +158,8 @@ class _Receiver:
             self._head += chunk
             if len(self._head) >= SNIFF_BYTES:
                 self._decide_format()
+        if self.max_rows is not None:
+            self._count_rows(chunk)
         self.hash.update(chunk)
         assert self.file is not None
         self.file.write(chunk)
@@ -120,14 +170,30 @@ class _Receiver:
                 raise InvalidInput("The uploaded file is empty.")
             if self.format is None:
                 self._decide_format()
-            assert self.file is not None
-            self.file.close()
-            self.file = None
-        elif self._part:
+            self.in_file = False  # closed (after an fsync) by receive_upload
+        elif self._part in TEXT_FIELDS:
             try:
                 self.fields[self._part] = self._text.decode("utf-8")
             except UnicodeDecodeError:
                 raise InvalidInput(f"Form field {self._part!r} is not UTF-8 text.") from None
+
+    def _count_rows(self, chunk: bytes) -> None:
+        """Count text rows while the file streams (memchr-speed ``bytes.count``), and
+        refuse a text file with more lines than ``max_rows`` points (+ slack) at once,
+        rather than after the worker has parsed all of it."""
+        # a line start just before this chunk: the last byte (last two for "\r\n")
+        seam1, seam2 = self._last[-1:] + chunk, self._last + chunk
+        self.rows += (
+            chunk.count(b"\n") - seam1.count(b"\n#") - seam1.count(b"\n\n") - seam2.count(b"\n\r\n")
+        )
+        self._last = (self._last + chunk)[-2:]
+        assert self.max_rows is not None
+        if self.format in TEXT_FORMATS and self.rows > self.max_rows + TEXT_SLACK_LINES:
+            raise InvalidInput(
+                f"The file has more than {self.rows} point lines; this server accepts at "
+                f"most {self.max_rows} points.",
+                max_points=self.max_rows,
+            )
 
     # -----------------------------------------------------------------------
     def _decide_format(self) -> None:
@@ -139,9 +205,16 @@ class _Receiver:
             self.file.close()
             self.file = None
 
+    def sync_and_close(self) -> None:
+        """Flush the file to the disk (blocking: run it in a thread), then close it."""
+        if self.file is not None:
+            self.file.flush()
+            os.fsync(self.file.fileno())
+            self.close()
+
 
 async def receive_upload(
-    request: Request, dest: Path, *, max_bytes: int, sniff: Sniffer
+    request: Request, dest: Path, *, max_bytes: int, sniff: Sniffer, max_rows: int | None = None
 ) -> ReceivedUpload:
     """Parse the multipart body of ``request``, writing its ``file`` part to ``dest``."""
     ctype, opts = parse_options_header(request.headers.get("content-type"))
@@ -151,7 +224,7 @@ async def receive_upload(
     if declared and declared.isdigit() and int(declared) > max_bytes + ENVELOPE_BYTES:
         raise PayloadTooLarge(max_bytes)  # refused before reading a byte of it
 
-    rx = _Receiver(dest, max_bytes, sniff)
+    rx = _Receiver(dest, max_bytes, sniff, max_rows)
     parser = MultipartParser(
         opts[b"boundary"],
         {
@@ -176,8 +249,9 @@ async def receive_upload(
         parser.finalize()
         if not rx.got_file:
             raise InvalidInput("The multipart body has no 'file' part.")
-        if rx.file is not None:
+        if rx.in_file:
             raise InvalidInput("The multipart body ended inside the 'file' part.")
+        await run_in_threadpool(rx.sync_and_close)
     except BaseException:
         rx.close()
         dest.unlink(missing_ok=True)

@@ -31,6 +31,7 @@ from api_schemas.jobs import JobStatus
 from hks.errors import HKSError
 from hks.pipeline import AnalysisResult, analyze_file
 from jobs import telemetry
+from jobs.errors import CloudGone
 from jobs.library import publish_descriptor
 from jobs.records import Records, now_iso
 from jobs.store import Artifact, ArtifactStore
@@ -113,7 +114,12 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
         arrays.update(analysis.arrays)
         t2 = time.perf_counter()
         progress("storing", _STORING_AT)
-        ctx.store.write_results(cloud_id, arrays)
+        try:
+            ctx.store.write_results(cloud_id, arrays)
+        except CloudGone:
+            # deleted while we computed or stored: the store wrote nothing back
+            log.info("cloud %s was deleted while its results were stored: discarded", cloud_id)
+            return "discarded"
         # where the job's time went, beside the pipeline's own stage timings
         timings = {
             "pipeline_s": t1 - t0,

@@ -68,6 +68,7 @@ from jobs.store import Artifact, ArtifactStore
 from worker.features import feature_set_from_record
 
 from ..errors import InvalidInput, ResultUnavailable, responses
+from ..limits import MAX_FIELD_DEPTH, check_json_depth, check_text
 from ..state import AppState, State
 from ..views import get_cloud, ready_cloud
 from .results import nearest_scales, resolve_scale
@@ -112,6 +113,7 @@ def parse_labels(raw: str | None) -> list[str] | None:
     """The ``labels`` form field of an upload: a JSON list of strings (422 otherwise)."""
     if raw is None or raw == "":
         return None
+    check_json_depth(raw, MAX_FIELD_DEPTH, "labels")  # json.loads would recurse
     try:
         value = json.loads(raw)
     except ValueError:
@@ -127,6 +129,7 @@ def clean_labels(labels: list[str]) -> list[str]:
         s = lab.strip()
         if not s or len(s) > MAX_LABEL_LENGTH:
             raise InvalidInput(f"Each label must have 1 to {MAX_LABEL_LENGTH} characters.")
+        check_text(s, "A label")
         if s not in out:
             out.append(s)
     if len(out) > MAX_LABELS:

@@ -21,6 +21,7 @@ from jobs.records import CloudRecord, now_iso
 
 from ..auth import client_id
 from ..errors import IdempotencyInProgress, InvalidInput, responses
+from ..limits import MAX_FIELD_DEPTH, check_json_depth, check_text, strip_control
 from ..state import AppState, State
 from ..upload import ReceivedUpload, receive_upload
 from ..views import cloud_view, get_cloud, summary_view
@@ -65,6 +66,8 @@ _UPLOAD_BODY: dict[str, Any] = {
 
 
 def _params(raw: str | None, max_points: int) -> AnalysisParams:
+    if raw:
+        check_json_depth(raw, MAX_FIELD_DEPTH, "params")
     try:
         p = AnalysisParams() if raw in (None, "") else AnalysisParams.model_validate_json(raw)
     except ValidationError as e:
@@ -151,10 +154,28 @@ def _submit(
 
 
 def _admitted(
-    state: AppState, client: str, sha256: str, wire: dict[str, Any], created: CloudCreated
+    state: AppState,
+    client: str,
+    token: str,
+    sha256: str,
+    work: dict[str, Any],
+    created: CloudCreated,
 ) -> None:
-    state.admission.track(client, created.job_id)
-    state.admission.remember(client, sha256, wire, created.cloud_id)
+    state.admission.convert(client, token, created.job_id)
+    state.admission.remember(client, sha256, work, created.cloud_id)
+
+
+def _upload_name(fields: dict[str, str], filename: str | None) -> str | None:
+    """The cloud's name: the ``name`` field (422 with control characters), else the
+    file's base name with its control characters replaced (it was not typed as a name)."""
+    name = fields.get("name")
+    if name:
+        check_text(name, "name")
+    else:
+        name = strip_control(filename) if filename else None
+    if name is not None and len(name) > MAX_NAME:
+        raise InvalidInput(f"name is longer than {MAX_NAME} characters.")
+    return name
 
 
 @router.post(
@@ -172,45 +193,60 @@ async def upload_cloud(
         str | None, Header(alias="Idempotency-Key", max_length=MAX_IDEMPOTENCY_KEY)
     ] = None,
 ) -> JSONResponse:
-    """Multipart ``file`` (+ ``name``, ``params`` as JSON).  The same Idempotency-Key
-    with the same file answers the first request's ids instead of queueing again."""
+    """Multipart ``file`` (+ ``name``, ``params`` as JSON, ``labels``).  The same
+    Idempotency-Key with the same file answers the first request's ids instead of
+    queueing again; without one, the same file, params, name and labels from the
+    same client answer the existing cloud (``Deduplicated: true``)."""
     client = client_id(request.scope)
-    # refused before a byte of the body is read (429 + Retry-After)
-    await run_in_threadpool(state.admission.admit, client)
-    up = await receive_upload(
-        request,
-        state.store.new_upload_path(),
-        max_bytes=state.settings.MAX_UPLOAD_BYTES,
-        sniff=request.app.state.sniff,
-    )
+    # refused before a byte of the body is read (429 + Retry-After); the
+    # reservation counts this upload against every bound until it is a job
+    token = await run_in_threadpool(state.admission.reserve, client)
+    converted = False
     try:
-        params = _params(up.fields.get("params"), state.settings.MAX_POINTS)
-        name = up.fields.get("name") or up.filename
-        if name is not None and len(name) > MAX_NAME:
-            raise InvalidInput(f"name is longer than {MAX_NAME} characters.")
-        labels = parse_labels(up.fields.get("labels"))
-        wire = params.model_dump(mode="json")
-        # with an Idempotency-Key the client says itself which requests are one
-        dup = (
-            None
-            if idempotency_key is not None
-            else await run_in_threadpool(state.admission.find_duplicate, client, up.sha256, wire)
+        up = await receive_upload(
+            request,
+            state.store.new_upload_path(),
+            max_bytes=state.settings.MAX_UPLOAD_BYTES,
+            sniff=request.app.state.sniff,
+            max_rows=state.settings.MAX_POINTS,
         )
-        if dup is not None:  # the same work is already queued, running or done
+        try:
+            params = _params(up.fields.get("params"), state.settings.MAX_POINTS)
+            name = _upload_name(up.fields, up.filename)
+            labels = parse_labels(up.fields.get("labels"))
+            wire = params.model_dump(mode="json")
+            # the same work: same file and params, and the same name and labels (a
+            # re-upload under another name is a new cloud, not the old one renamed)
+            work = {"params": wire, "name": name, "labels": labels or []}
+            # with an Idempotency-Key the client says itself which requests are one
+            dup = (
+                None
+                if idempotency_key is not None
+                else await run_in_threadpool(
+                    state.admission.find_duplicate, client, up.sha256, work
+                )
+            )
+            if dup is not None:  # the same work is already queued, running or done
+                up.discard()
+                headers = {"Location": f"/v1/jobs/{dup[1]}", "Deduplicated": "true"}
+                body = CloudCreated(cloud_id=dup[0], job_id=dup[1], status=JobStatus(dup[2]))
+                return JSONResponse(body.model_dump(mode="json"), status_code=202, headers=headers)
+            created, replayed = await run_in_threadpool(
+                _submit, state, up, params, name, idempotency_key
+            )
+            if labels and not replayed:
+                await run_in_threadpool(library.set_labels, state.redis, created.cloud_id, labels)
+            if not replayed:
+                await run_in_threadpool(_admitted, state, client, token, up.sha256, work, created)
+                converted = True
+        except BaseException:
             up.discard()
-            headers = {"Location": f"/v1/jobs/{dup[1]}", "Deduplicated": "true"}
-            body = CloudCreated(cloud_id=dup[0], job_id=dup[1], status=JobStatus(dup[2]))
-            return JSONResponse(body.model_dump(mode="json"), status_code=202, headers=headers)
-        created, replayed = await run_in_threadpool(
-            _submit, state, up, params, name, idempotency_key
-        )
-        if labels and not replayed:
-            await run_in_threadpool(library.set_labels, state.redis, created.cloud_id, labels)
-        if not replayed:
-            await run_in_threadpool(_admitted, state, client, up.sha256, wire, created)
-    except BaseException:
-        up.discard()
-        raise
+            raise
+    finally:
+        if not converted:  # refused, duplicate, replayed, failed or disconnected
+            # synchronous (two ZREMs, sub-millisecond): an await here could itself be
+            # cancelled when the client went away, and leak the reservation until it expires
+            state.admission.release(client, token)
     headers = {"Location": f"/v1/jobs/{created.job_id}"}
     if replayed:
         headers["Idempotent-Replayed"] = "true"

@@ -12,7 +12,7 @@ from api_schemas.results import MaximaKind
 from jobs.store import Artifact
 
 from ..errors import responses
-from ..render import MAX_SIDE, encode_png, render
+from ..render import MAX_SIDE, effective_point_size, encode_png, render, splat_subset
 from ..state import State
 from ..views import ready_cloud
 from .maxima import PROVIDERS
@@ -44,7 +44,9 @@ def get_render(
     """A PNG of the cleaned points (orthographic, z up) coloured by HKS (viridis,
     1st..99th percentile of that scale), with the largest one-ring maxima ringed.
 
-    The view is fixed (azimuth 35, elevation 25) unless given.
+    The view is fixed (azimuth 35, elevation 25) unless given.  The work of one
+    picture is bounded: over ``RENDER_MAX_SPLATS`` (points x point_size^2) every k-th
+    point is drawn (``X-HKS-Points-Drawn`` says how many).
     """
     ready_cloud(state, cloud_id)
     times = state.store.open_array(cloud_id, Artifact.TIMES)
@@ -63,9 +65,17 @@ def get_render(
         width=width,
         height=height,
         point_size=point_size,
+        max_splats=state.settings.RENDER_MAX_SPLATS,
     )
+    size = effective_point_size(pts.shape[0], width, height, point_size)
     return Response(
         encode_png(img),
         media_type=PNG,
-        headers={"X-HKS-Scale": str(scale), "X-HKS-Time": repr(float(times[scale]))},
+        headers={
+            "X-HKS-Scale": str(scale),
+            "X-HKS-Time": repr(float(times[scale])),
+            "X-HKS-Points-Drawn": str(
+                len(splat_subset(pts.shape[0], size, state.settings.RENDER_MAX_SPLATS))
+            ),
+        },
     )

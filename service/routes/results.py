@@ -64,20 +64,42 @@ def resolve_scale(times: np.ndarray, scale: int | None, t: float | None, *, defa
     return scale
 
 
-def select_scales(times: np.ndarray, scales: str | None, t: str | None) -> list[int]:
+def select_scales(
+    times: np.ndarray, scales: str | None, t: str | None, *, max_columns: int | None = None
+) -> list[int]:
+    """The columns a query selects: distinct, in the order given, at most ``max_columns``
+    (each column is n values of output: repeating one would multiply the answer)."""
     if scales is not None and t is not None:
         raise InvalidInput("Give ?scales= or ?times=, not both.")
+    what = "scales" if scales is not None else "times"
+    raw = scales if scales is not None else t
+    if raw is not None and max_columns is not None and raw.count(",") >= max_columns:
+        raise InvalidInput(
+            f"{what} selects more than {max_columns} columns (at most {max_columns}).",
+            max_columns=max_columns,
+        )
     if scales is not None:
         sel = _ints(scales, "scales")
         bad = [s for s in sel if not 0 <= s < len(times)]
         if bad:
-            raise InvalidInput(f"scales {bad} out of range 0..{len(times) - 1}.")
+            raise InvalidInput(f"scales {bad[:10]} out of range 0..{len(times) - 1}.")
     elif t is not None:
         sel = nearest_scales(times, _floats(t, "times"))
     else:
         sel = list(range(len(times)))
     if not sel:
         raise InvalidInput("The selection is empty.")
+    if len(set(sel)) != len(sel):
+        seen: set[int] = set()
+        dups = sorted({c for c in sel if c in seen or seen.add(c)})  # type: ignore[func-returns-value]
+        raise InvalidInput(
+            f"{what} selects scale{'s' if len(dups) > 1 else ''} {dups[:10]} more than once"
+            + (" (several times are nearest the same stored scale)" if what == "times" else "")
+            + "; ask for each column once.",
+            duplicate_scales=dups[:10],
+        )
+    if raw is not None and max_columns is not None and len(sel) > max_columns:
+        raise InvalidInput(f"{what} selects {len(sel)} columns; at most {max_columns}.")
     return sel
 
 
@@ -145,7 +167,7 @@ def get_signature(
     """
     ready_cloud(state, cloud_id)
     all_times = state.store.open_array(cloud_id, Artifact.TIMES)
-    cols = select_scales(all_times, scales, times)
+    cols = select_scales(all_times, scales, times, max_columns=state.settings.MAX_SIGNATURE_COLUMNS)
     by_input = points == "input"
     if format == Format.NPY and scales is None and times is None and not by_input:
         return FileResponse(state.store.array_path(cloud_id, Artifact.SIGNATURE), media_type=NPY)
