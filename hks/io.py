@@ -1044,6 +1044,15 @@ _NUMBER = re.compile(
 
 
 def _read_text(src: _Source, fmt: str, max_points: int | None, warn: list[str]) -> np.ndarray:
+    if max_points is not None:
+        # before reading the file whole: far over the limit is refused from its lines
+        n = _count_rows_of(src)
+        if n > max_points + TEXT_SLACK_LINES:
+            raise InvalidCloudError(
+                f"the file has {n} points; the limit is {max_points}",
+                n_points=n,
+                max_points=max_points,
+            )
     data = src.read_at(0)
     if _is_binary(data[:_HEAD_BYTES]):
         raise UnsupportedFormatError(
@@ -1104,7 +1113,7 @@ def _read_text(src: _Source, fmt: str, max_points: int | None, warn: list[str]) 
     if max_points is not None and pts.shape[0] > max_points:
         # the parse stopped one row past the limit; the count is of the file's lines
         # that are neither blank nor comments (memchr-fast, nothing allocated per row)
-        n = max(_count_rows(data), max_points + 1)
+        n = max(_count_rows_of(src), max_points + 1)
         raise InvalidCloudError(
             f"the file has {n} points; the limit is {max_points}",
             n_points=n,
@@ -1115,11 +1124,48 @@ def _read_text(src: _Source, fmt: str, max_points: int | None, warn: list[str]) 
     return pts
 
 
-def _count_rows(data: bytes) -> int:
-    """Lines of a text file less the blank ones and those starting with ``#``."""
-    seam = b"\n" + data
-    ends = data.count(b"\n") + (0 if data.endswith(b"\n") else 1)
-    return ends - seam.count(b"\n#") - seam.count(b"\n\n") - seam.count(b"\n\r\n")
+class TextRowCounter:
+    """Rows of a text file fed in chunks: line ends, less the blank lines and those
+    that start with ``#`` (memchr-fast ``bytes.count``; nothing allocated per row).
+
+    An upper bound on the points a text file holds, give or take a header row, PTS
+    count lines and indented comments; the API counts an upload with it while the
+    file streams, and the reader before it parses (see ``TEXT_SLACK_LINES``)."""
+
+    def __init__(self) -> None:
+        self.rows = 0
+        self._last = b"\n"  # the bytes before the next chunk (a file starts a line)
+        self._open_line = False
+
+    def feed(self, chunk: bytes) -> int:
+        if not chunk:
+            return self.rows
+        # a line start just before this chunk: the last byte (last two for "\r\n")
+        seam1, seam2 = self._last[-1:] + chunk, self._last + chunk
+        self.rows += (
+            chunk.count(b"\n") - seam1.count(b"\n#") - seam1.count(b"\n\n") - seam2.count(b"\n\r\n")
+        )
+        self._last = seam2[-2:]
+        self._open_line = not chunk.endswith(b"\n")
+        return self.rows
+
+    @property
+    def total(self) -> int:
+        """Rows, the last one counted even without its line end."""
+        return self.rows + (1 if self._open_line and self._last[-1:] not in b"\r\n" else 0)
+
+
+#: lines of a text file that may be no point (a header row, PTS count lines, ...):
+#: a file is refused from its line count only this far over the limit
+TEXT_SLACK_LINES = 1000
+
+
+def _count_rows_of(src: _Source) -> int:
+    counter = TextRowCounter()
+    src.f.seek(0)
+    while chunk := src.f.read(1 << 20):
+        counter.feed(chunk)
+    return counter.total
 
 
 def _loadtxt(

@@ -86,9 +86,7 @@ def decompress(data: bytes | np.ndarray, expected_size: int) -> np.ndarray:
     if got < 0:
         raise LZFError(_MESSAGES[got])
     if got != expected_size:
-        raise LZFError(
-            f"the data decompresses to {got} bytes, the header declares {expected_size}"
-        )
+        raise LZFError(f"the data decompresses to {got} bytes, the header declares {expected_size}")
     return dst
 
 

@@ -30,12 +30,9 @@ from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 
-from .errors import InvalidInput, PayloadTooLarge, UnsupportedMediaType
+from hks.io import TEXT_FORMATS, TEXT_SLACK_LINES, TextRowCounter
 
-#: formats read as text lines (hks.io.TEXT_FORMATS): their rows are counted as they arrive
-TEXT_FORMATS = frozenset({"xyz", "pts", "csv", "txt"})
-#: lines of a text file that may be no point: a header row, count lines of PTS blocks
-TEXT_SLACK_LINES = 1000
+from .errors import InvalidInput, PayloadTooLarge, UnsupportedMediaType
 
 #: bytes the format sniffer sees (a PLY/PCD header line, or the first text rows)
 SNIFF_BYTES = 16 * 1024
@@ -76,9 +73,7 @@ class _Receiver:
         self.dest = dest
         self.max_bytes = max_bytes
         self.max_rows = max_rows
-        # text rows so far: line ends, less lines that start a comment or are empty
-        self.rows = 0
-        self._last = b"\n"  # the byte before the current chunk
+        self.rows = TextRowCounter()
         self.sniff = sniff
         self.fields: dict[str, str] = {}
         self.file: BinaryIO | None = None
@@ -181,16 +176,11 @@ class _Receiver:
         """Count text rows while the file streams (memchr-speed ``bytes.count``), and
         refuse a text file with more lines than ``max_rows`` points (+ slack) at once,
         rather than after the worker has parsed all of it."""
-        # a line start just before this chunk: the last byte (last two for "\r\n")
-        seam1, seam2 = self._last[-1:] + chunk, self._last + chunk
-        self.rows += (
-            chunk.count(b"\n") - seam1.count(b"\n#") - seam1.count(b"\n\n") - seam2.count(b"\n\r\n")
-        )
-        self._last = (self._last + chunk)[-2:]
+        rows = self.rows.feed(chunk)
         assert self.max_rows is not None
-        if self.format in TEXT_FORMATS and self.rows > self.max_rows + TEXT_SLACK_LINES:
+        if self.format in TEXT_FORMATS and rows > self.max_rows + TEXT_SLACK_LINES:
             raise InvalidInput(
-                f"The file has more than {self.rows} point lines; this server accepts at "
+                f"The file has over {rows} point lines; this server accepts at "
                 f"most {self.max_rows} points.",
                 max_points=self.max_rows,
             )

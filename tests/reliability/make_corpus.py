@@ -47,9 +47,14 @@ class Case:
     params: str | None = field(default_factory=lambda: json.dumps(FAST))
     #: the job's error code when ``expect == "failed"`` (None: any non-internal code)
     code: str | None = None
-    #: extra: "no_file", "two_files", "json_body", "big_name", "long_idem_key"
+    #: extra: "no_file", "two_files", "json_body", "big_name", "long_idem_key",
+    #: "many_fields", "many_part_headers", "raw_multipart" (``form`` sent as raw parts,
+    #: names and values as given), or not an upload at all: "patch_body" /
+    #: "similarity_body" (``file`` is the JSON body), "get" (``filename`` is the URL)
     special: str | None = None
     note: str = ""
+    #: more text fields of the upload form (name, labels, ...)
+    form: dict[str, str] = field(default_factory=dict)
 
 
 def _ply(points: np.ndarray, **kw: Any) -> bytes:
@@ -262,6 +267,195 @@ def cases() -> list[Case]:
         )
     )
     add(Case("big_endian_ply", "succeeded", _ply(_sphere(14), big_endian=True)))
+    c.extend(hardening_cases(good))
+    return c
+
+
+def _pcd_head(n: int, data: str, fields: str = "x y z", sizes: str | None = None) -> bytes:
+    k = len(fields.split())
+    return (
+        f"# .PCD v0.7\nVERSION 0.7\nFIELDS {fields}\nSIZE {sizes or ' '.join(['4'] * k)}\n"
+        f"TYPE {' '.join(['F'] * k)}\nCOUNT {' '.join(['1'] * k)}\nWIDTH {n}\nHEIGHT 1\n"
+        f"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {data}\n"
+    ).encode()
+
+
+def _npy(shape_text: str, body: bytes, descr: str = "<f8") -> bytes:
+    """An NPY v1.0 file whose header says ``shape_text`` whatever the body holds."""
+    head = f"{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_text}, }}"
+    pad = 64 - (10 + len(head) + 1) % 64
+    head = head + " " * pad + "\n"
+    return b"\x93NUMPY\x01\x00" + struct.pack("<H", len(head)) + head.encode() + body
+
+
+def hardening_cases(good: bytes) -> list[Case]:
+    """Issue 13: size lies, shape lies, huge field counts, deep JSON, giant URLs."""
+    pts = _sphere(30).astype("<f4")
+    soa = b"".join(np.ascontiguousarray(pts[:, i]).tobytes() for i in range(3))
+    literal = bytearray()  # LZF of only literal runs (hks.lzf.compress, written out here)
+    for i in range(0, len(soa), 32):
+        literal.append(len(soa[i : i + 32]) - 1)
+        literal += soa[i : i + 32]
+    deep = "[" * 10_000 + "]" * 10_000
+    c = [
+        Case(
+            "pcd_compressed_8_byte_body",
+            "failed",
+            _pcd_head(200_000, "binary_compressed") + struct.pack("<II", 8, 2_400_000),
+            "part.pcd",
+            code="invalid_cloud",
+            note="Open3D returned 200,000 points of the worker's heap",
+        ),
+        Case(
+            "pcd_compressed_size_lie",
+            "failed",
+            _pcd_head(N, "binary_compressed") + struct.pack("<II", 10**9, len(soa)) + literal,
+            "part.pcd",
+            code="invalid_cloud",
+            note="compressed size larger than the file",
+        ),
+        Case(
+            "pcd_compressed_uncompressed_lie",
+            "failed",
+            _pcd_head(N, "binary_compressed") + struct.pack("<II", len(literal), 12) + literal,
+            "part.pcd",
+            code="invalid_cloud",
+            note="uncompressed size that is not POINTS x the point size",
+        ),
+        Case(
+            "pcd_compressed_backref_before_start",
+            "failed",
+            _pcd_head(N, "binary_compressed")
+            + struct.pack("<II", 2, len(soa))
+            + bytes([0xE0, 0xFF]),
+            "part.pcd",
+            code="invalid_cloud",
+            note="an LZF back reference before the output's start",
+        ),
+        Case(
+            "pcd_compressed_short_output",
+            "failed",
+            _pcd_head(N, "binary_compressed")
+            + struct.pack("<II", len(literal) // 2, len(soa))
+            + bytes(literal[: (len(literal) // 2) // 33 * 33]),
+            "part.pcd",
+            code="invalid_cloud",
+            note="decodes to fewer bytes than declared",
+        ),
+        Case(
+            "pcd_duplicate_fields",
+            "failed",
+            _pcd_head(N, "binary", fields="x y z x") + np.c_[pts, pts[:, 0]].tobytes(),
+            "part.pcd",
+            code="invalid_cloud",
+            note="was a numpy ValueError, retried as a crash",
+        ),
+        Case(
+            "pcd_size_count_mismatch",
+            "failed",
+            _pcd_head(N, "binary", sizes="4 4") + pts.tobytes(),
+            "part.pcd",
+            code="invalid_cloud",
+        ),
+        Case(
+            "npy_negative_shape",
+            "failed",
+            _npy("(-7, 3)", b"\0" * 168),
+            "part.npy",
+            code="invalid_cloud",
+        ),
+        Case(
+            "npy_shape_lie_1e7",
+            "failed",
+            _npy("(10000000, 3)", b"\0" * 240),
+            "part.npy",
+            code="invalid_cloud",
+            note="10^7 rows declared, 10 in the file",
+        ),
+        Case(
+            "npy_3d_shape",
+            "failed",
+            _npy("(100, 3, 2)", b"\0" * 4800),
+            "part.npy",
+            code="invalid_cloud",
+        ),
+        Case(
+            "text_over_max_points",
+            422,
+            b"0 0 0\n" * 202_000,
+            "part.xyz",
+            note="202,000 lines against MAX_POINTS 200,000: counted while streaming",
+        ),
+        Case(
+            "text_one_giant_number",
+            "failed",
+            b"7" * 200_000,
+            "part.xyz",
+            code="invalid_cloud",
+            note="one line, one number: read as a count line of 10^199999 points",
+        ),
+        Case("many_form_fields", 422, good, special="many_fields", note="200 text fields"),
+        Case("many_part_headers", 422, good, special="many_part_headers", note="100 headers"),
+        Case(
+            "unknown_field_over_64k",
+            422,
+            good,
+            special="raw_multipart",
+            form={"extra": "x" * 70_000},
+        ),
+        Case("labels_nested_10000_deep", 422, good, form={"labels": deep}, note="was a 500"),
+        Case("params_nested_10000_deep", 422, good, params='{"a": ' + deep + "}"),
+        Case("labels_not_a_list", 422, good, form={"labels": '{"a": 1}'}),
+        Case("labels_control_chars", 422, good, form={"labels": '["ok", "a\\u001b[2Jb"]'}),
+        Case(
+            "name_control_chars",
+            422,
+            good,
+            form={"name": "cube\x1b[31m\nFAKE LOG LINE"},
+            special="raw_multipart",
+        ),
+        Case(
+            "patch_body_9mb",
+            413,
+            b"[" + b"{}," * 3_000_000 + b"{}]",
+            special="patch_body",
+            note="grew the API by 221 MB",
+        ),
+        Case(
+            "patch_labels_nested_10000_deep",
+            422,
+            ('{"labels": ' + deep + "}").encode(),
+            special="patch_body",
+            note="was a 500",
+        ),
+        Case(
+            "similarity_body_9mb",
+            413,
+            b'{"a": "' + b"a" * 9_000_000 + b'"}',
+            special="similarity_body",
+        ),
+        Case(
+            "giant_query_string",
+            414,
+            None,
+            "/v1/clouds?cursor=" + "a" * 20_000,
+            special="get",
+        ),
+        Case(
+            "signature_8000_columns",
+            414,
+            None,
+            "/v1/clouds/cld_000000000000aaaaaaaaaa/signature?scales=" + ",".join(["0"] * 8000),
+            special="get",
+        ),
+        Case(
+            "percent_encoded_newline_in_path",
+            404,
+            None,
+            "/v1/clouds/cld_x%0A2026-12-13%20ERROR%20forged",
+            special="get",
+        ),
+    ]
     return c
 
 

@@ -18,10 +18,40 @@ CASES = cases()
 BY_NAME = {c.name: c for c in CASES}
 
 
+def _raw_multipart(parts: list[tuple[list[str], bytes]]) -> tuple[bytes, dict[str, str]]:
+    """Parts (header lines, value) as bytes, unencoded (httpx would escape names)."""
+    out = bytearray()
+    for headers, value in parts:
+        out += b"--BOUND\r\n" + "".join(h + "\r\n" for h in headers).encode() + b"\r\n"
+        out += value + b"\r\n"
+    out += b"--BOUND--\r\n"
+    return bytes(out), {"Content-Type": "multipart/form-data; boundary=BOUND"}
+
+
 def _send(client: Any, case: Case) -> Any:
     if case.special == "json_body":
         return client.post("/v1/clouds", json={"file": "0 0 0"})
-    form: dict[str, str] = {}
+    if case.special == "get":
+        return client.get(case.filename)
+    if case.special in ("patch_body", "similarity_body"):
+        url = "/v1/clouds/cld_000000000000aaaaaaaaaa" if case.special == "patch_body" else ""
+        json_type = {"Content-Type": "application/json"}
+        if case.special == "patch_body":
+            return client.patch(url, content=case.file, headers=json_type)
+        return client.post("/v1/similarity", content=case.file, headers=json_type)
+    if case.special in ("many_fields", "many_part_headers", "raw_multipart"):
+        parts: list[tuple[list[str], bytes]] = []
+        if case.special == "many_fields":
+            parts += [([f'Content-Disposition: form-data; name="f{i}"'], b"x") for i in range(200)]
+        for k, v in {**({"params": case.params} if case.params else {}), **case.form}.items():
+            parts.append(([f'Content-Disposition: form-data; name="{k}"'], v.encode()))
+        file_headers = [f'Content-Disposition: form-data; name="file"; filename="{case.filename}"']
+        if case.special == "many_part_headers":
+            file_headers += [f"X-Header-{i}: {i}" for i in range(100)]
+        parts.append((file_headers, case.file or b""))
+        body, headers = _raw_multipart(parts)
+        return client.post("/v1/clouds", content=body, headers=headers)
+    form: dict[str, str] = dict(case.form)
     if case.params is not None:
         form["params"] = case.params
     if case.special == "big_name":

@@ -66,10 +66,13 @@ def upload(
     params: dict[str, Any] | None = None,
     name: str | None = None,
     headers: dict[str, str] | None = None,
+    labels: str | None = None,
 ) -> Any:
     form: dict[str, str] = {"params": json.dumps(FAST_PARAMS if params is None else params)}
     if name is not None:
         form["name"] = name
+    if labels is not None:
+        form["labels"] = labels
     return client.post(
         "/v1/clouds", files={"file": (filename, data)}, data=form, headers=headers or {}
     )
