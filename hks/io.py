@@ -180,7 +180,7 @@ def sniff_format(head: bytes, filename: str | os.PathLike[str] | None = None) ->
         )
     if "," in first:
         return "csv"
-    if len(tokens) == 1 and tokens[0].isdigit():
+    if len(tokens) == 1 and _is_count(tokens[0]):
         return "pts"
     return "xyz"
 
@@ -436,6 +436,22 @@ def _check_declared(n: int, max_points: int | None) -> None:
         )
 
 
+#: a count no file can hold: what a count of more digits than int64 reads as
+_IMPOSSIBLE_COUNT = 10**18
+
+
+def _is_count(token: str) -> bool:
+    """An ASCII decimal count (``str.isdigit`` also takes '²' and other digits)."""
+    return token.isascii() and token.isdigit()
+
+
+def _count_of(token: str) -> int:
+    """The value of a count token (``_is_count``); a count of more than 18 digits is
+    ``_IMPOSSIBLE_COUNT`` (``int()`` refuses strings over 4300 digits, and no file has
+    10^18 points), so every bound check refuses it with the same sentence."""
+    return _IMPOSSIBLE_COUNT if len(token) > 18 else int(token)
+
+
 def _truncated(n: int, what: str, row_bytes: int, available: int) -> InvalidCloudError:
     return InvalidCloudError(
         f"truncated: header declares {n} {what} of {row_bytes} bytes, file has only "
@@ -563,9 +579,9 @@ def _parse_ply_header(lines: list[str]) -> tuple[str, list[_PlyElement]]:
                 )
             fmt = tok[1]
         elif key == "element":
-            if len(tok) != 3 or not tok[2].isdigit():
+            if len(tok) != 3 or not _is_count(tok[2]):
                 raise InvalidCloudError(f"{where}: expected 'element <name> <count>'")
-            elements.append(_PlyElement(tok[1], int(tok[2]), []))
+            elements.append(_PlyElement(tok[1], _count_of(tok[2]), []))
         elif key == "property":
             if not elements:
                 raise InvalidCloudError(f"{where}: property before any element")
@@ -676,6 +692,10 @@ def _read_pcd(src: _Source, max_points: int | None, warn: list[str]) -> np.ndarr
     if types is None or len(types) != nf:
         raise InvalidCloudError(f"the PCD header's TYPE line must list {nf} types (one per field)")
     counts = _pcd_ints(h, "COUNT", nf, 1)
+    if any(c > _MAX_PCD_COUNT for c in counts):
+        raise InvalidCloudError(
+            f"the PCD header's COUNT line asks for more than {_MAX_PCD_COUNT} values in one field"
+        )
     width = _pcd_ints(h, "WIDTH", 1, None)[0] if "WIDTH" in h else None
     height = _pcd_ints(h, "HEIGHT", 1, 1)[0] if "HEIGHT" in h else 1
     if "POINTS" in h:
@@ -770,18 +790,22 @@ def _read_pcd(src: _Source, max_points: int | None, warn: list[str]) -> np.ndarr
     )
 
 
+#: values of one PCD field per point (PCL's feature histograms have up to 308)
+_MAX_PCD_COUNT = 100_000
+
+
 def _pcd_ints(h: dict[str, list[str]], key: str, n: int, default: int | None) -> list[int]:
     if key not in h:
         if default is None:
             raise InvalidCloudError(f"the PCD header has no {key} line")
         return [default] * n
     vals = h[key]
-    if len(vals) != n or not all(v.isdigit() for v in vals):
+    if len(vals) != n or not all(_is_count(v) for v in vals):
         raise InvalidCloudError(
             f"the PCD header's {key} line must list {n} non-negative "
             f"integer{'s' if n > 1 else ''}, got {' '.join(vals)!r}"
         )
-    return [int(v) for v in vals]
+    return [_count_of(v) for v in vals]
 
 
 def _read_pcd_compressed(
@@ -1070,9 +1094,9 @@ def _read_text(src: _Source, fmt: str, max_points: int | None, warn: list[str]) 
     skiprows = 0
     cols: tuple[int, ...] = (0, 1, 2)
     declared: int | None = None
-    if len(tokens) == 1 and tokens[0].isdigit():
+    if len(tokens) == 1 and _is_count(tokens[0]):
         # Leica PTS count line (also accepted in other text formats)
-        declared = int(tokens[0])
+        declared = _count_of(tokens[0])
         _check_declared(declared, max_points)
         skiprows = lineno
         nxt = next(lines, None)
@@ -1247,8 +1271,8 @@ def _read_pts_blocks(
     def data_lines() -> Iterator[str]:
         for lineno, line in enumerate(io.StringIO(text), start=1):
             s = line.strip()
-            if s.isdigit():
-                counts.append(int(s))
+            if _is_count(s):
+                counts.append(_count_of(s))
             elif lineno > skiprows:
                 yield line
 
@@ -1284,14 +1308,14 @@ def _parse_text_slow(
     need = max(cols) + 1
     for lineno, line in enumerate(io.StringIO(text), start=1):
         tokens = _split(line.split("#", 1)[0], delimiter)
-        is_count = len(tokens) == 1 and tokens[0].isdigit()
+        is_count = len(tokens) == 1 and _is_count(tokens[0])
         if lineno <= skiprows:
-            declared += int(tokens[0]) if is_count else 0
+            declared += _count_of(tokens[0]) if is_count else 0
             continue
         if not tokens:
             continue
         if is_count:
-            declared += int(tokens[0])
+            declared += _count_of(tokens[0])
             continue
         if len(tokens) < need:
             raise InvalidCloudError(

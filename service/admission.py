@@ -256,8 +256,8 @@ class Admission:
 
 
 # -- declared point counts, from the sniffed head ----------------------------
-_PLY_VERTEX = re.compile(rb"^element\s+vertex\s+(\d+)\s*$", re.M)
-_PCD_POINTS = re.compile(rb"^POINTS\s+(\d+)\s*$", re.M)
+_PLY_VERTEX = re.compile(rb"^element\s+vertex\s+([0-9]+)\s*$", re.M)
+_PCD_POINTS = re.compile(rb"^POINTS\s+([0-9]+)\s*$", re.M)
 
 Sniffer = Callable[[bytes, "str | None"], str]
 
@@ -271,7 +271,11 @@ def declared_points(head: bytes, fmt: str) -> int | None:
         m = _PCD_POINTS.search(head)
     else:
         return None
-    return int(m.group(1)) if m else None
+    if m is None:
+        return None
+    digits = m.group(1)
+    # int() refuses over 4300 digits; anything over 18 is beyond every bound anyway
+    return 10**18 if len(digits) > 18 else int(digits)
 
 
 def capped_sniffer(sniff: Sniffer, max_points: int) -> Sniffer:

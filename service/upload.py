@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
 
+from python_multipart.exceptions import MultipartParseError
 from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
@@ -235,7 +236,10 @@ async def receive_upload(
                 raise PayloadTooLarge(max_bytes)
             # writes of one chunk (<= 64 KiB) go to the page cache in microseconds:
             # not worth a thread hop per chunk
-            parser.write(chunk)
+            try:
+                parser.write(chunk)
+            except MultipartParseError as exc:  # the parser's own bounds and syntax
+                raise InvalidInput(f"The multipart body is malformed: {exc}.") from None
         parser.finalize()
         if not rx.got_file:
             raise InvalidInput("The multipart body has no 'file' part.")

@@ -394,6 +394,40 @@ def hardening_cases(good: bytes) -> list[Case]:
             code="invalid_cloud",
             note="one line, one number: read as a count line of 10^199999 points",
         ),
+        Case(
+            "ply_count_of_5000_digits",
+            422,
+            _ascii_ply(["0 0 0"] * 3).replace(
+                b"element vertex 3", b"element vertex " + b"9" * 5000
+            ),
+            note="int() refuses over 4300 digits: was a ValueError",
+        ),
+        Case(
+            "pcd_points_of_5000_digits",
+            422,
+            _pcd_head(3, "ascii").replace(b"POINTS 3", b"POINTS " + b"9" * 5000) + b"0 0 0\n",
+            "part.pcd",
+        ),
+        Case(
+            "ply_unicode_digit_count",
+            "failed",
+            _ascii_ply(["0 0 0"] * 3).replace(b"element vertex 3", "element vertex ³".encode()),
+            code="invalid_cloud",
+            note="'³'.isdigit() is true, int('³') fails",
+        ),
+        Case(
+            "pcd_huge_field_count",
+            "failed",
+            _pcd_head(N, "binary")
+            .replace(b"COUNT 1 1 1", b"COUNT 1 1 1")
+            .replace(b"FIELDS x y z", b"FIELDS x y z rgb")
+            .replace(b"SIZE 4 4 4", b"SIZE 4 4 4 4")
+            .replace(b"TYPE F F F", b"TYPE F F F F")
+            .replace(b"COUNT 1 1 1", b"COUNT 1 1 1 999999999999")
+            + pts.tobytes(),
+            "part.pcd",
+            code="invalid_cloud",
+        ),
         Case("many_form_fields", 422, good, special="many_fields", note="200 text fields"),
         Case("many_part_headers", 422, good, special="many_part_headers", note="100 headers"),
         Case(
