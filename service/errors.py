@@ -11,6 +11,7 @@
     ├── TooManyJobs               admission: too many active jobs (429, Retry-After)
     ├── TooManyUploads            admission: too many upload bodies in flight (429)
     ├── UriTooLong                path + query over MAX_URL_BYTES (414)
+    ├── Busy                      a bounded resource (renders at once) stayed taken (503)
     ├── RequestTimedOut           a request body that stalled or dragged on (408)
     ├── IdempotencyInProgress     the first request with the key has not finished (409)
     └── NotImplementedYet         a feature of the contract this server does not have yet
@@ -118,6 +119,12 @@ class UriTooLong(ServiceError):
         )
 
 
+class Busy(ServiceError):
+    def __init__(self, detail: str, retry_after_s: int) -> None:
+        super().__init__(detail)
+        self.headers = {"Retry-After": str(retry_after_s)}
+
+
 class RequestTimedOut(ServiceError):
     pass
 
@@ -142,6 +149,7 @@ PROBLEMS: dict[type[Exception], tuple[int, str]] = {
     TooManyJobs: (429, "too-many-jobs"),
     TooManyUploads: (429, "too-many-uploads"),
     UriTooLong: (414, "uri-too-long"),
+    Busy: (503, "busy"),
     RequestTimedOut: (408, "request-timeout"),
     IdempotencyInProgress: (409, "idempotency-key-in-progress"),
     jobs_errors.NotFound: (404, "not-found"),

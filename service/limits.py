@@ -106,24 +106,23 @@ class RequestLimitsMiddleware:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        read: dict[str, bool] = {"done": scope["method"] not in ("POST", "PUT", "PATCH")}
         try:
             url_len = len(scope.get("raw_path") or scope["path"].encode()) + len(
                 scope.get("query_string", b"")
             )
             if url_len > self.max_url:
                 raise UriTooLong(url_len, self.max_url)
-            if scope["method"] not in ("POST", "PUT", "PATCH") or (
+            streamed = scope["method"] not in ("POST", "PUT", "PATCH") or (
                 (scope["method"], scope["path"].rstrip("/")) == UPLOAD_ROUTE
-            ):
-                await self.app(scope, receive, send)
-                return
-            body = await self._read_body(scope, receive)
+            )
+            body = None if streamed else await self._read_body(scope, receive, read)
         except ServiceError as exc:
-            await _drain_and_answer(exc, scope, receive, send)
+            await _drain_and_answer(exc, scope, receive, send, body_read=read["done"])
             return
-        await self.app(scope, _replay(body, receive), send)
+        await self.app(scope, receive if body is None else _replay(body, receive), send)
 
-    async def _read_body(self, scope: Scope, receive: Receive) -> bytes:
+    async def _read_body(self, scope: Scope, receive: Receive, read: dict[str, bool]) -> bytes:
         headers = dict(scope.get("headers") or [])
         declared = headers.get(b"content-length", b"")
         if declared.isdigit() and int(declared) > self.max_body:
@@ -133,7 +132,10 @@ class RequestLimitsMiddleware:
         while True:
             msg = await receive()
             if msg["type"] == "http.disconnect":
+                read["done"] = True
                 break
+            if not msg.get("more_body", False):
+                read["done"] = True
             chunk = msg.get("body", b"")
             size += len(chunk)
             if size > self.max_body:
@@ -161,7 +163,29 @@ def _replay(body: bytes, receive: Receive) -> Receive:
     return replay
 
 
-async def _drain_and_answer(exc: ServiceError, scope: Scope, receive: Receive, send: Send) -> None:
+#: a refused body is read and dropped up to this much, so that the client (which
+#: sends its whole body before it reads) gets the answer rather than a reset
+DRAIN_BYTES = 32 * 2**20
+
+
+async def _drain_and_answer(
+    exc: ServiceError, scope: Scope, receive: Receive, send: Send, *, body_read: bool = True
+) -> None:
+    if not body_read and scope.get("method") in ("POST", "PUT", "PATCH"):
+        headers = dict(scope.get("headers") or [])
+        declared = headers.get(b"content-length", b"")
+        if not declared.isdigit() or int(declared) <= DRAIN_BYTES:
+            drained = 0
+            try:
+                while drained <= DRAIN_BYTES:
+                    msg = await receive()
+                    if msg["type"] != "http.request":
+                        break
+                    drained += len(msg.get("body", b""))  # dropped: nothing is kept
+                    if not msg.get("more_body", False):
+                        break
+            except ServiceError:
+                pass  # stalled (408): answer what we have to say anyway
     response = problem_response(exc)
     # the connection is not reused after a refused body: the client may still be sending it
     response.headers["Connection"] = "close"

@@ -53,8 +53,8 @@ MAX_SIDE = 2048
 #: splats overlap anyway, and the cost of a request stays bounded whatever the
 #: cloud's size and the asked point size (2M points at 16 px would be 512M splats)
 MAX_SPLATS = 8_000_000
-#: splats resolved at once; bounds the temporaries of the z-buffer to ~40 MB
-CHUNK_SPLATS = 1 << 20
+#: splats resolved at once; bounds the temporaries of the z-buffer to ~15 MB
+CHUNK_SPLATS = 1 << 18
 
 
 def colormap(values: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
@@ -174,7 +174,7 @@ def _splat(
     lower index), in chunks of ``CHUNK_SPLATS`` so that no array is n x s^2."""
     height, width = img.shape[:2]
     zbuf = np.full(height * width, -np.inf)
-    owner = np.full(height * width, -1, dtype=np.int64)
+    owner = np.full(height * width, -1, dtype=np.int32 if rgb.shape[0] < 2**31 else np.int64)
     s2 = point_size * point_size
     ox, oy = np.meshgrid(np.arange(point_size), np.arange(point_size))
     off = point_size // 2

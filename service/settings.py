@@ -34,6 +34,9 @@ class Settings(CommonSettings):
         ge=10_000,
         description="Work of one render.png (points x point_size^2); above: every k-th point.",
     )
+    RENDER_CONCURRENCY: int = Field(
+        default=2, ge=1, description="render.png pictures drawn at once per API process."
+    )
     MAX_UPLOADS_IN_FLIGHT: int = Field(
         default=64, ge=0, description="Upload bodies received at once, in all (429; 0: none)."
     )

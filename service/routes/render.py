@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
+import asyncio
 from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import Response
 
 from api_schemas.results import MaximaKind
 from jobs.store import Artifact
 
-from ..errors import responses
+from ..errors import Busy, responses
 from ..render import MAX_SIDE, effective_point_size, encode_png, render, splat_subset
-from ..state import State
+from ..state import AppState, State
 from ..views import ready_cloud
 from .maxima import PROVIDERS
 from .results import resolve_scale
@@ -21,15 +23,18 @@ from .results import resolve_scale
 router = APIRouter(prefix="/v1/clouds", tags=["pictures"])
 
 PNG = "image/png"
+#: how long a render waits for one of the RENDER_CONCURRENCY slots before 503
+RENDER_WAIT_S = 30.0
 
 
 @router.get(
     "/{cloud_id}/render.png",
     response_class=Response,
-    responses={**responses(404, 409, 422), 200: {"content": {PNG: {}}}},
+    responses={**responses(404, 409, 422, 503), 200: {"content": {PNG: {}}}},
 )
-def get_render(
+async def get_render(
     cloud_id: str,
+    request: Request,
     state: State,
     t: Annotated[float | None, Query(gt=0, description="Time; the nearest stored scale.")] = None,
     scale: Annotated[int | None, Query(ge=0, description="Scale index (default: middle).")] = None,
@@ -46,8 +51,63 @@ def get_render(
 
     The view is fixed (azimuth 35, elevation 25) unless given.  The work of one
     picture is bounded: over ``RENDER_MAX_SPLATS`` (points x point_size^2) every k-th
-    point is drawn (``X-HKS-Points-Drawn`` says how many).
+    point is drawn (``X-HKS-Points-Drawn`` says how many); at most
+    ``RENDER_CONCURRENCY`` are drawn at once (the others wait, without holding a
+    thread, up to ``RENDER_WAIT_S``, then 503 with ``Retry-After``).
     """
+    slots = _render_slots(request, state.settings.RENDER_CONCURRENCY)
+    try:
+        await asyncio.wait_for(slots.acquire(), RENDER_WAIT_S)
+    except TimeoutError:
+        raise Busy(
+            f"{state.settings.RENDER_CONCURRENCY} pictures are being drawn and none finished "
+            f"in {RENDER_WAIT_S:.0f} s; retry shortly.",
+            retry_after_s=5,
+        ) from None
+    try:
+        return await run_in_threadpool(
+            _draw,
+            state,
+            cloud_id,
+            t=t,
+            scale=scale,
+            maxima=maxima,
+            max_markers=max_markers,
+            azimuth=azimuth,
+            elevation=elevation,
+            width=width,
+            height=height,
+            point_size=point_size,
+        )
+    finally:
+        slots.release()
+
+
+def _render_slots(request: Request, n: int) -> asyncio.Semaphore:
+    """The app's render semaphore, made in the event loop that serves it."""
+    loop = asyncio.get_running_loop()
+    cur = getattr(request.app.state, "render_slots", None)
+    if cur is None or cur[0] is not loop:
+        cur = (loop, asyncio.Semaphore(n))
+        request.app.state.render_slots = cur
+    sem: asyncio.Semaphore = cur[1]
+    return sem
+
+
+def _draw(
+    state: AppState,
+    cloud_id: str,
+    *,
+    t: float | None,
+    scale: int | None,
+    maxima: bool,
+    max_markers: int,
+    azimuth: float,
+    elevation: float,
+    width: int,
+    height: int,
+    point_size: int | None,
+) -> Response:
     ready_cloud(state, cloud_id)
     times = state.store.open_array(cloud_id, Artifact.TIMES)
     scale = resolve_scale(times, scale, t, default=len(times) // 2)
@@ -68,14 +128,13 @@ def get_render(
         max_splats=state.settings.RENDER_MAX_SPLATS,
     )
     size = effective_point_size(pts.shape[0], width, height, point_size)
+    drawn = len(splat_subset(pts.shape[0], size, state.settings.RENDER_MAX_SPLATS))
     return Response(
         encode_png(img),
         media_type=PNG,
         headers={
             "X-HKS-Scale": str(scale),
             "X-HKS-Time": repr(float(times[scale])),
-            "X-HKS-Points-Drawn": str(
-                len(splat_subset(pts.shape[0], size, state.settings.RENDER_MAX_SPLATS))
-            ),
+            "X-HKS-Points-Drawn": str(drawn),
         },
     )
