@@ -37,4 +37,4 @@ RUN python -c "from hks import shapes; from hks.pipeline import AnalysisParams, 
 VOLUME ["/data"]
 EXPOSE 8000
 
-CMD ["python", "-m", "service.serve", "--host", "0.0.0.0", "--port", "8000"]
+CMD ["python", "-m", "service.serve", "--factory", "service.app:app_from_env", "--host", "0.0.0.0", "--port", "8000"]

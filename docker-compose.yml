@@ -19,7 +19,8 @@ services:
   service:
     build: .
     image: hks-service:latest
-    command: ["python", "-m", "service.serve", "--host", "0.0.0.0", "--port", "8000"]
+    command: ["python", "-m", "service.serve", "--factory", "service.app:app_from_env",
+              "--host", "0.0.0.0", "--port", "8000"]
     environment:
       REDIS_URL: redis://redis:6379/0
       DATA_DIR: /data

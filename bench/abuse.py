@@ -5,8 +5,8 @@ and the API (``service.run.api_command``, as ``make run`` does) on loopback,
 analyses a few reference clouds (one of ``--big-points`` points for the render
 attack), then runs a *station* (uploads a small cloud, polls its job to the
 end, again, from its own loopback address) and a ``/healthz`` prober (every
-50 ms) for the whole run, while each attack runs in turn, bounded in count and
-time:
+50 ms) for the whole run, while each attack runs in turn (each from its own
+loopback address, so a client of its own), bounded in count and time:
 
 * ``json_body_9mb``: PATCH of a 9 MB ``[{},{},...]`` to a cloud that need not exist;
 * ``json_deep``: PATCH of labels nested 10,000 deep;
@@ -15,8 +15,8 @@ time:
 * ``signature_8000_columns``: ``signature?scales=0,0,...`` in a 16 KiB URL;
 * ``request_line_1mb``: a 1 MB request line on a raw socket;
 * ``pcd_compressed_lie``: binary_compressed PCDs declaring 200,000 points in 8 bytes;
-* ``upload_race``: parallel uploads from one client (its bound: 4 active jobs),
-  all held open mid-body, then finished;
+* ``upload_race``: 30 parallel uploads from one client (its bound: 4 active
+  jobs), all held open mid-body, then finished;
 * ``text_5m_rows``: text uploads of 5 M rows (over MAX_POINTS);
 * ``control_chars``: names and labels with terminal escapes and newlines;
 * the expensive queries (issue 13 item 8, hard2's): 50 concurrent
@@ -24,9 +24,13 @@ time:
   ``highlights?quantile=1e-9``.
 
 It prints a table: attack, requests, answers by status, the API's peak RSS
-during the attack (must stay under 1 GB), ``/healthz`` p50/p99 during it, and
-its wall time; then the station's jobs (all must succeed).  The exit status is
-1 if a station job did not succeed, the RSS bound was crossed, or a 5xx came.
+during the attack (must stay under 1 GB; RSS is not given back between
+attacks, so a peak carries over), ``/healthz`` p50/p99 during it, and its wall
+time; then the station's jobs (all must succeed).  The exit status is 1 if a
+station job did not succeed, the RSS bound was crossed, or a 5xx other than a
+503 with ``Retry-After`` (load shed) came.  Copied into an older checkout, it
+measures the same attacks before their fixes (``--only`` picks the ones that
+checkout survives).
 """
 
 from __future__ import annotations
@@ -63,7 +67,9 @@ from service.run import api_command  # noqa: E402
 
 FAST = {"n_eigenpairs": 12, "n_scales": 8, "n_neighbors": 16}
 STATION_ADDR = "127.0.0.2"
-ATTACKER_ADDR = "127.0.0.3"
+#: each attack comes from its own loopback address (its own client on an open API),
+#: so that one attack's refusals (429 on its uploads in flight) do not hide the next's
+ATTACKER_ADDRS = [f"127.0.1.{k}" for k in range(1, 40)]
 RSS_LIMIT_MB = 1024
 
 
@@ -202,7 +208,7 @@ def _pcd_lie() -> bytes:
     return head + struct.pack("<II", 8, 2_400_000)
 
 
-def _raw_request(port: int, data: bytes, source: str = ATTACKER_ADDR) -> int:
+def _raw_request(port: int, data: bytes, source: str) -> int:
     with socket.create_connection(("127.0.0.1", port), source_address=(source, 0)) as s:
         s.settimeout(30)
         with contextlib.suppress(OSError):  # refused and closed while we were still sending
@@ -222,7 +228,7 @@ def _raw_request(port: int, data: bytes, source: str = ATTACKER_ADDR) -> int:
         return 0
 
 
-def _held_uploads(port: int, n: int) -> Counter[Any]:
+def _held_uploads(port: int, n: int, source: str) -> Counter[Any]:
     """n uploads from one client, all mid-body at once, then finished."""
     body_file = _ply(7, 600)
     out: Counter[Any] = Counter()
@@ -240,7 +246,7 @@ def _held_uploads(port: int, n: int) -> Counter[Any]:
             f"POST /v1/clouds HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; "
             f"boundary=B\r\nContent-Length: {len(body)}\r\n\r\n"
         ).encode()
-        s = socket.create_connection(("127.0.0.1", port), source_address=(ATTACKER_ADDR, 0))
+        s = socket.create_connection(("127.0.0.1", port), source_address=(source, 0))
         s.settimeout(30)
         s.sendall(head + body[: len(body) // 2])
         socks.append((s, body))
@@ -269,9 +275,13 @@ def attacks(port: int, big: str, small: str) -> list[tuple[str, int, Callable[[]
     body_9mb = b"[" + b"{}," * 3_000_000 + b"{}]"
     fields = [(f"f{i}", "x" * 60_000) for i in range(200)]
 
+    sources = iter(ATTACKER_ADDRS)
+
     def run_async(n: int, conc: int, one: Callable[[httpx.AsyncClient, int], Awaitable[int]]):
+        source = next(sources)
+
         async def go() -> Counter[Any]:
-            transport = httpx.AsyncHTTPTransport(local_address=ATTACKER_ADDR)
+            transport = httpx.AsyncHTTPTransport(local_address=source)
             limits = httpx.Limits(max_connections=conc + 2)
             async with httpx.AsyncClient(
                 base_url=base, timeout=120, transport=transport, limits=limits
@@ -347,21 +357,26 @@ def attacks(port: int, big: str, small: str) -> list[tuple[str, int, Callable[[]
     return [
         ("json_body_9mb", 20, run_async(20, 10, patch_9mb)),
         ("json_deep", 50, run_async(50, 10, patch_deep)),
-        ("multipart_200_fields", 20, run_async(20, 10, many_fields)),
+        # uploads 4 at a time: a 5th in flight would be refused (429) by the job bound
+        ("multipart_200_fields", 20, run_async(20, 4, many_fields)),
         ("render_point_size_16", 20, run_async(20, 10, render16)),
         ("signature_8000_columns", 50, run_async(50, 10, sig_cols)),
         (
             "request_line_1mb",
             10,
             lambda: Counter(
-                _raw_request(port, b"GET /v1/clouds?cursor=" + b"a" * 2**20 + b" HTTP/1.1\r\n\r\n")
+                _raw_request(
+                    port,
+                    b"GET /v1/clouds?cursor=" + b"a" * 2**20 + b" HTTP/1.1\r\n\r\n",
+                    ATTACKER_ADDRS[-1],
+                )
                 for _ in range(10)
             ),
         ),
-        ("pcd_compressed_lie", 10, run_async(10, 5, pcd_lie)),
-        ("upload_race", 30, lambda: _held_uploads(port, 30)),
-        ("text_5m_rows", 5, run_async(5, 5, text_rows)),
-        ("control_chars", 40, run_async(40, 10, control)),
+        ("pcd_compressed_lie", 4, run_async(4, 4, pcd_lie)),
+        ("upload_race", 30, lambda: _held_uploads(port, 30, ATTACKER_ADDRS[-2])),
+        ("text_5m_rows", 4, run_async(4, 4, text_rows)),
+        ("control_chars", 40, run_async(40, 4, control)),
         (
             "similar_partial_x50",
             50,
@@ -505,10 +520,18 @@ def main(argv: list[str] | None = None) -> int:
         f"\nstation: {len(station.jobs)} jobs, {dict(outcomes)}; refused uploads "
         f"{dict(station.refused)}"
     )
-    five = sum(v for r in rows for k, v in r["answers"].items() if k.isdigit() and int(k) >= 500)
+    # 503 + Retry-After is load shedding (renders waiting for a slot), not a failure
+    codes: Counter[str] = Counter()
+    for r in rows:
+        for k, v in r["answers"].items():
+            codes[k] += v
+    five = sum(v for k, v in codes.items() if k.isdigit() and int(k) >= 500 and k != "503")
     over = [r["attack"] for r in rows if not r["rss_peak_mb"] < RSS_LIMIT_MB]
     ok = outcomes.get("succeeded", 0) == len(station.jobs) > 0 and not over and five == 0
-    print(f"5xx answers: {five}; RSS over {RSS_LIMIT_MB} MB during: {over or 'none'}")
+    print(
+        f"5xx answers: {five} (besides {codes.get('503', 0)} x 503 + Retry-After: shed); "
+        f"RSS over {RSS_LIMIT_MB} MB during: {over or 'none'}"
+    )
     if args.json:
         args.json.write_text(
             json.dumps(

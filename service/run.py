@@ -55,6 +55,8 @@ def api_command(host: str, port: int, log_level: str = "warning") -> list[str]:
         sys.executable,
         "-m",
         "service.serve",
+        "--factory",
+        "service.app:app_from_env",
         "--host",
         host,
         "--port",

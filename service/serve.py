@@ -1,4 +1,5 @@
-"""``python -m service.serve --host H --port P [--log-level L]``: one API process.
+"""``python -m service.serve --factory service.app:app_from_env --host H --port P``: one
+API process (the arguments of ``uvicorn`` it needs, the same spelling).
 
 uvicorn over ``service.app:app_from_env`` with an HTTP protocol that bounds the
 request line and the headers while they arrive (uvicorn's httptools protocol
@@ -89,12 +90,13 @@ def config_kwargs() -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m service.serve")
+    ap.add_argument("--factory", metavar="MODULE:CALLABLE", default="service.app:app_from_env")
     ap.add_argument("--host", default="127.0.0.1")
     ap.add_argument("--port", type=int, default=8000)
     ap.add_argument("--log-level", default="warning")
     a = ap.parse_args(argv)
     uvicorn.run(
-        "service.app:app_from_env",
+        a.factory,
         factory=True,
         host=a.host,
         port=a.port,
