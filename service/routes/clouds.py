@@ -25,7 +25,7 @@ from ..limits import MAX_FIELD_DEPTH, check_json_depth, check_text, strip_contro
 from ..state import AppState, State
 from ..upload import ReceivedUpload, receive_upload
 from ..views import cloud_view, get_cloud, summary_view
-from .analysis import parse_labels
+from .labels import parse_labels
 
 router = APIRouter(prefix="/v1/clouds", tags=["clouds"])
 

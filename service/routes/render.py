@@ -11,7 +11,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import Response
 
 from api_schemas.results import MaximaKind
-from jobs.store import Artifact
+from jobs.artifacts import Artifact
 
 from ..errors import Busy, responses
 from ..render import MAX_SIDE, effective_point_size, encode_png, render, splat_subset
@@ -110,7 +110,7 @@ def _draw(
 ) -> Response:
     ready_cloud(state, cloud_id)
     times = state.store.open_array(cloud_id, Artifact.TIMES)
-    scale = resolve_scale(times, scale, t, default=len(times) // 2)
+    scale = resolve_scale(times, scale, t, default="middle")
     pts = state.store.open_array(cloud_id, Artifact.POINTS)
     values = np.asarray(state.store.open_array(cloud_id, Artifact.SIGNATURE)[:, scale])
     markers = None

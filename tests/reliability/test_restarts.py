@@ -1,6 +1,6 @@
 """Restarts with real processes: redis-server killed between enqueue and claim, and
 the API process killed during uploads.  (A work-horse SIGKILLed mid-eigensolve and a
-whole worker SIGKILLed are in tests/service/test_jobs_workers.py; bench/chaos.py
+whole worker SIGKILLed are in tests/worker/test_jobs_workers.py; bench/chaos.py
 kills workers at random under load.)
 
 Bounds stated and checked here: after Redis comes back, every job accepted
@@ -25,10 +25,10 @@ from make_corpus import FAST
 from reltools import results_complete, start_api, start_workers, stop
 from service_testkit import Env, assert_problem, ply_bytes, wait_job, worker_env
 
-from hks import shapes
 from jobs import keys, redis_server
 from service.app import create_app
 from service.settings import Settings
+from synthetic import shapes
 
 pytestmark = pytest.mark.slow
 

@@ -17,59 +17,26 @@ import logging
 import os
 import socket
 import struct
-import threading
 import time
 import tracemalloc
 from collections.abc import Iterator
-from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
 import pytest
-import uvicorn
 from fastapi.testclient import TestClient
+from service_fixtures import served
 from service_testkit import FAST_PARAMS, Env, Finished, assert_problem, ply_bytes, upload, wait_job
 
-from hks import shapes
 from jobs import ids
+from jobs.log_config import TextFormatter
 from jobs.store import DirectoryStore
 from service import render as render_mod
 from service.app import create_app
-from service.logging_config import TextFormatter
 from service.settings import Settings
+from synthetic import shapes
 
 # -- helpers ---------------------------------------------------------------------
-
-
-@contextmanager
-def served(settings: Settings) -> Iterator[int]:
-    """A real uvicorn (the bounded protocol of ``service.serve``) in a thread; its port."""
-    from service.serve import config_kwargs
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    server = uvicorn.Server(
-        uvicorn.Config(
-            create_app(settings),
-            host="127.0.0.1",
-            port=port,
-            log_level="warning",
-            lifespan="on",
-            **config_kwargs(),
-        )
-    )
-    t = threading.Thread(target=server.run, daemon=True)
-    t.start()
-    deadline = time.monotonic() + 30
-    while not server.started:
-        assert time.monotonic() < deadline, "uvicorn did not start"
-        time.sleep(0.05)
-    try:
-        yield port
-    finally:
-        server.should_exit = True
-        t.join(10)
 
 
 def _status_of(raw: bytes) -> int:
