@@ -174,6 +174,9 @@ def main(argv: list[str] | None = None) -> int:
                 "REDIS_URL": url,
                 "DATA_DIR": str(root / "data"),
                 "WORKER_THREADS": "1",
+                # the simulated stations share one address on the open API: one client
+                # to admission, whose default bound of 8 uploads in flight they would hit
+                "MAX_UPLOADS_IN_FLIGHT_PER_CLIENT": "0",
                 "PYTHONUNBUFFERED": "1",
             }
             env.pop("API_KEYS", None)
