@@ -33,6 +33,7 @@ from hks.pipeline import AnalysisResult, analyze_file
 from hks.shape_analysis import analyse_shape
 from jobs import telemetry
 from jobs.artifacts import ANALYSIS_TASK, AnalysisSummary, Artifact, shape_analysis_arrays
+from jobs.errors import CloudGone
 from jobs.library import publish_descriptor
 from jobs.log_config import set_log_context
 from jobs.records import Records, now_iso
@@ -128,7 +129,12 @@ def _run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str |
         arrays.update(shape_analysis_arrays(analysis))
         t2 = time.perf_counter()
         progress("storing", _STORING_AT)
-        ctx.store.write_results(cloud_id, arrays)
+        try:
+            ctx.store.write_results(cloud_id, arrays)
+        except CloudGone:
+            # deleted while we computed or stored: the store wrote nothing back
+            log.info("cloud %s was deleted while its results were stored: discarded", cloud_id)
+            return "discarded"
         # where the job's time went, beside the pipeline's own stage timings
         timings = {
             "pipeline_s": t1 - t0,

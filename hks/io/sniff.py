@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ..errors import InvalidCloudError, UnsupportedFormatError
 from .scanners import _check_las_header
-from .source import _first_content_line, _is_binary, _preview
+from .source import _first_content_line, _is_binary, _is_count, _preview
 from .text import check_text_table
 
 SUPPORTED_FORMATS = ("ply", "pcd", "xyz", "pts", "csv", "npy", "txt", "las", "laz", "e57")
@@ -111,7 +111,7 @@ def sniff_format(head: bytes, filename: str | os.PathLike[str] | None = None) ->
         return ext
     if "," in first:
         return "csv"
-    if len(tokens) == 1 and tokens[0].isdigit():
+    if len(tokens) == 1 and _is_count(tokens[0]):
         return "pts"
     return "xyz"
 

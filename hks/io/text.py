@@ -15,8 +15,10 @@ from .source import (
     _HEAD_BYTES,
     _check_declared,
     _content_lines,
+    _count_of,
     _decode,
     _is_binary,
+    _is_count,
     _preview,
     _Source,
     _split,
@@ -28,6 +30,15 @@ _NUMBER = re.compile(
 
 
 def _read_text(src: _Source, fmt: str, max_points: int | None, warn: list[str]) -> np.ndarray:
+    if max_points is not None:
+        # before reading the file whole: far over the limit is refused from its lines
+        n = _count_rows_of(src)
+        if n > max_points + TEXT_SLACK_LINES:
+            raise InvalidCloudError(
+                f"the file has {n} points; the limit is {max_points}",
+                n_points=n,
+                max_points=max_points,
+            )
     data = src.read_at(0)
     if _is_binary(data[:_HEAD_BYTES]):
         raise UnsupportedFormatError(
@@ -45,9 +56,9 @@ def _read_text(src: _Source, fmt: str, max_points: int | None, warn: list[str]) 
     skiprows = 0
     cols: tuple[int, ...] = (0, 1, 2)
     declared: int | None = None
-    if len(tokens) == 1 and tokens[0].isdigit():
+    if len(tokens) == 1 and _is_count(tokens[0]):
         # Leica PTS count line (also accepted in other text formats)
-        declared = int(tokens[0])
+        declared = _count_of(tokens[0])
         _check_declared(declared, max_points)
         skiprows = lineno
         nxt = next(lines, None)
@@ -74,7 +85,8 @@ def _read_text(src: _Source, fmt: str, max_points: int | None, warn: list[str]) 
             delimiter=delimiter,
             skiprows=skiprows,
             usecols=cols,
-            max_rows=None,
+            # one row past the limit is enough to refuse: never parse the rest
+            max_rows=None if max_points is None else max_points + 1,
             first_lineno=1,
             comments="#",
             min_tokens=min_tokens,
@@ -83,10 +95,63 @@ def _read_text(src: _Source, fmt: str, max_points: int | None, warn: list[str]) 
         if fmt != "pts" and declared is None:
             raise
         # multi-scan PTS: several blocks, each with its own count line
-        pts, declared = _read_pts_blocks(text, delimiter, cols, skiprows)
+        pts, declared = _read_pts_blocks(text, delimiter, cols, skiprows, max_points)
+    if max_points is not None and pts.shape[0] > max_points:
+        # the parse stopped one row past the limit; the count is of the file's lines
+        # that are neither blank nor comments (memchr-fast, nothing allocated per row)
+        n = max(_count_rows_of(src), max_points + 1)
+        raise InvalidCloudError(
+            f"the file has {n} points; the limit is {max_points}",
+            n_points=n,
+            max_points=max_points,
+        )
     if declared is not None and declared != pts.shape[0]:
         warn.append(f"the count line declares {declared} points but the file has {pts.shape[0]}")
     return pts
+
+
+class TextRowCounter:
+    """Rows of a text file fed in chunks: line ends, less the blank lines and those
+    that start with ``#`` (memchr-fast ``bytes.count``; nothing allocated per row).
+
+    An upper bound on the points a text file holds, give or take a header row, PTS
+    count lines and indented comments; the API counts an upload with it while the
+    file streams, and the reader before it parses (see ``TEXT_SLACK_LINES``)."""
+
+    def __init__(self) -> None:
+        self.rows = 0
+        self._last = b"\n"  # the bytes before the next chunk (a file starts a line)
+        self._open_line = False
+
+    def feed(self, chunk: bytes) -> int:
+        if not chunk:
+            return self.rows
+        # a line start just before this chunk: the last byte (last two for "\r\n")
+        seam1, seam2 = self._last[-1:] + chunk, self._last + chunk
+        self.rows += (
+            chunk.count(b"\n") - seam1.count(b"\n#") - seam1.count(b"\n\n") - seam2.count(b"\n\r\n")
+        )
+        self._last = seam2[-2:]
+        self._open_line = not chunk.endswith(b"\n")
+        return self.rows
+
+    @property
+    def total(self) -> int:
+        """Rows, the last one counted even without its line end."""
+        return self.rows + (1 if self._open_line and self._last[-1:] not in b"\r\n" else 0)
+
+
+#: lines of a text file that may be no point (a header row, PTS count lines, ...):
+#: a file is refused from its line count only this far over the limit
+TEXT_SLACK_LINES = 1000
+
+
+def _count_rows_of(src: _Source) -> int:
+    counter = TextRowCounter()
+    src.f.seek(0)
+    while chunk := src.f.read(1 << 20):
+        counter.feed(chunk)
+    return counter.total
 
 
 def _loadtxt(
@@ -156,7 +221,11 @@ def _find_bad_line(
 
 
 def _read_pts_blocks(
-    text: str, delimiter: str | None, cols: tuple[int, ...], skiprows: int
+    text: str,
+    delimiter: str | None,
+    cols: tuple[int, ...],
+    skiprows: int,
+    max_points: int | None = None,
 ) -> tuple[np.ndarray, int]:
     """Points of a text file whose blocks each start with a count line; (points, sum of counts)."""
     counts: list[int] = []
@@ -164,8 +233,8 @@ def _read_pts_blocks(
     def data_lines() -> Iterator[str]:
         for lineno, line in enumerate(io.StringIO(text), start=1):
             s = line.strip()
-            if s.isdigit():
-                counts.append(int(s))
+            if _is_count(s):
+                counts.append(_count_of(s))
             elif lineno > skiprows:
                 yield line
 
@@ -179,6 +248,7 @@ def _read_pts_blocks(
                 usecols=cols,
                 comments="#",
                 ndmin=2,
+                max_rows=None if max_points is None else max_points + 1,
             )
     except ValueError as exc:
         _parse_text_slow(text, delimiter, cols, skiprows)  # raises naming the line
@@ -200,14 +270,14 @@ def _parse_text_slow(
     need = max(cols) + 1
     for lineno, line in enumerate(io.StringIO(text), start=1):
         tokens = _split(line.split("#", 1)[0], delimiter)
-        is_count = len(tokens) == 1 and tokens[0].isdigit()
+        is_count = len(tokens) == 1 and _is_count(tokens[0])
         if lineno <= skiprows:
-            declared += int(tokens[0]) if is_count else 0
+            declared += _count_of(tokens[0]) if is_count else 0
             continue
         if not tokens:
             continue
         if is_count:
-            declared += int(tokens[0])
+            declared += _count_of(tokens[0])
             continue
         if len(tokens) < need:
             raise InvalidCloudError(
