@@ -38,4 +38,4 @@ RUN python -c "from synthetic import shapes; from hks.pipeline import AnalysisPa
 VOLUME ["/data"]
 EXPOSE 8000
 
-CMD ["python", "-m", "uvicorn", "--factory", "service.app:app_from_env", "--host", "0.0.0.0", "--port", "8000"]
+CMD ["python", "-m", "service.serve", "--factory", "service.app:app_from_env", "--host", "0.0.0.0", "--port", "8000"]

@@ -5,9 +5,9 @@ The readers are our own, in numpy: they check every count a header declares
 against the file's size *before* allocating anything (an upload that claims 10^9
 vertices in 100 bytes must fail at once, not after a 24 GB allocation), and
 their errors are :class:`~hks.errors.InvalidCloudError` sentences that name the
-problem (and, for text, the line).  Open3D is used only for the one variant we
-do not decode, ``binary_compressed`` PCD, and is imported only then (it is slow
-to import).
+problem (and, for text, the line).  ``binary_compressed`` PCD is decoded here
+too (:mod:`hks.lzf`, its sizes checked against the header first): Open3D's
+decoder read past its buffers on a lying header.
 
 Scanner formats use their reference libraries, imported only when such a file
 is read (the optional ``scanners`` extra): LAS and LAZ with laspy (LAZ through
@@ -31,11 +31,14 @@ from .load import load_file, load_points, read_mesh, read_point_cloud
 from .ply import write_ply
 from .sniff import SUPPORTED_FORMATS, TEXT_FORMATS, sniff_format
 from .source import LoadedPoints
+from .text import TEXT_SLACK_LINES, TextRowCounter
 
 __all__ = [
     "SUPPORTED_FORMATS",
     "TEXT_FORMATS",
+    "TEXT_SLACK_LINES",
     "LoadedPoints",
+    "TextRowCounter",
     "load_file",
     "load_points",
     "read_mesh",

@@ -13,7 +13,9 @@ import numpy as np
 from ..errors import InvalidCloudError
 from .source import (
     _check_declared,
+    _count_of,
     _decode,
+    _is_count,
     _preview,
     _read_header,
     _Source,
@@ -217,9 +219,9 @@ def _parse_ply_header(lines: list[str]) -> tuple[str, list[_PlyElement]]:
                 )
             fmt = tok[1]
         elif key == "element":
-            if len(tok) != 3 or not tok[2].isdigit():
+            if len(tok) != 3 or not _is_count(tok[2]):
                 raise InvalidCloudError(f"{where}: expected 'element <name> <count>'")
-            elements.append(_PlyElement(tok[1], int(tok[2]), []))
+            elements.append(_PlyElement(tok[1], _count_of(tok[2]), []))
         elif key == "property":
             if not elements:
                 raise InvalidCloudError(f"{where}: property before any element")

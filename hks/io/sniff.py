@@ -8,7 +8,8 @@ from pathlib import Path
 from ..errors import InvalidCloudError, UnsupportedFormatError
 from .mesh import MESH_FORMATS, is_binary_stl, looks_like_ascii_stl, looks_like_obj, looks_like_off
 from .scanners import _check_las_header
-from .source import _first_content_line, _is_binary, _preview
+from .source import _first_content_line, _is_binary, _is_count, _preview
+from .text import check_text_table
 
 SUPPORTED_FORMATS = (
     "ply",
@@ -116,16 +117,17 @@ def sniff_format(head: bytes, filename: str | os.PathLike[str] | None = None) ->
             f"(it starts with {_preview(head)}); supported formats: "
             f"{', '.join(SUPPORTED_FORMATS)}"
         )
-    if ext in TEXT_FORMATS:
-        return ext
     text = head.decode("utf-8", errors="replace")
     if ext == "obj" or looks_like_obj(text):
         return "obj"
     first = _first_content_line(text)
     tokens = first.replace(",", " ").split()
+    check_text_table(head)  # prose, two columns, a file name: not a cloud (detected="text")
+    if ext in TEXT_FORMATS:
+        return ext
     if "," in first:
         return "csv"
-    if len(tokens) == 1 and tokens[0].isdigit():
+    if len(tokens) == 1 and _is_count(tokens[0]):
         return "pts"
     return "xyz"
 

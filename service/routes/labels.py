@@ -17,6 +17,7 @@ from jobs import library
 from jobs.errors import CloudNotFound
 
 from ..errors import InvalidInput, responses
+from ..limits import MAX_FIELD_DEPTH, check_json_depth, check_text
 from ..state import State
 from ..views import (
     get_cloud,
@@ -29,6 +30,7 @@ def parse_labels(raw: str | None) -> list[str] | None:
     """The ``labels`` form field of an upload: a JSON list of strings (422 otherwise)."""
     if raw is None or raw == "":
         return None
+    check_json_depth(raw, MAX_FIELD_DEPTH, "labels")  # json.loads would recurse
     try:
         value = json.loads(raw)
     except ValueError:
@@ -44,6 +46,7 @@ def clean_labels(labels: list[str]) -> list[str]:
         s = lab.strip()
         if not s or len(s) > MAX_LABEL_LENGTH:
             raise InvalidInput(f"Each label must have 1 to {MAX_LABEL_LENGTH} characters.")
+        check_text(s, "A label")
         if s not in out:
             out.append(s)
     if len(out) > MAX_LABELS:
