@@ -296,3 +296,23 @@ def _ply_code_for(dtype: np.dtype[Any]) -> str:
     if dtype.kind in "iu":
         return f"{dtype.kind}{min(dtype.itemsize, 4)}"
     raise ValueError(f"cannot write a field of dtype {dtype} to PLY")
+
+
+def _read_ply_faces(src: _Source, n_vertices: int, max_points: int | None) -> np.ndarray | None:
+    """The PLY's triangles (:func:`hks.io.mesh.read_ply_faces`), or None for a point cloud."""
+    from .mesh import read_ply_faces
+
+    data, m = _read_header(src, _PLY_END, "PLY", "end_header")
+    lines = data[: m.start()].decode("ascii", errors="replace").splitlines()
+    fmt, elements = _parse_ply_header(lines)
+    sizes = [
+        (
+            e.name,
+            e.count,
+            None
+            if any(code == "list" for _, code in e.props)
+            else sum(np.dtype(code).itemsize for _, code in e.props),
+        )
+        for e in elements
+    ]
+    return read_ply_faces(src, lines, m.end(), fmt, sizes, n_vertices, max_points)

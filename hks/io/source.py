@@ -22,11 +22,16 @@ _MAX_HEADER_BYTES = 16 * 1024 * 1024
 
 @dataclass
 class LoadedPoints:
-    """Raw points as read (file order, uncleaned), the format, the reader's warnings."""
+    """Raw points as read (file order, uncleaned), the format, the reader's warnings.
+
+    For a mesh (STL, OBJ, OFF, a PLY with faces) ``points`` are its vertices (for
+    STL every triangle's corners, not yet welded) and ``faces`` its triangles.
+    """
 
     points: np.ndarray
     format: str
     warnings: list[str]
+    faces: np.ndarray | None = None
 
 
 class _Source:
