@@ -76,6 +76,22 @@ def _check_declared(n: int, max_points: int | None) -> None:
         )
 
 
+#: a count no file can hold: what a count of more digits than int64 reads as
+_IMPOSSIBLE_COUNT = 10**18
+
+
+def _is_count(token: str) -> bool:
+    """An ASCII decimal count (``str.isdigit`` also takes '²' and other digits)."""
+    return token.isascii() and token.isdigit()
+
+
+def _count_of(token: str) -> int:
+    """The value of a count token (``_is_count``); a count of more than 18 digits is
+    ``_IMPOSSIBLE_COUNT`` (``int()`` refuses strings over 4300 digits, and no file has
+    10^18 points), so every bound check refuses it with the same sentence."""
+    return _IMPOSSIBLE_COUNT if len(token) > 18 else int(token)
+
+
 def _truncated(n: int, what: str, row_bytes: int, available: int) -> InvalidCloudError:
     return InvalidCloudError(
         f"truncated: header declares {n} {what} of {row_bytes} bytes, file has only "
