@@ -7,8 +7,9 @@ persistence fields); everything else of the analysis issue is here.
 from __future__ import annotations
 
 from enum import StrEnum
+from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
 MAX_LABELS = 32
 MAX_LABEL_LENGTH = 100
@@ -114,12 +115,16 @@ class Segments(BaseModel):
     segments: list[SegmentInfo] = Field(description="By decreasing persistence (label order).")
 
 
+#: one label: 1 to MAX_LABEL_LENGTH characters, not only blanks (it is stored stripped)
+Label = Annotated[str, StringConstraints(min_length=1, max_length=MAX_LABEL_LENGTH, pattern=r"\S")]
+
+
 class LabelsUpdate(BaseModel):
     """``PATCH /v1/clouds/{id}``: labels, pinned, or both (at least one)."""
 
     model_config = ConfigDict(extra="forbid")
 
-    labels: list[str] | None = Field(default=None, max_length=MAX_LABELS)
+    labels: list[Label] | None = Field(default=None, max_length=MAX_LABELS)
     pinned: bool | None = Field(
         default=None,
         description="A pinned cloud is never removed by retention (the library's references).",

@@ -60,10 +60,12 @@ log = logging.getLogger(__name__)
 
 HEADER = "x-api-key"
 OPEN_PATHS = frozenset({"/healthz", "/readyz", "/metrics", "/docs", "/redoc", "/openapi.json"})
+#: the docs pages' scripts and styles (service/docs.py), as open as the pages
+OPEN_PREFIX = "/docs/assets/"
 # the viewer page holds no data (its requests carry the key from the URL fragment,
 # which a browser cannot put in a header when it opens a page): served without a
 # key, but then without looking the cloud up (no unauthenticated existence check)
-VIEW_PATH = re.compile(r"^/v1/clouds/[A-Za-z0-9_]{1,64}/view$")
+VIEW_PATH = re.compile(r"/v1/clouds/[A-Za-z0-9_]{1,64}/view")
 UNAUTHENTICATED_VIEW = "unauthenticated_view"
 _NAME = re.compile(r"[A-Za-z0-9_.@-]{1,64}")
 _TENANT = re.compile(r"[A-Za-z0-9_.-]{1,64}")
@@ -258,7 +260,7 @@ class APIKeyMiddleware:
             scope.setdefault("state", {})[CALLER] = caller
             await self.app(scope, receive, send)
             return
-        if scope["path"] in OPEN_PATHS:
+        if scope["path"] in OPEN_PATHS or scope["path"].startswith(OPEN_PREFIX):
             await self.app(scope, receive, send)
             return
         key: str | None = None
@@ -267,7 +269,7 @@ class APIKeyMiddleware:
                 key = v.decode("latin-1")
                 break
         entry = ring.lookup(key)
-        if entry is None and VIEW_PATH.match(scope["path"]):
+        if entry is None and VIEW_PATH.fullmatch(scope["path"]):
             scope.setdefault("state", {})[UNAUTHENTICATED_VIEW] = True
             await self.app(scope, receive, send)
             return

@@ -9,11 +9,14 @@
     ├── ResultNotReady            the cloud's job has not succeeded (carries job status)
     ├── JobAlreadyEnded           cancel of a job that ended (carries job status)
     ├── TooManyJobs               admission: too many active jobs (429, Retry-After)
+    ├── TooManyUploads            admission: too many upload bodies in flight (429)
+    ├── UriTooLong                path + query over MAX_URL_BYTES (414)
+    ├── Busy                      a bounded resource (renders at once, the heavy-query
+    │                             pool) is taken (503, Retry-After)
     ├── RequestTimedOut           a request body that stalled or dragged on (408)
     ├── IdempotencyInProgress     the first request with the key has not finished (409)
     ├── Forbidden                 the key's role may not do this (403; never about existence)
     ├── QuotaExceeded             the tenant's storage quota is full (507)
-    ├── Busy                      the heavy-query pool is full (503, Retry-After)
     ├── StoreFull                 Redis is (nearly) at maxmemory (503, Retry-After)
     └── NotImplementedYet         a feature of the contract this server does not have yet
 
@@ -27,6 +30,7 @@ anything unexpected (500).
 from __future__ import annotations
 
 import logging
+import re
 from http import HTTPStatus
 from typing import Any
 
@@ -62,7 +66,15 @@ class UnsupportedMediaType(ServiceError):
 
 
 class InvalidInput(ServiceError):
-    pass
+    """Always carries ``errors`` (``loc``, ``msg``, ``type``), as request validation does:
+    the one given, or one made of the detail and ``loc`` (e.g. ``["query", "scale"]``)."""
+
+    def __init__(
+        self, detail: str, *, loc: list[str | int] | None = None, **extensions: Any
+    ) -> None:
+        if "errors" not in extensions:
+            extensions["errors"] = [{"loc": list(loc or []), "msg": detail, "type": "value_error"}]
+        super().__init__(detail, **extensions)
 
 
 class ResultNotReady(ServiceError):
@@ -101,6 +113,34 @@ class TooManyJobs(ServiceError):
         self.headers = {"Retry-After": str(retry_after_s)}
 
 
+class TooManyUploads(ServiceError):
+    def __init__(self, scope: str, in_flight: int, limit: int, retry_after_s: int) -> None:
+        who = "this client has" if scope == "client" else "the service has"
+        super().__init__(
+            f"Too many uploads in progress: {who} {in_flight} being received "
+            f"(limit {limit}). Retry later.",
+            limit_scope=scope,
+            uploads_in_flight=in_flight,
+            limit=limit,
+        )
+        self.headers = {"Retry-After": str(retry_after_s)}
+
+
+class UriTooLong(ServiceError):
+    def __init__(self, length: int, limit: int) -> None:
+        super().__init__(
+            f"The request's path and query are {length} bytes; at most {limit} are accepted.",
+            length=length,
+            limit_bytes=limit,
+        )
+
+
+class Busy(ServiceError):
+    def __init__(self, detail: str, retry_after_s: int) -> None:
+        super().__init__(detail)
+        self.headers = {"Retry-After": str(retry_after_s)}
+
+
 class RequestTimedOut(ServiceError):
     pass
 
@@ -132,16 +172,6 @@ class QuotaExceeded(ServiceError):
         )
 
 
-class Busy(ServiceError):
-    """Too many expensive queries at once: 503 with Retry-After."""
-
-    def __init__(self, what: str, retry_after_s: int) -> None:
-        super().__init__(
-            f"Too many {what} queries are running or waiting; retry in {retry_after_s} s."
-        )
-        self.headers = {"Retry-After": str(retry_after_s)}
-
-
 #: Retry-After of a 503 for a full Redis: the workers free memory as jobs end,
 #: retention and the sweeper within a maintenance pass
 REDIS_FULL_RETRY_S = 30
@@ -171,11 +201,13 @@ PROBLEMS: dict[type[Exception], tuple[int, str]] = {
     NotImplementedYet: (501, "not-implemented"),
     ResultUnavailable: (409, "result-unavailable"),
     TooManyJobs: (429, "too-many-jobs"),
+    TooManyUploads: (429, "too-many-uploads"),
+    UriTooLong: (414, "uri-too-long"),
+    Busy: (503, "busy"),
     RequestTimedOut: (408, "request-timeout"),
     IdempotencyInProgress: (409, "idempotency-key-in-progress"),
     Forbidden: (403, "forbidden"),
     QuotaExceeded: (507, "storage-quota-exceeded"),
-    Busy: (503, "busy"),
     StoreFull: (503, "store-full"),
     jobs_errors.NotFound: (404, "not-found"),
     jobs_errors.InvalidTransition: (409, "invalid-transition"),
@@ -213,15 +245,22 @@ def _lookup(exc: Exception) -> tuple[int, str] | None:
     return None
 
 
-async def _layer_error(request: Request, exc: Exception) -> JSONResponse:
+def problem_response(exc: Exception) -> JSONResponse:
+    """The problem+json answer of an error of the table (for middleware, outside routing)."""
     found = _lookup(exc)
-    assert found is not None
+    assert found is not None, f"{type(exc).__name__} is not in PROBLEMS"
     status, slug = found
-    if status >= 500:
-        log.error("%s on %s %s: %s", type(exc).__name__, request.method, request.url.path, exc)
     ext = exc.extensions if isinstance(exc, ServiceError) else {}
     headers = getattr(exc, "headers", None)
     return problem(status, getattr(exc, "detail", str(exc)), slug=slug, headers=headers, **ext)
+
+
+async def _layer_error(request: Request, exc: Exception) -> JSONResponse:
+    found = _lookup(exc)
+    assert found is not None
+    if found[0] >= 500:
+        log.error("%s on %s %s: %s", type(exc).__name__, request.method, request.url.path, exc)
+    return problem_response(exc)
 
 
 async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
@@ -239,14 +278,45 @@ async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
     return problem(422, detail, slug="invalid-input", errors=errors)
 
 
+#: FastAPI's detail when a body it should parse as JSON cannot be read (e.g. not UTF-8)
+_BODY_PARSE_ERROR = "There was an error parsing the body"
+
+
 async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     detail = exc.detail if isinstance(exc.detail, str) else None
+    headers = dict(exc.headers or {})
+    if exc.status_code == 400 and detail == _BODY_PARSE_ERROR:
+        # the framework's bare 400: the same invalid-input problem as a JSON syntax error
+        msg = "The body is not JSON (it could not be decoded as UTF-8 JSON)."
+        errors = [{"loc": ["body"], "msg": msg, "type": "json_invalid"}]
+        return problem(422, f"body: {msg}", slug="invalid-input", errors=errors)
     if exc.status_code == 404 and detail == "Not Found":
         detail = f"No route {request.url.path!r}."
     elif exc.status_code == 405:
         detail = f"Method {request.method} is not allowed on {request.url.path!r}."
-    return problem(exc.status_code, detail, headers=dict(exc.headers or {}))
+        allowed = allowed_methods(request)
+        if allowed:
+            headers["Allow"] = ", ".join(allowed)
+    return problem(exc.status_code, detail, headers=headers)
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method the API documents on this path.  Starlette's 405 names only the
+    first route's, and a resource here has one route per method (often in several
+    routers), so the paths of the OpenAPI schema decide."""
+    table = getattr(request.app.state, "allowed_methods", None)
+    if table is None:
+        table = []
+        for template, ops in request.app.openapi().get("paths", {}).items():
+            regex = re.compile("^" + re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(template)) + "$")
+            table.append((regex, sorted(m.upper() for m in ops if m in _HTTP_METHODS)))
+        request.app.state.allowed_methods = table
+    path = request.url.path
+    return sorted({m for regex, methods in table if regex.match(path) for m in methods})
+
+
+_HTTP_METHODS = frozenset({"get", "put", "post", "delete", "options", "head", "patch", "trace"})
 
 
 async def _redis_down(request: Request, exc: Exception) -> JSONResponse:

@@ -78,7 +78,10 @@ class HeavyPool:
     async def run(self, what: str, fn: Callable[..., T], /, **kwargs: Any) -> T:
         if self._admitted >= self.capacity:
             self.refused += 1
-            raise Busy(what, self.retry_after_s)
+            raise Busy(
+                f"Too many {what} queries are running or waiting; retry in {self.retry_after_s} s.",
+                self.retry_after_s,
+            )
         self._admitted += 1
         try:
             ctx = contextvars.copy_context()  # the request's log context goes along
