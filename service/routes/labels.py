@@ -56,15 +56,27 @@ def clean_labels(labels: list[str]) -> list[str]:
 
 @router.patch("/{cloud_id}", response_model=CloudLabels, responses=responses(404, 422))
 def patch_cloud(cloud_id: str, body: LabelsUpdate, state: State) -> CloudLabels:
-    """Set a cloud's labels (replacing them; ``[]`` clears them).  Any job status."""
-    get_cloud(state, cloud_id)
-    labels = clean_labels(body.labels)
-    if not library.set_labels(state.redis, cloud_id, labels):
-        raise CloudNotFound(cloud_id)
-    return CloudLabels(cloud_id=cloud_id, labels=labels)
+    """Set a cloud's labels (replacing them; ``[]`` clears them) and/or pin it
+    (a pinned cloud is never removed by retention).  Any job status."""
+    rec, _ = get_cloud(state, cloud_id)
+    if body.labels is None and body.pinned is None:
+        raise InvalidInput("Give labels, pinned, or both.")
+    if body.labels is not None:
+        labels = clean_labels(body.labels)
+        if not library.set_labels(state.redis, cloud_id, labels):
+            raise CloudNotFound(cloud_id)
+    else:
+        labels = library.get_labels(state.redis, cloud_id)
+    pinned = rec.pinned
+    if body.pinned is not None:
+        if not state.records.set_pinned(cloud_id, body.pinned):
+            raise CloudNotFound(cloud_id)
+        pinned = body.pinned
+    return CloudLabels(cloud_id=cloud_id, labels=labels, pinned=pinned)
 
 
 @router.get("/{cloud_id}/labels", response_model=CloudLabels, responses=responses(404))
 def get_labels(cloud_id: str, state: State) -> CloudLabels:
-    get_cloud(state, cloud_id)
-    return CloudLabels(cloud_id=cloud_id, labels=library.get_labels(state.redis, cloud_id))
+    rec, _ = get_cloud(state, cloud_id)
+    labels = library.get_labels(state.redis, cloud_id)
+    return CloudLabels(cloud_id=cloud_id, labels=labels, pinned=rec.pinned)
