@@ -21,11 +21,19 @@ from __future__ import annotations
 
 import json
 import unicodedata
+from http import HTTPStatus
 from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from .errors import InvalidInput, PayloadTooLarge, ServiceError, UriTooLong, problem_response
+from .errors import (
+    TYPE_PREFIX,
+    InvalidInput,
+    PayloadTooLarge,
+    ServiceError,
+    UriTooLong,
+    problem_response,
+)
 
 #: hard bounds of the HTTP server itself (the app's MAX_URL_BYTES is checked too)
 SERVER_MAX_URL_BYTES = 16 * 1024
@@ -194,10 +202,6 @@ async def _drain_and_answer(
 
 def problem_json(status: int, detail: str, slug: str, **extensions: Any) -> bytes:
     """A problem+json body, for answers the HTTP server writes itself (no app)."""
-    from http import HTTPStatus
-
-    from .errors import TYPE_PREFIX
-
     body = {
         "type": TYPE_PREFIX + slug,
         "title": HTTPStatus(status).phrase,
