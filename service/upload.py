@@ -34,9 +34,8 @@ from starlette.requests import Request
 from hks.io import TEXT_FORMATS, TEXT_SLACK_LINES, TextRowCounter
 
 from .errors import InvalidInput, PayloadTooLarge, UnsupportedMediaType
+from .formats import SNIFF_BYTES
 
-#: bytes the format sniffer sees (a PLY/PCD header line, or the first text rows)
-SNIFF_BYTES = 16 * 1024
 #: text fields (name, params JSON) are small; anything larger is not one of ours
 MAX_FIELD_BYTES = 64 * 1024
 #: multipart framing and the text fields, on top of the file itself
@@ -93,6 +92,10 @@ class _Receiver:
         self._is_file = False
         self._text = bytearray()
         self._header_bytes = 0
+        #: every part, as a person would name it (for the error when 'file' is missing)
+        self.part_labels: list[str] = []
+        self.part_names: list[str] = []
+        self._foreign_file = False  # a file sent in a part not named 'file'
 
     # -- parser callbacks ---------------------------------------------------
     def on_part_begin(self) -> None:
@@ -105,6 +108,7 @@ class _Receiver:
             )
         self._headers, self._part, self._is_file, self._text = {}, None, False, bytearray()
         self._header_bytes = 0
+        self._foreign_file = False
 
     def _count_header(self, n: int) -> None:
         self._header_bytes += n
@@ -131,6 +135,11 @@ class _Receiver:
         _, opts = parse_options_header(self._headers.get(b"content-disposition", b""))
         name = opts.get(b"name", b"").decode("utf-8", "replace")
         self._part = name
+        raw_filename = opts.get(b"filename")
+        shown = raw_filename.decode("utf-8", "replace") if raw_filename else None
+        self.part_labels.append(f"{name!r} (a file, {shown!r})" if shown else repr(name))
+        self.part_names.append(name)
+        self._foreign_file = name != FILE_FIELD and raw_filename is not None
         if name == FILE_FIELD:
             if self.got_file:
                 raise InvalidInput("Send exactly one 'file' part.")
@@ -141,9 +150,14 @@ class _Receiver:
 
     def on_part_data(self, data: bytes, start: int, end: int) -> None:
         chunk = data[start:end]
+        if self._foreign_file:
+            return  # not ours: told in the missing-'file' error (the body limit still counts it)
         if not self._is_file:
             if len(self._text) + len(chunk) > MAX_FIELD_BYTES:
-                raise InvalidInput(f"Form field {self._part!r} is over {MAX_FIELD_BYTES} bytes.")
+                hint = "" if self.got_file else " (the point cloud goes in a part named 'file')"
+                raise InvalidInput(
+                    f"Form field {self._part!r} is over {MAX_FIELD_BYTES} bytes{hint}."
+                )
             if self._part in TEXT_FIELDS:
                 self._text += chunk
             return
@@ -167,7 +181,7 @@ class _Receiver:
             if self.format is None:
                 self._decide_format()
             self.in_file = False  # closed (after an fsync) by receive_upload
-        elif self._part in TEXT_FIELDS:
+        elif self._part in TEXT_FIELDS and not self._foreign_file:
             try:
                 self.fields[self._part] = self._text.decode("utf-8")
             except UnicodeDecodeError:
@@ -204,6 +218,18 @@ class _Receiver:
             self.close()
 
 
+def _feed(parser: MultipartParser, chunk: bytes | None) -> None:
+    """Write a chunk to the parser (None: the end); a body that is not multipart as it
+    says (or beyond the parser's own bounds) is the client's error, not ours."""
+    try:
+        if chunk is None:
+            parser.finalize()
+        else:
+            parser.write(chunk)
+    except MultipartParseError as e:
+        raise InvalidInput(f"The multipart body is malformed: {e}.", loc=["body"]) from None
+
+
 async def receive_upload(
     request: Request, dest: Path, *, max_bytes: int, sniff: Sniffer, max_rows: int | None = None
 ) -> ReceivedUpload:
@@ -236,13 +262,15 @@ async def receive_upload(
                 raise PayloadTooLarge(max_bytes)
             # writes of one chunk (<= 64 KiB) go to the page cache in microseconds:
             # not worth a thread hop per chunk
-            try:
-                parser.write(chunk)
-            except MultipartParseError as exc:  # the parser's own bounds and syntax
-                raise InvalidInput(f"The multipart body is malformed: {exc}.") from None
-        parser.finalize()
+            _feed(parser, chunk)
+        _feed(parser, None)
         if not rx.got_file:
-            raise InvalidInput("The multipart body has no 'file' part.")
+            parts = ", ".join(rx.part_labels) if rx.part_labels else "none"
+            raise InvalidInput(
+                "The multipart body has no 'file' part: the point cloud goes in a part named "
+                f"'file' (curl -F file=@part.ply). Parts received: {parts}.",
+                parts_received=rx.part_names,
+            )
         if rx.in_file:
             raise InvalidInput("The multipart body ended inside the 'file' part.")
         await run_in_threadpool(rx.sync_and_close)

@@ -27,7 +27,7 @@ import numpy as np
 from rq import get_current_job
 from rq.timeouts import JobTimeoutException
 
-from api_schemas.jobs import JobStatus
+from api_schemas.jobs import FINAL_STAGE, JobStatus
 from hks.errors import HKSError
 from hks.pipeline import AnalysisResult, analyze_file
 from hks.shape_analysis import analyse_shape
@@ -47,6 +47,9 @@ log = logging.getLogger(__name__)
 # where our storing stage starts on the 0..1 progress scale (the pipeline
 # reports its own stages, "features" included, before it returns)
 _STORING_AT = 0.95
+
+#: RQ job id -> what run_analysis returned, in this work-horse (read by the log filter)
+OUTCOMES: dict[str, str] = {}
 
 
 @dataclass(frozen=True)
@@ -77,6 +80,14 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
 
     RQ calls it by the path ``jobs.artifacts.ANALYSIS_TASK`` (checked by
     :func:`check_task_path`); what it stores is ``jobs.artifacts``' contract."""
+    outcome = _run_analysis(job_id, cloud_id, params, fmt)
+    rq_job = get_current_job()
+    if rq_job is not None:  # for RQ's "Job OK" line (worker.hooks.JobOutcomeLogFilter)
+        OUTCOMES[rq_job.id] = outcome
+    return outcome
+
+
+def _run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | None) -> str:
     ctx = _ctx()
     rq_job = get_current_job()
     assert rq_job is not None, "run_analysis runs inside an RQ job"
@@ -145,7 +156,7 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
         job_id,
         JobStatus.SUCCEEDED,
         allowed=(JobStatus.RUNNING,),
-        stage="storing",
+        stage=FINAL_STAGE,
         progress="1",
         finished_at=now_iso(),
         cloud_id=cloud_id,
@@ -228,6 +239,7 @@ def _summary(
         },
         "offset": offset.tolist(),
         "spacing": r.diagnostics.get("spacing"),
+        "source": r.diagnostics.get("source", "points"),
         "eigenvalues": np.asarray(r.eigenvalues).tolist(),
         "times": np.asarray(r.times).tolist(),
         "diagnostics": r.diagnostics,
