@@ -65,6 +65,14 @@ class Artifact(StrEnum):
     SEGMENT_LABELS = "segment_labels"  # (n,) int64, default segmentation
     SEGMENTS = "segments"  # one structured row per segment
     FEATURES = "features"  # hks.matching.FeatureSet: uint8 bytes of an .npz of its fields
+    # (n, 3) float32 unit normals, oriented outwards (hks.normals.oriented_normals):
+    # the shading of pictures and the sign of deviations from this cloud
+    NORMALS = "normals"
+    # the triangle mesh of a mesh upload (the reference surface of inspection, see
+    # service/comparisons.py): (v, 3) float64 vertices in the frame of POINTS
+    # (centred: add offset), (f, 3) int64 faces indexing them; absent for point clouds
+    MESH_VERTICES = "mesh_vertices"
+    MESH_FACES = "mesh_faces"
 
 
 class ArtifactStore(Protocol):

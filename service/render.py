@@ -3,10 +3,17 @@ and a PNG encoder (zlib).
 
 ``render(points, values, ...)`` projects the points orthographically from a view
 given by azimuth (about +z) and elevation, colours them by ``values`` through a
-viridis-like colour map (1st..99th percentile), shades by depth, resolves
+viridis-like colour map (1st..99th percentile), shades them, resolves
 overlaps with a z-buffer (nearest point wins each pixel), and marks
 ``markers`` (e.g. HKS maxima) with rings drawn on top.  A 100k-point cloud
 renders in well under a second.
+
+Shading: with ``normals`` (the cloud's estimated normals), Lambert with one
+light from the upper left behind the viewer plus an ambient term, each normal
+turned towards the camera (so the sign of an unoriented normal does not
+matter), which makes faces, edges and fillets legible; without, nearer is
+brighter.  ``colorbar`` (``service.colorbar.ColorBar``) is drawn at the right,
+the cloud fitted into the rest.
 """
 
 from __future__ import annotations
@@ -15,6 +22,8 @@ import struct
 import zlib
 
 import numpy as np
+
+from .colorbar import ColorBar
 
 #: viridis at 9 stops (matplotlib's, rounded): cheap and perceptually ordered
 _VIRIDIS = np.array(
@@ -47,7 +56,54 @@ _TAB10 = np.array(
     ],
     dtype=np.float64,
 )
+#: a diverging map (after Moreland's cool-warm): blue below 0, light grey at 0, red above
+_COOLWARM = np.array(
+    [
+        [59, 76, 192],
+        [98, 130, 234],
+        [141, 176, 254],
+        [184, 208, 249],
+        [221, 221, 221],
+        [245, 196, 173],
+        [244, 154, 123],
+        [222, 96, 77],
+        [180, 4, 38],
+    ],
+    dtype=np.float64,
+)
 MAX_SIDE = 2048
+#: direction towards the light in view coordinates (right, up, towards the viewer)
+LIGHT = np.array([-0.45, 0.55, 0.7]) / np.linalg.norm([-0.45, 0.55, 0.7])
+AMBIENT = 0.32
+
+
+def _ramp(stops: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Piecewise-linear colour map: (n,) u in 0..1 -> (n, 3) float RGB."""
+    x = np.clip(np.asarray(u, dtype=np.float64), 0.0, 1.0) * (len(stops) - 1)
+    i = np.minimum(x.astype(np.int64), len(stops) - 2)
+    f = (x - i)[:, None]
+    return stops[i] * (1 - f) + stops[i + 1] * f
+
+
+def viridis(u: np.ndarray) -> np.ndarray:
+    """(n,) values in 0..1 -> (n, 3) RGB 0..255 (the HKS colour map)."""
+    return _ramp(_VIRIDIS, u)
+
+
+def coolwarm(u: np.ndarray) -> np.ndarray:
+    """(n,) values in 0..1 (0.5 = zero) -> (n, 3) RGB 0..255 (deviations)."""
+    return _ramp(_COOLWARM, u)
+
+
+def deviation_colors(deviation: np.ndarray, limit: float) -> np.ndarray:
+    """Signed deviations -> (n, 3) RGB, symmetric around 0, clipped at ``+-limit``."""
+    d = np.asarray(deviation, dtype=np.float64)
+    return coolwarm(0.5 + 0.5 * np.clip(np.nan_to_num(d) / limit, -1.0, 1.0))
+
+
+def text_scale(width: int, height: int) -> int:
+    """Pixel size of the colour bar's font: 1 below ~400 px, 2 at 640 x 480, ..."""
+    return int(np.clip(round(min(width, height) / 260), 1, 4))
 
 
 def colormap(values: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
@@ -62,10 +118,7 @@ def colormap(values: np.ndarray, lo: float | None = None, hi: float | None = Non
         lo = float(plo) if lo is None else lo
         hi = float(phi) if hi is None else hi
     span = hi - lo if hi > lo else 1.0
-    u = np.clip((np.where(finite, v, lo) - lo) / span, 0.0, 1.0) * (len(_VIRIDIS) - 1)
-    i = np.minimum(u.astype(np.int64), len(_VIRIDIS) - 2)
-    f = (u - i)[:, None]
-    rgb = _VIRIDIS[i] * (1 - f) + _VIRIDIS[i + 1] * f
+    rgb = viridis((np.where(finite, v, lo) - lo) / span)
     rgb[~finite] = 128.0
     return rgb
 
@@ -93,6 +146,8 @@ def render(
     *,
     colors: np.ndarray | None = None,
     markers: np.ndarray | None = None,
+    normals: np.ndarray | None = None,
+    colorbar: ColorBar | None = None,
     azimuth: float = 35.0,
     elevation: float = 25.0,
     width: int = 640,
@@ -102,7 +157,9 @@ def render(
 ) -> np.ndarray:
     """An (height, width, 3) uint8 image of the cloud; see the module docstring.
 
-    ``colors`` (n, 3) 0..255 overrides ``values``; ``markers`` are point indices.
+    ``colors`` (n, 3) 0..255 overrides ``values``; ``markers`` are point indices;
+    ``normals`` (n, 3) shade by Lambert (else by depth); ``colorbar`` is drawn at
+    the right.
     """
     pts = np.asarray(points, dtype=np.float64)
     n = pts.shape[0]
@@ -112,20 +169,22 @@ def render(
         return img
     if colors is None:
         colors = colormap(values if values is not None else np.zeros(n))
+    # the cloud is fitted into the picture left of the colour bar
+    tscale = text_scale(width, height)
+    area_w = width - colorbar.width(tscale) if colorbar is not None else width
+    area_w = max(area_w, width // 2)
     centre = (pts.min(axis=0) + pts.max(axis=0)) / 2
-    q = (pts - centre) @ view_matrix(azimuth, elevation).T
+    view = view_matrix(azimuth, elevation)
+    q = (pts - centre) @ view.T
     radius = float(np.sqrt((q[:, :2] ** 2).sum(axis=1).max())) or 1.0
-    scale = 0.45 * min(width, height) / radius
-    sx = width / 2 + q[:, 0] * scale
+    scale = 0.45 * min(area_w, height) / radius
+    sx = area_w / 2 + q[:, 0] * scale
     sy = height / 2 - q[:, 1] * scale
     depth = q[:, 2]
     if point_size is None:
         # enough that a surface sampled at n points closes up at this size
-        point_size = int(np.clip(round(2.2 * min(width, height) / np.sqrt(n)), 1, 8))
-    # shading: nearer is brighter (0.55..1)
-    dspan = float(depth.max() - depth.min()) or 1.0
-    shade = 0.55 + 0.45 * (depth - depth.min()) / dspan
-    rgb = np.clip(colors * shade[:, None], 0, 255).astype(np.uint8)
+        point_size = int(np.clip(round(2.2 * min(area_w, height) / np.sqrt(n)), 1, 8))
+    rgb = np.clip(colors * shading(depth, normals, view)[:, None], 0, 255).astype(np.uint8)
 
     ox, oy = np.meshgrid(np.arange(point_size), np.arange(point_size))
     off = point_size // 2
@@ -148,7 +207,23 @@ def render(
         for cx, cy in zip(sx[m], sy[m], strict=True):
             _ring(img, cx, cy, r_out, (0, 0, 0), width=3.0)
             _ring(img, cx, cy, r_out, (255, 40, 40), width=1.6)
+    if colorbar is not None:
+        colorbar.draw(img, tscale)
     return img
+
+
+def shading(depth: np.ndarray, normals: np.ndarray | None, view: np.ndarray) -> np.ndarray:
+    """Brightness factor of each point: Lambert + ambient with ``normals`` (turned
+    towards the camera), with a slight depth cue; else nearer is brighter (0.55..1)."""
+    dspan = float(depth.max() - depth.min()) or 1.0
+    near = (depth - depth.min()) / dspan
+    if normals is None:
+        return 0.55 + 0.45 * near
+    nv = np.asarray(normals, dtype=np.float64) @ view.T  # in view coordinates
+    nv *= np.where(nv[:, 2:3] < 0, -1.0, 1.0)  # facing the camera
+    norm = np.linalg.norm(nv, axis=1)
+    lambert = np.clip(nv @ LIGHT / np.where(norm > 0, norm, 1.0), 0.0, 1.0)
+    return (AMBIENT + (1 - AMBIENT) * lambert) * (0.85 + 0.15 * near)
 
 
 def _ring(

@@ -29,6 +29,7 @@ from rq.timeouts import JobTimeoutException
 
 from api_schemas.jobs import JobStatus
 from hks.errors import HKSError
+from hks.normals import oriented_normals
 from hks.pipeline import AnalysisResult, analyze_file
 from jobs import telemetry
 from jobs.library import publish_descriptor
@@ -186,10 +187,21 @@ def _arrays(r: AnalysisResult, *, keep_eigenvectors: bool) -> dict[str, np.ndarr
         Artifact.SIGNATURE: sig,
         Artifact.NEIGHBORS: np.asarray(r.neighbors, dtype=np.int64),
         **one_ring_all_scales(sig, r.neighbors),
+        **_normals(r.cloud.points),
     }
     if keep_eigenvectors:
         arrays[Artifact.EIGENVECTORS] = np.asarray(r.eigenvectors, dtype=np.float64)
     return arrays
+
+
+def _normals(points: np.ndarray) -> dict[str, np.ndarray]:
+    """Oriented normals, for shading pictures and signing deviations from this cloud
+    as a reference; a cloud without them still succeeds (pictures shade by depth)."""
+    try:
+        return {Artifact.NORMALS: oriented_normals(points).astype(np.float32)}
+    except HKSError as e:
+        log.warning("no normals: %s", e.detail)
+        return {}
 
 
 def _summary(

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from . import analysis, clouds, health, jobs, maxima, render, results, viewer
+from . import analysis, clouds, health, inspection, jobs, maxima, render, results, viewer
 
 ROUTERS: tuple[APIRouter, ...] = (
     clouds.router,
@@ -17,6 +17,7 @@ ROUTERS: tuple[APIRouter, ...] = (
     maxima.router,
     analysis.router,
     analysis.root_router,
+    inspection.router,
     render.router,
     viewer.router,
     health.router,
