@@ -23,6 +23,12 @@ class Signature(BaseModel):
     values: list[list[float]]
 
 
+class Normals(BaseModel):
+    """Unit normals of the cleaned points (same rows as ``Points``), oriented outwards."""
+
+    normals: list[tuple[float, float, float]]
+
+
 class MaximaKind(StrEnum):
     ONE_RING = "one_ring"
     PERSISTENT = "persistent"

@@ -427,6 +427,61 @@ def render(
     click.echo(str(out))
 
 
+@cli.command(epilog=EXIT_CODES_HELP)
+@click.argument("scan")
+@click.argument("reference")
+@_server_options
+@click.option(
+    "--tolerance",
+    type=click.FloatRange(0, min_open=True),
+    help="Deviation allowed, in the uploads' units (default: 0.5 % of the reference's "
+    "bounding-box diagonal).",
+)
+@click.option("--regions", type=click.IntRange(0, 1000), default=10, show_default=True)
+@click.option(
+    "--picture",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Also write the deviation map (render.png?compare=) to this PNG.",
+)
+@_json_option
+def compare(
+    scan: str,
+    reference: str,
+    server: str,
+    api_key: str | None,
+    tolerance: float | None,
+    regions: int,
+    picture: Path | None,
+    as_json: bool,
+) -> None:
+    """Inspect SCAN against the REFERENCE part: register it, then the deviation of
+    every scan point (RMS, p95, max, within tolerance) and the regions out of
+    tolerance, largest first (a table, or --json)."""
+    with _client(server, api_key) as c:
+        r = c.compare(scan, reference, tolerance=tolerance, max_regions=regions)
+        if picture is not None:
+            picture.write_bytes(c.render_png(scan, compare=reference))
+    if as_json:
+        click.echo(r.model_dump_json())
+        return
+    reg = r.registration
+    click.echo(
+        f"# {r.reference_kind.value} reference, pose by {reg.source.value}, "
+        f"residual {reg.residual:.4g}, tolerance {r.tolerance:.4g}"
+    )
+    click.echo(
+        f"# points {r.n_points} rms {r.rms:.4g} mean {r.mean:.4g} p95 {r.p95:.4g} "
+        f"max {r.max:.4g} within {r.within_tolerance:.2%} regions {r.n_regions}"
+    )
+    click.echo("x\ty\tz\tpoints\tarea\tmean_deviation\tmax_deviation")
+    for g in r.regions:
+        x, y, z = g.centre
+        click.echo(
+            f"{x:.6g}\t{y:.6g}\t{z:.6g}\t{g.n_points}\t{g.area:.4g}"
+            f"\t{g.mean_deviation:.4g}\t{g.max_deviation:.4g}"
+        )
+
+
 def main() -> None:
     cli(prog_name="hks")
 

@@ -29,6 +29,7 @@ from pydantic import BaseModel
 
 from api_schemas.clouds import Cloud, CloudCreated, CloudList, CloudSummary
 from api_schemas.health import Health, Readiness
+from api_schemas.inspection import Comparison
 from api_schemas.jobs import Job, JobStatus
 from api_schemas.params import AnalysisParams
 from api_schemas.results import Maxima, MaximaKind
@@ -298,6 +299,32 @@ class HKSClient:
         """Per-point segment labels and the segments (extra query parameters pass through)."""
         return self._model(Segments, "GET", f"/v1/clouds/{cloud_id}/segments", params=params)
 
+    def compare(
+        self,
+        scan: str,
+        reference: str,
+        *,
+        tolerance: float | None = None,
+        max_regions: int | None = None,
+        pose: np.ndarray | Sequence[float] | None = None,
+        refine: bool = True,
+    ) -> Comparison:
+        """Inspection: the scan registered on the reference part, its deviations
+        (RMS, p95, max, fraction within ``tolerance``) and the regions out of
+        tolerance; ``pose`` (4x4, x_ref = R x_scan + t) is an optional start."""
+        flat = None if pose is None else np.asarray(pose, dtype=np.float64).ravel().tolist()
+        return self._model(
+            Comparison,
+            "GET",
+            f"/v1/clouds/{scan}/compare/{reference}",
+            params={
+                "tolerance": tolerance,
+                "max_regions": max_regions,
+                "pose": _csv(flat),
+                "refine": "true" if refine else "false",
+            },
+        )
+
     def render_png(
         self,
         cloud_id: str,
@@ -309,8 +336,10 @@ class HKSClient:
         elevation: float | None = None,
         width: int | None = None,
         height: int | None = None,
+        compare: str | None = None,
     ) -> bytes:
-        """The server's PNG picture of the cloud coloured by HKS (maxima marked)."""
+        """The server's PNG picture of the cloud coloured by HKS (maxima marked), or
+        with ``compare=<reference>`` its deviation map against that part."""
         r = self.request(
             "GET",
             f"/v1/clouds/{cloud_id}/render.png",
@@ -322,6 +351,7 @@ class HKSClient:
                 "elevation": elevation,
                 "width": width,
                 "height": height,
+                "compare": compare,
             },
         )
         return r.content

@@ -9,7 +9,8 @@ overlaps with a z-buffer (nearest point wins each pixel), and marks
 renders in well under a second.
 
 Shading: with ``normals`` (the cloud's estimated normals), Lambert with one
-light from the upper left behind the viewer plus an ambient term, each normal
+key light from the upper left (and a weak fill from the right) plus an ambient
+term, each normal
 turned towards the camera (so the sign of an unoriented normal does not
 matter), which makes faces, edges and fillets legible; without, nearer is
 brighter.  ``colorbar`` (``service.colorbar.ColorBar``) is drawn at the right,
@@ -72,9 +73,13 @@ _COOLWARM = np.array(
     dtype=np.float64,
 )
 MAX_SIDE = 2048
-#: direction towards the light in view coordinates (right, up, towards the viewer)
-LIGHT = np.array([-0.45, 0.55, 0.7]) / np.linalg.norm([-0.45, 0.55, 0.7])
-AMBIENT = 0.32
+#: towards the lights in view coordinates (right, up, towards the viewer): a key light
+#: from the upper left and a weak fill from the right, so no visible face is flat black
+LIGHTS = (
+    (np.array([-0.45, 0.7, 0.55]) / np.linalg.norm([-0.45, 0.7, 0.55]), 0.62),
+    (np.array([0.7, -0.1, 0.7]) / np.linalg.norm([0.7, -0.1, 0.7]), 0.14),
+)
+AMBIENT = 0.33
 
 
 def _ramp(stops: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -222,8 +227,9 @@ def shading(depth: np.ndarray, normals: np.ndarray | None, view: np.ndarray) -> 
     nv = np.asarray(normals, dtype=np.float64) @ view.T  # in view coordinates
     nv *= np.where(nv[:, 2:3] < 0, -1.0, 1.0)  # facing the camera
     norm = np.linalg.norm(nv, axis=1)
-    lambert = np.clip(nv @ LIGHT / np.where(norm > 0, norm, 1.0), 0.0, 1.0)
-    return (AMBIENT + (1 - AMBIENT) * lambert) * (0.85 + 0.15 * near)
+    nv /= np.where(norm > 0, norm, 1.0)[:, None]
+    light = AMBIENT + sum(w * np.clip(nv @ d, 0.0, 1.0) for d, w in LIGHTS)
+    return np.minimum(light, 1.0) * (0.85 + 0.15 * near)
 
 
 def _ring(

@@ -1,7 +1,8 @@
-"""Per-point results: cleaned points and the heat kernel signature."""
+"""Per-point results: cleaned points, their normals and the heat kernel signature."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from enum import StrEnum
 from typing import Annotated, Literal
 
@@ -9,12 +10,13 @@ import numpy as np
 from fastapi import APIRouter, Query
 from fastapi.responses import FileResponse, StreamingResponse
 
-from api_schemas.results import Points, Signature
+from api_schemas.results import Normals, Points, Signature
+from jobs.errors import ArtifactMissing
 from jobs.store import Artifact
 
-from ..errors import InvalidInput, responses
+from ..errors import InvalidInput, ResultUnavailable, responses
 from ..state import State
-from ..streaming import json_object, json_rows, npy_columns, npy_records
+from ..streaming import json_object, json_rows, npy_columns, npy_header, npy_records
 from ..views import ready_cloud
 
 router = APIRouter(prefix="/v1/clouds", tags=["results"])
@@ -112,6 +114,39 @@ def get_points(cloud_id: str, state: State, format: Format = Format.JSON) -> Str
             ("input_index", json_rows(n, lambda i, j: np.asarray(idx[i:j]))),
         ],
     )
+    return StreamingResponse(body, media_type="application/json")
+
+
+@router.get(
+    "/{cloud_id}/normals",
+    response_model=Normals,
+    responses={**responses(404, 409), 200: {"content": {NPY: {}}}},
+)
+def get_normals(cloud_id: str, state: State, format: Format = Format.JSON) -> StreamingResponse:
+    """Unit normals of the cleaned points (PCA of 12 neighbours, oriented outwards
+    consistently), the rows of ``/points``: what the viewer shades with.
+
+    ``format=npy``: a float32 array of shape (n, 3).  409 ``result-unavailable``
+    for a cloud analysed before normals were stored.
+    """
+    ready_cloud(state, cloud_id)
+    try:
+        nrm = state.store.open_array(cloud_id, Artifact.NORMALS)
+    except ArtifactMissing:
+        raise ResultUnavailable(
+            f"Cloud {cloud_id!r} has no normals: it was analysed before this server "
+            "stored them (re-upload it)."
+        ) from None
+    n = nrm.shape[0]
+    if format == Format.NPY:
+
+        def rows() -> Iterator[bytes]:
+            yield npy_header(nrm.dtype, nrm.shape, fortran_order=False)
+            for i in range(0, n, 65536):
+                yield np.ascontiguousarray(nrm[i : i + 65536]).tobytes()
+
+        return StreamingResponse(rows(), media_type=NPY)
+    body = json_object({}, [("normals", json_rows(n, lambda i, j: np.asarray(nrm[i:j])))])
     return StreamingResponse(body, media_type="application/json")
 
 

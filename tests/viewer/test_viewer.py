@@ -1,5 +1,6 @@
 """The HTML viewer in a real headless Chromium: the page loads, draws a
-non-empty canvas, and moving the scale slider (set by ?scale=) changes it."""
+non-empty shaded canvas with its colour bar, moving the scale slider (set by
+?scale=) changes it, and the match view (?match=) shows the scan on the part."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from inspection_parts import bracket, sample_mesh
 from PIL import Image
 from service_testkit import FAST_PARAMS, analyse
 
@@ -53,6 +55,8 @@ def test_page_draws_and_the_slider_changes_the_picture(
     assert int(_attr(dom, "body", "data-maxima") or 0) >= 1
     # segments: coloured when the server has them, the toggle disabled when not
     assert _attr(dom, "body", "data-segments") in ("available", "unavailable")
+    assert _attr(dom, "body", "data-shading") == "normals"  # the stored normals light it
+    assert _attr(dom, "body", "data-colorbar") == "HKS"
 
     low = _pixels(browser.screenshot(base + "&scale=0", tmp_path / "low.png"))
     high = _pixels(browser.screenshot(base + f"&scale={n_times - 1}", tmp_path / "high.png"))
@@ -62,6 +66,13 @@ def test_page_draws_and_the_slider_changes_the_picture(
     assert drawn > 0.05, f"the canvas is nearly empty ({drawn:.1%} drawn)"
     changed = (np.abs(low - high)[canvas_rows].sum(axis=2) > 30).mean()
     assert changed > 0.02, f"moving the slider changed only {changed:.2%} of the picture"
+    # the colour bar at the right: viridis from purple (bottom) to yellow (top)
+    bar = low[canvas_rows, -130:]
+    yellow = (bar[..., 0] > 200) & (bar[..., 1] > 200) & (bar[..., 2] < 90)
+    purple = (bar[..., 0] < 90) & (bar[..., 1] < 40) & (bar[..., 2] > 70)
+    assert yellow.sum() > 50 and purple.sum() > 50, "no colour bar"
+    assert np.argwhere(yellow)[:, 0].mean() < np.argwhere(purple)[:, 0].mean()
+    assert _attr(dom, "canvas", "data-painted-reference") == "0"  # no match: one cloud
 
     if _attr(dom, "body", "data-segments") == "available":  # the segments toggle recolours
         seg = _pixels(browser.screenshot(base + "&scale=0&segments=1", tmp_path / "seg.png"))
@@ -79,3 +90,45 @@ def test_unknown_or_unready_cloud_says_so(browser, live_url: str, client) -> Non
     dom = browser.dom(f"{live_url}/v1/clouds/{cid}/view?rotate=0")
     assert _attr(dom, "body", "data-state") == "error"
     assert "failed" in dom
+
+
+@pytest.fixture(scope="module")
+def match(client, env) -> tuple[str, str]:  # type: ignore[no-untyped-def]
+    """The bracket as the reference, and a single-view scan of it in another pose."""
+    V, F = bracket()
+    ref, _ = sample_mesh(V, F, 3000, seed=1)
+    pts, nrm = sample_mesh(V, F, 3000, seed=2)
+    seen = nrm @ np.array([0.41, -0.82, 0.41]) > 0.2  # front-facing from one direction
+    scan = pts[seen] @ shapes.random_rotation(6).T + [30.0, -4.0, 9.0]
+    params = {"n_eigenpairs": 40, "n_scales": 24}
+    ids = []
+    for name, p in (("bracket", ref), ("bracket view", scan)):
+        f = analyse(client, p, env=env, params=params, name=name)
+        assert f.job["status"] == "succeeded", f.job
+        ids.append(f.cloud_id)
+    return ids[0], ids[1]
+
+
+def test_match_view_shows_the_scan_on_the_part(
+    browser, live_url: str, match: tuple[str, str], tmp_path: Path
+) -> None:  # type: ignore[no-untyped-def]
+    ref, scan = match
+    url = f"{live_url}/v1/clouds/{scan}/view?match={ref}&rotate=0&azimuth=-50&elevation=30"
+    dom = browser.dom(url)
+    assert _attr(dom, "body", "data-state") == "ready", dom[-3000:]
+    assert _attr(dom, "body", "data-match") == "ready"
+    # both clouds are on the canvas: the scan where it was seen, the part around it
+    assert int(_attr(dom, "canvas", "data-painted-scan") or 0) > 5_000
+    assert int(_attr(dom, "canvas", "data-painted-reference") or 0) > 5_000
+    assert "on bracket (grey)" in dom
+    img = _pixels(browser.screenshot(url, tmp_path / "match.png"))[60:, :-130]
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    grey = (np.abs(r - g) < 6) & (np.abs(g - b) < 6) & (r > 60) & (r < 235)
+    coloured = (np.max(img, axis=2) - np.min(img, axis=2)) > 40
+    assert grey.mean() > 0.02 and coloured.mean() > 0.02, (grey.mean(), coloured.mean())
+    # coloured by deviation: the colour bar says so
+    dev = browser.dom(url + "&deviation=1")
+    assert _attr(dev, "body", "data-colorbar") == "deviation", dev[-3000:]
+    # an unknown reference: the page says what is wrong
+    bad = browser.dom(f"{live_url}/v1/clouds/{scan}/view?match=cld_00000000000000000000000000")
+    assert _attr(bad, "body", "data-state") == "error"
