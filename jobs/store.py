@@ -68,10 +68,9 @@ class Artifact(StrEnum):
     # (n, 3) float32 unit normals, oriented outwards (hks.normals.oriented_normals):
     # the shading of pictures and the sign of deviations from this cloud
     NORMALS = "normals"
-    # the triangle mesh of a mesh upload (the reference surface of inspection, see
-    # service/comparisons.py): (v, 3) float64 vertices in the frame of POINTS
-    # (centred: add offset), (f, 3) int64 faces indexing them; absent for point clouds
-    MESH_VERTICES = "mesh_vertices"
+    # the triangles of a mesh upload, (f, 3) int64 indexing POINTS (a mesh is analysed
+    # on its own, refined vertices): the exact reference surface of inspection
+    # (service/comparisons.py); absent for point clouds
     MESH_FACES = "mesh_faces"
 
 

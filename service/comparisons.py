@@ -5,8 +5,8 @@ viewer's match view share: the pose (HKS feature registration of the stored
 feature sets, or the client's ``pose``, then trimmed point-to-plane ICP against
 the reference's points and normals) and the signed deviation of every
 analysed scan point (``hks.inspection``): to the reference's triangle mesh when
-it has one (``Artifact.MESH_VERTICES``/``MESH_FACES``, stored for mesh
-uploads), else to the fitted local surface of its points.
+it has one (``Artifact.MESH_FACES``, the triangles of a mesh upload over its
+analysed vertices), else to the fitted local surface of its points.
 
 The work is bounded by the scan's analysed points (at most ``MAX_POINTS``):
 about 1.5 s for 100k points against a 100k-point reference on one core.  The
@@ -234,18 +234,14 @@ def reference_normals(store: ArtifactStore, rec: CloudRecord) -> np.ndarray:
 
 
 def _surface(store: ArtifactStore, ref: CloudRecord) -> tuple[ReferenceKind, Any]:
-    mesh: tuple[np.ndarray, np.ndarray] | None
+    pts = np.asarray(store.open_array(ref.cloud_id, Artifact.POINTS))
     try:
-        mesh = (
-            np.asarray(store.open_array(ref.cloud_id, Artifact.MESH_VERTICES)),
-            np.asarray(store.open_array(ref.cloud_id, Artifact.MESH_FACES)),
-        )
+        faces: np.ndarray | None = np.asarray(store.open_array(ref.cloud_id, Artifact.MESH_FACES))
     except ArtifactMissing:
-        mesh = None
+        faces = None
     try:
-        if mesh is not None:
-            return ReferenceKind.MESH, MeshSurface(*mesh)
-        pts = np.asarray(store.open_array(ref.cloud_id, Artifact.POINTS))
+        if faces is not None:
+            return ReferenceKind.MESH, MeshSurface(pts, faces)
         return ReferenceKind.POINTS, PointSurface(pts, reference_normals(store, ref))
     except HKSError as e:
         raise ResultUnavailable(

@@ -31,14 +31,18 @@ def polycube_mesh(occupancy: np.ndarray, step: float) -> tuple[np.ndarray, np.nd
     return verts, orient_faces(verts, faces)
 
 
-def bracket() -> tuple[np.ndarray, np.ndarray]:
+def bracket(subdivide: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """A plate with a tower at one corner and a rib on one side: no symmetry,
-    so a registration has one right answer.  About 3 x 2 x 1.5 units."""
+    so a registration has one right answer.  About 3 x 2 x 1.5 units; each
+    0.5 voxel split ``subdivide`` times per axis (the same surface, finer
+    triangles and more vertices)."""
     occ = np.zeros((6, 4, 3), dtype=bool)
     occ[:, :, 0] = True
     occ[:2, :2, 1:] = True
     occ[4:, 3, 1] = True
-    return polycube_mesh(occ, 0.5)
+    k = int(subdivide)
+    fine = occ.repeat(k, axis=0).repeat(k, axis=1).repeat(k, axis=2)
+    return polycube_mesh(fine, 0.5 / k)
 
 
 def sample_mesh(

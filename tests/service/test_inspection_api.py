@@ -2,8 +2,12 @@
 ``GET /v1/clouds/{scan}/compare/{reference}`` and ``render.png?compare=``.
 
 References are dense noiseless samples uploaded as point clouds (the surface is
-then the fitted local surface of their points); scans are sparser, noisy
-(0.2 % of the diagonal, as a scanner), in a random pose and far from the origin.
+then the fitted local surface of their points), and a mesh reference: the
+bracket's vertices uploaded with its triangles stored as ``Artifact.MESH_FACES``
+(what the worker stores for a mesh upload; until mesh uploads are on main the
+test writes that one array itself, into the real store).  Scans are sparser,
+noisy (0.2 % of the diagonal, as a scanner), in a random pose and far from the
+origin.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from inspection_parts import add_bump, bracket, sample_mesh
 from service_testkit import Env, assert_problem, ply_bytes, upload, wait_job
 
 from hks import parts, shapes
+from jobs.store import Artifact, DirectoryStore
 from service.render import decode_png
 
 PARAMS = {"n_eigenpairs": 40, "n_scales": 24}
@@ -48,7 +53,9 @@ def pair(client: TestClient, env: Env) -> dict[str, Any]:
     R2, t2 = _pose(2)
     R3, t3 = _pose(3)
     offset = np.array([1000.0, -250.0, 42.0])
+    Vm, Fm = bracket(subdivide=8)  # ~5,000 vertices on the same surface
     clouds = {
+        "bracket_mesh": Vm,
         "union": union + offset,
         "union_scan": scan_u @ R1.T + t1,
         "bracket": ref_b,
@@ -65,6 +72,16 @@ def pair(client: TestClient, env: Env) -> dict[str, Any]:
         job, _ = wait_job(client, body["job_id"], timeout=300, poll=0.2, env=env)
         assert job["status"] == "succeeded", f"{name}: {job}\n{env.worker_log()}"
         ids[name] = body["cloud_id"]
+    # the mesh reference: its triangles over the analysed vertices (rows of the upload
+    # through input_index), as the worker stores them for a mesh upload
+    store = DirectoryStore(env.data_dir)
+    mesh_id = ids["bracket_mesh"]
+    rows = np.asarray(store.open_array(mesh_id, Artifact.INPUT_INDEX))
+    analysed = np.full(Vm.shape[0], -1)
+    analysed[rows] = np.arange(rows.shape[0])
+    faces = analysed[Fm]
+    assert (faces >= 0).all(), "every vertex of the mesh is analysed"
+    np.save(store.clouds / mesh_id / "results" / f"{Artifact.MESH_FACES}.npy", faces)
     return {
         "ids": ids,
         "union_sigma": NOISE * union_diag,
@@ -101,6 +118,19 @@ def test_scan_against_its_reference_has_the_noise_as_rms(
         bbox = client.get(f"/v1/clouds/{ids[ref]}").json()["bbox"]
         ref_diag = math.dist(bbox["min"], bbox["max"])
         assert c["tolerance"] == pytest.approx(0.005 * ref_diag)
+
+
+def test_scan_against_its_mesh(client: TestClient, pair: dict[str, Any]) -> None:
+    """The issue's bound: against its own mesh, RMS below the noise plus 10 %; and
+    the bump, at its place, the largest region out of tolerance."""
+    ids, sigma, diag = pair["ids"], pair["sigma"], pair["diag"]
+    c = _compare(client, ids["bracket_scan"], ids["bracket_mesh"])
+    assert c["reference_kind"] == "mesh" and c["registration"]["source"] == "features"
+    assert c["rms"] < 1.1 * sigma, c["rms"] / sigma
+    b = _compare(client, ids["bracket_bump"], ids["bracket_mesh"])
+    top = b["regions"][0]
+    assert np.linalg.norm(np.asarray(top["centre"]) - BUMP_CENTRE) < 0.02 * diag, top
+    assert top["max_deviation"] > 0.8 * 0.01 * diag
 
 
 def test_the_pose_maps_the_scan_onto_the_reference(

@@ -126,7 +126,7 @@ def _screenshot(chromium: str, url: str, path: Path) -> None:
                 chromium,
                 *FLAGS,
                 f"--user-data-dir={profile}",
-                "--window-size=820,600",
+                "--window-size=820,640",
                 f"--screenshot={path}",
                 url,
             ],
