@@ -477,12 +477,13 @@ class PointSurface:
         scale = np.sqrt((w * (u * u + v * v)).sum(axis=1) / w.sum(axis=1)) + 1e-300
         us, vs = u / scale[:, None], v / scale[:, None]
         A = np.stack([us * us, us * vs, vs * vs, us, vs, np.ones_like(us)], axis=2)
-        AtA = np.einsum("mki,mk,mkj->mij", A, w, A)
+        Aw = A * w[:, :, None]
+        AtA = np.matmul(Aw.transpose(0, 2, 1), A)
         # a little ridge on the curvature terms: an ill-posed fit (neighbours on
         # a line) degrades to the plane instead of oscillating
         ridge = 1e-3 * np.einsum("mii->m", AtA)[:, None] / 6.0
         AtA[:, [0, 1, 2], [0, 1, 2]] += ridge
-        coef = np.linalg.solve(AtA, np.einsum("mki,mk,mk->mi", A, w, h)[..., None])[..., 0]
+        coef = np.linalg.solve(AtA, np.matmul(Aw.transpose(0, 2, 1), h[:, :, None]))[..., 0]
         x = X - c
         xu = np.einsum("mj,mj->m", x, e1) / scale
         xv = np.einsum("mj,mj->m", x, e2) / scale

@@ -1,11 +1,15 @@
 """``GET /v1/clouds/{id}/view``: a small self-contained HTML viewer of one cloud.
 
-Plain JavaScript and a 2D canvas (no build step, no CDN): it fetches the points
-and one signature column at a time as ``.npy``, colours by HKS with a scale
-slider, rings the one-ring maxima, and colours by segment when the server has
-``/segments`` (the toggle is disabled otherwise).  Query parameters set the
+Plain JavaScript and a 2D canvas (no build step, no CDN): it fetches the points,
+their normals and one signature column at a time as ``.npy``, colours by HKS
+with a scale slider, shades by the normals (Lambert), draws a colour bar with
+the HKS range and t, rings the one-ring maxima, and colours by segment when the
+server has ``/segments`` (the toggle is disabled otherwise).  ``?match=<ref>``
+shows the scan posed on the reference part by ``/compare/<ref>`` (the part in
+grey; a toggle colours the scan by its deviation).  Query parameters set the
 initial state (``scale``, ``rotate=0``, ``azimuth``, ``elevation``,
-``maxima=0``, ``segments=1``), which is also how the browser test drives it.
+``maxima=0``, ``segments=1``, ``match``, ``deviation=1``, ``tolerance``), which
+is also how the browser test drives it.
 """
 
 from __future__ import annotations
