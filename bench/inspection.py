@@ -6,7 +6,7 @@
    against Open3D's ``RaycastingScene.compute_signed_distance`` on the same
    meshes and points (near-surface points, the inspection case): time per call
    (after a warm-up; the BVH build / scene build separately) and the largest
-   disagreement.  Meshes: the asymmetric bracket polycube (tests/inspection_parts)
+   disagreement.  Meshes: the asymmetric bracket polycube (synthetic.meshes)
    at three subdivisions, and a cubed sphere.
 2. Deviation from a point reference: a noisy scan (noise sigma) of the filleted
    union of cubes against a dense noiseless sample of it, RMS / sigma of
@@ -26,15 +26,14 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tests"))
 
 import numpy as np  # noqa: E402
 import open3d as o3d  # noqa: E402
-from inspection_parts import bracket, sample_mesh  # noqa: E402
 
-from hks import parts  # noqa: E402
 from hks.inspection import MeshSurface, PointSurface  # noqa: E402
 from hks.normals import oriented_normals  # noqa: E402
+from synthetic import parts  # noqa: E402
+from synthetic.meshes import bracket, sample_mesh  # noqa: E402
 
 
 def _best(f, repeat: int) -> tuple[float, object]:  # type: ignore[no-untyped-def]
@@ -44,6 +43,10 @@ def _best(f, repeat: int) -> tuple[float, object]:  # type: ignore[no-untyped-de
         out = f()
         best = min(best, time.perf_counter() - t0)
     return best, out
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(x))))
 
 
 def mesh_table(n_points: int, repeat: int) -> None:
@@ -105,10 +108,9 @@ def point_table(n_points: int, repeat: int) -> None:
                 repeat,
             )
             d = np.asarray(d)
-            rms = lambda x: float(np.sqrt(np.mean(np.square(x)))) / sigma  # noqa: E731
             print(
-                f"| {n_ref} | {noise:.1%} | {rms(exact):.3f} | {rms(d):.3f} | "
-                f"{rms(np.asarray(c2c)):.3f} | {np.abs(d - exact).max() / sigma:.2f} | "
+                f"| {n_ref} | {noise:.1%} | {_rms(exact) / sigma:.3f} | {_rms(d) / sigma:.3f} | "
+                f"{_rms(np.asarray(c2c)) / sigma:.3f} | {np.abs(d - exact).max() / sigma:.2f} | "
                 f"{t_ours:.3f} | {t_o3d:.3f} |"
             )
 

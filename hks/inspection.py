@@ -41,7 +41,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .errors import InvalidCloudError
-from .matching import REGISTRATION_KEEP, _icp
+from .registration import REGISTRATION_KEEP, _icp
 
 #: neighbours of the local quadric fit of a point reference
 SURFACE_NEIGHBORS = 16

@@ -32,16 +32,18 @@ from fastapi import Request
 
 from api_schemas.inspection import DEFAULT_TOLERANCE_FRACTION, PoseSource, ReferenceKind
 from hks.errors import HKSError
+from hks.feature_sets import FeatureSet
 from hks.inspection import MeshSurface, PointSurface, refine_pose
-from hks.matching import FeatureSet, register
 from hks.normals import oriented_normals
+from hks.registration import register
+from jobs.artifacts import Artifact
 from jobs.errors import ArtifactMissing
 from jobs.records import CloudRecord
-from jobs.store import Artifact, ArtifactStore
+from jobs.store import ArtifactStore
 
 from .errors import InvalidInput, ResultUnavailable
 from .state import AppState
-from .views import ready_cloud
+from .views import cloud_offset, ready_cloud
 
 CACHE_SIZE = 4
 #: the ICP gate in the larger of the two clouds' spacings
@@ -69,15 +71,11 @@ class Compared:
 
     def pose_input(self) -> np.ndarray:
         """The 4x4 pose in the uploads' coordinates (x_ref = R x_scan + t)."""
-        o_s, o_r = offset(self.scan), offset(self.reference)
+        o_s, o_r = cloud_offset(self.scan), cloud_offset(self.reference)
         T = np.eye(4)
         T[:3, :3] = self.rotation
         T[:3, 3] = self.translation - self.rotation @ o_s + o_r
         return T
-
-
-def offset(rec: CloudRecord) -> np.ndarray:
-    return np.asarray((rec.summary or {}).get("offset", [0.0, 0.0, 0.0]), dtype=np.float64)
 
 
 def diagonal(rec: CloudRecord) -> float:
@@ -189,7 +187,7 @@ class Comparisons:
         else:
             # the client's pose is in the uploads' coordinates: into the centred frames
             R = pose[:3, :3]
-            t = pose[:3, 3] + R @ offset(scan) - offset(ref)
+            t = pose[:3, 3] + R @ cloud_offset(scan) - cloud_offset(ref)
             source = PoseSource.GIVEN
         spacing = max(_spacing(scan), _spacing(ref))
         gate = GATE_SPACINGS * spacing

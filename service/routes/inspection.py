@@ -12,13 +12,15 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response
 
 from api_schemas.inspection import Comparison, DeviationRegion, Registration
+from hks.feature_sets import FeatureSet
 from hks.inspection import summarize
-from jobs.store import Artifact
+from jobs.artifacts import Artifact
 
-from ..comparisons import Compared, default_tolerance, get_comparisons, offset, parse_pose
+from ..comparisons import Compared, default_tolerance, get_comparisons, parse_pose
 from ..errors import InvalidInput, responses
+from ..library_cache import FeaturesUnavailable
 from ..state import AppState, State
-from .analysis import get_library
+from ..views import cloud_offset, no_artifact
 
 router = APIRouter(prefix="/v1/clouds", tags=["inspection"])
 
@@ -49,10 +51,16 @@ def compare(
 ) -> Compared:
     """The cached comparison (``service.comparisons``), registering through the
     library cache's feature sets; shared by render.png and the viewer."""
-    lib = get_library(request)
+
+    def features(cloud_id: str) -> FeatureSet:
+        try:
+            return state.library.features(state.store, cloud_id)
+        except FeaturesUnavailable:
+            raise no_artifact(cloud_id, "feature set") from None
+
     return get_comparisons(request).compare(
         state,
-        lambda cid: lib.features(state.store, cid),
+        features,
         scan_id,
         reference_id,
         pose=pose,
@@ -101,7 +109,7 @@ def get_comparison(
     if tolerance is not None and not math.isfinite(tolerance):
         raise InvalidInput("tolerance must be a finite positive number.")
     c = compare(request, state, cloud_id, reference_id, pose=parse_pose(pose), refine=refine)
-    o_ref = offset(c.reference)
+    o_ref = cloud_offset(c.reference)
     if format == CompareFormat.NPY:
         rec = np.empty(c.posed.shape[0], dtype=DEVIATION_RECORD)
         rec["xyz"] = c.posed + o_ref

@@ -12,8 +12,9 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response
 
 from api_schemas.results import MaximaKind
+from jobs.artifacts import Artifact
 from jobs.errors import ArtifactMissing
-from jobs.store import Artifact, ArtifactStore
+from jobs.store import ArtifactStore
 
 from ..colorbar import ColorBar, format_value
 from ..comparisons import default_tolerance
@@ -123,7 +124,7 @@ def get_render(
             headers={"X-HKS-Tolerance": repr(tol), "X-HKS-Reference": compare},
         )
     times = state.store.open_array(cloud_id, Artifact.TIMES)
-    scale = resolve_scale(times, scale, t, default=len(times) // 2)
+    scale = resolve_scale(times, scale, t, default="middle")
     values = np.asarray(state.store.open_array(cloud_id, Artifact.SIGNATURE)[:, scale])
     finite = values[np.isfinite(values)]
     lo, hi = (float(x) for x in np.percentile(finite, [1, 99])) if finite.size else (0.0, 1.0)

@@ -11,11 +11,11 @@ from click.testing import CliRunner
 from service_testkit import ply_bytes
 
 from api_schemas.jobs import JobStatus
-from hks import shapes
 from hks_client import HKSClient
 from hks_client import errors as E
 from hks_client.cli import cli
 from service.render import decode_png
+from synthetic import shapes
 
 PARAMS = {"n_eigenpairs": 40, "n_scales": 24}
 

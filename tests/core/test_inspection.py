@@ -5,10 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from inspection_parts import add_bump, bracket, sample_mesh
 from scipy.spatial import cKDTree
 
-from hks import parts, shapes
 from hks.inspection import (
     MeshSurface,
     PointSurface,
@@ -20,6 +18,8 @@ from hks.inspection import (
     summarize,
 )
 from hks.normals import oriented_normals
+from synthetic import parts, shapes
+from synthetic.meshes import add_bump, bracket, sample_mesh
 
 
 def _knn(points: np.ndarray, k: int = 10) -> np.ndarray:

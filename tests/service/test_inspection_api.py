@@ -19,12 +19,12 @@ from typing import Any
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from inspection_parts import add_bump, bracket, sample_mesh
 from service_testkit import Env, assert_problem, ply_bytes, upload, wait_job
 
-from hks import parts, shapes
 from jobs.store import Artifact, DirectoryStore
 from service.render import decode_png
+from synthetic import parts, shapes
+from synthetic.meshes import add_bump, bracket, sample_mesh
 
 PARAMS = {"n_eigenpairs": 40, "n_scales": 24}
 NOISE = 0.002  # of the diagonal

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from hks import shapes
 from service.colorbar import ColorBar, draw_text, format_value
 from service.render import coolwarm, deviation_colors, render, viridis
+from synthetic import shapes
 
 
 def _cube_faces() -> tuple[np.ndarray, np.ndarray]:

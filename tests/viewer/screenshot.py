@@ -29,21 +29,20 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tests"))
 
 import numpy as np  # noqa: E402
 import uvicorn  # noqa: E402
 from headless_chromium import FLAGS as CHROMIUM_FLAGS  # noqa: E402
-from inspection_parts import add_bump, bracket, sample_mesh  # noqa: E402
 from redis import Redis  # noqa: E402
 from rq import Worker  # noqa: E402
 
-from hks import parts, shapes  # noqa: E402
 from hks.io import write_ply  # noqa: E402
 from hks_client import HKSClient  # noqa: E402
 from jobs import redis_server  # noqa: E402
 from service.app import create_app  # noqa: E402
 from service.settings import Settings  # noqa: E402
+from synthetic import parts, shapes  # noqa: E402
+from synthetic.meshes import add_bump, bracket, sample_mesh  # noqa: E402
 
 FLAGS = [*CHROMIUM_FLAGS, "--virtual-time-budget=20000"]
 

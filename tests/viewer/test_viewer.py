@@ -9,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from inspection_parts import bracket, sample_mesh
 from PIL import Image
 from service_testkit import FAST_PARAMS, analyse
 
-from hks import shapes
+from synthetic import shapes
+from synthetic.meshes import bracket, sample_mesh
 
 
 @pytest.fixture(scope="module")

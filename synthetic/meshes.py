@@ -1,6 +1,6 @@
-"""Test parts for inspection (core and service tests): an asymmetric polycube as
-an exact triangle mesh, uniform samples of a mesh with their face normals, and
-a smooth bump raised on a sample."""
+"""Triangle-mesh parts for inspection: polycubes as exact meshes (the asymmetric
+``bracket``: one right registration), uniform samples of a mesh with their face
+normals, and a defect, a smooth bump raised on a sample."""
 
 from __future__ import annotations
 
