@@ -15,7 +15,7 @@ from hks_client import HKSClient
 from hks_client import errors as E
 from hks_client.cli import cli
 from service.render import decode_png
-from synthetic import shapes
+from synthetic import scans, shapes
 
 PARAMS = {"n_eigenpairs": 40, "n_scales": 24}
 
@@ -29,7 +29,7 @@ def hc(client) -> HKSClient:  # type: ignore[no-untyped-def]
 def pair(hc: HKSClient) -> tuple[str, str]:
     """A torus and a resampled copy of it moved by a known pose."""
     ids = []
-    R = shapes.random_rotation(3)
+    R = scans.random_rotation(3)
     for pts in (shapes.torus(4000, seed=1), shapes.torus(3000, seed=2) @ R.T + [5.0, 1.0, 0.0]):
         created = hc.upload(ply_bytes(pts), filename="torus.ply", params=PARAMS)
         assert hc.wait(created.job_id, timeout=180).status == JobStatus.SUCCEEDED

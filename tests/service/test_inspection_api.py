@@ -21,9 +21,10 @@ import pytest
 from fastapi.testclient import TestClient
 from service_testkit import Env, assert_problem, ply_bytes, upload, wait_job
 
-from jobs.store import Artifact, DirectoryStore
+from jobs.artifacts import Artifact
+from jobs.store import DirectoryStore
 from service.render import decode_png
-from synthetic import parts, shapes
+from synthetic import parts, scans, shapes
 from synthetic.meshes import add_bump, bracket, sample_mesh
 
 PARAMS = {"n_eigenpairs": 40, "n_scales": 24}
@@ -32,7 +33,7 @@ BUMP_CENTRE = np.array([1.75, 0.0, 0.25])  # on the bracket's y = 0 face
 
 
 def _pose(seed: int) -> tuple[np.ndarray, np.ndarray]:
-    return shapes.random_rotation(seed), np.random.default_rng(seed).uniform(-300, 300, 3)
+    return scans.random_rotation(seed), np.random.default_rng(seed).uniform(-300, 300, 3)
 
 
 @pytest.fixture(scope="module")

@@ -41,7 +41,7 @@ from hks_client import HKSClient  # noqa: E402
 from jobs import redis_server  # noqa: E402
 from service.app import create_app  # noqa: E402
 from service.settings import Settings  # noqa: E402
-from synthetic import parts, shapes  # noqa: E402
+from synthetic import parts, scans  # noqa: E402
 from synthetic.meshes import add_bump, bracket, sample_mesh  # noqa: E402
 
 FLAGS = [*CHROMIUM_FLAGS, "--virtual-time-budget=20000"]
@@ -147,7 +147,7 @@ def _match_pair(c: HKSClient) -> tuple[str, str]:
     # around it in the match view
     view = np.array([0.5, -1.0, 0.7])
     pts = pts[nrm @ (view / np.linalg.norm(view)) > 0.2]
-    pts = pts @ shapes.random_rotation(4).T + [40.0, -12.0, 7.0]
+    pts = pts @ scans.random_rotation(4).T + [40.0, -12.0, 7.0]
     ids = []
     for name, p in (("bracket", ref), ("bracket, one view, bump of 1 %", pts)):
         buf = io.BytesIO()

@@ -12,7 +12,7 @@ import pytest
 from PIL import Image
 from service_testkit import FAST_PARAMS, analyse
 
-from synthetic import shapes
+from synthetic import scans, shapes
 from synthetic.meshes import bracket, sample_mesh
 
 
@@ -99,7 +99,7 @@ def match(client, env) -> tuple[str, str]:  # type: ignore[no-untyped-def]
     ref, _ = sample_mesh(V, F, 3000, seed=1)
     pts, nrm = sample_mesh(V, F, 3000, seed=2)
     seen = nrm @ np.array([0.41, -0.82, 0.41]) > 0.2  # front-facing from one direction
-    scan = pts[seen] @ shapes.random_rotation(6).T + [30.0, -4.0, 9.0]
+    scan = pts[seen] @ scans.random_rotation(6).T + [30.0, -4.0, 9.0]
     params = {"n_eigenpairs": 40, "n_scales": 24}
     ids = []
     for name, p in (("bracket", ref), ("bracket view", scan)):
