@@ -1,5 +1,5 @@
-"""Inspection numerics: signed distance to meshes and to point references, oriented
-normals, pose refinement and out-of-tolerance regions (hks.inspection, hks.normals)."""
+"""Inspection numerics (hks.inspection): signed distance to meshes and to point
+references, pose refinement and out-of-tolerance regions."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from hks.inspection import (
     summarize,
 )
 from hks.normals import oriented_normals
-from synthetic import parts, shapes
+from synthetic import parts
 from synthetic.meshes import add_bump, bracket, sample_mesh
 
 
@@ -82,17 +82,6 @@ def test_mesh_rejects_what_is_not_a_mesh() -> None:
         MeshSurface(np.zeros((3, 3)), np.array([[0, 1, 2]]))  # no area
     with pytest.raises(InvalidCloudError):
         MeshSurface(np.eye(3), np.array([[0, 1, 3]]))
-
-
-def test_oriented_normals_point_outwards_and_are_deterministic() -> None:
-    part = parts.union_of_cubes(8000, fillet_radius=0.1, seed=1)
-    n = oriented_normals(part.points)
-    assert np.mean(np.einsum("ij,ij->i", n, part.normals) > 0) == 1.0
-    assert np.array_equal(n, oriented_normals(part.points))
-    # an open single-view patch (the front of a sphere) points out too
-    s = shapes.sphere(4000, seed=3)
-    cap = s[s[:, 0] > 0.2]
-    assert np.mean(np.einsum("ij,ij->i", oriented_normals(cap), cap) > 0) == 1.0
 
 
 def test_point_reference_distance_follows_curved_faces() -> None:
