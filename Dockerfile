@@ -35,6 +35,8 @@ ENV NUMBA_CACHE_DIR=/app/numba-cache \
     HOST=0.0.0.0 \
     PORT=8000
 RUN python -c "from synthetic import shapes; from hks.pipeline import AnalysisParams, analyze_points; analyze_points(shapes.sphere(1500), AnalysisParams(n_eigenpairs=8, n_scales=4))"
+# the inspection kernels too (normals, mesh orientation, BVH, signed distance)
+RUN python -c "from synthetic import parts, shapes; from hks.normals import oriented_normals; from hks.inspection import MeshSurface, PointSurface; p = shapes.sphere(500); PointSurface(p, oriented_normals(p)).signed_distance(p[:9]); MeshSurface(*parts.rounded_box_mesh(fillet_radius=1.0, edge_length=0.5)).signed_distance(p[:9])"
 VOLUME ["/data"]
 EXPOSE 8000
 
