@@ -456,48 +456,136 @@ class PointSurface:
 
     def _chunk(self, X: np.ndarray) -> np.ndarray:
         dist, nb = self.tree.query(X, k=self.k, workers=-1)
-        nb = nb.reshape(X.shape[0], -1)
-        dist = dist.reshape(X.shape[0], -1)
-        P = self.points[nb]  # (m, k, 3)
-        n0 = self.normals[nb[:, 0]]  # the nearest point's normal: the frame
-        agree = np.einsum("mkj,mj->mk", self.normals[nb], n0) >= SURFACE_NORMAL_AGREEMENT
-        # too few agreeing neighbours for a quadric (6 unknowns): use them all
-        agree[agree.sum(axis=1) < 7] = True
-        w = agree.astype(np.float64)
-        c = np.einsum("mk,mkj->mj", w, P) / w.sum(axis=1, keepdims=True)
-        # tangent basis: any two unit vectors orthogonal to n0
-        helper = np.where(np.abs(n0[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-        e1 = np.cross(n0, helper)
-        e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-        e2 = np.cross(n0, e1)
-        Q = P - c[:, None, :]
-        u = np.einsum("mkj,mj->mk", Q, e1)
-        v = np.einsum("mkj,mj->mk", Q, e2)
-        h = np.einsum("mkj,mj->mk", Q, n0)
-        scale = np.sqrt((w * (u * u + v * v)).sum(axis=1) / w.sum(axis=1)) + 1e-300
-        us, vs = u / scale[:, None], v / scale[:, None]
-        A = np.stack([us * us, us * vs, vs * vs, us, vs, np.ones_like(us)], axis=2)
-        Aw = A * w[:, :, None]
-        AtA = np.matmul(Aw.transpose(0, 2, 1), A)
-        # a little ridge on the curvature terms: an ill-posed fit (neighbours on
-        # a line) degrades to the plane instead of oscillating
-        ridge = 1e-3 * np.einsum("mii->m", AtA)[:, None] / 6.0
-        AtA[:, [0, 1, 2], [0, 1, 2]] += ridge
-        coef = np.linalg.solve(AtA, np.matmul(Aw.transpose(0, 2, 1), h[:, :, None]))[..., 0]
-        x = X - c
-        xu = np.einsum("mj,mj->m", x, e1) / scale
-        xv = np.einsum("mj,mj->m", x, e2) / scale
-        xh = np.einsum("mj,mj->m", x, n0)
-        a, b, cc, d, e, f = coef.T
-        fval = a * xu * xu + b * xu * xv + cc * xv * xv + d * xu + e * xv + f
-        gu = (2 * a * xu + b * xv + d) / scale
-        gv = (b * xu + 2 * cc * xv + e) / scale
-        dev = (xh - fval) / np.sqrt(1.0 + gu * gu + gv * gv)
-        # beyond the fitted patch (a hole or edge of the reference), the quadric
+        nb = np.ascontiguousarray(nb.reshape(X.shape[0], -1), dtype=np.int64)
+        d0 = np.ascontiguousarray(dist.reshape(X.shape[0], -1)[:, 0])
+        return _quadric_distance(
+            np.ascontiguousarray(X), self.points, self.normals, nb, d0, SURFACE_NORMAL_AGREEMENT
+        )
+
+
+@njit(cache=True, parallel=True)
+def _quadric_distance(
+    X: np.ndarray, P: np.ndarray, N: np.ndarray, nb: np.ndarray, d0: np.ndarray, agreement: float
+) -> np.ndarray:
+    """Signed distance of each X[i] to the quadric fitted to its neighbours ``nb[i]``
+    (see :class:`PointSurface`); ``d0``: the distance to the nearest one."""
+    m, k = nb.shape
+    out = np.empty(m)
+    for i in prange(m):
+        A = np.zeros((6, 6))
+        rhs = np.zeros(6)
+        row = np.empty(6)
+        us = np.empty(k)
+        vs = np.empty(k)
+        hs = np.empty(k)
+        w = np.empty(k)
+        j0 = nb[i, 0]
+        n0x, n0y, n0z = N[j0, 0], N[j0, 1], N[j0, 2]
+        # the fit's points: neighbours whose normal agrees with the nearest one's;
+        # too few for a quadric (6 unknowns): all of them
+        cnt = 0
+        for j in range(k):
+            q = nb[i, j]
+            ok = N[q, 0] * n0x + N[q, 1] * n0y + N[q, 2] * n0z >= agreement
+            w[j] = 1.0 if ok else 0.0
+            cnt += 1 if ok else 0
+        if cnt < 7:
+            for j in range(k):
+                w[j] = 1.0
+            cnt = k
+        cx = cy = cz = 0.0
+        for j in range(k):
+            q = nb[i, j]
+            cx += w[j] * P[q, 0]
+            cy += w[j] * P[q, 1]
+            cz += w[j] * P[q, 2]
+        cx /= cnt
+        cy /= cnt
+        cz /= cnt
+        # tangent basis: e1 = n0 x helper, e2 = n0 x e1
+        if abs(n0x) < 0.9:
+            hx, hy, hz = 1.0, 0.0, 0.0
+        else:
+            hx, hy, hz = 0.0, 1.0, 0.0
+        e1x = n0y * hz - n0z * hy
+        e1y = n0z * hx - n0x * hz
+        e1z = n0x * hy - n0y * hx
+        ln = math.sqrt(e1x * e1x + e1y * e1y + e1z * e1z)
+        e1x /= ln
+        e1y /= ln
+        e1z /= ln
+        e2x = n0y * e1z - n0z * e1y
+        e2y = n0z * e1x - n0x * e1z
+        e2z = n0x * e1y - n0y * e1x
+        s2 = 0.0
+        reach2 = 0.0
+        for j in range(k):
+            q = nb[i, j]
+            qx, qy, qz = P[q, 0] - cx, P[q, 1] - cy, P[q, 2] - cz
+            us[j] = qx * e1x + qy * e1y + qz * e1z
+            vs[j] = qx * e2x + qy * e2y + qz * e2z
+            hs[j] = qx * n0x + qy * n0y + qz * n0z
+            r2 = us[j] * us[j] + vs[j] * vs[j]
+            s2 += w[j] * r2
+            if w[j] > 0 and r2 > reach2:
+                reach2 = r2
+        scale = math.sqrt(s2 / cnt) + 1e-300
+        for j in range(k):
+            if w[j] == 0.0:
+                continue
+            u, v = us[j] / scale, vs[j] / scale
+            row[0], row[1], row[2], row[3], row[4], row[5] = u * u, u * v, v * v, u, v, 1.0
+            for a in range(6):
+                rhs[a] += row[a] * hs[j]
+                for b in range(6):
+                    A[a, b] += row[a] * row[b]
+        tr = 0.0
+        for a in range(6):
+            tr += A[a, a]
+        # a little ridge on the curvature terms: an ill-posed fit (neighbours on a
+        # line) degrades to the plane instead of oscillating
+        for a in range(3):
+            A[a, a] += 1e-3 * tr / 6.0
+        # Gaussian elimination with partial pivoting (6 x 6)
+        for c in range(6):
+            p = c
+            for r in range(c + 1, 6):
+                if abs(A[r, c]) > abs(A[p, c]):
+                    p = r
+            if p != c:
+                for b in range(6):
+                    A[c, b], A[p, b] = A[p, b], A[c, b]
+                rhs[c], rhs[p] = rhs[p], rhs[c]
+            piv = A[c, c]
+            if piv == 0.0:
+                continue
+            for r in range(c + 1, 6):
+                f = A[r, c] / piv
+                if f != 0.0:
+                    for b in range(c, 6):
+                        A[r, b] -= f * A[c, b]
+                    rhs[r] -= f * rhs[c]
+        coef = np.zeros(6)
+        for c in range(5, -1, -1):
+            s = rhs[c]
+            for b in range(c + 1, 6):
+                s -= A[c, b] * coef[b]
+            coef[c] = s / A[c, c] if A[c, c] != 0.0 else 0.0
+        xx, xy, xz = X[i, 0] - cx, X[i, 1] - cy, X[i, 2] - cz
+        xu = (xx * e1x + xy * e1y + xz * e1z) / scale
+        xv = (xx * e2x + xy * e2y + xz * e2z) / scale
+        xh = xx * n0x + xy * n0y + xz * n0z
+        a0, b0, c0, d0_, e0, f0 = coef[0], coef[1], coef[2], coef[3], coef[4], coef[5]
+        fval = a0 * xu * xu + b0 * xu * xv + c0 * xv * xv + d0_ * xu + e0 * xv + f0
+        gu = (2 * a0 * xu + b0 * xv + d0_) / scale
+        gv = (b0 * xu + 2 * c0 * xv + e0) / scale
+        dev = (xh - fval) / math.sqrt(1.0 + gu * gu + gv * gv)
+        # beyond the fitted patch (a hole or edge of the reference) the quadric
         # extrapolates: the distance to the nearest point, with the fit's sign
-        reach = np.sqrt((w * (u * u + v * v)).max(axis=1))
-        outside = np.hypot(xu * scale, xv * scale) > 1.5 * reach
-        return np.where(outside, np.copysign(dist[:, 0], dev), dev)
+        if math.hypot(xu * scale, xv * scale) > 1.5 * math.sqrt(reach2):
+            dev = math.copysign(d0[i], dev)
+        out[i] = dev
+    return out
 
 
 # --- pose -------------------------------------------------------------------------------
