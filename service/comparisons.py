@@ -9,7 +9,8 @@ it has one (``Artifact.MESH_FACES``, the triangles of a mesh upload over its
 analysed vertices), else to the fitted local surface of its points.
 
 The work is bounded by the scan's analysed points (at most ``MAX_POINTS``):
-about 1.5 s for 100k points against a 100k-point reference on one core.  The
+2 s for a 50k-point scan against a 50k-point reference on a loaded 2-core
+machine (``bench/compare_service.py``), nearly all of it the core's.  The
 result does not depend on the tolerance, so the last ``CACHE_SIZE``
 comparisons are kept (keyed by scan, reference, pose and refine) and every
 tolerance, picture and page of the same pair reuses them; prepared reference

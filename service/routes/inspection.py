@@ -104,7 +104,7 @@ def get_comparison(
     Returns RMS, mean, p95 and max of the deviations, the fraction within
     ``tolerance`` and the out-of-tolerance regions (connected on the scan's kNN
     graph, same sign, at least 4 points), largest area first.  Computed on the
-    first request for a pair (about a second for 100k points), then cached.
+    first request for a pair (seconds for 50k points), then cached.
     """
     if tolerance is not None and not math.isfinite(tolerance):
         raise InvalidInput("tolerance must be a finite positive number.")
