@@ -36,11 +36,16 @@ class Registration(BaseModel):
 class DeviationRegion(BaseModel):
     """Connected scan points deviating beyond the tolerance to the same side."""
 
-    centre: tuple[float, float, float] = Field(
-        description="Area-weighted centre, in the reference's coordinates."
+    # lists of 3, not tuples: nested fixed-length tuples (prefixItems) trip schema tools
+    centre: list[float] = Field(
+        min_length=3,
+        max_length=3,
+        description="Area-weighted centre, in the reference's coordinates.",
     )
-    peak: tuple[float, float, float] = Field(
-        description="The point of largest deviation, in the reference's coordinates."
+    peak: list[float] = Field(
+        min_length=3,
+        max_length=3,
+        description="The point of largest deviation, in the reference's coordinates.",
     )
     n_points: int
     area: float = Field(description="Sum of the points' areas (squared units of the uploads).")

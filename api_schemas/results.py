@@ -26,7 +26,9 @@ class Signature(BaseModel):
 class Normals(BaseModel):
     """Unit normals of the cleaned points (same rows as ``Points``), oriented outwards."""
 
-    normals: list[tuple[float, float, float]]
+    # (n, 3) rows; a list, not a tuple, per row: the OpenAPI of nested fixed-length
+    # tuples (prefixItems) trips schema tools (tests/reliability/test_fuzz_schema.py)
+    normals: list[list[float]] = Field(description="(n, 3): one unit normal a point.")
 
 
 class MaximaKind(StrEnum):

@@ -144,8 +144,8 @@ def get_comparison(
         isolated_points=s.isolated_points,
         regions=[
             DeviationRegion(
-                centre=tuple((g.centre + o_ref).tolist()),
-                peak=tuple((g.peak + o_ref).tolist()),
+                centre=(g.centre + o_ref).tolist(),
+                peak=(g.peak + o_ref).tolist(),
                 n_points=int(g.points.size),
                 area=g.area,
                 mean_deviation=g.mean_deviation,
