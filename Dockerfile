@@ -40,4 +40,4 @@ RUN python -c "from synthetic import parts, shapes; from hks.normals import orie
 VOLUME ["/data"]
 EXPOSE 8000
 
-CMD ["python", "-m", "uvicorn", "--factory", "service.app:app_from_env", "--host", "0.0.0.0", "--port", "8000"]
+CMD ["python", "-m", "service.serve", "--factory", "service.app:app_from_env", "--host", "0.0.0.0", "--port", "8000"]

@@ -73,6 +73,13 @@ _COOLWARM = np.array(
     dtype=np.float64,
 )
 MAX_SIDE = 2048
+#: the work of one render: points drawn x point_size^2 pixels written.  Over it,
+#: a deterministic subset (every k-th point) is drawn: at that density the
+#: splats overlap anyway, and the cost of a request stays bounded whatever the
+#: cloud's size and the asked point size (2M points at 16 px would be 512M splats)
+MAX_SPLATS = 8_000_000
+#: splats resolved at once; bounds the temporaries of the z-buffer to ~15 MB
+CHUNK_SPLATS = 1 << 18
 #: towards the lights in view coordinates (right, up, towards the viewer): a key light
 #: from the upper left and a weak fill from the right, so no visible face is flat black
 LIGHTS = (
@@ -159,6 +166,7 @@ def render(
     height: int = 480,
     point_size: int | None = None,
     background: tuple[int, int, int] = (255, 255, 255),
+    max_splats: int = MAX_SPLATS,
 ) -> np.ndarray:
     """An (height, width, 3) uint8 image of the cloud; see the module docstring.
 
@@ -176,8 +184,7 @@ def render(
         colors = colormap(values if values is not None else np.zeros(n))
     # the cloud is fitted into the picture left of the colour bar
     tscale = text_scale(width, height)
-    area_w = width - colorbar.width(tscale) if colorbar is not None else width
-    area_w = max(area_w, width // 2)
+    area_w = plot_width(width, height, colorbar)
     centre = (pts.min(axis=0) + pts.max(axis=0)) / 2
     view = view_matrix(azimuth, elevation)
     q = (pts - centre) @ view.T
@@ -186,25 +193,11 @@ def render(
     sx = area_w / 2 + q[:, 0] * scale
     sy = height / 2 - q[:, 1] * scale
     depth = q[:, 2]
-    if point_size is None:
-        # enough that a surface sampled at n points closes up at this size
-        point_size = int(np.clip(round(2.2 * min(area_w, height) / np.sqrt(n)), 1, 8))
+    point_size = effective_point_size(n, area_w, height, point_size)
     rgb = np.clip(colors * shading(depth, normals, view)[:, None], 0, 255).astype(np.uint8)
 
-    ox, oy = np.meshgrid(np.arange(point_size), np.arange(point_size))
-    off = point_size // 2
-    px = (np.floor(sx)[:, None] + (ox.ravel() - off)[None, :]).astype(np.int64).ravel()
-    py = (np.floor(sy)[:, None] + (oy.ravel() - off)[None, :]).astype(np.int64).ravel()
-    owner = np.repeat(np.arange(n), point_size * point_size)
-    ok = (px >= 0) & (px < width) & (py >= 0) & (py < height)
-    flat = py[ok] * width + px[ok]
-    owner = owner[ok]
-    # z-buffer: per pixel, the sample nearest the viewer (largest depth)
-    order = np.lexsort((-depth[owner], flat))
-    flat, owner = flat[order], owner[order]
-    first = np.ones(flat.shape[0], dtype=bool)
-    first[1:] = flat[1:] != flat[:-1]
-    img.reshape(-1, 3)[flat[first]] = rgb[owner[first]]
+    drawn = splat_subset(n, point_size, max_splats)
+    _splat(img, sx, sy, depth, rgb, drawn, point_size)
 
     if markers is not None and len(markers):
         m = np.asarray(markers, dtype=np.int64)
@@ -215,6 +208,13 @@ def render(
     if colorbar is not None:
         colorbar.draw(img, tscale)
     return img
+
+
+def plot_width(width: int, height: int, colorbar: ColorBar | None) -> int:
+    """Pixels of a picture's width the cloud is fitted into: all but the colour bar's."""
+    if colorbar is None:
+        return width
+    return max(width - colorbar.width(text_scale(width, height)), width // 2)
 
 
 def shading(depth: np.ndarray, normals: np.ndarray | None, view: np.ndarray) -> np.ndarray:
@@ -230,6 +230,62 @@ def shading(depth: np.ndarray, normals: np.ndarray | None, view: np.ndarray) -> 
     nv /= np.where(norm > 0, norm, 1.0)[:, None]
     light = AMBIENT + sum(w * np.clip(nv @ d, 0.0, 1.0) for d, w in LIGHTS)
     return np.minimum(light, 1.0) * (0.85 + 0.15 * near)
+
+
+def effective_point_size(n: int, width: int, height: int, point_size: int | None) -> int:
+    """``point_size``, or by default enough that a surface sampled at n points
+    closes up at this image size."""
+    if point_size is not None:
+        return point_size
+    return int(np.clip(round(2.2 * min(width, height) / np.sqrt(max(n, 1))), 1, 8))
+
+
+def splat_subset(n: int, point_size: int, max_splats: int = MAX_SPLATS) -> np.ndarray:
+    """Indices of the points a render draws: all, or every k-th so that at most
+    ``max_splats`` pixels are written (deterministic: the same cloud gives the
+    same picture)."""
+    step = max(1, -(-n * point_size * point_size // max(max_splats, 1)))
+    return np.arange(0, n, step)
+
+
+def _splat(
+    img: np.ndarray,
+    sx: np.ndarray,
+    sy: np.ndarray,
+    depth: np.ndarray,
+    rgb: np.ndarray,
+    drawn: np.ndarray,
+    point_size: int,
+) -> None:
+    """Squares of ``point_size`` px with a z-buffer (nearest wins; on equal depth the
+    lower index), in chunks of ``CHUNK_SPLATS`` so that no array is n x s^2."""
+    height, width = img.shape[:2]
+    zbuf = np.full(height * width, -np.inf)
+    owner = np.full(height * width, -1, dtype=np.int32 if rgb.shape[0] < 2**31 else np.int64)
+    s2 = point_size * point_size
+    ox, oy = np.meshgrid(np.arange(point_size), np.arange(point_size))
+    off = point_size // 2
+    dx, dy = (ox.ravel() - off)[None, :], (oy.ravel() - off)[None, :]
+    per_chunk = max(1, CHUNK_SPLATS // s2)
+    for c0 in range(0, drawn.shape[0], per_chunk):
+        idx = drawn[c0 : c0 + per_chunk]
+        px = (np.floor(sx[idx])[:, None] + dx).astype(np.int64).ravel()
+        py = (np.floor(sy[idx])[:, None] + dy).astype(np.int64).ravel()
+        who = np.repeat(idx, s2)
+        ok = (px >= 0) & (px < width) & (py >= 0) & (py < height)
+        flat, who = py[ok] * width + px[ok], who[ok]
+        # per pixel of this chunk: the nearest sample (lexsort is stable: lower index first)
+        order = np.lexsort((-depth[who], flat))
+        flat, who = flat[order], who[order]
+        first = np.ones(flat.shape[0], dtype=bool)
+        first[1:] = flat[1:] != flat[:-1]
+        flat, who = flat[first], who[first]
+        # against earlier chunks (lower indices): strictly nearer wins
+        nearer = depth[who] > zbuf[flat]
+        zbuf[flat[nearer]] = depth[who[nearer]]
+        owner[flat[nearer]] = who[nearer]
+    hit = owner >= 0
+    img.reshape(-1, 3)[hit] = rgb[owner[hit]]
 
 
 def _ring(

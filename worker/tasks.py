@@ -27,13 +27,14 @@ import numpy as np
 from rq import get_current_job
 from rq.timeouts import JobTimeoutException
 
-from api_schemas.jobs import JobStatus
+from api_schemas.jobs import FINAL_STAGE, JobStatus
 from hks.errors import HKSError
 from hks.normals import oriented_normals
 from hks.pipeline import AnalysisResult, analyze_file
 from hks.shape_analysis import analyse_shape
 from jobs import telemetry
 from jobs.artifacts import ANALYSIS_TASK, AnalysisSummary, Artifact, shape_analysis_arrays
+from jobs.errors import CloudGone
 from jobs.library import publish_descriptor
 from jobs.log_config import set_log_context
 from jobs.records import Records, now_iso
@@ -47,6 +48,9 @@ log = logging.getLogger(__name__)
 # where our storing stage starts on the 0..1 progress scale (the pipeline
 # reports its own stages, "features" included, before it returns)
 _STORING_AT = 0.95
+
+#: RQ job id -> what run_analysis returned, in this work-horse (read by the log filter)
+OUTCOMES: dict[str, str] = {}
 
 
 @dataclass(frozen=True)
@@ -77,6 +81,14 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
 
     RQ calls it by the path ``jobs.artifacts.ANALYSIS_TASK`` (checked by
     :func:`check_task_path`); what it stores is ``jobs.artifacts``' contract."""
+    outcome = _run_analysis(job_id, cloud_id, params, fmt)
+    rq_job = get_current_job()
+    if rq_job is not None:  # for RQ's "Job OK" line (worker.hooks.JobOutcomeLogFilter)
+        OUTCOMES[rq_job.id] = outcome
+    return outcome
+
+
+def _run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | None) -> str:
     ctx = _ctx()
     rq_job = get_current_job()
     assert rq_job is not None, "run_analysis runs inside an RQ job"
@@ -118,7 +130,12 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
         arrays.update(shape_analysis_arrays(analysis))
         t2 = time.perf_counter()
         progress("storing", _STORING_AT)
-        ctx.store.write_results(cloud_id, arrays)
+        try:
+            ctx.store.write_results(cloud_id, arrays)
+        except CloudGone:
+            # deleted while we computed or stored: the store wrote nothing back
+            log.info("cloud %s was deleted while its results were stored: discarded", cloud_id)
+            return "discarded"
         # where the job's time went, beside the pipeline's own stage timings
         timings = {
             "pipeline_s": t1 - t0,
@@ -140,7 +157,7 @@ def run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str | 
         job_id,
         JobStatus.SUCCEEDED,
         allowed=(JobStatus.RUNNING,),
-        stage="storing",
+        stage=FINAL_STAGE,
         progress="1",
         finished_at=now_iso(),
         cloud_id=cloud_id,
@@ -234,6 +251,7 @@ def _summary(
         },
         "offset": offset.tolist(),
         "spacing": r.diagnostics.get("spacing"),
+        "source": r.diagnostics.get("source", "points"),
         "eigenvalues": np.asarray(r.eigenvalues).tolist(),
         "times": np.asarray(r.times).tolist(),
         "diagnostics": r.diagnostics,

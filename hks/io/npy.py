@@ -27,6 +27,8 @@ def _read_npy(src: _Source, max_points: int | None) -> np.ndarray:
     except (ValueError, OSError, SyntaxError) as exc:
         raise InvalidCloudError(f"the NPY header is not valid: {exc}") from exc
     offset = src.f.tell()
+    if any(not isinstance(d, int) or d < 0 for d in shape):
+        raise InvalidCloudError(f"the NPY header declares an impossible shape {shape}")
     if dtype.hasobject:
         raise InvalidCloudError(
             "the NPY file holds Python objects, which are not loaded (only numeric arrays)"

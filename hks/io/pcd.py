@@ -1,16 +1,29 @@
-"""PCD (PCL's format): ascii and binary ourselves, binary_compressed through Open3D."""
+"""PCD (PCL's format): ascii, binary and binary_compressed, all decoded here.
+
+binary_compressed is LZF (:mod:`hks.lzf`, bounds-checked); its compressed size is
+checked against the file and its uncompressed size against POINTS x the point size
+before a byte is decoded (Open3D's decoder, used before, read past its buffers on
+a lying header and returned the worker's heap as points)."""
 
 from __future__ import annotations
 
-import os
 import re
-import tempfile
-from pathlib import Path
+import struct
 
 import numpy as np
 
+from .. import lzf
 from ..errors import InvalidCloudError, UnsupportedFormatError
-from .source import _check_declared, _decode, _read_header, _Source, _truncated, _xyz_from_records
+from .source import (
+    _check_declared,
+    _count_of,
+    _decode,
+    _is_count,
+    _read_header,
+    _Source,
+    _truncated,
+    _xyz_from_records,
+)
 from .text import _loadtxt
 
 _PCD_END = re.compile(rb"(?m)^DATA[ \t]+(\S+)[ \t]*(\r?\n|\Z)")
@@ -38,6 +51,10 @@ def _read_pcd(src: _Source, max_points: int | None, warn: list[str]) -> np.ndarr
     if types is None or len(types) != nf:
         raise InvalidCloudError(f"the PCD header's TYPE line must list {nf} types (one per field)")
     counts = _pcd_ints(h, "COUNT", nf, 1)
+    if any(c > _MAX_PCD_COUNT for c in counts):
+        raise InvalidCloudError(
+            f"the PCD header's COUNT line asks for more than {_MAX_PCD_COUNT} values in one field"
+        )
     width = _pcd_ints(h, "WIDTH", 1, None)[0] if "WIDTH" in h else None
     height = _pcd_ints(h, "HEIGHT", 1, 1)[0] if "HEIGHT" in h else 1
     if "POINTS" in h:
@@ -51,6 +68,12 @@ def _read_pcd(src: _Source, max_points: int | None, warn: list[str]) -> np.ndarr
         n = width * height
     else:
         raise InvalidCloudError("the PCD header has neither POINTS nor WIDTH")
+    twice = sorted({f for f in fields if f != "_" and fields.count(f) > 1})
+    if twice:  # PCL pads with fields named "_"; any other name must be unique
+        raise InvalidCloudError(
+            f"the PCD header's FIELDS line names {', '.join(twice)} more than once "
+            f"({' '.join(fields)})"
+        )
     missing = [c for c in "xyz" if c not in fields]
     if missing:
         raise InvalidCloudError(
@@ -120,10 +143,14 @@ def _read_pcd(src: _Source, max_points: int | None, warn: list[str]) -> np.ndarr
             raise _truncated(n, "points", dtype.itemsize, len(body))
         return _xyz_from_records(np.frombuffer(body, dtype=dtype, count=n))
     if data_kind == "binary_compressed":
-        return _read_pcd_open3d(src, n)
+        return _read_pcd_compressed(src, body_start, n, fields, codes, counts)
     raise UnsupportedFormatError(
         f"PCD 'DATA {data_kind}' is not supported (expected ascii, binary or binary_compressed)"
     )
+
+
+#: values of one PCD field per point (PCL's feature histograms have up to 308)
+_MAX_PCD_COUNT = 100_000
 
 
 def _pcd_ints(h: dict[str, list[str]], key: str, n: int, default: int | None) -> list[int]:
@@ -132,39 +159,58 @@ def _pcd_ints(h: dict[str, list[str]], key: str, n: int, default: int | None) ->
             raise InvalidCloudError(f"the PCD header has no {key} line")
         return [default] * n
     vals = h[key]
-    if len(vals) != n or not all(v.isdigit() for v in vals):
+    if len(vals) != n or not all(_is_count(v) for v in vals):
         raise InvalidCloudError(
             f"the PCD header's {key} line must list {n} non-negative "
             f"integer{'s' if n > 1 else ''}, got {' '.join(vals)!r}"
         )
-    return [int(v) for v in vals]
+    return [_count_of(v) for v in vals]
 
 
-def _read_pcd_open3d(src: _Source, n: int) -> np.ndarray:
-    """binary_compressed PCD (LZF): decoded by Open3D, which needs a real path."""
-    # the compressed body holds at least its two size words; anything smaller is cut off
-    import open3d as o3d  # slow import, only for this rare variant
+def _read_pcd_compressed(
+    src: _Source,
+    body_start: int,
+    n: int,
+    fields: list[str],
+    codes: list[str],
+    counts: list[int],
+) -> np.ndarray:
+    """binary_compressed PCD: two little-endian uint32 (compressed and uncompressed
+    size), then LZF of the fields one after the other (all x, then all y, ...).
 
-    tmp: str | None = None
-    path = src.path
-    try:
-        if path is None:
-            fd, tmp = tempfile.mkstemp(suffix=".pcd")
-            with os.fdopen(fd, "wb") as f:
-                f.write(src.read_at(0))
-            path = tmp
-        pcd = o3d.io.read_point_cloud(
-            Path(path), format="pcd", remove_nan_points=False, remove_infinite_points=False
-        )
-        pts = np.asarray(pcd.points, dtype=np.float64)
-    finally:
-        if tmp is not None:
-            os.unlink(tmp)
-    if pts.shape[0] != n:
+    Both sizes are checked against the header and the file before decoding, and
+    the decoder (:mod:`hks.lzf`) checks every run against its buffers.
+    """
+    point_bytes = sum(int(c[1:]) * k for c, k in zip(codes, counts, strict=True))
+    available = src.size - body_start
+    if available < 8:
+        raise _truncated(n, "points", point_bytes, max(available, 0))
+    compressed, uncompressed = struct.unpack("<II", src.read_at(body_start, 8))
+    if uncompressed != n * point_bytes:
         raise InvalidCloudError(
-            f"could not decode the binary_compressed PCD body: the header declares {n} points, "
-            f"{pts.shape[0]} were decoded (the file may be truncated or corrupt)",
+            f"the binary_compressed PCD body declares {uncompressed} bytes uncompressed; "
+            f"the header's {n} points of {point_bytes} bytes need {n * point_bytes}",
             declared=n,
-            found=int(pts.shape[0]),
+            uncompressed=uncompressed,
         )
-    return pts.copy()
+    if compressed > available - 8:
+        raise InvalidCloudError(
+            f"truncated: the binary_compressed PCD body declares {compressed} compressed "
+            f"bytes, the file has {available - 8}",
+            compressed=compressed,
+            available=available - 8,
+        )
+    if n == 0:
+        return np.empty((0, 3))
+    try:
+        raw = lzf.decompress(src.read_at(body_start + 8, compressed), uncompressed)
+    except lzf.LZFError as exc:
+        raise InvalidCloudError(f"the binary_compressed PCD body is corrupt: {exc}") from None
+    out = np.empty((n, 3), dtype=np.float64)
+    offset = 0
+    for name, code, cnt in zip(fields, codes, counts, strict=True):
+        if name in ("x", "y", "z"):
+            col = np.frombuffer(raw, dtype="<" + code, count=n, offset=offset)
+            out[:, "xyz".index(name)] = col
+        offset += n * int(code[1:]) * cnt
+    return out

@@ -13,7 +13,9 @@ import numpy as np
 from ..errors import InvalidCloudError
 from .source import (
     _check_declared,
+    _count_of,
     _decode,
+    _is_count,
     _preview,
     _read_header,
     _Source,
@@ -217,9 +219,9 @@ def _parse_ply_header(lines: list[str]) -> tuple[str, list[_PlyElement]]:
                 )
             fmt = tok[1]
         elif key == "element":
-            if len(tok) != 3 or not tok[2].isdigit():
+            if len(tok) != 3 or not _is_count(tok[2]):
                 raise InvalidCloudError(f"{where}: expected 'element <name> <count>'")
-            elements.append(_PlyElement(tok[1], int(tok[2]), []))
+            elements.append(_PlyElement(tok[1], _count_of(tok[2]), []))
         elif key == "property":
             if not elements:
                 raise InvalidCloudError(f"{where}: property before any element")
@@ -294,3 +296,23 @@ def _ply_code_for(dtype: np.dtype[Any]) -> str:
     if dtype.kind in "iu":
         return f"{dtype.kind}{min(dtype.itemsize, 4)}"
     raise ValueError(f"cannot write a field of dtype {dtype} to PLY")
+
+
+def _read_ply_faces(src: _Source, n_vertices: int, max_points: int | None) -> np.ndarray | None:
+    """The PLY's triangles (:func:`hks.io.mesh.read_ply_faces`), or None for a point cloud."""
+    from .mesh import read_ply_faces
+
+    data, m = _read_header(src, _PLY_END, "PLY", "end_header")
+    lines = data[: m.start()].decode("ascii", errors="replace").splitlines()
+    fmt, elements = _parse_ply_header(lines)
+    sizes = [
+        (
+            e.name,
+            e.count,
+            None
+            if any(code == "list" for _, code in e.props)
+            else sum(np.dtype(code).itemsize for _, code in e.props),
+        )
+        for e in elements
+    ]
+    return read_ply_faces(src, lines, m.end(), fmt, sizes, n_vertices, max_points)

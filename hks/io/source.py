@@ -22,11 +22,16 @@ _MAX_HEADER_BYTES = 16 * 1024 * 1024
 
 @dataclass
 class LoadedPoints:
-    """Raw points as read (file order, uncleaned), the format, the reader's warnings."""
+    """Raw points as read (file order, uncleaned), the format, the reader's warnings.
+
+    For a mesh (STL, OBJ, OFF, a PLY with faces) ``points`` are its vertices (for
+    STL every triangle's corners, not yet welded) and ``faces`` its triangles.
+    """
 
     points: np.ndarray
     format: str
     warnings: list[str]
+    faces: np.ndarray | None = None
 
 
 class _Source:
@@ -74,6 +79,22 @@ def _check_declared(n: int, max_points: int | None) -> None:
             n_points=n,
             max_points=max_points,
         )
+
+
+#: a count no file can hold: what a count of more digits than int64 reads as
+_IMPOSSIBLE_COUNT = 10**18
+
+
+def _is_count(token: str) -> bool:
+    """An ASCII decimal count (``str.isdigit`` also takes '²' and other digits)."""
+    return token.isascii() and token.isdigit()
+
+
+def _count_of(token: str) -> int:
+    """The value of a count token (``_is_count``); a count of more than 18 digits is
+    ``_IMPOSSIBLE_COUNT`` (``int()`` refuses strings over 4300 digits, and no file has
+    10^18 points), so every bound check refuses it with the same sentence."""
+    return _IMPOSSIBLE_COUNT if len(token) > 18 else int(token)
 
 
 def _truncated(n: int, what: str, row_bytes: int, available: int) -> InvalidCloudError:

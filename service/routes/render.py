@@ -4,11 +4,13 @@ from a reference part."""
 
 from __future__ import annotations
 
+import asyncio
 import math
 from typing import Annotated
 
 import numpy as np
 from fastapi import APIRouter, Query, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import Response
 
 from api_schemas.results import MaximaKind
@@ -18,31 +20,43 @@ from jobs.store import ArtifactStore
 
 from ..colorbar import ColorBar, format_value
 from ..comparisons import default_tolerance
-from ..errors import InvalidInput, responses
-from ..render import MAX_SIDE, colormap, coolwarm, deviation_colors, encode_png, render, viridis
-from ..state import State
+from ..errors import Busy, InvalidInput, responses
+from ..render import (
+    MAX_SIDE,
+    colormap,
+    coolwarm,
+    deviation_colors,
+    effective_point_size,
+    encode_png,
+    plot_width,
+    render,
+    splat_subset,
+    viridis,
+)
+from ..state import AppState, State
 from ..views import ready_cloud
 from .inspection import compare as compare_clouds
 from .maxima import PROVIDERS
 from .results import resolve_scale
 
-#: the deviation map is clipped at this many tolerances either side of 0
-DEVIATION_CLIP = 3.0
-
 router = APIRouter(prefix="/v1/clouds", tags=["pictures"])
 
 PNG = "image/png"
+#: how long a render waits for one of the RENDER_CONCURRENCY slots before 503
+RENDER_WAIT_S = 30.0
+#: the deviation map is clipped at this many tolerances either side of 0
+DEVIATION_CLIP = 3.0
 
 
 @router.get(
     "/{cloud_id}/render.png",
     response_class=Response,
-    responses={**responses(404, 409, 422), 200: {"content": {PNG: {}}}},
+    responses={**responses(404, 409, 422, 503), 200: {"content": {PNG: {}}}},
 )
-def get_render(
+async def get_render(
     cloud_id: str,
-    state: State,
     request: Request,
+    state: State,
     t: Annotated[float | None, Query(gt=0, description="Time; the nearest stored scale.")] = None,
     scale: Annotated[int | None, Query(ge=0, description="Scale index (default: middle).")] = None,
     maxima: Annotated[bool, Query(description="Mark the one-ring maxima.")] = True,
@@ -65,14 +79,83 @@ def get_render(
 ) -> Response:
     """A PNG of the cleaned points (orthographic, z up) coloured by HKS (viridis,
     1st..99th percentile of that scale), with the largest one-ring maxima ringed,
-    shaded by the points' normals (one light), and a colour bar with the HKS range
-    and the time t.
+    shaded by the points' normals (Lambert: a key and a fill light), and a colour
+    bar with the HKS range and the time t.
 
     ``compare=<reference>``: the scan posed on the reference (as
     ``/compare/{reference}`` registers it) coloured by its signed deviation
     (blue inside, red outside, symmetric around 0, clipped at 3 tolerances).
-    The view is fixed (azimuth 35, elevation 25) unless given.
+    The view is fixed (azimuth 35, elevation 25) unless given.  The work of one
+    picture is bounded: over ``RENDER_MAX_SPLATS`` (points x point_size^2) every k-th
+    point is drawn (``X-HKS-Points-Drawn`` says how many); at most
+    ``RENDER_CONCURRENCY`` are drawn at once (the others wait, without holding a
+    thread, up to ``RENDER_WAIT_S``, then 503 with ``Retry-After``).
     """
+    if tolerance is not None and not math.isfinite(tolerance):
+        raise InvalidInput("tolerance must be a finite positive number.")
+    slots = _render_slots(request, state.settings.RENDER_CONCURRENCY)
+    try:
+        await asyncio.wait_for(slots.acquire(), RENDER_WAIT_S)
+    except TimeoutError:
+        raise Busy(
+            f"{state.settings.RENDER_CONCURRENCY} pictures are being drawn and none finished "
+            f"in {RENDER_WAIT_S:.0f} s; retry shortly.",
+            retry_after_s=5,
+        ) from None
+    try:
+        return await run_in_threadpool(
+            _draw,
+            state,
+            request,
+            cloud_id,
+            t=t,
+            scale=scale,
+            maxima=maxima,
+            max_markers=max_markers,
+            azimuth=azimuth,
+            elevation=elevation,
+            width=width,
+            height=height,
+            point_size=point_size,
+            shade=shade,
+            colorbar=colorbar,
+            compare=compare,
+            tolerance=tolerance,
+        )
+    finally:
+        slots.release()
+
+
+def _render_slots(request: Request, n: int) -> asyncio.Semaphore:
+    """The app's render semaphore, made in the event loop that serves it."""
+    loop = asyncio.get_running_loop()
+    cur = getattr(request.app.state, "render_slots", None)
+    if cur is None or cur[0] is not loop:
+        cur = (loop, asyncio.Semaphore(n))
+        request.app.state.render_slots = cur
+    sem: asyncio.Semaphore = cur[1]
+    return sem
+
+
+def _draw(
+    state: AppState,
+    request: Request,
+    cloud_id: str,
+    *,
+    t: float | None,
+    scale: int | None,
+    maxima: bool,
+    max_markers: int,
+    azimuth: float,
+    elevation: float,
+    width: int,
+    height: int,
+    point_size: int | None,
+    shade: bool,
+    colorbar: bool,
+    compare: str | None,
+    tolerance: float | None,
+) -> Response:
     ready_cloud(state, cloud_id)
     pts = np.asarray(state.store.open_array(cloud_id, Artifact.POINTS))
     normals = _normals(state.store, cloud_id) if shade else None
@@ -83,27 +166,29 @@ def get_render(
         normals: np.ndarray | None,
         bar: ColorBar,
         markers: np.ndarray | None = None,
-    ) -> bytes:
+    ) -> tuple[bytes, int]:
+        """The PNG and the number of points drawn."""
+        used = bar if colorbar else None
         img = render(
             points,
             colors=colors,
             markers=markers,
             normals=normals,
-            colorbar=bar if colorbar else None,
+            colorbar=used,
             azimuth=azimuth,
             elevation=elevation,
             width=width,
             height=height,
             point_size=point_size,
+            max_splats=state.settings.RENDER_MAX_SPLATS,
         )
-        return encode_png(img)
+        n = points.shape[0]
+        size = effective_point_size(n, plot_width(width, height, used), height, point_size)
+        return encode_png(img), len(splat_subset(n, size, state.settings.RENDER_MAX_SPLATS))
 
     if compare is not None:
-        if tolerance is not None and not math.isfinite(tolerance):
-            raise InvalidInput("tolerance must be a finite positive number.")
         c = compare_clouds(request, state, cloud_id, compare)
         tol = float(tolerance) if tolerance is not None else default_tolerance(c.reference)
-        limit = DEVIATION_CLIP * tol
         bar = ColorBar(
             colors=coolwarm,
             ticks=tuple(
@@ -112,16 +197,20 @@ def get_render(
             ),
             title=("DEVIATION", f"TOL {format_value(tol)}"),
         )
-        png = picture(
+        png, drawn = picture(
             c.posed,
-            deviation_colors(c.deviation, limit),
+            deviation_colors(c.deviation, DEVIATION_CLIP * tol),
             None if normals is None else normals @ c.rotation.T,
             bar,
         )
         return Response(
             png,
             media_type=PNG,
-            headers={"X-HKS-Tolerance": repr(tol), "X-HKS-Reference": compare},
+            headers={
+                "X-HKS-Tolerance": repr(tol),
+                "X-HKS-Reference": compare,
+                "X-HKS-Points-Drawn": str(drawn),
+            },
         )
     times = state.store.open_array(cloud_id, Artifact.TIMES)
     scale = resolve_scale(times, scale, t, default="middle")
@@ -140,10 +229,15 @@ def get_render(
         ),
         title=("HKS", f"t = {format_value(float(times[scale]))}"),
     )
+    png, drawn = picture(pts, colormap(values, lo, hi), normals, bar, markers)
     return Response(
-        picture(pts, colormap(values, lo, hi), normals, bar, markers),
+        png,
         media_type=PNG,
-        headers={"X-HKS-Scale": str(scale), "X-HKS-Time": repr(float(times[scale]))},
+        headers={
+            "X-HKS-Scale": str(scale),
+            "X-HKS-Time": repr(float(times[scale])),
+            "X-HKS-Points-Drawn": str(drawn),
+        },
     )
 
 
