@@ -1,8 +1,11 @@
-"""``GET /v1/clouds/{id}/render.png``: the cloud coloured by HKS at one scale, maxima marked."""
+"""``GET /v1/clouds/{id}/render.png``: the cloud coloured by HKS at one scale, maxima
+marked, shaded by its normals, with a colour bar; or (``?compare=``) its deviation
+from a reference part."""
 
 from __future__ import annotations
 
 import asyncio
+import math
 from typing import Annotated
 
 import numpy as np
@@ -12,11 +15,27 @@ from fastapi.responses import Response
 
 from api_schemas.results import MaximaKind
 from jobs.artifacts import Artifact
+from jobs.errors import ArtifactMissing
+from jobs.store import ArtifactStore
 
-from ..errors import Busy, responses
-from ..render import MAX_SIDE, effective_point_size, encode_png, render, splat_subset
+from ..colorbar import ColorBar, format_value
+from ..comparisons import default_tolerance
+from ..errors import Busy, InvalidInput, responses
+from ..render import (
+    MAX_SIDE,
+    colormap,
+    coolwarm,
+    deviation_colors,
+    effective_point_size,
+    encode_png,
+    plot_width,
+    render,
+    splat_subset,
+    viridis,
+)
 from ..state import AppState, State
 from ..views import ready_cloud
+from .inspection import compare as compare_clouds
 from .maxima import PROVIDERS
 from .results import resolve_scale
 
@@ -25,6 +44,8 @@ router = APIRouter(prefix="/v1/clouds", tags=["pictures"])
 PNG = "image/png"
 #: how long a render waits for one of the RENDER_CONCURRENCY slots before 503
 RENDER_WAIT_S = 30.0
+#: the deviation map is clipped at this many tolerances either side of 0
+DEVIATION_CLIP = 3.0
 
 
 @router.get(
@@ -45,16 +66,33 @@ async def get_render(
     width: Annotated[int, Query(ge=16, le=MAX_SIDE)] = 640,
     height: Annotated[int, Query(ge=16, le=MAX_SIDE)] = 480,
     point_size: Annotated[int | None, Query(ge=1, le=16, description="Splat size, px.")] = None,
+    shade: Annotated[bool, Query(description="Shade by the estimated normals.")] = True,
+    colorbar: Annotated[bool, Query(description="Draw the colour bar.")] = True,
+    compare: Annotated[
+        str | None,
+        Query(description="A reference cloud id: draw the deviation map against it instead."),
+    ] = None,
+    tolerance: Annotated[
+        float | None,
+        Query(gt=0, description="With compare: the tolerance (default as in compare)."),
+    ] = None,
 ) -> Response:
     """A PNG of the cleaned points (orthographic, z up) coloured by HKS (viridis,
-    1st..99th percentile of that scale), with the largest one-ring maxima ringed.
+    1st..99th percentile of that scale), with the largest one-ring maxima ringed,
+    shaded by the points' normals (Lambert: a key and a fill light), and a colour
+    bar with the HKS range and the time t.
 
+    ``compare=<reference>``: the scan posed on the reference (as
+    ``/compare/{reference}`` registers it) coloured by its signed deviation
+    (blue inside, red outside, symmetric around 0, clipped at 3 tolerances).
     The view is fixed (azimuth 35, elevation 25) unless given.  The work of one
     picture is bounded: over ``RENDER_MAX_SPLATS`` (points x point_size^2) every k-th
     point is drawn (``X-HKS-Points-Drawn`` says how many); at most
     ``RENDER_CONCURRENCY`` are drawn at once (the others wait, without holding a
     thread, up to ``RENDER_WAIT_S``, then 503 with ``Retry-After``).
     """
+    if tolerance is not None and not math.isfinite(tolerance):
+        raise InvalidInput("tolerance must be a finite positive number.")
     slots = _render_slots(request, state.settings.RENDER_CONCURRENCY)
     try:
         await asyncio.wait_for(slots.acquire(), RENDER_WAIT_S)
@@ -68,6 +106,7 @@ async def get_render(
         return await run_in_threadpool(
             _draw,
             state,
+            request,
             cloud_id,
             t=t,
             scale=scale,
@@ -78,6 +117,10 @@ async def get_render(
             width=width,
             height=height,
             point_size=point_size,
+            shade=shade,
+            colorbar=colorbar,
+            compare=compare,
+            tolerance=tolerance,
         )
     finally:
         slots.release()
@@ -96,6 +139,7 @@ def _render_slots(request: Request, n: int) -> asyncio.Semaphore:
 
 def _draw(
     state: AppState,
+    request: Request,
     cloud_id: str,
     *,
     t: float | None,
@@ -107,30 +151,87 @@ def _draw(
     width: int,
     height: int,
     point_size: int | None,
+    shade: bool,
+    colorbar: bool,
+    compare: str | None,
+    tolerance: float | None,
 ) -> Response:
     ready_cloud(state, cloud_id)
+    pts = np.asarray(state.store.open_array(cloud_id, Artifact.POINTS))
+    normals = _normals(state.store, cloud_id) if shade else None
+
+    def picture(
+        points: np.ndarray,
+        colors: np.ndarray,
+        normals: np.ndarray | None,
+        bar: ColorBar,
+        markers: np.ndarray | None = None,
+    ) -> tuple[bytes, int]:
+        """The PNG and the number of points drawn."""
+        used = bar if colorbar else None
+        img = render(
+            points,
+            colors=colors,
+            markers=markers,
+            normals=normals,
+            colorbar=used,
+            azimuth=azimuth,
+            elevation=elevation,
+            width=width,
+            height=height,
+            point_size=point_size,
+            max_splats=state.settings.RENDER_MAX_SPLATS,
+        )
+        n = points.shape[0]
+        size = effective_point_size(n, plot_width(width, height, used), height, point_size)
+        return encode_png(img), len(splat_subset(n, size, state.settings.RENDER_MAX_SPLATS))
+
+    if compare is not None:
+        c = compare_clouds(request, state, cloud_id, compare)
+        tol = float(tolerance) if tolerance is not None else default_tolerance(c.reference)
+        bar = ColorBar(
+            colors=coolwarm,
+            ticks=tuple(
+                (0.5 + 0.5 * k / DEVIATION_CLIP, ("+" if k > 0 else "") + format_value(k * tol))
+                for k in (-DEVIATION_CLIP, -1.0, 0.0, 1.0, DEVIATION_CLIP)
+            ),
+            title=("DEVIATION", f"TOL {format_value(tol)}"),
+        )
+        png, drawn = picture(
+            c.posed,
+            deviation_colors(c.deviation, DEVIATION_CLIP * tol),
+            None if normals is None else normals @ c.rotation.T,
+            bar,
+        )
+        return Response(
+            png,
+            media_type=PNG,
+            headers={
+                "X-HKS-Tolerance": repr(tol),
+                "X-HKS-Reference": compare,
+                "X-HKS-Points-Drawn": str(drawn),
+            },
+        )
     times = state.store.open_array(cloud_id, Artifact.TIMES)
     scale = resolve_scale(times, scale, t, default="middle")
-    pts = state.store.open_array(cloud_id, Artifact.POINTS)
     values = np.asarray(state.store.open_array(cloud_id, Artifact.SIGNATURE)[:, scale])
+    finite = values[np.isfinite(values)]
+    lo, hi = (float(x) for x in np.percentile(finite, [1, 99])) if finite.size else (0.0, 1.0)
     markers = None
     if maxima and max_markers:
         markers, _ = PROVIDERS[MaximaKind.ONE_RING](state.store, cloud_id, scale, max_markers)
-    img = render(
-        np.asarray(pts),
-        values,
-        markers=markers,
-        azimuth=azimuth,
-        elevation=elevation,
-        width=width,
-        height=height,
-        point_size=point_size,
-        max_splats=state.settings.RENDER_MAX_SPLATS,
+    bar = ColorBar(
+        colors=viridis,
+        ticks=(
+            (0.0, format_value(lo)),
+            (0.5, format_value((lo + hi) / 2)),
+            (1.0, format_value(hi)),
+        ),
+        title=("HKS", f"t = {format_value(float(times[scale]))}"),
     )
-    size = effective_point_size(pts.shape[0], width, height, point_size)
-    drawn = len(splat_subset(pts.shape[0], size, state.settings.RENDER_MAX_SPLATS))
+    png, drawn = picture(pts, colormap(values, lo, hi), normals, bar, markers)
     return Response(
-        encode_png(img),
+        png,
         media_type=PNG,
         headers={
             "X-HKS-Scale": str(scale),
@@ -138,3 +239,11 @@ def _draw(
             "X-HKS-Points-Drawn": str(drawn),
         },
     )
+
+
+def _normals(store: ArtifactStore, cloud_id: str) -> np.ndarray | None:
+    """The stored normals; a cloud analysed before they were stored shades by depth."""
+    try:
+        return np.asarray(store.open_array(cloud_id, Artifact.NORMALS), dtype=np.float64)
+    except ArtifactMissing:
+        return None
