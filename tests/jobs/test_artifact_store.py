@@ -17,7 +17,16 @@ def store(tmp_path: Path) -> DirectoryStore:
     return DirectoryStore(tmp_path)
 
 
+def _uploaded(store: DirectoryStore, cloud_id: str) -> None:
+    """The cloud exists, as after an upload: results are written only for such a
+    cloud (``write_results`` refuses a deleted one with ``CloudGone``)."""
+    part = store.new_upload_path()
+    part.write_bytes(b"ply\n")
+    store.adopt_upload(cloud_id, part, "ply")
+
+
 def test_results_are_written_as_one_set_and_replaced_whole(store: DirectoryStore) -> None:
+    _uploaded(store, "cld_a")
     store.write_results("cld_a", {"x": np.arange(3.0), "y": np.ones(2)})
     store.write_results("cld_a", {"x": np.arange(4.0)})
     assert np.array_equal(store.open_array("cld_a", "x"), np.arange(4.0))
@@ -38,6 +47,7 @@ def test_reads_are_read_only_memory_maps_and_signature_columns_contiguous(
     store: DirectoryStore,
 ) -> None:
     sig = np.asfortranarray(np.random.default_rng(0).random((50, 7)))
+    _uploaded(store, "cld_c")
     store.write_results("cld_c", {Artifact.SIGNATURE: sig})
     m = store.open_array("cld_c", Artifact.SIGNATURE)
     assert isinstance(m, np.memmap) and not m.flags.writeable
