@@ -1,4 +1,5 @@
-"""Point-cloud readers (PLY, PCD, XYZ/PTS/TXT/CSV, NPY, LAS/LAZ, E57) and a PLY writer.
+"""Point-cloud readers (PLY, PCD, XYZ/PTS/TXT/CSV, NPY, LAS/LAZ, E57), mesh readers
+(STL, OBJ, OFF, PLY with faces: :mod:`.mesh`) and a PLY writer.
 
 The readers are our own, in numpy: they check every count a header declares
 against the file's size *before* allocating anything (an upload that claims 10^9
@@ -20,13 +21,13 @@ an E57 file is its row among the valid points).
 
 Modules: :mod:`.sniff` (which format), :mod:`.source` (the file being read and the
 checks every reader shares), one module per format family (:mod:`.ply`,
-:mod:`.pcd`, :mod:`.npy`, :mod:`.text`, :mod:`.scanners`) and :mod:`.load`
+:mod:`.pcd`, :mod:`.npy`, :mod:`.text`, :mod:`.scanners`, :mod:`.mesh`) and :mod:`.load`
 (dispatch and cleaning).
 """
 
 from __future__ import annotations
 
-from .load import load_file, load_points, read_point_cloud
+from .load import load_file, load_points, read_mesh, read_point_cloud
 from .ply import write_ply
 from .sniff import SUPPORTED_FORMATS, TEXT_FORMATS, sniff_format
 from .source import LoadedPoints
@@ -40,6 +41,7 @@ __all__ = [
     "TextRowCounter",
     "load_file",
     "load_points",
+    "read_mesh",
     "read_point_cloud",
     "sniff_format",
     "write_ply",
