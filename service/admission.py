@@ -89,7 +89,8 @@ def client_inflight_key(client: str) -> str:
 INFLIGHT_KEY = f"{PREFIX}:inflight"
 
 # KEYS: client job set, client reservations, all reservations, RQ queue list, RQ
-# started registry. ARGV: job hash prefix, now, expiry, token, then the bounds
+# started registry, RQ's list of jobs taken by a worker but not yet started.
+# ARGV: job hash prefix, now, expiry, token, then the bounds
 # (0: none): jobs per client, jobs in all, uploads per client, uploads in all.
 # Returns {0} when reserved, else {reason, count}: 1/2 uploads (client/all),
 # 3/4 jobs (client/all).
@@ -113,7 +114,9 @@ if per_client > 0 then
   if n + ci >= per_client then return {3, n + ci} end
 end
 if all > 0 then
-  local n = redis.call('LLEN', KEYS[4]) + redis.call('ZCARD', KEYS[5]) + gi
+  -- a job moving from KEYS[6] to KEYS[5] may count twice for an instant: never zero times
+  local n = redis.call('LLEN', KEYS[4]) + redis.call('LLEN', KEYS[6])
+    + redis.call('ZCARD', KEYS[5]) + gi
   if n >= all then return {4, n} end
 end
 redis.call('ZADD', KEYS[2], ARGV[3], ARGV[4])
@@ -164,13 +167,20 @@ class Admission:
         self._count = redis.register_script(_COUNT_ACTIVE)
         self._reserve = redis.register_script(_RESERVE)
         self._queue_key = f"rq:queue:{queue_name}"
+        # where a worker moves a job it took, until its work-horse adds it to the
+        # started registry (a fork later: long enough for an upload to slip through)
+        self._taken_key = f"{self._queue_key}:intermediate"
         self._started = StartedJobRegistry(queue_name, connection=redis)
         self.policies = policies or Policies(TenantPolicy())
         self.redis_admit_fraction = redis_admit_fraction
         self._memory: tuple[float, bool] = (0.0, False)  # (checked at, full)
 
     def active(self) -> int:
-        return int(self.redis.llen(self._queue_key)) + int(self._started.count)
+        return (
+            int(self.redis.llen(self._queue_key))
+            + int(self.redis.llen(self._taken_key))
+            + int(self._started.count)
+        )
 
     def client_active(self, client: str) -> int:
         return int(self._count(keys=[client_jobs_key(client)], args=[keys.job("")]))
@@ -224,6 +234,7 @@ class Admission:
                 INFLIGHT_KEY,
                 self._queue_key,
                 self._started.key,
+                self._taken_key,
             ],
             args=[
                 keys.job(""),
