@@ -3,8 +3,9 @@
 * **Active jobs** (queued + running): at most ``MAX_ACTIVE_JOBS`` in all and
   ``MAX_ACTIVE_JOBS_PER_CLIENT`` per client (API key name, or remote address
   on an open API); over either, ``POST /v1/clouds`` answers 429 with
-  ``Retry-After`` *before reading the body*.  The global count is RQ's queue
-  plus its started registry (two O(1) reads); the per-client count is a set of
+  ``Retry-After`` *before reading the body*.  The global count is RQ's queue,
+  the jobs its workers took but have not started yet, and its started
+  registry (O(1) reads); the per-client count is a set of
   job ids per client, pruned of ended jobs in the same Lua call that counts
   it.
 * **Uploads in flight**: before a byte of the body is read, one Lua call
