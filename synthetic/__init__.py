@@ -6,10 +6,11 @@
             exact normals, areas, feature distances and reference meshes
 ``csg``     eight families of engineering parts as CSG solids, sampled by area
 ``scans``   scan simulation: plane cuts, limited views, noise, random poses
+``meshes``  polycube meshes (the asymmetric bracket), samples of a mesh, a bump
 
 It imports the core (``hks``) for its errors only; the core never imports it.
 """
 
-from . import csg, parts, scans, shapes
+from . import csg, meshes, parts, scans, shapes
 
-__all__ = ["csg", "parts", "scans", "shapes"]
+__all__ = ["csg", "meshes", "parts", "scans", "shapes"]
