@@ -20,6 +20,8 @@ TimeRule = Literal["factor", "absolute", "theory"]
 Normalization = Literal["moment", "analytic"]
 HKSNormalize = Literal["heat_trace"]
 Eigensolver = Literal["auto", "exact", "reduced"]
+KeepParts = Literal["all", "largest"]
+Units = Literal["mm", "m", "in"]
 
 
 class AnalysisParams(BaseModel):
@@ -72,6 +74,33 @@ class AnalysisParams(BaseModel):
     voxel_size: float | None = Field(default=None, gt=0)
     max_points: int | None = Field(
         default=None, ge=30, description="Upper bound on points kept (the server caps it)."
+    )
+    min_component_points: int = Field(
+        default=50,
+        ge=1,
+        le=100_000,
+        description="Connected components with fewer points (and fewer than "
+        "min_component_fraction of the cloud) are dropped from the analysis with a warning.",
+    )
+    min_component_fraction: float = Field(
+        default=0.01,
+        ge=0,
+        le=1,
+        description="Relative size below which a connected component is dropped.",
+    )
+    keep_parts: KeepParts = Field(
+        default="all",
+        description="all: every component above the size rule; largest: the largest only.",
+    )
+    remove_support_plane: bool = Field(
+        default=True,
+        description="Remove the plane a part was scanned on (RANSAC; only a plane with the "
+        "part on one side that reaches beyond the part's footprint).",
+    )
+    units: Units | None = Field(
+        default=None,
+        description="Units of the uploaded coordinates (mm, m, in): scaled to millimetres, "
+        "so scans and models in other units compare. None: analysed as given.",
     )
 
     @field_validator("times")

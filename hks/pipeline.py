@@ -14,8 +14,16 @@ from typing import Any
 
 import numpy as np
 
-from .cleaning import PointCloud, clean_points, representatives
-from .errors import HKSError
+from .cleaning import PointCloud, clean_points, representatives, robust_spacing
+from .determinism import deterministic_blas
+from .errors import HKSError, SolverError
+from .fragments import (
+    MIN_COMPONENT_FRACTION,
+    MIN_COMPONENT_POINTS,
+    ComponentRule,
+    KeepParts,
+    component_rule,
+)
 from .laplacian import (
     DEFAULT_AREA_NEIGHBORS,
     DEFAULT_T_FACTOR,
@@ -28,8 +36,15 @@ from .laplacian import (
 from .neighbors import local_frames
 from .reduced_basis import partition_of_unity_basis
 from .sampling import sampling_criterion
+from .scanprep import (
+    CANONICAL_UNIT,
+    Units,
+    find_support_plane,
+    isolated_points,
+    to_canonical_units,
+)
 from .signature import default_times, heat_kernel_signature
-from .spectrum import laplacian_spectrum
+from .spectrum import ZERO_TOL, Spectrum, laplacian_spectrum
 
 STAGES = ("reading", "cleaning", "laplacian", "eigensolve", "signature", "features", "storing")
 # fraction of the job's time each stage typically takes (measured at 20k points),
@@ -69,6 +84,13 @@ class AnalysisParams:
     remove_outliers: bool = False
     voxel_size: float | None = None
     max_points: int | None = None
+    # scans in pieces (hks.fragments): components below max(points, fraction * n) dropped
+    min_component_points: int = MIN_COMPONENT_POINTS
+    min_component_fraction: float = MIN_COMPONENT_FRACTION
+    keep_parts: KeepParts = "all"
+    # scan preparation (hks.scanprep)
+    remove_support_plane: bool = True
+    units: Units | None = None
 
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -144,13 +166,19 @@ def _noop(stage: str, fraction: float) -> None:
 def analyze_cloud(
     cloud: PointCloud, params: AnalysisParams | None = None, *, progress: Progress = _noop
 ) -> AnalysisResult:
-    """Run Laplacian, eigensolve and HKS on a cleaned cloud."""
-    p = params or AnalysisParams()
-    timings: dict[str, float] = {}
-    t0 = time.perf_counter()
-    progress("laplacian", _STAGE_START["laplacian"])
-    op = estimate_operator(
-        cloud.points,
+    """Run Laplacian, eigensolve and HKS on a cleaned cloud.
+
+    Small connected components are dropped first (:mod:`hks.fragments`); the
+    result's ``cloud`` is then the analysed subset.  BLAS runs single-threaded
+    (:mod:`hks.determinism`): the same cloud gives the same bits on any machine.
+    """
+    with deterministic_blas():
+        return _analyze_cloud(cloud, params or AnalysisParams(), progress)
+
+
+def _operator(points: np.ndarray, p: AnalysisParams) -> LaplacianOperator:
+    return estimate_operator(
+        points,
         method=p.method,
         n_neighbors=p.n_neighbors,
         t=p.t,
@@ -159,6 +187,44 @@ def analyze_cloud(
         kernel_radius=p.kernel_radius,
         normalization=p.normalization,
     )
+
+
+def _drop_small_components(
+    cloud: PointCloud, op: LaplacianOperator, p: AnalysisParams
+) -> tuple[PointCloud, LaplacianOperator, ComponentRule]:
+    """The cloud and operator without the components :mod:`hks.fragments` drops."""
+    rule = component_rule(
+        op.L,
+        min_points=p.min_component_points,
+        min_fraction=p.min_component_fraction,
+        keep=p.keep_parts,
+    )
+    message = rule.warning()
+    if message is None:
+        return cloud, op, rule
+    kept = _subset(cloud, rule.keep, message)
+    # the kept points' operator: a dropped island may have been a kNN neighbour
+    return kept, _operator(kept.points, p), rule
+
+
+def _spectrum_is_sane(spec: Spectrum) -> bool:
+    """Finite, non-negative (to the zero tolerance), small residuals."""
+    vals = spec.eigenvalues
+    lam_k = max(abs(float(vals[-1])), 1e-300) if vals.size else 1.0
+    return bool(
+        vals.size
+        and np.all(np.isfinite(vals))
+        and spec.diagnostics.min_eigenvalue >= -ZERO_TOL * lam_k
+        and spec.diagnostics.max_residual <= 1e-6
+    )
+
+
+def _analyze_cloud(cloud: PointCloud, p: AnalysisParams, progress: Progress) -> AnalysisResult:
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    progress("laplacian", _STAGE_START["laplacian"])
+    op = _operator(cloud.points, p)
+    cloud, op, rule = _drop_small_components(cloud, op, p)
     timings["laplacian"] = time.perf_counter() - t0
     progress("eigensolve", _STAGE_START["eigensolve"])
     t1 = time.perf_counter()
@@ -167,6 +233,16 @@ def analyze_cloud(
         n_centres = p.n_centres or CENTRES_PER_EIGENPAIR * p.n_eigenpairs
         basis = partition_of_unity_basis(cloud.points, op.areas, n_centres=n_centres)
     spec = laplacian_spectrum(op.L, op.M, n_eigenpairs=p.n_eigenpairs, seed=p.seed, basis=basis)
+    solver_warnings: list[str] = []
+    if basis is not None and p.eigensolver == "auto" and not _spectrum_is_sane(spec):
+        # a reduced problem that is not positive definite (basis functions on
+        # too few points) gives garbage, never an error: solve the full one
+        solver_warnings.append(
+            f"the reduced-basis eigensolve was not sane (min eigenvalue "
+            f"{spec.diagnostics.min_eigenvalue:.3g}, residual {spec.diagnostics.max_residual:.3g}):"
+            " solved the full problem instead"
+        )
+        spec = laplacian_spectrum(op.L, op.M, n_eigenpairs=p.n_eigenpairs, seed=p.seed)
     timings["eigensolve"] = time.perf_counter() - t1
     progress("signature", _STAGE_START["signature"])
     t2 = time.perf_counter()
@@ -176,6 +252,12 @@ def analyze_cloud(
         else default_times(spec, p.n_scales)
     )
     sig = heat_kernel_signature(spec, times, normalize=p.hks_normalize)
+    if not np.all(np.isfinite(sig)):  # the core decides success: never store a NaN
+        raise SolverError(
+            "the heat kernel signature is not finite: the spectrum has negative "
+            f"eigenvalues (smallest {spec.diagnostics.min_eigenvalue:.3g})",
+            min_eigenvalue=spec.diagnostics.min_eigenvalue,
+        )
     timings["signature"] = time.perf_counter() - t2
     progress("features", _STAGE_START["features"])
     frames = local_frames(cloud.points, min(p.n_neighbors, 12))
@@ -184,7 +266,7 @@ def analyze_cloud(
     t3 = time.perf_counter()
     sampling = sampling_criterion(cloud.points, spacing=op.spacing)
     timings["sampling_criterion"] = time.perf_counter() - t3
-    warnings = [*cloud.warnings, *op.warnings, *spec.diagnostics.warnings]
+    warnings = [*cloud.warnings, *op.warnings, *solver_warnings, *spec.diagnostics.warnings]
     if sampling.warning:
         warnings.append(sampling.warning)
     diagnostics: dict[str, Any] = {
@@ -201,6 +283,7 @@ def analyze_cloud(
         "n_points_input": cloud.n_input,
         "n_points": int(cloud.points.shape[0]),
         "n_duplicates": cloud.n_duplicates,
+        "fragments": rule.as_dict(),
         "sampling": sampling.as_dict(),
         "timings": timings,
         "warnings": warnings,
@@ -221,12 +304,13 @@ def analyze_cloud(
 def analyze_points(
     points: np.ndarray, params: AnalysisParams | None = None, *, progress: Progress = _noop
 ) -> AnalysisResult:
-    """Clean raw points, then :func:`analyze_cloud`."""
+    """Prepare and clean raw points, then :func:`analyze_cloud`."""
     p = params or AnalysisParams()
     progress("cleaning", _STAGE_START["cleaning"])
-    cloud = _clean(points, p)
+    scaled, cloud, prep = _prepare(points, p)
     result = analyze_cloud(cloud, p, progress=progress)
-    result.input_map = representatives(points, cloud)
+    result.input_map = representatives(scaled, result.cloud)
+    result.diagnostics["preparation"] = prep
     return result
 
 
@@ -237,26 +321,64 @@ def analyze_file(
     format: str | None = None,
     progress: Progress = _noop,
 ) -> AnalysisResult:
-    """Read and clean a point-cloud file, then :func:`analyze_cloud` (input indices kept)."""
+    """Read, prepare and clean a point-cloud file, then :func:`analyze_cloud`.
+
+    Input indices are kept: they are rows of the file.
+    """
     from .io import load_file
 
     p = params or AnalysisParams()
     progress("reading", _STAGE_START["reading"])
     loaded = load_file(path, format=format, max_points=p.max_points)
     progress("cleaning", _STAGE_START["cleaning"])
-    cloud = _clean(loaded.points, p)
+    scaled, cloud, prep = _prepare(loaded.points, p)
     cloud = replace(cloud, format=loaded.format, warnings=(*loaded.warnings, *cloud.warnings))
     result = analyze_cloud(cloud, p, progress=progress)
-    result.input_map = representatives(loaded.points, cloud)
+    result.input_map = representatives(scaled, result.cloud)
+    result.diagnostics["preparation"] = prep
     return result
 
 
-def _clean(points: np.ndarray, p: AnalysisParams) -> PointCloud:
-    return clean_points(
-        points,
+def _prepare(
+    points: np.ndarray, p: AnalysisParams
+) -> tuple[np.ndarray, PointCloud, dict[str, Any]]:
+    """Declared units, cleaning, support plane (hks.scanprep): the points in the
+    analysed unit, the cleaned cloud and the facts for ``diagnostics["preparation"]``."""
+    scaled, factor = to_canonical_units(points, p.units)
+    min_points = max(30, p.n_neighbors + 1)
+    cloud = clean_points(
+        scaled,
         dedup_tolerance=p.dedup_tolerance,
         remove_outliers=p.remove_outliers,
-        voxel_size=p.voxel_size,
-        min_points=max(30, p.n_neighbors + 1),
+        voxel_size=p.voxel_size * factor if p.voxel_size is not None else None,
+        min_points=min_points,
         max_points=p.max_points,
+    )
+    prep: dict[str, Any] = {
+        "units": CANONICAL_UNIT if p.units is not None else None,
+        "declared_units": p.units,
+        "scale": factor,
+        "support_plane": None,
+    }
+    spacing = robust_spacing(cloud.points)
+    lonely = isolated_points(cloud.points, spacing)
+    prep["isolated_points"] = int(np.count_nonzero(lonely))
+    if lonely.any() and cloud.n_points - int(lonely.sum()) >= min_points:
+        cloud = _subset(
+            cloud, ~lonely, f"dropped {int(lonely.sum())} isolated points (flying pixels)"
+        )
+    if p.remove_support_plane:
+        plane = find_support_plane(cloud.points, spacing, seed=p.seed)
+        prep["support_plane"] = plane.as_dict()
+        if plane.n_removed and cloud.n_points - plane.n_removed >= min_points:
+            cloud = _subset(cloud, ~plane.removed, plane.reason)
+    return scaled, cloud, prep
+
+
+def _subset(cloud: PointCloud, keep: np.ndarray, warning: str) -> PointCloud:
+    return replace(
+        cloud,
+        points=np.ascontiguousarray(cloud.points[keep]),
+        input_index=cloud.input_index[keep],
+        warnings=(*cloud.warnings, warning),
     )

@@ -65,6 +65,9 @@ class Artifact(StrEnum):
     SEGMENT_LABELS = "segment_labels"  # (n,) int64, default segmentation
     SEGMENTS = "segments"  # one structured row per segment
     FEATURES = "features"  # hks.matching.FeatureSet: uint8 bytes of an .npz of its fields
+    # uint8 bytes of a JSON object: artefact name -> why that derived result could
+    # not be computed (the job succeeded without it; the service answers 409 with it)
+    UNAVAILABLE = "unavailable"
 
 
 class ArtifactStore(Protocol):

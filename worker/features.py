@@ -15,14 +15,19 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import json
+import logging
 import time
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from hks.errors import HKSError
 from hks.features import one_ring_maxima_all_scales
 from jobs.store import Artifact
+
+log = logging.getLogger(__name__)
 
 
 def one_ring_all_scales(signature: np.ndarray, neighbors: np.ndarray) -> dict[str, np.ndarray]:
@@ -143,6 +148,29 @@ def feature_set_from_record(blob: np.ndarray) -> Any:
     return FeatureSet(**kwargs)
 
 
+#: what a derived result may raise without failing the job: it is stored as
+#: unavailable with the reason (timeouts and MemoryError still propagate)
+DERIVED_ERRORS: tuple[type[BaseException], ...] = (
+    HKSError,
+    ArithmeticError,
+    ValueError,
+    IndexError,
+    RuntimeError,
+    np.linalg.LinAlgError,
+)
+
+
+def unavailable_record(reasons: dict[str, str]) -> np.ndarray:
+    """``{artefact name: reason}`` as the uint8 JSON blob stored as ``Artifact.UNAVAILABLE``."""
+    return np.frombuffer(json.dumps(reasons, sort_keys=True).encode(), dtype=np.uint8)
+
+
+def unavailable_from_record(blob: np.ndarray) -> dict[str, str]:
+    """Inverse of :func:`unavailable_record`."""
+    out = json.loads(np.asarray(blob, dtype=np.uint8).tobytes().decode())
+    return {str(k): str(v) for k, v in out.items()}
+
+
 @dataclass
 class AnalysisFeatures:
     """What :func:`analysis_features` computed: arrays for the store, JSON for Redis."""
@@ -156,32 +184,155 @@ def analysis_features(result: Any, signature: np.ndarray) -> AnalysisFeatures:
     """Persistent maxima, tracks, default segmentation, feature set and descriptor.
 
     ``result`` is the core's ``AnalysisResult``; ``signature`` its HKS in Fortran
-    order.  A piece the spectrum is too short for (the global descriptor needs 30
-    non-zero eigenvalues) is left out and noted in ``summary["warnings"]``;
-    it never fails the job.
+    order.  Each of the four derived results is computed on its own: one that
+    cannot be computed (a spectrum too short for the global descriptor, a
+    fragment too small for features, a numerical failure) is left out, its
+    reason stored in ``Artifact.UNAVAILABLE`` (the service answers 409
+    ``result-unavailable`` with it) and in ``summary["unavailable"]``, and noted
+    in ``summary["feature_warnings"]``; it never fails the job.  BLAS runs
+    single-threaded (hks.determinism): the same cloud gives the same bits.
     """
-    from hks.descriptors import InsufficientSpectrumError, descriptor_of
-    from hks.errors import HKSError
-    from hks.matching import features_of
-    from hks.persistence import (
-        merge_sweep,
-        persistence_diagram,
-        refine_maxima,
-        scale_of,
-        smooth_on_graph,
-        symmetric_graph,
-        track_maxima,
-    )
-    from hks.segmentation import segment
+    from hks.determinism import deterministic_blas
+
+    with deterministic_blas():
+        return _analysis_features(result, signature)
+
+
+def _analysis_features(result: Any, signature: np.ndarray) -> AnalysisFeatures:
+    from hks.persistence import scale_of, smooth_on_graph, symmetric_graph
 
     timings: dict[str, float] = {}
     warnings: list[str] = []
+    unavailable: dict[str, str] = {}
+    arrays: dict[str, np.ndarray] = {}
     t0 = time.perf_counter()
     pts = np.asarray(result.cloud.points, dtype=np.float64)
     mass = np.asarray(result.mass, dtype=np.float64)
     times = np.asarray(result.times, dtype=np.float64)
     n = signature.shape[0]
     g = symmetric_graph(result.neighbors)
+    default_col = scale_of(times)
+
+    def derived(name: str, artefacts: tuple[str, ...], compute: Any) -> Any:
+        t = time.perf_counter()
+        try:
+            return compute()
+        except DERIVED_ERRORS as e:
+            detail = e.detail if isinstance(e, HKSError) else f"{type(e).__name__}: {e}"
+            reason = f"the {name} could not be computed for this cloud: {detail}"
+            warnings.append(reason)
+            for a in artefacts:
+                unavailable[a] = reason
+            log.warning("derived result unavailable: %s", reason, exc_info=True)
+            return None
+        finally:
+            timings[f"{name.replace(' ', '_')}_s"] = time.perf_counter() - t
+
+    diagrams = derived(
+        "persistence diagrams",
+        (Artifact.PERSISTENT_SCALES, Artifact.PERSISTENT_OFFSETS, Artifact.PERSISTENT),
+        lambda: _diagrams(signature, g, pts, mass, times, default_col, timings),
+    )
+    cols = np.zeros(0, dtype=np.int64)
+    if diagrams is not None:
+        cols = diagrams[Artifact.PERSISTENT_SCALES]
+        arrays.update(diagrams)
+
+    def segmentation() -> tuple[dict[str, np.ndarray], Any]:
+        from hks.segmentation import segment
+
+        seg_field = smooth_on_graph(
+            signature[:, default_col], g, steps=SMOOTHING_STEPS, weights=mass
+        )
+        seg = segment(seg_field, g, mass=mass)
+        segments = np.zeros(len(seg.segments), dtype=SEGMENT_DTYPE)
+        for i, sg in enumerate(seg.segments):
+            segments[i] = (sg.label, sg.seed_point, sg.size, sg.area, sg.persistence, sg.birth)
+        return {
+            Artifact.SEGMENT_FIELD: np.asarray(seg_field, dtype=np.float64),
+            Artifact.SEGMENT_LABELS: np.asarray(seg.labels, dtype=np.int64),
+            Artifact.SEGMENTS: segments,
+        }, seg
+
+    seg_out = derived(
+        "segmentation",
+        (Artifact.SEGMENT_FIELD, Artifact.SEGMENT_LABELS, Artifact.SEGMENTS),
+        segmentation,
+    )
+    seg_summary: dict[str, Any] | None = None
+    if seg_out is not None:
+        arrays.update(seg_out[0])
+        seg = seg_out[1]
+        seg_summary = {
+            "scale": int(default_col),
+            "threshold": seg.threshold,
+            "n_segments": seg.n_segments,
+        }
+
+    n_features = 0
+    if n > FEATURE_SET_MAX_POINTS:
+        reason = (
+            f"no feature set for partial matching: the cloud has more than "
+            f"{FEATURE_SET_MAX_POINTS} points"
+        )
+        warnings.append(reason)
+        unavailable[Artifact.FEATURES] = reason
+    else:
+
+        def feature_set() -> Any:
+            from hks.matching import features_of
+
+            return features_of(result, operator=getattr(result, "operator", None))
+
+        fs = derived("feature set", (Artifact.FEATURES,), feature_set)
+        if fs is not None:
+            arrays[Artifact.FEATURES] = feature_set_record(fs)
+            n_features = len(fs)
+
+    def descriptor_dict() -> dict[str, Any]:
+        from hks.descriptors import descriptor_of
+
+        d: dict[str, Any] = descriptor_of(result).as_dict()
+        return d
+
+    descriptor = derived("global descriptor", (), descriptor_dict)
+    if descriptor is None:
+        unavailable["descriptor"] = warnings[-1]
+    if unavailable:
+        arrays[Artifact.UNAVAILABLE] = unavailable_record(unavailable)
+    timings["total_s"] = time.perf_counter() - t0
+    summary = {
+        "persistence_scales": len(cols),
+        "segmentation": seg_summary,
+        "n_features": n_features,
+        "has_descriptor": descriptor is not None,
+        "feature_timings": timings,
+        "feature_warnings": warnings,
+        "unavailable": unavailable,
+    }
+    return AnalysisFeatures(arrays=arrays, descriptor=descriptor, summary=summary)
+
+
+def _diagrams(
+    signature: np.ndarray,
+    g: Any,
+    pts: np.ndarray,
+    mass: np.ndarray,
+    times: np.ndarray,
+    default_col: int,
+    timings: dict[str, float],
+) -> dict[str, np.ndarray]:
+    """Persistence diagrams, tracks and refined maxima at the diagram columns."""
+    from hks.persistence import (
+        merge_sweep,
+        persistence_diagram,
+        refine_maxima,
+        smooth_on_graph,
+        track_maxima,
+    )
+
+    t0 = time.perf_counter()
+    n = signature.shape[0]
     cols = persistence_columns(n, times)
     smoothed = np.asfortranarray(
         smooth_on_graph(signature[:, cols], g, steps=SMOOTHING_STEPS, weights=mass)
@@ -200,7 +351,6 @@ def analysis_features(result: Any, signature: np.ndarray) -> AnalysisFeatures:
     t2 = time.perf_counter()
     blocks: list[np.ndarray] = []
     refine_s = 0.0
-    default_col = scale_of(times)
     refine_at = set(
         np.round(np.linspace(0, len(cols) - 1, min(REFINE_SCALES, len(cols)))).astype(int).tolist()
     ) | set(np.flatnonzero(cols == default_col).tolist())
@@ -238,62 +388,10 @@ def analysis_features(result: Any, signature: np.ndarray) -> AnalysisFeatures:
     offsets = np.zeros(len(blocks) + 1, dtype=np.int64)
     offsets[1:] = np.cumsum([b.shape[0] for b in blocks])
     persistent = np.concatenate(blocks) if blocks else np.zeros(0, dtype=PERSISTENT_DTYPE)
-    timings["diagrams_s"] = time.perf_counter() - t2 - refine_s
+    timings["diagrams_only_s"] = time.perf_counter() - t2 - refine_s
     timings["refine_s"] = refine_s
-
-    # default segmentation: the large-t column, cut at the largest persistence gap
-    t3 = time.perf_counter()
-    seg_col = default_col
-    seg_field = smooth_on_graph(signature[:, seg_col], g, steps=SMOOTHING_STEPS, weights=mass)
-    seg = segment(seg_field, g, mass=mass)
-    segments = np.zeros(len(seg.segments), dtype=SEGMENT_DTYPE)
-    for i, sg in enumerate(seg.segments):
-        segments[i] = (sg.label, sg.seed_point, sg.size, sg.area, sg.persistence, sg.birth)
-    timings["segment_s"] = time.perf_counter() - t3
-
-    arrays: dict[str, np.ndarray] = {
+    return {
         Artifact.PERSISTENT_SCALES: cols.astype(np.int64),
         Artifact.PERSISTENT_OFFSETS: offsets,
         Artifact.PERSISTENT: persistent,
-        Artifact.SEGMENT_FIELD: np.asarray(seg_field, dtype=np.float64),
-        Artifact.SEGMENT_LABELS: np.asarray(seg.labels, dtype=np.int64),
-        Artifact.SEGMENTS: segments,
     }
-
-    t4 = time.perf_counter()
-    n_features = 0
-    if n > FEATURE_SET_MAX_POINTS:
-        warnings.append(
-            f"no feature set for partial matching: the cloud has more than "
-            f"{FEATURE_SET_MAX_POINTS} points"
-        )
-    else:
-        try:
-            fs = features_of(result, operator=getattr(result, "operator", None))
-            arrays[Artifact.FEATURES] = feature_set_record(fs)
-            n_features = len(fs)
-        except HKSError as e:
-            warnings.append(f"no feature set for partial matching: {e}")
-    timings["feature_set_s"] = time.perf_counter() - t4
-
-    t5 = time.perf_counter()
-    descriptor: dict[str, Any] | None = None
-    try:
-        descriptor = descriptor_of(result).as_dict()
-    except InsufficientSpectrumError as e:
-        warnings.append(f"no global descriptor: {e}")
-    timings["descriptor_s"] = time.perf_counter() - t5
-    timings["total_s"] = time.perf_counter() - t0
-    summary = {
-        "persistence_scales": len(cols),
-        "segmentation": {
-            "scale": int(seg_col),
-            "threshold": seg.threshold,
-            "n_segments": seg.n_segments,
-        },
-        "n_features": n_features,
-        "has_descriptor": descriptor is not None,
-        "feature_timings": timings,
-        "feature_warnings": warnings,
-    }
-    return AnalysisFeatures(arrays=arrays, descriptor=descriptor, summary=summary)

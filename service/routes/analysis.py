@@ -65,7 +65,7 @@ from jobs import library
 from jobs.errors import ArtifactMissing, CloudNotFound
 from jobs.records import CloudRecord
 from jobs.store import Artifact, ArtifactStore
-from worker.features import feature_set_from_record
+from worker.features import feature_set_from_record, unavailable_from_record
 
 from ..errors import InvalidInput, ResultUnavailable, responses
 from ..state import AppState, State
@@ -99,10 +99,24 @@ def _open(store: ArtifactStore, cloud_id: str, name: str, what: str) -> np.ndarr
     try:
         return store.open_array(cloud_id, name)
     except ArtifactMissing:
+        reason = unavailable_reason(store, cloud_id, name)
+        if reason is not None:  # the worker could not compute it, and said why
+            raise ResultUnavailable(
+                f"Cloud {cloud_id!r} has no {what}: {reason.rstrip('.')}."
+            ) from None
         raise ResultUnavailable(
             f"Cloud {cloud_id!r} has no {what}: see extra.analysis.feature_warnings of "
             "the cloud (too large for it), or it was analysed before this server computed it."
         ) from None
+
+
+def unavailable_reason(store: ArtifactStore, cloud_id: str, name: str) -> str | None:
+    """Why the worker stored no ``name`` for this cloud (None: it did not say)."""
+    try:
+        blob = store.open_array(cloud_id, Artifact.UNAVAILABLE)
+    except ArtifactMissing:
+        return None
+    return unavailable_from_record(blob).get(str(name))
 
 
 # --- labels -------------------------------------------------------------------------
@@ -312,6 +326,11 @@ def _row(state: AppState, snap: Snapshot, cloud_id: str) -> int:
     if i is not None:
         return i
     ready_cloud(state, cloud_id)
+    reason = unavailable_reason(state.store, cloud_id, "descriptor")
+    if reason is not None:
+        raise ResultUnavailable(
+            f"Cloud {cloud_id!r} has no global descriptor: {reason.rstrip('.')}."
+        )
     raise ResultUnavailable(
         f"Cloud {cloud_id!r} has no global descriptor: it needs at least "
         f"{DescriptorParams().n_eigenvalues + 1} eigenpairs (re-upload with more)."
