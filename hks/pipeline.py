@@ -35,7 +35,7 @@ from .laplacian import (
 )
 from .neighbors import local_frames
 from .reduced_basis import partition_of_unity_basis
-from .sampling import sampling_criterion
+from .sampling_criterion import sampling_criterion
 from .scanprep import (
     CANONICAL_UNIT,
     Units,

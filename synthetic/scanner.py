@@ -1,6 +1,7 @@
-"""What a scanner sees of a part: single views, merged views, tables, islands, units.
+"""What a scanner sees of a part: single views, tables, islands, speckle, poses.
 
-Used by ``bench/scans.py`` and the fragment tests.  Every function is seeded
+Used by ``bench/scans.py`` and the tests of scans in pieces (plane cuts and
+limited views are in :mod:`synthetic.scans`).  Every function is seeded
 and returns new arrays.
 
 * :func:`single_view`: the points visible from one direction (Open3D's hidden
@@ -22,17 +23,11 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .scans import random_rotation
+
 
 def diagonal(points: np.ndarray) -> float:
     return float(np.linalg.norm(np.ptp(points, axis=0)))
-
-
-def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    q, r = np.linalg.qr(rng.standard_normal((3, 3)))
-    q *= np.sign(np.diag(r))
-    if np.linalg.det(q) < 0:
-        q[:, 0] *= -1
-    return q
 
 
 def random_pose(rng: np.random.Generator, scale: float = 5.0) -> np.ndarray:
