@@ -53,6 +53,22 @@ class SimilarResult(BaseModel):
     name: str | None
     distance: float
     labels: list[str] = Field(default_factory=list)
+    pose: list[list[float]] | None = Field(
+        default=None,
+        description="mode=partial: the rigid 4x4 transform mapping the scan onto this "
+        "library cloud, in the uploaded files' coordinates (after declared units: mm): "
+        "x_library = pose @ [x_scan, 1].  Null for clouds not registered.",
+    )
+    residual: float | None = Field(
+        default=None,
+        description="mode=partial: trimmed RMS point-to-plane distance of the scan on the "
+        "library cloud under the pose, in units of the scan's sampling size (the distance).",
+    )
+    overlap: float | None = Field(
+        default=None,
+        description="mode=partial: fraction of the scan within two sample spacings of the "
+        "library cloud under the pose.",
+    )
 
 
 class Similar(BaseModel):

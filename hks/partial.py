@@ -149,16 +149,35 @@ def rank_partial(
     distances : ndarray of shape (m,)
         :func:`partial_distance` (registration residual) in that order.
     """
+    order, dist, _ = rank_partial_poses(partial, library, shortlist=shortlist)
+    return order, dist
+
+
+def rank_partial_poses(
+    partial: FeatureSet, library: Sequence[FeatureSet], *, shortlist: int | None = None
+) -> tuple[np.ndarray, np.ndarray, list[Registration | None]]:
+    """:func:`rank_partial` with the registration of every ranked model.
+
+    Returns
+    -------
+    order, distances : as :func:`rank_partial`
+    registrations : list of Registration or None
+        In ``order``: the pose mapping the scan onto that model (analysed-cloud
+        frames), its residual and overlap; None for a model left out of the
+        shortlist.
+    """
     m = len(library)
     d = np.full(m, np.inf)
+    regs: dict[int, Registration] = {}
     todo = np.arange(m)
     if shortlist is not None and shortlist < m:
         pre = np.array([partial_distance(partial, f, method="descriptor") for f in library])
         todo = np.lexsort((np.arange(m), pre))[: max(int(shortlist), 0)]
     for i in todo.tolist():
-        d[i] = register(partial, library[i]).residual
+        regs[i] = register(partial, library[i])
+        d[i] = regs[i].residual
     order = np.lexsort((np.arange(m), d)).astype(np.int64)
-    return order, d[order]
+    return order, d[order], [regs.get(int(i)) for i in order]
 
 
 def sample_correspondences(

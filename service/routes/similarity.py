@@ -24,8 +24,8 @@ from api_schemas.analysis import (
 from hks.correspondences import match_features
 from hks.descriptors import descriptor_distance
 from hks.feature_sets import FeatureSet
-from hks.partial import rank_partial, sample_correspondences
-from hks.registration import register
+from hks.partial import rank_partial_poses, sample_correspondences
+from hks.registration import Registration, register
 from jobs.artifacts import Artifact
 from jobs.records import CloudRecord
 from jobs.store import ArtifactStore
@@ -72,6 +72,7 @@ def get_similar(
     """
     lib = state.library
     snap = lib.snapshot(state.redis)
+    poses: dict[int, tuple[np.ndarray, Registration]] = {}
     if mode == MatchMode.GLOBAL:
         i = library_row(state, snap, cloud_id)
         order, dist = snap.nearest(scale_invariant, i, limit)
@@ -92,8 +93,17 @@ def get_similar(
             cand.append(j)
         # registration costs ~50-100 ms a pair: only the PARTIAL_SHORTLIST models
         # nearest by the pose-free descriptor distance are registered
-        order, dist = rank_partial(q, feats, shortlist=PARTIAL_SHORTLIST)
+        order, dist, regs = rank_partial_poses(q, feats, shortlist=PARTIAL_SHORTLIST)
         ranked = [(cand[int(o)], float(d)) for o, d in zip(order, dist, strict=True)][:limit]
+        scan_offset = cloud_offset(ready_cloud(state, cloud_id))
+        for (j, _), reg in zip(ranked, regs, strict=False):
+            if reg is not None and math.isfinite(reg.residual):
+                poses[j] = (
+                    _pose_in_input_frames(
+                        reg, scan_offset, cloud_offset(ready_cloud(state, snap.ids[j]))
+                    ),
+                    reg,
+                )
     n_lib = len(snap.ids) - (1 if cloud_id in snap.index else 0)
     return Similar(
         query=cloud_id,
@@ -106,10 +116,24 @@ def get_similar(
                 name=snap.names[j],
                 distance=float(d) if math.isfinite(d) else 1e300,
                 labels=snap.labels.get(snap.ids[j], []),
+                pose=poses[j][0].tolist() if j in poses else None,
+                residual=float(poses[j][1].residual) if j in poses else None,
+                overlap=float(poses[j][1].overlap) if j in poses else None,
             )
             for j, d in ranked
         ],
     )
+
+
+def _pose_in_input_frames(
+    reg: Registration, scan_offset: np.ndarray, model_offset: np.ndarray
+) -> np.ndarray:
+    """The registration's pose (analysed, centred frames) as a 4x4 between the
+    uploaded coordinates: ``x_model = R (x_scan - o_s) + t + o_m``."""
+    T = np.eye(4)
+    T[:3, :3] = reg.rotation
+    T[:3, 3] = reg.translation + model_offset - reg.rotation @ scan_offset
+    return T
 
 
 # --- similarity of two clouds -------------------------------------------------------
