@@ -93,9 +93,10 @@ class AnalysisParams(BaseModel):
         description="all: every component above the size rule; largest: the largest only.",
     )
     remove_support_plane: bool = Field(
-        default=True,
+        default=False,
         description="Remove the plane a part was scanned on (RANSAC; only a plane with the "
-        "part on one side that reaches beyond the part's footprint).",
+        "part on one side that surrounds and reaches beyond the part's footprint).  Off by "
+        "default: a flange's face seen from above, around its hub, looks like a table.",
     )
     units: Units | None = Field(
         default=None,

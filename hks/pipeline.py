@@ -89,7 +89,7 @@ class AnalysisParams:
     min_component_fraction: float = MIN_COMPONENT_FRACTION
     keep_parts: KeepParts = "all"
     # scan preparation (hks.scanprep)
-    remove_support_plane: bool = True
+    remove_support_plane: bool = False
     units: Units | None = None
 
     def as_dict(self) -> dict[str, Any]:

@@ -36,6 +36,8 @@ if TYPE_CHECKING:
 
 REGISTRATION_KEEP = 0.8  # fraction of the scan's points scored (the rest: noise, the cut)
 REGISTRATION_SOURCE = 384  # scan points used by ICP (a farthest-point prefix)
+#: poses refined to convergence after the coarse ICP pass
+REFINED = 3
 MAX_TRIANGLES = 4000
 
 
@@ -241,8 +243,28 @@ def register(
         )
         coarse.append((_trimmed_rms(err), h, Rh, th))
     coarse.sort(key=lambda c: (c[0], c[1]))
-    found: tuple[float, np.ndarray, np.ndarray, np.ndarray, int] | None = None
+    # a partial view of a plate-like part also lies well on its model turned over
+    # (upside down about one of its principal axes), and the feature triangles of
+    # the flat faces cannot tell the two apart; the flips of the two best poses are
+    # tried too (measured on single views of an L-bracket and a flange: 4 of 8
+    # poses were such flips, 170-180 degrees off, before)
+    flipped = []
     for _, h, Rh, th in coarse[:2]:
+        for Rf, tf in _flips(src, Rh, th):
+            Rf, tf, err = _icp(
+                src[: REGISTRATION_SOURCE // 3],
+                dst,
+                tree,
+                normals,
+                Rf,
+                tf,
+                gate,
+                max(iterations // 4, 1),
+            )
+            flipped.append((_trimmed_rms(err), h, Rf, tf))
+    coarse = sorted(coarse + flipped, key=lambda c: (c[0], c[1]))
+    found: tuple[float, np.ndarray, np.ndarray, np.ndarray, int] | None = None
+    for _, h, Rh, th in coarse[:REFINED]:
         Rh, th, err = _icp(src, dst, tree, normals, Rh, th, gate, iterations)
         res = _trimmed_rms(err)
         if found is None or res < found[0]:
@@ -270,6 +292,19 @@ def register(
         inliers=n_in,
         correspondences=corr,
     )
+
+
+def _flips(src: np.ndarray, R: np.ndarray, t: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The pose ``(R, t)`` composed with the three half-turns of the scan about its
+    principal axes through its centroid."""
+    c = src.mean(axis=0)
+    axes = np.linalg.eigh((src - c).T @ (src - c))[1]
+    out = []
+    for k in range(3):
+        a = axes[:, k]
+        F = 2.0 * np.outer(a, a) - np.eye(3)  # half-turn about a
+        out.append((R @ F, R @ (c - F @ c) + t))
+    return out
 
 
 def _principal_poses(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

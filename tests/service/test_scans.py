@@ -71,7 +71,12 @@ def test_scan_with_50_islands_a_table_and_flying_pixels_succeeds(
     up = np.array([0.0, 0.0, 1.0])
     view = single_view(surface, up + 0.4 * random_direction(rng), rng)
     scan = add_islands(add_table(view, up, rng), rng, n_islands=50, n_flying=60)
-    f = analyse(client, scan, env=env, params={"n_eigenpairs": 40, "n_scales": 24})
+    f = analyse(
+        client,
+        scan,
+        env=env,
+        params={"n_eigenpairs": 40, "n_scales": 24, "remove_support_plane": True},
+    )
     assert f.job["status"] == "succeeded", f"{f.job}\n{env.worker_log()}"
     summary = _every_result(client, f.cloud_id)
     diag = summary["diagnostics"]
