@@ -59,7 +59,8 @@ from service.run import api_command  # noqa: E402
 from synthetic import csg  # noqa: E402
 from synthetic import scanner as sc  # noqa: E402
 
-PARTS_DIR = REPO.parent / "shared" / "parts"
+#: ../shared/parts beside the checkout (a worktree one level deeper finds it too)
+PARTS_DIRS = (REPO.parent / "shared" / "parts", REPO.parents[1] / "shared" / "parts")
 KINDS = ("single", "two-view", "table+1%", "metres")
 DENSE = 40_000  # surface points the views are taken from
 
@@ -106,8 +107,9 @@ def _parts(quick: bool, rng: np.random.Generator) -> list[Part]:
     for fam in csg.FAMILIES:
         s = csg.sample_part(csg.part(fam, 0), DENSE, seed=1, pose=False)
         out.append(Part(fam, s, sc.diagonal(s)))
-    if PARTS_DIR.is_dir():
-        for p in sorted(PARTS_DIR.glob("*.stl")):
+    found = [d for d in PARTS_DIRS if d.is_dir()]
+    if found:
+        for p in sorted(found[0].glob("*.stl")):
             s = _stl_surface(p, DENSE, rng)
             out.append(Part(p.stem, s, sc.diagonal(s)))
     return out
