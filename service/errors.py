@@ -9,6 +9,9 @@
     ├── ResultNotReady            the cloud's job has not succeeded (carries job status)
     ├── JobAlreadyEnded           cancel of a job that ended (carries job status)
     ├── TooManyJobs               admission: too many active jobs (429, Retry-After)
+    ├── TooManyUploads            admission: too many upload bodies in flight (429)
+    ├── UriTooLong                path + query over MAX_URL_BYTES (414)
+    ├── Busy                      a bounded resource (renders at once) stayed taken (503)
     ├── RequestTimedOut           a request body that stalled or dragged on (408)
     ├── IdempotencyInProgress     the first request with the key has not finished (409)
     └── NotImplementedYet         a feature of the contract this server does not have yet
@@ -22,6 +25,7 @@ routing's 404/405, for an unreachable Redis (503) and for anything unexpected (5
 from __future__ import annotations
 
 import logging
+import re
 from http import HTTPStatus
 from typing import Any
 
@@ -55,7 +59,15 @@ class UnsupportedMediaType(ServiceError):
 
 
 class InvalidInput(ServiceError):
-    pass
+    """Always carries ``errors`` (``loc``, ``msg``, ``type``), as request validation does:
+    the one given, or one made of the detail and ``loc`` (e.g. ``["query", "scale"]``)."""
+
+    def __init__(
+        self, detail: str, *, loc: list[str | int] | None = None, **extensions: Any
+    ) -> None:
+        if "errors" not in extensions:
+            extensions["errors"] = [{"loc": list(loc or []), "msg": detail, "type": "value_error"}]
+        super().__init__(detail, **extensions)
 
 
 class ResultNotReady(ServiceError):
@@ -94,6 +106,34 @@ class TooManyJobs(ServiceError):
         self.headers = {"Retry-After": str(retry_after_s)}
 
 
+class TooManyUploads(ServiceError):
+    def __init__(self, scope: str, in_flight: int, limit: int, retry_after_s: int) -> None:
+        who = "this client has" if scope == "client" else "the service has"
+        super().__init__(
+            f"Too many uploads in progress: {who} {in_flight} being received "
+            f"(limit {limit}). Retry later.",
+            limit_scope=scope,
+            uploads_in_flight=in_flight,
+            limit=limit,
+        )
+        self.headers = {"Retry-After": str(retry_after_s)}
+
+
+class UriTooLong(ServiceError):
+    def __init__(self, length: int, limit: int) -> None:
+        super().__init__(
+            f"The request's path and query are {length} bytes; at most {limit} are accepted.",
+            length=length,
+            limit_bytes=limit,
+        )
+
+
+class Busy(ServiceError):
+    def __init__(self, detail: str, retry_after_s: int) -> None:
+        super().__init__(detail)
+        self.headers = {"Retry-After": str(retry_after_s)}
+
+
 class RequestTimedOut(ServiceError):
     pass
 
@@ -116,6 +156,9 @@ PROBLEMS: dict[type[Exception], tuple[int, str]] = {
     NotImplementedYet: (501, "not-implemented"),
     ResultUnavailable: (409, "result-unavailable"),
     TooManyJobs: (429, "too-many-jobs"),
+    TooManyUploads: (429, "too-many-uploads"),
+    UriTooLong: (414, "uri-too-long"),
+    Busy: (503, "busy"),
     RequestTimedOut: (408, "request-timeout"),
     IdempotencyInProgress: (409, "idempotency-key-in-progress"),
     jobs_errors.NotFound: (404, "not-found"),
@@ -154,15 +197,22 @@ def _lookup(exc: Exception) -> tuple[int, str] | None:
     return None
 
 
-async def _layer_error(request: Request, exc: Exception) -> JSONResponse:
+def problem_response(exc: Exception) -> JSONResponse:
+    """The problem+json answer of an error of the table (for middleware, outside routing)."""
     found = _lookup(exc)
-    assert found is not None
+    assert found is not None, f"{type(exc).__name__} is not in PROBLEMS"
     status, slug = found
-    if status >= 500:
-        log.error("%s on %s %s: %s", type(exc).__name__, request.method, request.url.path, exc)
     ext = exc.extensions if isinstance(exc, ServiceError) else {}
     headers = getattr(exc, "headers", None)
     return problem(status, getattr(exc, "detail", str(exc)), slug=slug, headers=headers, **ext)
+
+
+async def _layer_error(request: Request, exc: Exception) -> JSONResponse:
+    found = _lookup(exc)
+    assert found is not None
+    if found[0] >= 500:
+        log.error("%s on %s %s: %s", type(exc).__name__, request.method, request.url.path, exc)
+    return problem_response(exc)
 
 
 async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
@@ -180,14 +230,45 @@ async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
     return problem(422, detail, slug="invalid-input", errors=errors)
 
 
+#: FastAPI's detail when a body it should parse as JSON cannot be read (e.g. not UTF-8)
+_BODY_PARSE_ERROR = "There was an error parsing the body"
+
+
 async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     detail = exc.detail if isinstance(exc.detail, str) else None
+    headers = dict(exc.headers or {})
+    if exc.status_code == 400 and detail == _BODY_PARSE_ERROR:
+        # the framework's bare 400: the same invalid-input problem as a JSON syntax error
+        msg = "The body is not JSON (it could not be decoded as UTF-8 JSON)."
+        errors = [{"loc": ["body"], "msg": msg, "type": "json_invalid"}]
+        return problem(422, f"body: {msg}", slug="invalid-input", errors=errors)
     if exc.status_code == 404 and detail == "Not Found":
         detail = f"No route {request.url.path!r}."
     elif exc.status_code == 405:
         detail = f"Method {request.method} is not allowed on {request.url.path!r}."
-    return problem(exc.status_code, detail, headers=dict(exc.headers or {}))
+        allowed = allowed_methods(request)
+        if allowed:
+            headers["Allow"] = ", ".join(allowed)
+    return problem(exc.status_code, detail, headers=headers)
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method the API documents on this path.  Starlette's 405 names only the
+    first route's, and a resource here has one route per method (often in several
+    routers), so the paths of the OpenAPI schema decide."""
+    table = getattr(request.app.state, "allowed_methods", None)
+    if table is None:
+        table = []
+        for template, ops in request.app.openapi().get("paths", {}).items():
+            regex = re.compile("^" + re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(template)) + "$")
+            table.append((regex, sorted(m.upper() for m in ops if m in _HTTP_METHODS)))
+        request.app.state.allowed_methods = table
+    path = request.url.path
+    return sorted({m for regex, methods in table if regex.match(path) for m in methods})
+
+
+_HTTP_METHODS = frozenset({"get", "put", "post", "delete", "options", "head", "patch", "trace"})
 
 
 async def _redis_down(request: Request, exc: Exception) -> JSONResponse:

@@ -7,7 +7,8 @@ from pathlib import Path
 
 from ..errors import InvalidCloudError, UnsupportedFormatError
 from .scanners import _check_las_header
-from .source import _first_content_line, _is_binary, _preview
+from .source import _first_content_line, _is_binary, _is_count, _preview
+from .text import check_text_table
 
 SUPPORTED_FORMATS = ("ply", "pcd", "xyz", "pts", "csv", "npy", "txt", "las", "laz", "e57")
 TEXT_FORMATS = ("xyz", "pts", "csv", "txt")
@@ -97,8 +98,6 @@ def sniff_format(head: bytes, filename: str | os.PathLike[str] | None = None) ->
             f"(it starts with {_preview(head)}); supported formats: "
             f"{', '.join(SUPPORTED_FORMATS)}"
         )
-    if ext in TEXT_FORMATS:
-        return ext
     first = _first_content_line(head.decode("utf-8", errors="replace"))
     tokens = first.replace(",", " ").split()
     if tokens and tokens[0] in ("v", "vn", "vt", "f", "o", "g", "mtllib", "usemtl"):
@@ -107,9 +106,12 @@ def sniff_format(head: bytes, filename: str | os.PathLike[str] | None = None) ->
             f"format (supported: {', '.join(SUPPORTED_FORMATS)})",
             detected="obj",
         )
+    check_text_table(head)  # prose, two columns, a file name: not a cloud (detected="text")
+    if ext in TEXT_FORMATS:
+        return ext
     if "," in first:
         return "csv"
-    if len(tokens) == 1 and tokens[0].isdigit():
+    if len(tokens) == 1 and _is_count(tokens[0]):
         return "pts"
     return "xyz"
 
