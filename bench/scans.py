@@ -270,6 +270,12 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-baseline", action="store_true")
     ap.add_argument("--parts", type=int, default=0, help="only the first N parts (0: all)")
+    ap.add_argument(
+        "--query-every",
+        type=int,
+        default=1,
+        help="queries for every k-th part only (all in the library)",
+    )
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     parts = _parts(args.quick, rng)
@@ -315,7 +321,7 @@ def main() -> int:
                 lib_pose[part.name], lib_ids[cid] = T, part.name
             lib_map = dict(lib_pts)
             print(f"library: {len(parts)} clouds ({', '.join(p.name for p in parts)})", flush=True)
-            for part in parts:
+            for part in parts[:: max(1, args.query_every)]:
                 kinds = ["single"] * n_single + ["two-view", "table+1%", "metres"]
                 for kind in kinds:
                     Tq = sc.random_pose(rng, scale=2.0 * part.diag)

@@ -226,7 +226,10 @@ def register(
     dst = full.sample
     tree = cKDTree(dst)
     normals = _normals(dst, tree)
-    gate = 2.0 * full.sample_spacing
+    # the gate scales with the coarser of the two samples: with the model's alone, a
+    # scan registered onto a much smaller part (a 5 mm part in a library of 100 mm
+    # ones) had every point capped at a tiny gate and a tiny residual: it ranked first
+    gate = 2.0 * max(full.sample_spacing, _finite(partial.sample_spacing, full.sample_spacing))
     # coarse to fine: every pose a few steps on a third of the points, the two best
     # to convergence on all of them (the same ranking at a quarter of the cost)
     coarse = []
