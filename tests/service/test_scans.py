@@ -109,3 +109,33 @@ def test_a_result_that_cannot_be_computed_is_409_with_the_reason(
     body = assert_problem(client.get(f"/v1/clouds/{f.cloud_id}/similar"), 409)
     assert body["type"].endswith("result-unavailable")
     assert "could not be computed" in body["detail"] and "eigen" in body["detail"], body
+
+
+def test_partial_similar_gives_the_pose_of_the_scan_on_the_part(
+    client: TestClient, env: Env
+) -> None:
+    from synthetic.scanner import apply, random_pose
+    from synthetic.scans import plane_cut
+
+    rng = np.random.default_rng(5)
+    canon = csg.sample_part(csg.part("l_bracket", 0), 3000, seed=8, pose=False)
+    diag = float(np.linalg.norm(np.ptp(canon, axis=0)))
+    T_lib, T_scan = random_pose(rng, 3.0), random_pose(rng, 3.0)
+    params = {"n_eigenpairs": 40, "n_scales": 24}
+    lib = analyse(client, apply(T_lib, canon), env=env, params=params, name="bracket-model")
+    scan_pts = csg.sample_part(csg.part("l_bracket", 0), 3000, seed=9, pose=False)
+    scan = analyse(client, apply(T_scan, plane_cut(scan_pts, 0.3, seed=2)), env=env, params=params)
+    assert lib.job["status"] == scan.job["status"] == "succeeded"
+    r = client.get(f"/v1/clouds/{scan.cloud_id}/similar", params={"mode": "partial"})
+    assert r.status_code == 200, r.text
+    hit = next(h for h in r.json()["results"] if h["cloud_id"] == lib.cloud_id)
+    assert hit["pose"] is not None and hit["residual"] == pytest.approx(hit["distance"])
+    assert 0.5 < hit["overlap"] <= 1.0
+    T = np.asarray(hit["pose"])
+    assert T.shape == (4, 4) and np.allclose(T[3], [0, 0, 0, 1])
+    T_true = T_lib @ np.linalg.inv(T_scan)
+    dR = T[:3, :3] @ T_true[:3, :3].T
+    angle = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+    assert angle < 2.0, angle
+    centre = np.append(apply(T_scan, scan_pts).mean(axis=0), 1.0)
+    assert np.linalg.norm((T @ centre - T_true @ centre)[:3]) < 0.01 * diag
