@@ -103,6 +103,13 @@ class AnalysisParams(BaseModel):
         description="Units of the uploaded coordinates (mm, m, in): scaled to millimetres, "
         "so scans and models in other units compare. None: analysed as given.",
     )
+    mesh_vertices: int | None = Field(
+        default=20000,
+        ge=100,
+        le=10_000_000,
+        description="A mesh upload (STL, OBJ, OFF, PLY with faces) is refined until about this "
+        "many vertices (never above max_points); null analyses its own vertices only.",
+    )
 
     @field_validator("times")
     @classmethod

@@ -33,8 +33,9 @@ from .laplacian import (
     TimeRule,
     estimate_operator,
 )
+from .mesh import DEFAULT_MESH_VERTICES, TriangleMesh, clean_mesh, refine_mesh, target_edge_length
 from .neighbors import local_frames
-from .reduced_basis import partition_of_unity_basis
+from .reduced_basis import CENTRES_PER_EIGENPAIR, reduced_basis_centres
 from .sampling_criterion import sampling_criterion
 from .scanprep import (
     CANONICAL_UNIT,
@@ -91,6 +92,9 @@ class AnalysisParams:
     # scan preparation (hks.scanprep)
     remove_support_plane: bool = False
     units: Units | None = None
+    # a mesh is refined until about this many vertices (its longest edge below
+    # hks.mesh.target_edge_length); None analyses its own vertices only
+    mesh_vertices: int | None = DEFAULT_MESH_VERTICES
 
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -138,25 +142,20 @@ class AnalysisResult:
     input_map: np.ndarray | None = None
 
 
-# Reduced-basis eigensolve (hks.reduced_basis) above this many points per centre.
-# Sphere, 100 eigenpairs, same run: at 100k points 1000 centres gave 0.034 % mean /
-# 0.081 % max error on the first 24 eigenvalues with a 3.5 s solve, 2000 centres
-# 0.092 % / 0.184 % in 16 s, and shift-invert on the full SPCL 0.11 % in ~40 s; at
-# 1M points 1000 centres give 0.07 % / 0.14 %.
-CENTRES_PER_EIGENPAIR = 10
-REDUCED_MIN_POINTS_PER_CENTRE = 8
-
-
 def use_reduced_basis(n_points: int, params: AnalysisParams) -> bool:
-    """Whether the pipeline solves in the reduced basis (``eigensolver="auto"``)."""
+    """Whether the pipeline solves in the reduced basis."""
+    return _basis_centres(n_points, params) is not None
+
+
+def _basis_centres(n_points: int, params: AnalysisParams) -> int | None:
+    """Centres of the reduced basis (``eigensolver``: auto, exact or reduced), or None."""
     if params.eigensolver == "exact":
-        return False
+        return None
     if params.eigensolver == "reduced":
-        return True
+        return params.n_centres or CENTRES_PER_EIGENPAIR * params.n_eigenpairs
     if params.eigensolver != "auto":
         raise HKSError(f"unknown eigensolver {params.eigensolver!r}; use auto, exact or reduced")
-    n_centres = params.n_centres or CENTRES_PER_EIGENPAIR * params.n_eigenpairs
-    return n_points >= REDUCED_MIN_POINTS_PER_CENTRE * n_centres
+    return reduced_basis_centres(n_points, params.n_eigenpairs, params.n_centres)
 
 
 def _noop(stage: str, fraction: float) -> None:
@@ -172,8 +171,15 @@ def analyze_cloud(
     result's ``cloud`` is then the analysed subset.  BLAS runs single-threaded
     (:mod:`hks.determinism`): the same cloud gives the same bits on any machine.
     """
+    p = params or AnalysisParams()
     with deterministic_blas():
-        return _analyze_cloud(cloud, params or AnalysisParams(), progress)
+        t0 = time.perf_counter()
+        progress("laplacian", _STAGE_START["laplacian"])
+        op = _operator(cloud.points, p)
+        cloud, op, rule = _drop_small_components(cloud, op, p)
+        result = _analyze(cloud, op, p, progress, {"laplacian": time.perf_counter() - t0}, "points")
+    result.diagnostics["fragments"] = rule.as_dict()
+    return result
 
 
 def _operator(points: np.ndarray, p: AnalysisParams) -> LaplacianOperator:
@@ -219,22 +225,97 @@ def _spectrum_is_sane(spec: Spectrum) -> bool:
     )
 
 
-def _analyze_cloud(cloud: PointCloud, p: AnalysisParams, progress: Progress) -> AnalysisResult:
-    timings: dict[str, float] = {}
+def analyze_mesh(
+    mesh: TriangleMesh, params: AnalysisParams | None = None, *, progress: Progress = _noop
+) -> AnalysisResult:
+    """The same analysis on a triangle mesh's own surface (a CAD model of the part).
+
+    The mesh is welded and cleaned (:func:`hks.mesh.clean_mesh`), refined until
+    about ``params.mesh_vertices`` vertices (:func:`hks.mesh.refine_mesh`), and
+    its intrinsic Delaunay cotan Laplacian (:mod:`hks.mesh_laplacian`) takes the
+    place of the point-cloud operator; spectrum, times, HKS and everything after
+    are those of a cloud, on the vertices.  ``diagnostics["source"]`` is
+    ``"mesh"``, and ``diagnostics["mesh"]`` says what cleaning and refinement did.
+    ``cloud.input_index`` is -1 for the vertices that refinement added.
+    """
+    from .mesh_laplacian import mesh_operator
+
+    p = params or AnalysisParams()
+    progress("cleaning", _STAGE_START["cleaning"])
+    cleaned = clean_mesh(mesh, max_points=p.max_points, min_vertices=3)
+    refined = cleaned
+    if p.mesh_vertices is not None:
+        h = target_edge_length(cleaned.area, p.mesh_vertices)
+        refined = refine_mesh(cleaned, h, max_vertices=p.max_points)
+    warnings = list(refined.warnings)
+    if refined.stats.get("refinement_capped"):
+        warnings.append(
+            f"mesh refinement stopped at {refined.n_vertices} vertices (the point limit "
+            f"{p.max_points}): some edges are longer than {h:.3g}"
+        )
     t0 = time.perf_counter()
     progress("laplacian", _STAGE_START["laplacian"])
-    op = _operator(cloud.points, p)
-    cloud, op, rule = _drop_small_components(cloud, op, p)
-    timings["laplacian"] = time.perf_counter() - t0
+    op = mesh_operator(refined)
+    cloud = PointCloud(
+        points=refined.vertices,
+        input_index=np.asarray(refined.input_index, dtype=np.int64),
+        n_input=refined.n_input,
+        offset=refined.offset,
+        n_duplicates=int(refined.stats.get("n_vertices_welded", 0)),
+        n_outliers=0,
+        format=mesh.format,
+        warnings=tuple(warnings),
+    )
+    result = _analyze(cloud, op, p, progress, {"laplacian": time.perf_counter() - t0}, "mesh")
+    result.diagnostics["mesh"] = {
+        **{k: v for k, v in refined.stats.items()},
+        "n_faces": refined.n_faces,
+        "n_vertices": refined.n_vertices,
+        "area": refined.area,
+    }
+    result.input_map = _mesh_input_map(mesh, refined)
+    return result
+
+
+def _mesh_input_map(raw: TriangleMesh, refined: TriangleMesh) -> np.ndarray:
+    """For every vertex row of the file, the analysed vertex that stands for it."""
+    rep = np.full(raw.n_input, -1, dtype=np.int64)
+    idx = np.asarray(refined.input_index)
+    own = idx >= 0
+    rep[idx[own]] = np.flatnonzero(own)
+    missing = np.flatnonzero(rep < 0)
+    if missing.size:  # welded duplicates and vertices no face used: the nearest vertex
+        from scipy.spatial import cKDTree
+
+        pts = np.asarray(raw.vertices, dtype=np.float64)[missing] - refined.offset
+        bad = ~np.all(np.isfinite(pts), axis=1)
+        pts[bad] = 0.0
+        _, nearest = cKDTree(refined.vertices).query(pts, workers=-1)
+        rep[missing] = nearest
+    return rep
+
+
+def _analyze(
+    cloud: PointCloud,
+    op: LaplacianOperator,
+    p: AnalysisParams,
+    progress: Progress,
+    timings: dict[str, float],
+    source: str,
+) -> AnalysisResult:
+    """Eigensolve, HKS and diagnostics of ``op`` on ``cloud`` (points or mesh vertices)."""
     progress("eigensolve", _STAGE_START["eigensolve"])
     t1 = time.perf_counter()
-    basis = None
-    if use_reduced_basis(cloud.points.shape[0], p):
-        n_centres = p.n_centres or CENTRES_PER_EIGENPAIR * p.n_eigenpairs
-        basis = partition_of_unity_basis(cloud.points, op.areas, n_centres=n_centres)
-    spec = laplacian_spectrum(op.L, op.M, n_eigenpairs=p.n_eigenpairs, seed=p.seed, basis=basis)
+    n_centres = _basis_centres(cloud.points.shape[0], p)
+    spec = laplacian_spectrum(
+        op,
+        n_eigenpairs=p.n_eigenpairs,
+        seed=p.seed,
+        basis=None if n_centres is None else "auto",
+        n_centres=n_centres,
+    )
     solver_warnings: list[str] = []
-    if basis is not None and p.eigensolver == "auto" and not _spectrum_is_sane(spec):
+    if n_centres is not None and p.eigensolver == "auto" and not _spectrum_is_sane(spec):
         # a reduced problem that is not positive definite (basis functions on
         # too few points) gives garbage, never an error: solve the full one
         solver_warnings.append(
@@ -242,7 +323,7 @@ def _analyze_cloud(cloud: PointCloud, p: AnalysisParams, progress: Progress) -> 
             f"{spec.diagnostics.min_eigenvalue:.3g}, residual {spec.diagnostics.max_residual:.3g}):"
             " solved the full problem instead"
         )
-        spec = laplacian_spectrum(op.L, op.M, n_eigenpairs=p.n_eigenpairs, seed=p.seed)
+        spec = laplacian_spectrum(op, n_eigenpairs=p.n_eigenpairs, seed=p.seed)
     timings["eigensolve"] = time.perf_counter() - t1
     progress("signature", _STAGE_START["signature"])
     t2 = time.perf_counter()
@@ -270,6 +351,7 @@ def _analyze_cloud(cloud: PointCloud, p: AnalysisParams, progress: Progress) -> 
     if sampling.warning:
         warnings.append(sampling.warning)
     diagnostics: dict[str, Any] = {
+        "source": source,
         "spacing": op.spacing,
         "t": op.t,
         "method": op.method,
@@ -283,7 +365,6 @@ def _analyze_cloud(cloud: PointCloud, p: AnalysisParams, progress: Progress) -> 
         "n_points_input": cloud.n_input,
         "n_points": int(cloud.points.shape[0]),
         "n_duplicates": cloud.n_duplicates,
-        "fragments": rule.as_dict(),
         "sampling": sampling.as_dict(),
         "timings": timings,
         "warnings": warnings,
@@ -323,13 +404,22 @@ def analyze_file(
 ) -> AnalysisResult:
     """Read, prepare and clean a point-cloud file, then :func:`analyze_cloud`.
 
-    Input indices are kept: they are rows of the file.
+    Input indices are kept: they are rows of the file.  A mesh file (STL, OBJ,
+    OFF, a PLY with faces) goes to :func:`analyze_mesh`.
     """
     from .io import load_file
 
     p = params or AnalysisParams()
     progress("reading", _STAGE_START["reading"])
     loaded = load_file(path, format=format, max_points=p.max_points)
+    if loaded.faces is not None:
+        mesh = TriangleMesh(
+            vertices=loaded.points,
+            faces=loaded.faces,
+            format=loaded.format,
+            warnings=tuple(loaded.warnings),
+        )
+        return analyze_mesh(mesh, p, progress=progress)
     progress("cleaning", _STAGE_START["cleaning"])
     scaled, cloud, prep = _prepare(loaded.points, p)
     cloud = replace(cloud, format=loaded.format, warnings=(*loaded.warnings, *cloud.warnings))
@@ -342,8 +432,8 @@ def analyze_file(
 def _prepare(
     points: np.ndarray, p: AnalysisParams
 ) -> tuple[np.ndarray, PointCloud, dict[str, Any]]:
-    """Declared units, cleaning, support plane (hks.scanprep): the points in the
-    analysed unit, the cleaned cloud and the facts for ``diagnostics["preparation"]``."""
+    """Declared units, cleaning, flying pixels, support plane (hks.scanprep): the
+    points in the analysed unit, the cleaned cloud and ``diagnostics["preparation"]``."""
     scaled, factor = to_canonical_units(points, p.units)
     min_points = max(30, p.n_neighbors + 1)
     cloud = clean_points(
@@ -364,9 +454,8 @@ def _prepare(
     lonely = isolated_points(cloud.points, spacing)
     prep["isolated_points"] = int(np.count_nonzero(lonely))
     if lonely.any() and cloud.n_points - int(lonely.sum()) >= min_points:
-        cloud = _subset(
-            cloud, ~lonely, f"dropped {int(lonely.sum())} isolated points (flying pixels)"
-        )
+        n_lonely = int(lonely.sum())
+        cloud = _subset(cloud, ~lonely, f"dropped {n_lonely} isolated points (flying pixels)")
     if p.remove_support_plane:
         plane = find_support_plane(cloud.points, spacing, seed=p.seed)
         prep["support_plane"] = plane.as_dict()

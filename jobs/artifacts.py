@@ -73,6 +73,13 @@ class Artifact(StrEnum):
     SEGMENTS = "segments"  # one SEGMENT_DTYPE row per segment
     # hks.feature_sets.FeatureSet: uint8 bytes of an .npz of its versioned arrays
     FEATURES = "features"
+    # (n, 3) float32 unit normals, oriented outwards (hks.normals.oriented_normals):
+    # the shading of pictures and the sign of deviations from this cloud
+    NORMALS = "normals"
+    # the triangles of a mesh upload, (f, 3) int64 indexing POINTS (a mesh is analysed
+    # on its own, refined vertices): the exact reference surface of inspection
+    # (service/comparisons.py); absent for point clouds
+    MESH_FACES = "mesh_faces"
     # uint8 bytes of a JSON object: artefact name -> why that derived result could
     # not be computed (the job succeeded without it; the service answers 409 with it)
     UNAVAILABLE = "unavailable"

@@ -49,10 +49,17 @@ def _set_if_cloud(redis: Redis, library_key: str, cloud_id: str, value: str) -> 
 
 
 def publish_descriptor(
-    redis: Redis, cloud_id: str, name: str | None, descriptor: dict[str, Any]
+    redis: Redis,
+    cloud_id: str,
+    name: str | None,
+    descriptor: dict[str, Any],
+    tenant: str | None = None,
 ) -> bool:
-    """Add a succeeded cloud's descriptor; False (and nothing written) if it was deleted."""
-    value = json.dumps({"name": name, "descriptor": descriptor})
+    """Add a succeeded cloud's descriptor; False (and nothing written) if it was deleted.
+
+    The entry carries the cloud's tenant: a caller's library is its tenant's
+    entries (an entry without one is of the default tenant)."""
+    value = json.dumps({"name": name, "descriptor": descriptor, "tenant": tenant})
     return _set_if_cloud(redis, keys.LIBRARY_DESCRIPTORS, cloud_id, value)
 
 
@@ -67,10 +74,16 @@ def get_labels(redis: Redis, cloud_id: str) -> list[str]:
 
 
 def forget(pipe: Pipeline, cloud_id: str) -> None:
-    """Queue the commands removing a cloud from the library (with its record's delete)."""
+    """Queue the commands removing a cloud from the library (with its record's
+    delete); ``bump`` the version after it.  Apart, because a delete must work
+    in a full Redis, and INCR is refused there (HDEL is not)."""
     pipe.hdel(keys.LIBRARY_DESCRIPTORS, cloud_id)
     pipe.hdel(keys.LIBRARY_LABELS, cloud_id)
-    pipe.incr(keys.LIBRARY_VERSION)
+
+
+def bump(redis: Redis) -> None:
+    """Tell the API caches the library changed."""
+    redis.incr(keys.LIBRARY_VERSION)
 
 
 def version(redis: Redis) -> int:

@@ -6,12 +6,13 @@
             exact normals, areas, feature distances and reference meshes
 ``csg``     eight families of engineering parts as CSG solids, sampled by area
 ``scans``   scan simulation: plane cuts, limited views, noise, random poses
+``meshes``  polycube meshes (the asymmetric bracket), samples of a mesh, a bump
 ``scanner`` what a scanner sees: single views (hidden point removal, incidence),
             a table under the part, islands, flying pixels, speckle
 
 It imports the core (``hks``) for its errors only; the core never imports it.
 """
 
-from . import csg, parts, scanner, scans, shapes
+from . import csg, meshes, parts, scanner, scans, shapes
 
-__all__ = ["csg", "parts", "scanner", "scans", "shapes"]
+__all__ = ["csg", "meshes", "parts", "scanner", "scans", "shapes"]

@@ -29,6 +29,7 @@ from rq.timeouts import JobTimeoutException
 
 from api_schemas.jobs import FINAL_STAGE, JobStatus
 from hks.errors import HKSError
+from hks.normals import oriented_normals
 from hks.pipeline import AnalysisResult, analyze_file
 from hks.shape_analysis import analyse_shape
 from jobs import telemetry
@@ -36,7 +37,7 @@ from jobs.artifacts import ANALYSIS_TASK, AnalysisSummary, Artifact, shape_analy
 from jobs.errors import CloudGone
 from jobs.library import publish_descriptor
 from jobs.log_config import set_log_context
-from jobs.records import Records, now_iso
+from jobs.records import Records, now_iso, when_not_full
 from jobs.store import ArtifactStore
 
 from .params import to_core
@@ -58,6 +59,8 @@ class TaskContext:
     store_eigenvectors: bool = True
     #: address space the work-horse may add to what it has at the start (None: no cap)
     memory_limit_mb: int | None = None
+    #: how long the job's record writes wait for a full Redis to accept them
+    oom_wait_s: float = 600.0
 
 
 _context: TaskContext | None = None
@@ -91,7 +94,9 @@ def _run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str |
     ctx = _ctx()
     rq_job = get_current_job()
     assert rq_job is not None, "run_analysis runs inside an RQ job"
-    records = Records(rq_job.connection)
+    # a full Redis (noeviction) refuses writes: the job waits to record its state
+    # rather than fail or stay "running" (the API refuses new uploads meanwhile)
+    records = Records(rq_job.connection, oom_wait_s=ctx.oom_wait_s)
     set_log_context(job_id=job_id, cloud_id=cloud_id)  # this work-horse runs this job only
     clock = telemetry.StageClock()
     worker = os.environ.get("RQ_WORKER_ID", "")
@@ -143,6 +148,8 @@ def _run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str |
         }
         summary = _summary(result, arrays, timings)
         summary["extra"][AnalysisSummary.KEY] = AnalysisSummary.of_analysis(analysis).as_dict()
+        # what the results add to the tenant's storage (its quota; jobs/retention.py)
+        summary["stored_bytes"] = int(sum(a.nbytes for a in arrays.values()))
     except HKSError as e:
         return _fail(records, job_id, e.code, e.detail)
     except JobTimeoutException as e:
@@ -162,16 +169,23 @@ def _run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str |
         cloud_id=cloud_id,
         cloud={"summary": _json(summary)},
     ):
-        if analysis.descriptor is not None:  # into the similarity library (if not deleted)
+
+        def publish() -> None:  # all of it again if Redis was full part way
             rec = records.get_cloud(cloud_id)
-            publish_descriptor(
-                rq_job.connection,
-                cloud_id,
-                rec.name if rec else None,
-                analysis.descriptor.as_dict(),
-            )
-        telemetry.record_stages(rq_job.connection, clock.durations())
-        telemetry.record_outcome(rq_job.connection, JobStatus.SUCCEEDED.value)
+            if rec is not None:  # (a delete racing this is settled by the recount of usage)
+                records.add_usage(rec.tenant, nbytes=summary["stored_bytes"])
+            if analysis.descriptor is not None:  # into the similarity library (if not deleted)
+                publish_descriptor(
+                    rq_job.connection,
+                    cloud_id,
+                    rec.name if rec else None,
+                    analysis.descriptor.as_dict(),
+                    rec.tenant if rec else None,
+                )
+            telemetry.record_stages(rq_job.connection, clock.durations())
+            telemetry.record_outcome(rq_job.connection, JobStatus.SUCCEEDED.value)
+
+        when_not_full(publish, ctx.oom_wait_s)
         return JobStatus.SUCCEEDED.value
     # canceled while we computed, or the cloud was deleted: in the latter case
     # nothing may stay behind on disk
@@ -218,10 +232,21 @@ def _arrays(r: AnalysisResult, *, keep_eigenvectors: bool) -> dict[str, np.ndarr
         Artifact.TIMES: np.asarray(r.times, dtype=np.float64),
         Artifact.SIGNATURE: sig,
         Artifact.NEIGHBORS: np.asarray(r.neighbors, dtype=np.int64),
+        **_normals(r.cloud.points),
     }
     if keep_eigenvectors:
         arrays[Artifact.EIGENVECTORS] = np.asarray(r.eigenvectors, dtype=np.float64)
     return arrays
+
+
+def _normals(points: np.ndarray) -> dict[str, np.ndarray]:
+    """Oriented normals, for shading pictures and signing deviations from this cloud
+    as a reference; a cloud without them still succeeds (pictures shade by depth)."""
+    try:
+        return {Artifact.NORMALS: oriented_normals(points).astype(np.float32)}
+    except HKSError as e:
+        log.warning("no normals: %s", e.detail)
+        return {}
 
 
 def _summary(
@@ -239,6 +264,7 @@ def _summary(
         },
         "offset": offset.tolist(),
         "spacing": r.diagnostics.get("spacing"),
+        "source": r.diagnostics.get("source", "points"),
         "eigenvalues": np.asarray(r.eigenvalues).tolist(),
         "times": np.asarray(r.times).tolist(),
         "diagnostics": r.diagnostics,

@@ -6,11 +6,24 @@ import os
 from pathlib import Path
 
 from ..errors import InvalidCloudError, UnsupportedFormatError
+from .mesh import MESH_FORMATS, is_binary_stl, looks_like_ascii_stl, looks_like_obj, looks_like_off
 from .scanners import _check_las_header
 from .source import _first_content_line, _is_binary, _is_count, _preview
 from .text import check_text_table
 
-SUPPORTED_FORMATS = ("ply", "pcd", "xyz", "pts", "csv", "npy", "txt", "las", "laz", "e57")
+SUPPORTED_FORMATS = (
+    "ply",
+    "pcd",
+    "xyz",
+    "pts",
+    "csv",
+    "npy",
+    "txt",
+    "las",
+    "laz",
+    "e57",
+    *MESH_FORMATS,
+)
 TEXT_FORMATS = ("xyz", "pts", "csv", "txt")
 
 
@@ -25,7 +38,6 @@ _FOREIGN_MAGIC: tuple[tuple[bytes, str], ...] = (
     (b"%PDF", "a PDF document"),
     (b"\x89PNG", "a PNG image"),
     (b"\xff\xd8\xff", "a JPEG image"),
-    (b"solid ", "an ASCII STL mesh"),
     (b"ISO-10303", "a STEP CAD file"),
 )
 
@@ -51,7 +63,7 @@ def sniff_format(head: bytes, filename: str | os.PathLike[str] | None = None) ->
     InvalidCloudError
         The file is empty, or its name says PLY/PCD/NPY but its bytes do not.
     UnsupportedFormatError
-        The bytes are another format (ZIP, LAS, E57, STL, ...) or unreadable binary.
+        The bytes are another format (ZIP, STEP, ...) or unreadable binary.
     """
     if not head:
         raise InvalidCloudError("the file is empty")
@@ -66,6 +78,10 @@ def sniff_format(head: bytes, filename: str | os.PathLike[str] | None = None) ->
         return _las_or_laz(head, ext)
     if head.startswith(b"ASTM-E57"):
         return "e57"
+    if looks_like_ascii_stl(head):
+        return "stl"
+    if looks_like_off(head):
+        return "off"
     if head.startswith((b"\xff\xfe", b"\xfe\xff")):
         raise UnsupportedFormatError(
             "the file is UTF-16 text; save it as UTF-8 or ASCII text", detected="utf-16"
@@ -77,8 +93,11 @@ def sniff_format(head: bytes, filename: str | os.PathLike[str] | None = None) ->
                 f"(supported: {', '.join(SUPPORTED_FORMATS)})",
                 detected=what,
             )
-    if ext in ("ply", "pcd", "npy", "las", "laz", "e57"):
+    if ext == "stl" or (_is_binary(head) and is_binary_stl(head, None)):
+        return "stl"  # binary STL has no magic; the reader checks 84 + 50 n == size
+    if ext in ("ply", "pcd", "npy", "las", "laz", "e57", "off"):
         expected = {
+            "off": "the line 'OFF'",
             "ply": "the line 'ply'",
             "pcd": "a PCD header",
             "npy": "the NumPy magic '\\x93NUMPY'",
@@ -98,14 +117,11 @@ def sniff_format(head: bytes, filename: str | os.PathLike[str] | None = None) ->
             f"(it starts with {_preview(head)}); supported formats: "
             f"{', '.join(SUPPORTED_FORMATS)}"
         )
-    first = _first_content_line(head.decode("utf-8", errors="replace"))
+    text = head.decode("utf-8", errors="replace")
+    if ext == "obj" or looks_like_obj(text):
+        return "obj"
+    first = _first_content_line(text)
     tokens = first.replace(",", " ").split()
-    if tokens and tokens[0] in ("v", "vn", "vt", "f", "o", "g", "mtllib", "usemtl"):
-        raise UnsupportedFormatError(
-            "the file looks like a Wavefront OBJ mesh, which is not a supported point-cloud "
-            f"format (supported: {', '.join(SUPPORTED_FORMATS)})",
-            detected="obj",
-        )
     check_text_table(head)  # prose, two columns, a file name: not a cloud (detected="text")
     if ext in TEXT_FORMATS:
         return ext

@@ -6,6 +6,7 @@ snapshot, so repeated queries are lookups."""
 
 from __future__ import annotations
 
+import hashlib
 from typing import Annotated
 
 import numpy as np
@@ -19,12 +20,21 @@ from api_schemas.analysis import (
 from hks.embedding import embed
 
 from ..errors import responses
+from ..heavy import LRU, heavy
 from ..state import State
+from ..views import library_view
 
 root_router = APIRouter(prefix="/v1", tags=["analysis"])
 
 
-@root_router.get("/embedding", response_model=Embedding, responses=responses(422))
+#: embeddings per API process, keyed by what they are computed from: the rows'
+#: ids (a cloud's descriptor never changes) and the parameters; so a label PATCH
+#: or another tenant's upload does not drop them
+_EMBEDDINGS: LRU[np.ndarray] = LRU(32)
+
+
+@root_router.get("/embedding", response_model=Embedding, responses=responses(422, 503))
+@heavy("embedding")
 def get_embedding(
     state: State,
     dim: Annotated[int, Query(ge=2, le=3)] = 2,
@@ -33,9 +43,10 @@ def get_embedding(
     n_neighbors: Annotated[int, Query(ge=1, le=100, description="Isomap's kNN.")] = 5,
 ) -> Embedding:
     """The library's clouds placed in 2-D or 3-D from their global descriptors."""
-    snap = state.library.snapshot(state.redis)
-    key = ("embedding", method.value, dim, scale_invariant, n_neighbors)
-    coords = snap.derived.get(key)
+    snap = library_view(state)
+    rows = hashlib.sha256("\n".join(snap.ids).encode()).hexdigest()
+    key = (rows, method.value, dim, scale_invariant, n_neighbors)
+    coords = _EMBEDDINGS.get(key)
     if coords is None:
         X = snap.matrices[scale_invariant]
         coords = (
@@ -43,7 +54,7 @@ def get_embedding(
             if len(snap.ids)
             else np.zeros((0, dim))
         )
-        snap.derived[key] = coords
+        _EMBEDDINGS.put(key, coords)
     return Embedding(
         method=method,
         dim=dim,
