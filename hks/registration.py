@@ -36,6 +36,8 @@ if TYPE_CHECKING:
 
 REGISTRATION_KEEP = 0.8  # fraction of the scan's points scored (the rest: noise, the cut)
 REGISTRATION_SOURCE = 384  # scan points used by ICP (a farthest-point prefix)
+#: poses refined to convergence after the coarse ICP pass
+REFINED = 3
 MAX_TRIANGLES = 4000
 
 
@@ -224,7 +226,10 @@ def register(
     dst = full.sample
     tree = cKDTree(dst)
     normals = _normals(dst, tree)
-    gate = 2.0 * full.sample_spacing
+    # the gate scales with the coarser of the two samples: with the model's alone, a
+    # scan registered onto a much smaller part (a 5 mm part in a library of 100 mm
+    # ones) had every point capped at a tiny gate and a tiny residual: it ranked first
+    gate = 2.0 * max(full.sample_spacing, _finite(partial.sample_spacing, full.sample_spacing))
     # coarse to fine: every pose a few steps on a third of the points, the two best
     # to convergence on all of them (the same ranking at a quarter of the cost)
     coarse = []
@@ -241,8 +246,28 @@ def register(
         )
         coarse.append((_trimmed_rms(err), h, Rh, th))
     coarse.sort(key=lambda c: (c[0], c[1]))
-    found: tuple[float, np.ndarray, np.ndarray, np.ndarray, int] | None = None
+    # a partial view of a plate-like part also lies well on its model turned over
+    # (upside down about one of its principal axes), and the feature triangles of
+    # the flat faces cannot tell the two apart; the flips of the two best poses are
+    # tried too (measured on single views of an L-bracket and a flange: 4 of 8
+    # poses were such flips, 170-180 degrees off, before)
+    flipped = []
     for _, h, Rh, th in coarse[:2]:
+        for Rf, tf in _flips(src, Rh, th):
+            Rf, tf, err = _icp(
+                src[: REGISTRATION_SOURCE // 3],
+                dst,
+                tree,
+                normals,
+                Rf,
+                tf,
+                gate,
+                max(iterations // 4, 1),
+            )
+            flipped.append((_trimmed_rms(err), h, Rf, tf))
+    coarse = sorted(coarse + flipped, key=lambda c: (c[0], c[1]))
+    found: tuple[float, np.ndarray, np.ndarray, np.ndarray, int] | None = None
+    for _, h, Rh, th in coarse[:REFINED]:
         Rh, th, err = _icp(src, dst, tree, normals, Rh, th, gate, iterations)
         res = _trimmed_rms(err)
         if found is None or res < found[0]:
@@ -270,6 +295,19 @@ def register(
         inliers=n_in,
         correspondences=corr,
     )
+
+
+def _flips(src: np.ndarray, R: np.ndarray, t: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The pose ``(R, t)`` composed with the three half-turns of the scan about its
+    principal axes through its centroid."""
+    c = src.mean(axis=0)
+    axes = np.linalg.eigh((src - c).T @ (src - c))[1]
+    out = []
+    for k in range(3):
+        a = axes[:, k]
+        F = 2.0 * np.outer(a, a) - np.eye(3)  # half-turn about a
+        out.append((R @ F, R @ (c - F @ c) + t))
+    return out
 
 
 def _principal_poses(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -40,7 +40,8 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from scipy import sparse
 
-from .descriptors import GlobalDescriptor, InsufficientSpectrumError, descriptor_of
+from .descriptors import GlobalDescriptor, descriptor_of
+from .determinism import deterministic_blas
 from .errors import HKSError
 from .feature_sets import FeatureSet, features_of
 from .one_ring import one_ring_maxima_all_scales
@@ -372,6 +373,21 @@ class DefaultSegmentation:
     segmentation: Segmentation
 
 
+#: what a derived result may raise without failing the analysis: it is left out
+#: with the reason (``ShapeAnalysis.unavailable``); MemoryError and timeouts propagate
+DERIVED_ERRORS: tuple[type[BaseException], ...] = (
+    HKSError,
+    ArithmeticError,
+    ValueError,
+    IndexError,
+    RuntimeError,
+    np.linalg.LinAlgError,
+)
+
+#: the derived results, as ``ShapeAnalysis.unavailable`` names them
+DerivedResult = Literal["diagrams", "segmentation", "feature_set", "descriptor"]
+
+
 @dataclass
 class ShapeAnalysis:
     """What :func:`analyse_shape` computed for one cloud.
@@ -383,32 +399,36 @@ class ShapeAnalysis:
         ``one_ring_index[one_ring_offsets[j]:one_ring_offsets[j + 1]]``, by
         decreasing value.
     persistence_scales : ndarray of shape (s,), int64
-        The columns that have a diagram (:func:`persistence_columns`).
+        The columns that have a diagram (:func:`persistence_columns`); empty
+        when the diagrams are unavailable.
     persistent : list of MaximaAtScale
         One per column of ``persistence_scales``: every maximum of the smoothed
         HKS by decreasing persistence; the most persistent refined at
         :data:`REFINE_SCALES` of the columns, scale ranges from tracks over them.
-    segmentation : DefaultSegmentation
+    segmentation : DefaultSegmentation or None
     feature_set : FeatureSet or None
         None when the cloud is too large (:data:`FEATURE_SET_MAX_POINTS`) or the
-        core could not build one (the reason is in ``warnings``).
+        core could not build one (the reason is in ``unavailable``).
     descriptor : GlobalDescriptor or None
-        None when the spectrum is too short for it (see ``warnings``).
+        None when the spectrum is too short for it (see ``unavailable``).
     timings : dict of str to float
         Seconds per stage (``smooth_s``, ``track_s``, ``diagrams_s``, ``refine_s``,
         ``segment_s``, ``feature_set_s``, ``descriptor_s``, ``total_s``).
     warnings : list of str
+    unavailable : dict of DerivedResult to str
+        Why each derived result that is missing could not be computed.
     """
 
     one_ring_index: np.ndarray
     one_ring_offsets: np.ndarray
     persistence_scales: np.ndarray
     persistent: list[MaximaAtScale]
-    segmentation: DefaultSegmentation
+    segmentation: DefaultSegmentation | None
     feature_set: FeatureSet | None
     descriptor: GlobalDescriptor | None
     timings: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    unavailable: dict[str, str] = field(default_factory=dict)
 
 
 def analyse_shape(result: AnalysisResult, signature: np.ndarray | None = None) -> ShapeAnalysis:
@@ -416,13 +436,23 @@ def analyse_shape(result: AnalysisResult, signature: np.ndarray | None = None) -
     descriptor of an analysed cloud.
 
     ``signature`` is ``result.signature``, best in Fortran order (each column
-    contiguous; gathers from a contiguous column run ~2x faster).  A piece the
-    spectrum is too short for (the global descriptor needs 30 non-zero
-    eigenvalues) is left out and noted in ``warnings``; it never raises for it.
+    contiguous; gathers from a contiguous column run ~2x faster).  The one-ring
+    maxima are part of the core result; each of the four derived results
+    (diagrams, segmentation, feature set, descriptor) is computed on its own, and
+    one that cannot be (a spectrum too short for the descriptor, a numerical
+    failure on a fragment) is left out with its reason in ``unavailable`` and
+    ``warnings``: it never raises for it.  BLAS runs single-threaded
+    (:mod:`hks.determinism`): the same cloud gives the same bits on any machine.
     """
+    with deterministic_blas():
+        return _analyse_shape(result, signature)
+
+
+def _analyse_shape(result: AnalysisResult, signature: np.ndarray | None) -> ShapeAnalysis:
     sig = np.asfortranarray(result.signature if signature is None else signature)
     timings: dict[str, float] = {}
     warnings: list[str] = []
+    unavailable: dict[str, str] = {}
     one_ring_index, one_ring_offsets = one_ring_maxima_all_scales(sig, result.neighbors)
     t0 = time.perf_counter()
     pts = np.asarray(result.cloud.points, dtype=np.float64)
@@ -430,6 +460,87 @@ def analyse_shape(result: AnalysisResult, signature: np.ndarray | None = None) -
     times = np.asarray(result.times, dtype=np.float64)
     n = sig.shape[0]
     g = symmetric_graph(result.neighbors)
+    default_col = large_t_scale(times.shape[0])
+
+    def derived(kind: str, what: str, compute: Any) -> Any:
+        try:
+            return compute()
+        except DERIVED_ERRORS as e:
+            detail = e.detail if isinstance(e, HKSError) else f"{type(e).__name__}: {e}"
+            reason = f"the {what} could not be computed for this cloud: {detail}"
+            warnings.append(reason)
+            unavailable[kind] = reason
+            return None
+
+    diagrams = derived(
+        "diagrams",
+        "persistence diagrams",
+        lambda: _diagrams(sig, g, pts, mass, times, default_col, timings),
+    )
+    cols, persistent = diagrams if diagrams is not None else (np.zeros(0, np.int64), [])
+
+    # default segmentation: the large-t column, cut at the largest persistence gap
+    t3 = time.perf_counter()
+
+    def default_segmentation() -> DefaultSegmentation:
+        seg_field = smooth_on_graph(sig[:, default_col], g, steps=SMOOTHING_STEPS, weights=mass)
+        seg = segment(seg_field, g, mass=mass)
+        return DefaultSegmentation(
+            scale=int(default_col), field=np.asarray(seg_field, dtype=np.float64), segmentation=seg
+        )
+
+    segmentation = derived("segmentation", "segmentation", default_segmentation)
+    timings["segment_s"] = time.perf_counter() - t3
+
+    t4 = time.perf_counter()
+    fs: FeatureSet | None = None
+    if n > FEATURE_SET_MAX_POINTS:
+        reason = (
+            f"no feature set for partial matching: the cloud has more than "
+            f"{FEATURE_SET_MAX_POINTS} points"
+        )
+        warnings.append(reason)
+        unavailable["feature_set"] = reason
+    else:
+        fs = derived(
+            "feature_set",
+            "feature set for partial matching",
+            lambda: features_of(result, operator=getattr(result, "operator", None)),
+        )
+    timings["feature_set_s"] = time.perf_counter() - t4
+
+    t5 = time.perf_counter()
+    descriptor: GlobalDescriptor | None = derived(
+        "descriptor", "global descriptor", lambda: descriptor_of(result)
+    )
+    timings["descriptor_s"] = time.perf_counter() - t5
+    timings["total_s"] = time.perf_counter() - t0
+    return ShapeAnalysis(
+        one_ring_index=one_ring_index,
+        one_ring_offsets=one_ring_offsets,
+        persistence_scales=cols.astype(np.int64),
+        persistent=persistent,
+        segmentation=segmentation,
+        feature_set=fs,
+        descriptor=descriptor,
+        timings=timings,
+        warnings=warnings,
+        unavailable=unavailable,
+    )
+
+
+def _diagrams(
+    sig: np.ndarray,
+    g: sparse.csr_matrix,
+    pts: np.ndarray,
+    mass: np.ndarray,
+    times: np.ndarray,
+    default_col: int,
+    timings: dict[str, float],
+) -> tuple[np.ndarray, list[MaximaAtScale]]:
+    """Persistence diagrams, tracks and refined maxima at the diagram columns."""
+    t0 = time.perf_counter()
+    n = sig.shape[0]
     cols = persistence_columns(n, times)
     smoothed = np.asfortranarray(
         smooth_on_graph(sig[:, cols], g, steps=SMOOTHING_STEPS, weights=mass)
@@ -444,7 +555,6 @@ def analyse_shape(result: AnalysisResult, signature: np.ndarray | None = None) -
     t2 = time.perf_counter()
     persistent: list[MaximaAtScale] = []
     refine_s = 0.0
-    default_col = large_t_scale(times.shape[0])
     refine_at = set(
         np.round(np.linspace(0, len(cols) - 1, min(REFINE_SCALES, len(cols)))).astype(int).tolist()
     ) | set(np.flatnonzero(cols == default_col).tolist())
@@ -477,46 +587,4 @@ def analyse_shape(result: AnalysisResult, signature: np.ndarray | None = None) -
         )
     timings["diagrams_s"] = time.perf_counter() - t2 - refine_s
     timings["refine_s"] = refine_s
-
-    # default segmentation: the large-t column, cut at the largest persistence gap
-    t3 = time.perf_counter()
-    seg_field = smooth_on_graph(sig[:, default_col], g, steps=SMOOTHING_STEPS, weights=mass)
-    seg = segment(seg_field, g, mass=mass)
-    segmentation = DefaultSegmentation(
-        scale=int(default_col), field=np.asarray(seg_field, dtype=np.float64), segmentation=seg
-    )
-    timings["segment_s"] = time.perf_counter() - t3
-
-    t4 = time.perf_counter()
-    fs: FeatureSet | None = None
-    if n > FEATURE_SET_MAX_POINTS:
-        warnings.append(
-            f"no feature set for partial matching: the cloud has more than "
-            f"{FEATURE_SET_MAX_POINTS} points"
-        )
-    else:
-        try:
-            fs = features_of(result, operator=getattr(result, "operator", None))
-        except HKSError as e:
-            warnings.append(f"no feature set for partial matching: {e}")
-    timings["feature_set_s"] = time.perf_counter() - t4
-
-    t5 = time.perf_counter()
-    descriptor: GlobalDescriptor | None = None
-    try:
-        descriptor = descriptor_of(result)
-    except InsufficientSpectrumError as e:
-        warnings.append(f"no global descriptor: {e}")
-    timings["descriptor_s"] = time.perf_counter() - t5
-    timings["total_s"] = time.perf_counter() - t0
-    return ShapeAnalysis(
-        one_ring_index=one_ring_index,
-        one_ring_offsets=one_ring_offsets,
-        persistence_scales=cols.astype(np.int64),
-        persistent=persistent,
-        segmentation=segmentation,
-        feature_set=fs,
-        descriptor=descriptor,
-        timings=timings,
-        warnings=warnings,
-    )
+    return cols, persistent

@@ -25,6 +25,7 @@ The summary
 from __future__ import annotations
 
 import io
+import json
 from dataclasses import asdict, dataclass, field
 from enum import StrEnum
 from typing import TYPE_CHECKING, Any
@@ -79,6 +80,30 @@ class Artifact(StrEnum):
     # on its own, refined vertices): the exact reference surface of inspection
     # (service/comparisons.py); absent for point clouds
     MESH_FACES = "mesh_faces"
+    # uint8 bytes of a JSON object: artefact name -> why that derived result could
+    # not be computed (the job succeeded without it; the service answers 409 with it)
+    UNAVAILABLE = "unavailable"
+
+
+#: the artefacts of each derived result of the shape analysis
+#: (``hks.shape_analysis.ShapeAnalysis.unavailable`` names them by these keys)
+DERIVED_ARTIFACTS: dict[str, tuple[str, ...]] = {
+    "diagrams": (Artifact.PERSISTENT_SCALES, Artifact.PERSISTENT_OFFSETS, Artifact.PERSISTENT),
+    "segmentation": (Artifact.SEGMENT_FIELD, Artifact.SEGMENT_LABELS, Artifact.SEGMENTS),
+    "feature_set": (Artifact.FEATURES,),
+    "descriptor": (),  # published to the library, not stored: its key is "descriptor"
+}
+
+
+def encode_unavailable(reasons: dict[str, str]) -> np.ndarray:
+    """``{artefact name: reason}`` as the uint8 JSON blob stored as ``Artifact.UNAVAILABLE``."""
+    return np.frombuffer(json.dumps(reasons, sort_keys=True).encode(), dtype=np.uint8)
+
+
+def decode_unavailable(blob: np.ndarray) -> dict[str, str]:
+    """Inverse of :func:`encode_unavailable`."""
+    out = json.loads(np.asarray(blob, dtype=np.uint8).tobytes().decode())
+    return {str(k): str(v) for k, v in out.items()} if isinstance(out, dict) else {}
 
 
 PERSISTENT_DTYPE = np.dtype(
@@ -141,28 +166,42 @@ def decode_feature_set(blob: np.ndarray) -> FeatureSet | None:
 
 
 def shape_analysis_arrays(sa: ShapeAnalysis) -> dict[str, np.ndarray]:
-    """The arrays of a shape analysis, by artefact name, as the service reads them."""
-    blocks = [persistent_rows(m) for m in sa.persistent]
-    offsets = np.zeros(len(blocks) + 1, dtype=np.int64)
-    offsets[1:] = np.cumsum([b.shape[0] for b in blocks])
-    seg = sa.segmentation.segmentation
-    segments = np.zeros(len(seg.segments), dtype=SEGMENT_DTYPE)
-    for i, sg in enumerate(seg.segments):
-        segments[i] = (sg.label, sg.seed_point, sg.size, sg.area, sg.persistence, sg.birth)
+    """The arrays of a shape analysis, by artefact name, as the service reads them.
+
+    A derived result the core could not compute has no arrays; its reason is
+    stored under each of its artefact names in ``Artifact.UNAVAILABLE``.
+    """
     arrays: dict[str, np.ndarray] = {
         Artifact.ONE_RING_INDEX: sa.one_ring_index,
         Artifact.ONE_RING_OFFSETS: sa.one_ring_offsets,
-        Artifact.PERSISTENT_SCALES: sa.persistence_scales.astype(np.int64),
-        Artifact.PERSISTENT_OFFSETS: offsets,
-        Artifact.PERSISTENT: np.concatenate(blocks)
-        if blocks
-        else np.zeros(0, dtype=PERSISTENT_DTYPE),
-        Artifact.SEGMENT_FIELD: np.asarray(sa.segmentation.field, dtype=np.float64),
-        Artifact.SEGMENT_LABELS: np.asarray(seg.labels, dtype=np.int64),
-        Artifact.SEGMENTS: segments,
     }
+    if "diagrams" not in sa.unavailable:
+        blocks = [persistent_rows(m) for m in sa.persistent]
+        offsets = np.zeros(len(blocks) + 1, dtype=np.int64)
+        offsets[1:] = np.cumsum([b.shape[0] for b in blocks])
+        arrays[Artifact.PERSISTENT_SCALES] = sa.persistence_scales.astype(np.int64)
+        arrays[Artifact.PERSISTENT_OFFSETS] = offsets
+        arrays[Artifact.PERSISTENT] = (
+            np.concatenate(blocks) if blocks else np.zeros(0, dtype=PERSISTENT_DTYPE)
+        )
+    if sa.segmentation is not None:
+        seg = sa.segmentation.segmentation
+        segments = np.zeros(len(seg.segments), dtype=SEGMENT_DTYPE)
+        for i, sg in enumerate(seg.segments):
+            segments[i] = (sg.label, sg.seed_point, sg.size, sg.area, sg.persistence, sg.birth)
+        arrays[Artifact.SEGMENT_FIELD] = np.asarray(sa.segmentation.field, dtype=np.float64)
+        arrays[Artifact.SEGMENT_LABELS] = np.asarray(seg.labels, dtype=np.int64)
+        arrays[Artifact.SEGMENTS] = segments
     if sa.feature_set is not None:
         arrays[Artifact.FEATURES] = encode_feature_set(sa.feature_set)
+    reasons: dict[str, str] = {}
+    for kind, reason in sa.unavailable.items():
+        for name in DERIVED_ARTIFACTS.get(kind, ()):
+            reasons[str(name)] = reason
+        if kind == "descriptor":
+            reasons["descriptor"] = reason
+    if reasons:
+        arrays[Artifact.UNAVAILABLE] = encode_unavailable(reasons)
     return arrays
 
 
@@ -185,6 +224,9 @@ class AnalysisSummary:
     has_descriptor: bool
     feature_timings: dict[str, float] = field(default_factory=dict)
     feature_warnings: list[str] = field(default_factory=list)
+    #: derived result ("diagrams", "segmentation", "feature_set", "descriptor") ->
+    #: why it could not be computed
+    unavailable: dict[str, str] = field(default_factory=dict)
 
     #: where it lives in the cloud summary
     KEY = "analysis"
@@ -198,11 +240,14 @@ class AnalysisSummary:
                 scale=int(seg.scale),
                 threshold=float(seg.segmentation.threshold),
                 n_segments=int(seg.segmentation.n_segments),
-            ),
+            )
+            if seg is not None
+            else None,
             n_features=len(sa.feature_set) if sa.feature_set is not None else 0,
             has_descriptor=sa.descriptor is not None,
             feature_timings=dict(sa.timings),
             feature_warnings=list(sa.warnings),
+            unavailable=dict(sa.unavailable),
         )
 
     def as_dict(self) -> dict[str, Any]:
@@ -229,4 +274,5 @@ class AnalysisSummary:
             has_descriptor=bool(d.get("has_descriptor", False)),
             feature_timings=dict(d.get("feature_timings") or {}),
             feature_warnings=list(d.get("feature_warnings") or []),
+            unavailable={str(k): str(v) for k, v in (d.get("unavailable") or {}).items()},
         )

@@ -164,10 +164,23 @@ def open_artifact(store: ArtifactStore, cloud_id: str, name: str, what: str) -> 
     try:
         return store.open_array(cloud_id, name)
     except ArtifactMissing:
-        raise no_artifact(cloud_id, what) from None
+        raise no_artifact(cloud_id, what, unavailable_reason(store, cloud_id, name)) from None
 
 
-def no_artifact(cloud_id: str, what: str) -> ResultUnavailable:
+def unavailable_reason(store: ArtifactStore, cloud_id: str, name: str) -> str | None:
+    """Why the worker stored no ``name`` for this cloud (None: it did not say)."""
+    from jobs.artifacts import Artifact, decode_unavailable
+
+    try:
+        blob = store.open_array(cloud_id, Artifact.UNAVAILABLE)
+    except ArtifactMissing:
+        return None
+    return decode_unavailable(blob).get(str(name))
+
+
+def no_artifact(cloud_id: str, what: str, reason: str | None = None) -> ResultUnavailable:
+    if reason is not None:  # the worker could not compute it, and said why
+        return ResultUnavailable(f"Cloud {cloud_id!r} has no {what}: {reason.rstrip('.')}.")
     return ResultUnavailable(
         f"Cloud {cloud_id!r} has no {what}: see extra.analysis.feature_warnings of "
         "the cloud (too large for it), or it was analysed before this server computed it."
@@ -182,6 +195,9 @@ def library_row(state: AppState, snap: Snapshot, cloud_id: str) -> int:
     if i is not None:
         return i
     ready_cloud(state, cloud_id)
+    reason = unavailable_reason(state.store, cloud_id, "descriptor")
+    if reason is not None:
+        raise no_artifact(cloud_id, "global descriptor", reason)
     raise ResultUnavailable(
         f"Cloud {cloud_id!r} has no global descriptor: it needs at least "
         f"{DescriptorParams().n_eigenvalues + 1} eigenpairs (re-upload with more)."
