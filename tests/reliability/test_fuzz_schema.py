@@ -49,6 +49,7 @@ def _stop_redis() -> Iterator[None]:
     proc = _state.pop("redis", None)
     if proc is not None:
         proc.terminate()  # type: ignore[attr-defined]
+        proc.wait(10)  # type: ignore[attr-defined]
 
 
 CHECKS = [

@@ -100,10 +100,21 @@ def st_run(url: str, config: Path, *extra: str) -> str:
     return out
 
 
+#: schemathesis 4.32 cannot read the (valid OpenAPI 3.1) prefixItems of the nested
+#: (x, y, z) tuples of GET .../points once an answer is a 200 ("Invalid Schema
+#: Object"), which the stateful phase reaches through the list's links whenever
+#: the store holds a cloud: that operation runs on its own, without the one check
+#: that needs its response schema (tests/client/test_contract.py parses its body)
+POINTS = "/v1/clouds/{cloud_id}/points"
+NOT_POINTS = ("--exclude-path", POINTS)
+ONLY_POINTS = ("--include-path", POINTS, "--exclude-checks", "response_schema_conformance")
+
+
 def test_every_check_passes_without_a_cloud(served: tuple[str, object], tmp_path: Path) -> None:
     url, _ = served
-    out = st_run(url, CONFIG)
-    assert "Selected: 22/22" in out or "Tested: 2" in out, out[-2000:]
+    out = st_run(url, CONFIG, *NOT_POINTS)
+    assert "Selected: 21/22" in out, out[-2000:]
+    st_run(url, CONFIG, *ONLY_POINTS)
 
 
 def test_every_check_passes_on_a_real_succeeded_cloud(
@@ -136,12 +147,9 @@ clouds = {{ values = ["{cloud_id}"] }}
 "body.b" = {{ dictionary = "clouds" }}
 """
     )
-    # the deletes last, on their own: they would take the cloud from the others.
-    # GET .../points is left to the run above and to tests/client/test_contract.py:
-    # schemathesis 4.32 cannot read the (valid OpenAPI 3.1) prefixItems of its
-    # nested (x, y, z) tuples once the answer is a 200 ("Invalid Schema Object")
-    out = st_run(
-        url, config, "--exclude-method", "DELETE", "--exclude-path", "/v1/clouds/{cloud_id}/points"
-    )
+    # the deletes last, on their own: they would take the cloud from the others
+    out = st_run(url, config, "--exclude-method", "DELETE", *NOT_POINTS)
     assert "Missing test data" not in out, "operations that only saw 404s:\n" + out[-3000:]
+    out = st_run(url, config, *ONLY_POINTS)
+    assert "Missing test data" not in out, out[-3000:]
     st_run(url, config, "--include-method", "DELETE")

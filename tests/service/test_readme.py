@@ -325,6 +325,8 @@ class Shell:
         if self.proc.stdin is not None:
             self.proc.stdin.close()
         self.proc.wait(10)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
 
 
 def wait_idle(url: str, timeout: float = 240) -> None:
