@@ -78,6 +78,7 @@ def cloud_view(c: CloudRecord, j: JobRecord, labels: list[str] | None = None) ->
         bbox=bbox,
         offset=s.get("offset"),
         spacing=s.get("spacing"),
+        source=s.get("source"),
         eigenvalues=s.get("eigenvalues"),
         times=s.get("times"),
         diagnostics=diag,
