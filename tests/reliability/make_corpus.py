@@ -408,11 +408,10 @@ def hardening_cases(good: bytes) -> list[Case]:
         ),
         Case(
             "text_one_giant_number",
-            "failed",
+            415,
             b"7" * 200_000,
             "part.xyz",
-            code="invalid_cloud",
-            note="one line, one number: read as a count line of 10^199999 points",
+            note="one line, one number: no row of 3 numbers, refused at sniffing (issue 15)",
         ),
         Case(
             "ply_count_of_5000_digits",
