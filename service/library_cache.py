@@ -5,6 +5,10 @@ The descriptors live in Redis (``jobs/library.py``); each API process keeps them
 as a matrix and checks one version counter per request, so ``similar`` over
 1,000 clouds is a matrix-vector product.  One :class:`LibraryCache` per process,
 held by the service state (``AppState.library``).
+
+Each row knows its cloud's tenant; a request ranks only its caller's tenant's
+rows (``Snapshot.view``, reached through ``service.views.library_view``), so no
+name or label of another tenant's cloud reaches it.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from hks.feature_sets import FeatureSet
 from jobs import library
 from jobs.artifacts import Artifact, decode_feature_set
 from jobs.errors import ArtifactMissing
+from jobs.records import DEFAULT_TENANT
 from jobs.store import ArtifactStore
 
 
@@ -43,7 +48,33 @@ class Snapshot:
     labels: dict[str, list[str]]
     descriptors: list[GlobalDescriptor]
     matrices: dict[bool, np.ndarray]  # scale_invariant -> (n, d)
-    derived: dict[tuple[Any, ...], Any] = field(default_factory=dict)  # embeddings
+    derived: dict[tuple[Any, ...], Any] = field(default_factory=dict)  # norms, views
+    tenants: list[str] = field(default_factory=list)
+
+    def view(self, tenant: str | None) -> Snapshot:
+        """The rows of ``tenant`` (all of them for None: an admin, or no request).
+        Cached on the snapshot, per tenant."""
+        if tenant is None:
+            return self
+        key = ("view", tenant)
+        got = self.derived.get(key)
+        if got is None:
+            rows = [i for i, t in enumerate(self.tenants) if t == tenant]
+            ids = [self.ids[i] for i in rows]
+            got = Snapshot(
+                version=self.version,
+                ids=ids,
+                index={c: k for k, c in enumerate(ids)},
+                names=[self.names[i] for i in rows],
+                labels={c: self.labels[c] for c in ids if c in self.labels},
+                descriptors=[self.descriptors[i] for i in rows],
+                matrices={
+                    si: m[rows] if rows else np.zeros((0, 0)) for si, m in self.matrices.items()
+                },
+                tenants=[tenant] * len(rows),
+            )
+            self.derived[key] = got
+        return got
 
     def distances(self, scale_invariant: bool, i: int) -> np.ndarray:
         """Descriptor distance from row ``i`` to every row: one matrix-vector product."""
@@ -80,6 +111,7 @@ class _Entry:
     descriptor: GlobalDescriptor
     vector: np.ndarray
     vector_si: np.ndarray
+    tenant: str
 
 
 class LibraryCache:
@@ -129,7 +161,12 @@ class LibraryCache:
             if d.params != want or d.version != DESCRIPTOR_VERSION:
                 continue  # made by another version of the server: not comparable
             parsed[cid] = _Entry(
-                raw, entry.get("name"), d, d.vector(), d.vector(scale_invariant=True)
+                raw,
+                entry.get("name"),
+                d,
+                d.vector(),
+                d.vector(scale_invariant=True),
+                entry.get("tenant") or DEFAULT_TENANT,
             )
         self._parsed = parsed
         ids = sorted(parsed)
@@ -148,6 +185,7 @@ class LibraryCache:
             labels=data.labels,
             descriptors=[r.descriptor for r in rows],
             matrices=mats,
+            tenants=[r.tenant for r in rows],
         )
 
     def features(self, store: ArtifactStore, cloud_id: str) -> FeatureSet:

@@ -411,7 +411,7 @@ def hardening_cases(good: bytes) -> list[Case]:
             415,
             b"7" * 200_000,
             "part.xyz",
-            note="one line, one number: no row of 3 numbers, refused at sniffing (issue 15)",
+            note="one line, one number: no row of 3 numbers, refused at upload (text sniffing)",
         ),
         Case(
             "ply_count_of_5000_digits",

@@ -325,7 +325,7 @@ class Shell:
         if self.proc.stdin is not None:
             self.proc.stdin.close()
         self.proc.wait(10)
-        if self.proc.stdout is not None:
+        if self.proc.stdout is not None:  # closed here, not by the GC (a ResourceWarning)
             self.proc.stdout.close()
 
 
