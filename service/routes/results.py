@@ -140,7 +140,7 @@ def get_points(cloud_id: str, state: State, format: Format = Format.JSON) -> Str
 @router.get(
     "/{cloud_id}/normals",
     response_model=Normals,
-    responses={**responses(404, 409), 200: {"content": {NPY: {}}}},
+    responses={**responses(404, 409, 422), 200: {"content": {NPY: {}}}},
 )
 def get_normals(cloud_id: str, state: State, format: Format = Format.JSON) -> StreamingResponse:
     """Unit normals of the cleaned points (PCA of 12 neighbours, oriented outwards
