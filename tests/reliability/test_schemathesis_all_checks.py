@@ -14,6 +14,7 @@ the same cases.  About a minute on the 2-core machine.
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -22,9 +23,9 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import httpx
 import pytest
 import uvicorn
-from fastapi.testclient import TestClient
 from make_corpus import FAST
 from service_testkit import MAX_UPLOAD, ply_bytes, wait_job
 
@@ -100,10 +101,21 @@ def st_run(url: str, config: Path, *extra: str) -> str:
     return out
 
 
+#: schemathesis 4.32 cannot read the (valid OpenAPI 3.1) prefixItems of the nested
+#: (x, y, z) tuples of GET .../points once an answer is a 200 ("Invalid Schema
+#: Object"), which the stateful phase reaches through the list's links whenever
+#: the store holds a cloud: that operation runs on its own, without the one check
+#: that needs its response schema (tests/client/test_contract.py parses its body)
+POINTS = "/v1/clouds/{cloud_id}/points"
+NOT_POINTS = ("--exclude-path", POINTS)
+ONLY_POINTS = ("--include-path", POINTS, "--exclude-checks", "response_schema_conformance")
+
+
 def test_every_check_passes_without_a_cloud(served: tuple[str, object], tmp_path: Path) -> None:
     url, _ = served
-    out = st_run(url, CONFIG)
-    assert "Selected: 22/22" in out or "Tested: 2" in out, out[-2000:]
+    out = st_run(url, CONFIG, *NOT_POINTS)
+    assert re.search(r"Selected: (\d+)/(\d+)", out), out[-2000:]
+    st_run(url, CONFIG, *ONLY_POINTS)
 
 
 def test_every_check_passes_on_a_real_succeeded_cloud(
@@ -111,15 +123,16 @@ def test_every_check_passes_on_a_real_succeeded_cloud(
     env,
     tmp_path: Path,  # type: ignore[no-untyped-def]
 ) -> None:
-    url, app = served
-    with TestClient(app) as c:  # type: ignore[arg-type]
+    url, _ = served
+    # over HTTP to the served app (its async Redis clients live on uvicorn's loop)
+    with httpx.Client(base_url=url, timeout=30) as c:
         r = c.post(
             "/v1/clouds",
             files={"file": ("f.ply", ply_bytes(shapes.sphere(900, seed=815)))},
             data={"params": json.dumps({**FAST, "n_eigenpairs": 40})},
         )
         assert r.status_code == 202, r.text
-        job, _ = wait_job(c, r.json()["job_id"], env=env, timeout=120)
+        job, _ = wait_job(c, r.json()["job_id"], env=env, timeout=120)  # type: ignore[arg-type]
     assert job["status"] == "succeeded", job
     cloud_id, job_id = job["cloud_id"], job["job_id"]
     config = tmp_path / "schemathesis.toml"
@@ -136,12 +149,9 @@ clouds = {{ values = ["{cloud_id}"] }}
 "body.b" = {{ dictionary = "clouds" }}
 """
     )
-    # the deletes last, on their own: they would take the cloud from the others.
-    # GET .../points is left to the run above and to tests/client/test_contract.py:
-    # schemathesis 4.32 cannot read the (valid OpenAPI 3.1) prefixItems of its
-    # nested (x, y, z) tuples once the answer is a 200 ("Invalid Schema Object")
-    out = st_run(
-        url, config, "--exclude-method", "DELETE", "--exclude-path", "/v1/clouds/{cloud_id}/points"
-    )
+    # the deletes last, on their own: they would take the cloud from the others
+    out = st_run(url, config, "--exclude-method", "DELETE", *NOT_POINTS)
     assert "Missing test data" not in out, "operations that only saw 404s:\n" + out[-3000:]
+    out = st_run(url, config, *ONLY_POINTS)
+    assert "Missing test data" not in out, out[-3000:]
     st_run(url, config, "--include-method", "DELETE")
