@@ -28,7 +28,6 @@ import numpy as np
 from pydantic import BaseModel, ValidationError
 
 from api_schemas.analysis import EmbeddingMethod, MatchMode
-from api_schemas.inspection import Comparison
 from api_schemas.jobs import JobStatus
 from api_schemas.problems import Problem
 from api_schemas.results import MaximaKind
@@ -49,6 +48,7 @@ from .wire import (
     CloudLabels,
     CloudList,
     CloudSummary,
+    Comparison,
     Embedding,
     Health,
     Highlights,

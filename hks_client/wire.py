@@ -25,6 +25,7 @@ from api_schemas.analysis import (
 from api_schemas.clouds import Cloud as _ServerCloud
 from api_schemas.clouds import CloudCreated, CloudList, CloudSummary
 from api_schemas.health import Health, Readiness
+from api_schemas.inspection import Comparison
 from api_schemas.jobs import Job
 from api_schemas.params import AnalysisParams
 from api_schemas.results import Maxima
@@ -37,6 +38,7 @@ __all__ = [
     "CloudLabels",
     "CloudList",
     "CloudSummary",
+    "Comparison",
     "Embedding",
     "Health",
     "Highlights",

@@ -250,6 +250,16 @@ def test_labels_classify_embedding(hc: HKSClient, clouds: dict[str, str]) -> Non
     hc.set_labels(b, [])
 
 
+@covers("compare")
+def test_compare(hc: HKSClient, clouds: dict[str, str]) -> None:
+    a = clouds["a"]
+    c = hc.compare(a, a, tolerance=0.05)
+    raw = sent()
+    assert_parsed_exactly(c, raw)
+    assert raw["scan"] == raw["reference"] == a and len(raw["registration"]["pose"]) == 4
+    assert c.rms < 0.05 and c.regions == []  # a cloud lies on itself
+
+
 @covers("render_png")
 def test_render(hc: HKSClient, clouds: dict[str, str]) -> None:
     png = hc.render_png(clouds["a"], scale=2, width=64, height=48)
