@@ -3,8 +3,9 @@
 * **Active jobs** (queued + running): at most ``MAX_ACTIVE_JOBS`` in all and
   ``MAX_ACTIVE_JOBS_PER_CLIENT`` per client (API key name, or remote address
   on an open API); over either, ``POST /v1/clouds`` answers 429 with
-  ``Retry-After`` *before reading the body*.  The global count is RQ's queue
-  plus its started registry (two O(1) reads); the per-client count is a set of
+  ``Retry-After`` *before reading the body*.  The global count is RQ's queue,
+  the jobs its workers took but have not started yet, and its started
+  registry (O(1) reads); the per-client count is a set of
   job ids per client, pruned of ended jobs in the same Lua call that counts
   it.
 * **Uploads in flight**: before a byte of the body is read, one Lua call
@@ -26,6 +27,13 @@
   been canceled) instead of queueing the work again.
 * **Slow bodies**: a request body that stalls for ``BODY_IDLE_TIMEOUT_S`` or
   takes longer than ``UPLOAD_TIMEOUT_S`` in all is cut off with 408.
+* **Storage quotas** (per tenant, ``TENANT_MAX_CLOUDS`` / ``TENANT_MAX_BYTES``,
+  0 for none): a tenant at its quota gets 507 before the body is read (its
+  declared length counts), and again once the file's real size is known.
+* **Redis headroom**: above ``REDIS_ADMIT_FRACTION`` of Redis' ``maxmemory``,
+  uploads get 503 + ``Retry-After`` before anything is written, so that the
+  jobs already accepted keep the memory their remaining transitions need
+  (noeviction: a full Redis refuses writes).
 """
 
 from __future__ import annotations
@@ -47,8 +55,16 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from hks.io.mesh import looks_like_ascii_stl
 from jobs import keys
+from jobs.retention import Policies, TenantPolicy
 
-from .errors import InvalidInput, RequestTimedOut, TooManyJobs, TooManyUploads
+from .errors import (
+    InvalidInput,
+    QuotaExceeded,
+    RequestTimedOut,
+    StoreFull,
+    TooManyJobs,
+    TooManyUploads,
+)
 
 log = logging.getLogger(__name__)
 
@@ -74,7 +90,8 @@ def client_inflight_key(client: str) -> str:
 INFLIGHT_KEY = f"{PREFIX}:inflight"
 
 # KEYS: client job set, client reservations, all reservations, RQ queue list, RQ
-# started registry. ARGV: job hash prefix, now, expiry, token, then the bounds
+# started registry, RQ's list of jobs taken by a worker but not yet started.
+# ARGV: job hash prefix, now, expiry, token, then the bounds
 # (0: none): jobs per client, jobs in all, uploads per client, uploads in all.
 # Returns {0} when reserved, else {reason, count}: 1/2 uploads (client/all),
 # 3/4 jobs (client/all).
@@ -98,7 +115,9 @@ if per_client > 0 then
   if n + ci >= per_client then return {3, n + ci} end
 end
 if all > 0 then
-  local n = redis.call('LLEN', KEYS[4]) + redis.call('ZCARD', KEYS[5]) + gi
+  -- a job moving from KEYS[6] to KEYS[5] may count twice for an instant: never zero times
+  local n = redis.call('LLEN', KEYS[4]) + redis.call('LLEN', KEYS[6])
+    + redis.call('ZCARD', KEYS[5]) + gi
   if n >= all then return {4, n} end
 end
 redis.call('ZADD', KEYS[2], ARGV[3], ARGV[4])
@@ -131,6 +150,8 @@ class Admission:
         retry_after_s: int,
         dedup: bool,
         dedup_ttl_s: int,
+        policies: Policies | None = None,
+        redis_admit_fraction: float = 0.9,
         max_uploads: int = 0,
         max_uploads_per_client: int = 0,
         reservation_ttl_s: float = 960.0,
@@ -147,10 +168,20 @@ class Admission:
         self._count = redis.register_script(_COUNT_ACTIVE)
         self._reserve = redis.register_script(_RESERVE)
         self._queue_key = f"rq:queue:{queue_name}"
+        # where a worker moves a job it took, until its work-horse adds it to the
+        # started registry (a fork later: long enough for an upload to slip through)
+        self._taken_key = f"{self._queue_key}:intermediate"
         self._started = StartedJobRegistry(queue_name, connection=redis)
+        self.policies = policies or Policies(TenantPolicy())
+        self.redis_admit_fraction = redis_admit_fraction
+        self._memory: tuple[float, bool] = (0.0, False)  # (checked at, full)
 
     def active(self) -> int:
-        return int(self.redis.llen(self._queue_key)) + int(self._started.count)
+        return (
+            int(self.redis.llen(self._queue_key))
+            + int(self.redis.llen(self._taken_key))
+            + int(self._started.count)
+        )
 
     def client_active(self, client: str) -> int:
         return int(self._count(keys=[client_jobs_key(client)], args=[keys.job("")]))
@@ -166,6 +197,32 @@ class Admission:
             if n >= self.max_active:
                 raise TooManyJobs("global", n, self.max_active, self.retry_after_s)
 
+    def check_quota(self, tenant: str, adding_bytes: int) -> None:
+        """Raise QuotaExceeded when one more cloud of ``adding_bytes`` would not fit."""
+        pol = self.policies.of(tenant)
+        if not (pol.max_clouds or pol.max_bytes):
+            return
+        h = self.redis.hmget(keys.tenant_usage(tenant), ["clouds", "bytes"])
+        clouds, nbytes = (int(x or 0) for x in h)
+        if pol.max_clouds and clouds + 1 > pol.max_clouds:
+            raise QuotaExceeded(tenant, "clouds", clouds, pol.max_clouds, 1)
+        if pol.max_bytes and nbytes + adding_bytes > pol.max_bytes:
+            raise QuotaExceeded(tenant, "bytes", nbytes, pol.max_bytes, adding_bytes)
+
+    def check_redis_memory(self) -> None:
+        """503 (store full) above the admit fraction of maxmemory; read once a second."""
+        if self.redis_admit_fraction >= 1.0:
+            return
+        at, full = self._memory
+        now = time.monotonic()
+        if now - at > 1.0:
+            info = self.redis.info("memory")
+            limit = int(info.get("maxmemory") or 0)
+            full = bool(limit) and int(info["used_memory"]) > self.redis_admit_fraction * limit
+            self._memory = (now, full)
+        if full:
+            raise StoreFull()
+
     # -- reservations: uploads in flight, counted atomically -------------------
     def reserve(self, client: str) -> str:
         """A reservation token for one upload, or TooManyUploads / TooManyJobs."""
@@ -178,6 +235,7 @@ class Admission:
                 INFLIGHT_KEY,
                 self._queue_key,
                 self._started.key,
+                self._taken_key,
             ],
             args=[
                 keys.job(""),

@@ -36,6 +36,7 @@ import time
 from multiprocessing.process import BaseProcess
 
 from jobs.log_config import configure as configure_logging
+from jobs.redis_server import public_url
 from worker.settings import WorkerSettings
 
 THREAD_VARS = (
@@ -73,6 +74,7 @@ def run_worker(settings: WorkerSettings, name: str, burst: bool) -> None:
     from redis import Redis
 
     from jobs import keys
+    from jobs.retention import Policies
     from jobs.store import DirectoryStore
 
     from .hooks import AnalysisWorker, abandoned_job_handler
@@ -80,9 +82,10 @@ def run_worker(settings: WorkerSettings, name: str, burst: bool) -> None:
 
     check_task_path()  # the path the service enqueues (jobs.artifacts) names our task
     redis = Redis.from_url(settings.require_redis_url())
+    store = DirectoryStore(settings.DATA_DIR)
     install_context(
         TaskContext(
-            store=DirectoryStore(settings.DATA_DIR),
+            store=store,
             store_eigenvectors=settings.STORE_EIGENVECTORS,
             memory_limit_mb=settings.WORKER_MEMORY_LIMIT_MB or None,
         )
@@ -100,6 +103,15 @@ def run_worker(settings: WorkerSettings, name: str, burst: bool) -> None:
         exception_handlers=[abandoned_job_handler],
     )
     w.heartbeat_slack_s = settings.WORKER_HEARTBEAT_SLACK_S
+    w.store, w.policies = store, Policies.from_settings(settings)
+    w.sweep_grace_s = settings.SWEEP_GRACE_S
+    # registering the worker writes to Redis: a full one would make it exit and be
+    # restarted in a loop, so wait here instead
+    pause = 1.0
+    while w._redis_full_now():
+        log.warning("redis is full: worker %s waits to start", name)
+        time.sleep(pause)
+        pause = min(pause * 2, 10.0)
     w.work(burst=burst, logging_level="INFO", with_scheduler=False)
 
 
@@ -216,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
 
     log.info(
         "redis %s, data %s, %d worker(s) x %d thread(s)",
-        settings.REDIS_URL,
+        public_url(settings.REDIS_URL or ""),  # never the password
         settings.DATA_DIR.resolve(),
         n,
         threads,

@@ -17,9 +17,7 @@ from hks.embedding import knn_predict
 
 from ..errors import responses
 from ..state import State
-from ..views import (
-    library_row,
-)
+from ..views import library_row, library_view
 
 router = APIRouter(prefix="/v1/clouds", tags=["analysis"])
 
@@ -38,7 +36,7 @@ def classify(
     scale_invariant: bool = False,
 ) -> Classification:
     """A label predicted from the nearest labelled clouds (each votes with its first label)."""
-    snap = state.library.snapshot(state.redis)
+    snap = library_view(state)
     i = library_row(state, snap, cloud_id)
     d = snap.distances(scale_invariant, i)
     others = [j for j in range(len(snap.ids)) if j != i]

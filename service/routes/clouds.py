@@ -23,8 +23,8 @@ from ..auth import client_id
 from ..errors import IdempotencyInProgress, InvalidInput, responses
 from ..limits import MAX_FIELD_DEPTH, check_json_depth, check_text, strip_control
 from ..state import AppState, State
-from ..upload import ReceivedUpload, receive_upload
-from ..views import cloud_view, get_cloud, summary_view
+from ..upload import ENVELOPE_BYTES, ReceivedUpload, receive_upload
+from ..views import cloud_view, get_cloud, scope_tenant, summary_view
 from .labels import parse_labels
 
 router = APIRouter(prefix="/v1/clouds", tags=["clouds"])
@@ -91,12 +91,19 @@ def _submit(
     params: AnalysisParams,
     name: str | None,
     idem_key: str | None,
+    client: str,
+    tenant: str,
 ) -> tuple[CloudCreated, bool]:
-    """Store and enqueue; or, for a repeated Idempotency-Key, the first request's answer."""
+    """Store and enqueue; or, for a repeated Idempotency-Key, the first request's answer.
+
+    Idempotency-Keys are per client: the same key from two stations names two
+    requests, so one cannot pre-claim another's (predictable) keys nor read its
+    uploads from the replies."""
     cloud_id, job_id = ids.new_cloud_id(), ids.new_job_id()
     idem = None
     if idem_key is not None:
-        idem = keys.idempotency(hashlib.sha256(f"POST /v1/clouds\n{idem_key}".encode()).hexdigest())
+        scoped_key = f"POST /v1/clouds\n{client}\n{idem_key}"
+        idem = keys.idempotency(hashlib.sha256(scoped_key.encode()).hexdigest())
         # the request's fingerprint: the same key with another file, name or
         # parameters is a client error, not a replay
         fingerprint = hashlib.sha256(
@@ -130,6 +137,13 @@ def _submit(
         else:
             raise InvalidInput("Could not settle the Idempotency-Key; retry the request.")
 
+    # the file's real size against the tenant's quota (a replay above adds nothing)
+    try:
+        state.admission.check_quota(tenant, up.size)
+    except BaseException:
+        if idem is not None:
+            state.redis.delete(idem)
+        raise
     cloud = CloudRecord(
         cloud_id=cloud_id,
         job_id=job_id,
@@ -141,6 +155,7 @@ def _submit(
         sha256=up.sha256,
         params=params.model_dump(mode="json"),
         idempotency_key=idem,
+        tenant=tenant,
     )
     try:
         state.store.adopt_upload(cloud_id, up.path, up.format)
@@ -153,6 +168,13 @@ def _submit(
     state.metrics.upload_bytes.inc(up.size)
     state.metrics.jobs_submitted.inc()
     return CloudCreated(cloud_id=cloud_id, job_id=job_id, status=JobStatus.QUEUED), False
+
+
+def _precheck(state: AppState, tenant: str, declared_bytes: int) -> None:
+    state.admission.check_redis_memory()
+    # the declared length is the file plus a little multipart framing: an
+    # upload that cannot fit is refused before it is sent
+    state.admission.check_quota(tenant, max(0, declared_bytes - ENVELOPE_BYTES))
 
 
 def _admitted(
@@ -185,7 +207,7 @@ def _upload_name(fields: dict[str, str], filename: str | None) -> str | None:
     status_code=202,
     response_model=CloudCreated,
     openapi_extra=_UPLOAD_BODY,
-    responses=responses(401, 408, 409, 413, 415, 422, 429),
+    responses=responses(401, 403, 408, 409, 413, 415, 422, 429, 503, 507),
     summary="Upload a point cloud and queue its analysis",
 )
 async def upload_cloud(
@@ -200,6 +222,11 @@ async def upload_cloud(
     queueing again; without one, the same file, params, name and labels from the
     same client answer the existing cloud (``Deduplicated: true``)."""
     client = client_id(request.scope)
+    assert state.caller is not None and state.caller.tenant is not None  # may_write()
+    tenant = state.caller.tenant
+    declared = request.headers.get("content-length", "")
+    # a full Redis (503) or a tenant at its quota (507), before the body is read
+    await run_in_threadpool(_precheck, state, tenant, int(declared) if declared.isdigit() else 0)
     # refused before a byte of the body is read (429 + Retry-After); the
     # reservation counts this upload against every bound until it is a job
     token = await run_in_threadpool(state.admission.reserve, client)
@@ -234,7 +261,7 @@ async def upload_cloud(
                 body = CloudCreated(cloud_id=dup[0], job_id=dup[1], status=JobStatus(dup[2]))
                 return JSONResponse(body.model_dump(mode="json"), status_code=202, headers=headers)
             created, replayed = await run_in_threadpool(
-                _submit, state, up, params, name, idempotency_key
+                _submit, state, up, params, name, idempotency_key, client, tenant
             )
             if labels and not replayed:
                 await run_in_threadpool(library.set_labels, state.redis, created.cloud_id, labels)
@@ -272,7 +299,7 @@ def list_clouds(
     cursor = cursor or None
     if cursor is not None and not ids.is_valid(cursor, "cld"):
         raise InvalidInput("cursor is not one this server returned.")
-    page, next_cursor = state.records.page(limit, cursor)
+    page, next_cursor = state.records.page(limit, cursor, scope_tenant(state.caller))
     rows = [summary_view(c, j) for c, j in state.records.get_many(page)]
     return CloudList(data=rows, next_cursor=next_cursor)
 

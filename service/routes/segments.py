@@ -21,6 +21,7 @@ from hks.segmentation import segment
 from jobs.artifacts import AnalysisSummary, Artifact
 
 from ..errors import InvalidInput, responses
+from ..heavy import LRU, heavy
 from ..state import State
 from ..views import (
     cloud_offset,
@@ -33,7 +34,16 @@ from ..views import (
 router = APIRouter(prefix="/v1/clouds", tags=["analysis"])
 
 
-@router.get("/{cloud_id}/segments", response_model=Segments, responses=responses(404, 409, 422))
+#: segmentations computed on request, per API process: (cloud, threshold, relative,
+#: n_segments) -> (labels, rows, threshold); a cloud's results never change once it
+#: succeeded, and a cloud id is never reused
+_SEGMENTS: LRU[tuple[np.ndarray, list[tuple[int, int, int, float, float]], float]] = LRU(64)
+
+
+@router.get(
+    "/{cloud_id}/segments", response_model=Segments, responses=responses(404, 409, 422, 503)
+)
+@heavy("segmentation", when=lambda q: q["threshold"] is not None or q["n_segments"] is not None)
 def get_segments(
     cloud_id: str,
     state: State,
@@ -76,18 +86,28 @@ def get_segments(
         tau = info.threshold if info is not None else float("nan")
         source = "precomputed"
     else:
-        fld = np.asarray(open_artifact(store, cloud_id, Artifact.SEGMENT_FIELD, "segmentation"))
-        nb = np.asarray(store.open_array(cloud_id, Artifact.NEIGHBORS))
-        mass = np.asarray(store.open_array(cloud_id, Artifact.MASS))
-        try:
-            seg = segment(
-                fld, nb, threshold=threshold, relative=relative, n_segments=n_segments, mass=mass
-            )
-        except HKSError as e:
-            raise InvalidInput(str(e)) from None
-        labels = seg.labels
-        rows = [(s.label, s.seed_point, s.size, s.area, s.persistence) for s in seg.segments]
-        tau, source = seg.threshold, "computed"
+        key = (cloud_id, threshold, relative, n_segments)
+        cached = _SEGMENTS.get(key)
+        if cached is None:
+            fld = np.asarray(open_artifact(store, cloud_id, Artifact.SEGMENT_FIELD, "segmentation"))
+            nb = np.asarray(store.open_array(cloud_id, Artifact.NEIGHBORS))
+            mass = np.asarray(store.open_array(cloud_id, Artifact.MASS))
+            try:
+                seg = segment(
+                    fld,
+                    nb,
+                    threshold=threshold,
+                    relative=relative,
+                    n_segments=n_segments,
+                    mass=mass,
+                )
+            except HKSError as e:
+                raise InvalidInput(str(e)) from None
+            rows = [(s.label, s.seed_point, s.size, s.area, s.persistence) for s in seg.segments]
+            cached = (seg.labels, rows, seg.threshold)
+            _SEGMENTS.put(key, cached)
+        labels, rows, tau = cached
+        source = "computed"
     seeds = np.asarray([r[1] for r in rows], dtype=np.int64)
     xyz = np.asarray(store.open_array(cloud_id, Artifact.POINTS)[seeds]) + cloud_offset(rec)
     inputs = np.asarray(store.open_array(cloud_id, Artifact.INPUT_INDEX)[seeds])

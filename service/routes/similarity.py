@@ -31,9 +31,10 @@ from jobs.records import CloudRecord
 from jobs.store import ArtifactStore
 
 from ..errors import responses
+from ..heavy import heavy
 from ..library_cache import FeaturesUnavailable, LibraryCache
 from ..state import AppState, State
-from ..views import cloud_offset, library_row, no_artifact, ready_cloud
+from ..views import cloud_offset, library_row, library_view, no_artifact, ready_cloud
 
 router = APIRouter(prefix="/v1/clouds", tags=["analysis"])
 root_router = APIRouter(prefix="/v1", tags=["analysis"])
@@ -51,7 +52,8 @@ def _features(lib: LibraryCache, store: ArtifactStore, cloud_id: str) -> Feature
 PARTIAL_SHORTLIST = 16
 
 
-@router.get("/{cloud_id}/similar", response_model=Similar, responses=responses(404, 409, 422))
+@router.get("/{cloud_id}/similar", response_model=Similar, responses=responses(404, 409, 422, 503))
+@heavy("partial similarity", when=lambda q: q["mode"] == MatchMode.PARTIAL)
 def get_similar(
     cloud_id: str,
     state: State,
@@ -70,7 +72,7 @@ def get_similar(
     each); the distance is the registration residual.
     """
     lib = state.library
-    snap = lib.snapshot(state.redis)
+    snap = library_view(state)
     if mode == MatchMode.GLOBAL:
         i = library_row(state, snap, cloud_id)
         order, dist = snap.nearest(scale_invariant, i, limit)
@@ -140,7 +142,8 @@ def _corr_rows(
     ]
 
 
-@root_router.post("/similarity", response_model=Similarity, responses=responses(404, 409, 422))
+@root_router.post("/similarity", response_model=Similarity, responses=responses(404, 409, 422, 503))
+@heavy("similarity")
 def post_similarity(body: SimilarityRequest, state: State) -> Similarity:
     """Distance of two clouds and correspondences between their feature points.
 
@@ -153,7 +156,7 @@ def post_similarity(body: SimilarityRequest, state: State) -> Similarity:
     ra, rb = ready_cloud(state, body.a), ready_cloud(state, body.b)
     fa, fb = _features(lib, state.store, body.a), _features(lib, state.store, body.b)
     if body.mode == MatchMode.GLOBAL:
-        snap = lib.snapshot(state.redis)
+        snap = library_view(state)
         da = snap.descriptors[library_row(state, snap, body.a)]
         db = snap.descriptors[library_row(state, snap, body.b)]
         distance: float | None = descriptor_distance(da, db, scale_invariant=body.scale_invariant)
