@@ -18,6 +18,7 @@ from jobs.artifacts import Artifact
 
 from ..comparisons import Compared, default_tolerance, get_comparisons, parse_pose
 from ..errors import InvalidInput, responses
+from ..heavy import heavy
 from ..library_cache import FeaturesUnavailable
 from ..state import AppState, State
 from ..views import cloud_offset, no_artifact
@@ -71,8 +72,9 @@ def compare(
 @router.get(
     "/{cloud_id}/compare/{reference_id}",
     response_model=Comparison,
-    responses={**responses(404, 409, 422), 200: {"content": {NPY: {}}}},
+    responses={**responses(404, 409, 422, 503), 200: {"content": {NPY: {}}}},
 )
+@heavy("compare")
 def get_comparison(
     cloud_id: str,
     reference_id: str,
