@@ -10,6 +10,7 @@ from enum import StrEnum
 from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+from pydantic.json_schema import SkipJsonSchema
 
 MAX_LABELS = 32
 MAX_LABEL_LENGTH = 100
@@ -132,16 +133,28 @@ class Segments(BaseModel):
 
 
 #: one label: 1 to MAX_LABEL_LENGTH characters, not only blanks (it is stored stripped)
-Label = Annotated[str, StringConstraints(min_length=1, max_length=MAX_LABEL_LENGTH, pattern=r"\S")]
+#: control and format characters (C0, DEL, C1, soft hyphen, zero-width, line/paragraph
+#: separators, bidi controls, BOM): refused in names and labels, which other stations'
+#: terminals and logs print
+CONTROL_CHARS = (
+    "\x00-\x1f\x7f-\x9f\u00ad\u0600-\u0605\u061c\u06dd\u070f\u180e"
+    "\u200b-\u200f\u2028-\u202e\u2060-\u206f\ufeff\ufff9-\ufffb"
+)
+#: a label: some non-space text, no control characters (the schema says what the API checks)
+LABEL_PATTERN = f"^[^{CONTROL_CHARS}]*[^{CONTROL_CHARS}\\s][^{CONTROL_CHARS}]*$"
+Label = Annotated[
+    str, StringConstraints(min_length=1, max_length=MAX_LABEL_LENGTH, pattern=LABEL_PATTERN)
+]
 
 
 class LabelsUpdate(BaseModel):
     """``PATCH /v1/clouds/{id}``: labels, pinned, or both (at least one)."""
 
-    model_config = ConfigDict(extra="forbid")
+    # at least one of the two, neither null: the schema says what the handler checks
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"minProperties": 1})
 
-    labels: list[Label] | None = Field(default=None, max_length=MAX_LABELS)
-    pinned: bool | None = Field(
+    labels: Annotated[list[Label], Field(max_length=MAX_LABELS)] | SkipJsonSchema[None] = None
+    pinned: bool | SkipJsonSchema[None] = Field(
         default=None,
         description="A pinned cloud is never removed by retention (the library's references).",
     )

@@ -101,15 +101,17 @@ def partition_of_unity_basis(
 # 1M points 1000 centres give 0.07 % / 0.14 %.
 CENTRES_PER_EIGENPAIR = 10
 REDUCED_MIN_POINTS_PER_CENTRE = 8
-# Smaller clouds get fewer centres, one per POINTS_PER_SMALL_CENTRE points, down
-# to MIN_CENTRES_PER_EIGENPAIR: for many eigenpairs of a few thousand points the
-# exact shift-invert is dominated by ARPACK's n k^2 work, and the basis error
-# stays far below the operator's own.  Sphere, 100 eigenpairs, same run: at 5k
-# points 400 centres are 0.15 % (mean over all 100) from the exact solve of the same
-# operator, whose own error against l(l+1) is 6.2 %, in half the time (0.56 s
-# against 1.17 s); at 8k, 600 centres 0.15 % against 4.1 %.
-POINTS_PER_SMALL_CENTRE = 12
-MIN_CENTRES_PER_EIGENPAIR = 4
+# Smaller clouds get fewer centres, one per POINTS_PER_SMALL_CENTRE points (the
+# density the large-cloud rule allows too), down to MIN_CENTRES_PER_EIGENPAIR: for
+# many eigenpairs of a few thousand points the exact shift-invert is dominated by
+# ARPACK's n k^2 work.  One centre per 12 points (416 at 5k, 100 eigenpairs) was
+# measured 0.14 % from the exact solve in ~0.6x its time, but it lost a corner
+# correspondence of a 3,500-point cube at 60 eigenpairs
+# (tests/core/test_matching.py); one per 8 points (625 at 5k) is 0.08 % from the
+# exact solve and keeps it, at about the exact solve's time (0.63 s vs 0.66 s,
+# loaded machine).
+POINTS_PER_SMALL_CENTRE = 8
+MIN_CENTRES_PER_EIGENPAIR = 6
 # below this many eigenpairs the exact solve of a small cloud is cheap anyway
 SMALL_CLOUD_MIN_EIGENPAIRS = 50
 

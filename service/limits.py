@@ -20,11 +20,13 @@
 from __future__ import annotations
 
 import json
-import unicodedata
+import re
 from http import HTTPStatus
 from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from api_schemas.analysis import CONTROL_CHARS
 
 from .errors import (
     TYPE_PREFIX,
@@ -83,9 +85,13 @@ def check_json_depth(data: bytes | str, limit: int, what: str) -> None:
         )
 
 
+_CONTROL = re.compile(f"[{CONTROL_CHARS}]")
+
+
 def has_control(text: str) -> bool:
-    """True when ``text`` holds a control or format character (C0, DEL, C1, bidi ...)."""
-    return any(unicodedata.category(ch) in ("Cc", "Cf") for ch in text)
+    """True when ``text`` holds a control or format character (C0, DEL, C1, bidi ...):
+    the set the wire schema declares (``api_schemas.analysis.CONTROL_CHARS``)."""
+    return _CONTROL.search(text) is not None
 
 
 def check_text(value: str, what: str) -> str:
@@ -98,7 +104,7 @@ def check_text(value: str, what: str) -> str:
 def strip_control(value: str) -> str:
     """``value`` with control characters replaced by U+FFFD (for names taken from
     file names, which the client did not type as a name)."""
-    return "".join("\ufffd" if unicodedata.category(ch) in ("Cc", "Cf") else ch for ch in value)
+    return _CONTROL.sub("\ufffd", value)
 
 
 class RequestLimitsMiddleware:
