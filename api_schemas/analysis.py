@@ -7,9 +7,9 @@ persistence fields); everything else of the analysis issue is here.
 from __future__ import annotations
 
 from enum import StrEnum
-from typing import Annotated
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StringConstraints, model_validator
 from pydantic.json_schema import SkipJsonSchema
 
 MAX_LABELS = 32
@@ -154,10 +154,20 @@ class LabelsUpdate(BaseModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"minProperties": 1})
 
     labels: Annotated[list[Label], Field(max_length=MAX_LABELS)] | SkipJsonSchema[None] = None
-    pinned: bool | SkipJsonSchema[None] = Field(
+    pinned: StrictBool | SkipJsonSchema[None] = Field(
         default=None,
         description="A pinned cloud is never removed by retention (the library's references).",
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_nulls(cls, data: Any) -> Any:
+        # absent means "leave as is"; an explicit null is not a value of either field
+        if isinstance(data, dict):
+            nulls = sorted(k for k, v in data.items() if v is None)
+            if nulls:
+                raise ValueError(f"{', '.join(nulls)} may be left out, not null")
+        return data
 
 
 class CloudLabels(BaseModel):

@@ -144,6 +144,7 @@ clouds = {{ values = ["{cloud_id}"] }}
 
 [parameters]
 "path.cloud_id" = "{cloud_id}"
+"path.reference_id" = "{cloud_id}"
 "path.job_id" = "{job_id}"
 "body.a" = {{ dictionary = "clouds" }}
 "body.b" = {{ dictionary = "clouds" }}
