@@ -37,7 +37,7 @@ import numpy as np
 from scipy import sparse
 from scipy.spatial import cKDTree
 
-from . import _local_delaunay
+from . import _local_delaunay, surface_graph
 from .errors import DegenerateGeometryError, HKSError, TooFewPointsError
 from .neighbors import LocalFrames, build_tree, local_frames, radius_graph
 
@@ -56,6 +56,9 @@ DEFAULT_T_FACTOR = 2.0
 # at 2 sigma / 50 neighbours a row, 0.43 % at 2.5 sigma / 79 a row).
 DEFAULT_KERNEL_RADIUS = {"moment": 2.0, "analytic": 4.0}
 MIN_POINTS = 30
+# Walls thinner than this many sample spacings are not resolved (bench/accuracy.py,
+# docs/accuracy.md): the diagnostics say so with the thickness found.
+MIN_WALL_SPACINGS = 2.0
 
 
 @dataclass(frozen=True)
@@ -79,6 +82,11 @@ class LaplacianOperator:
         Points whose local star is open (on a scan boundary or a thin part).
     mean_degree : float
         Average neighbours per row.
+    wall_thickness : float
+        Thinnest wall found (:func:`hks.surface_graph.wall_thickness`; inf when
+        no wall is thinner than the neighbourhood).
+    thin_wall_fraction : float
+        Fraction of points that see the opposite face of a wall.
     """
 
     L: sparse.csr_matrix
@@ -90,6 +98,8 @@ class LaplacianOperator:
     n_boundary: int
     mean_degree: float
     warnings: list[str] = field(default_factory=list)
+    wall_thickness: float = math.inf
+    thin_wall_fraction: float = 0.0
 
     @property
     def total_area(self) -> float:
@@ -174,12 +184,19 @@ def estimate_operator(
             required=max(MIN_POINTS, n_neighbors + 1),
         )
     tree = build_tree(pts)
-    frames = local_frames(pts, n_neighbors, tree)
-    areas, boundary = _vertex_areas(pts, frames, tree)
+    # neighbourhoods restricted to the point's own sheet (hks.surface_graph):
+    # on a wall thinner than the neighbourhood the other face stays out of the
+    # tangent plane, the area star and the kernel
+    sheets = surface_graph.same_sheet(pts, local_frames(pts, n_neighbors, tree))
+    graph, frames = sheets.graph, sheets.frames
+    areas, boundary = _vertex_areas(pts, frames, tree, graph, sheets.valid)
     warnings: list[str] = []
     if not np.all(np.isfinite(areas)) or areas.sum() <= 0:
         raise DegenerateGeometryError("the points span no area: they are collinear or identical")
     spacing = float(math.sqrt(areas.mean()))
+    wall, wall_frac = surface_graph.wall_thickness(pts, frames)
+    if wall < MIN_WALL_SPACINGS * spacing:
+        warnings.append(thin_wall_warning(wall, wall_frac, spacing, n))
     if method == "robust":
         return _robust(pts, n_neighbors, areas, spacing, int(boundary.sum()))
     tt = resolve_time(spacing, t=t, t_factor=t_factor, t_rule=rule)
@@ -198,14 +215,16 @@ def estimate_operator(
             t=tt,
             spacing=spacing,
         )
-    d2 = radius_graph(pts, radius, tree=tree, k_guess=k_guess)
+    d2 = surface_graph.restrict_to_sheet(
+        radius_graph(pts, radius, tree=tree, k_guess=k_guess), graph, pts, frames
+    )
     gauss = np.exp(-d2.data / (4.0 * tt)) / (4.0 * math.pi * tt * tt)
     rows = np.repeat(np.arange(n), np.diff(d2.indptr))
     mean_degree = float(d2.nnz / n)
     if method == "spcl":
         w = areas[rows] * areas[d2.indices] * gauss
         if norm == "moment":
-            w *= _moment_scale(pts, frames.normals, rows, d2, w / areas[rows])
+            w *= _moment_scale(rows, d2, w / areas[rows])
         W = sparse.csr_matrix((w, d2.indices, d2.indptr), shape=(n, n))
         # the pattern is symmetric and so are the weights, up to rounding of the
         # product order; symmetrise exactly so that L == L.T bit for bit
@@ -237,6 +256,20 @@ def estimate_operator(
         n_boundary=int(boundary.sum()),
         mean_degree=mean_degree,
         warnings=warnings,
+        wall_thickness=wall,
+        thin_wall_fraction=wall_frac,
+    )
+
+
+def thin_wall_warning(wall: float, fraction: float, spacing: float, n_points: int) -> str:
+    """The diagnostic for walls thinner than ``MIN_WALL_SPACINGS`` sample spacings."""
+    need = wall / MIN_WALL_SPACINGS
+    return (
+        f"thin walls: the thinnest wall is {wall:.3g} thick, {wall / spacing:.2g} sample "
+        f"spacings (seen by {100 * fraction:.0f} % of the points); below "
+        f"{MIN_WALL_SPACINGS:g} spacings the two faces of a wall are not told apart reliably "
+        f"and the spectrum is off: sample with a spacing of at most {need:.3g} "
+        f"(about {n_points * (spacing / need) ** 2:.3g} points), now {spacing:.3g}"
     )
 
 
@@ -248,29 +281,30 @@ def point_cloud_laplacian(
     return op.L, op.M
 
 
-def _moment_scale(
-    pts: np.ndarray,
-    normals: np.ndarray,
-    rows: np.ndarray,
-    d2: sparse.csr_matrix,
-    kernel_mass: np.ndarray,
-) -> np.ndarray:
-    """Per-edge factor (s_p + s_q)/2 with s_p = 4 / sum_q A_q G_pq |P_p(q - p)|^2.
+def _moment_scale(rows: np.ndarray, d2: sparse.csr_matrix, kernel_mass: np.ndarray) -> np.ndarray:
+    """Per-edge factor (s_p + s_q)/2 with s_p = 4 / sum_q A_q G_pq |q - p|^2.
 
-    In the plane, the integral of G_t(r) r^2 is 4 exactly; P_p projects onto
-    p's tangent plane.  ``kernel_mass`` holds A_q G_pq for every stored edge.
+    In the plane, the integral of G_t(r) r^2 is 4 exactly.  ``kernel_mass``
+    holds A_q G_pq for every stored edge.  The moment is taken of the same 3-D
+    distance the Gaussian uses: on a smooth sheet it differs from the
+    tangential one by O(r^4 kappa^2), but at a crease the tangential projection
+    shrinks the other face's distances, inflates s_p and stiffens the operator
+    there (20k points, same run: block with holes and pocket 6.5 % -> 2.4 %
+    mean error on the first 30 eigenvalues, plate 3 spacings thick 9.5 % ->
+    5.9 %; sphere 0.39 % -> 0.53 %).
     """
-    diff = pts[d2.indices] - pts[rows]
-    normal_part = np.einsum("ij,ij->i", diff, normals[rows])
-    tangential2 = d2.data - normal_part**2
-    m2 = np.bincount(rows, weights=kernel_mass * tangential2, minlength=pts.shape[0])
+    m2 = np.bincount(rows, weights=kernel_mass * d2.data, minlength=d2.shape[0])
     s = 4.0 / np.where(m2 > 0, m2, np.inf)
     s[~np.isfinite(s) | (s == 0)] = 1.0  # isolated points keep the analytic factor
     return 0.5 * (s[rows] + s[d2.indices])
 
 
 def _vertex_areas(
-    pts: np.ndarray, frames: LocalFrames, tree: cKDTree
+    pts: np.ndarray,
+    frames: LocalFrames,
+    tree: cKDTree,
+    graph: sparse.csr_matrix,
+    valid: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Star area / 3 of every point in its local Delaunay, grown until certain.
 
@@ -278,21 +312,39 @@ def _vertex_areas(
     nearest neighbours (long thin triangles) and an incomplete star loses area
     (measured: -0.9 % total area on the sphere at k=24).  A star is certain once
     all its circumcircles lie inside the patch; the uncertain ones are redone with
-    a patch four times as large (same PCA frame), then eight times.
+    a patch four times as large (same PCA frame), then eight times.  Only
+    surface-connected neighbours (``valid``, :mod:`hks.surface_graph`) enter a
+    star, and its triangles are measured in 3-D.
     """
     n, k = frames.neighbors.shape
     centers = np.arange(n)
     areas, boundary, certain = _local_delaunay.star_areas(
-        pts, centers, frames.neighbors, frames.e1, frames.e2
+        pts, centers, frames.neighbors, valid, frames.e1, frames.e2, frames.normals
     )
     for grow in (4, 8):
         redo = np.flatnonzero(~certain)
         kk = min(grow * k, n - 1)
         if redo.size == 0 or kk <= k:
             break
-        _, idx = tree.query(pts[redo], k=kk + 1, workers=-1)
+        dist, idx = tree.query(pts[redo], k=kk + 1, workers=-1)
+        idx = np.ascontiguousarray(idx[:, 1:].astype(np.int64))
+        ok = surface_graph.connected_mask(
+            graph,
+            np.arange(0, redo.size * kk + 1, kk),
+            idx.ravel(),
+            dist[:, 1:].ravel(),
+            sources=redo,
+        ).reshape(redo.size, kk)
+        ok &= ~surface_graph.across_wall(
+            pts,
+            frames.normals,
+            frames.planarity,
+            np.repeat(redo, kk),
+            idx.ravel(),
+            np.repeat(surface_graph.gap_threshold(frames.distances)[redo], kk),
+        ).reshape(redo.size, kk)
         a2, b2, c2 = _local_delaunay.star_areas(
-            pts, redo, idx[:, 1:].astype(np.int64), frames.e1[redo], frames.e2[redo]
+            pts, redo, idx, ok, frames.e1[redo], frames.e2[redo], frames.normals[redo]
         )
         areas[redo], boundary[redo] = a2, b2
         certain[redo] = c2

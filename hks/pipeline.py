@@ -7,6 +7,7 @@ boundary; stages are, in order, ``STAGES``.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
@@ -19,6 +20,7 @@ from .errors import HKSError
 from .laplacian import (
     DEFAULT_AREA_NEIGHBORS,
     DEFAULT_T_FACTOR,
+    MIN_WALL_SPACINGS,
     LaplacianOperator,
     Method,
     Normalization,
@@ -202,6 +204,7 @@ def analyze_cloud(
         "n_points": int(cloud.points.shape[0]),
         "n_duplicates": cloud.n_duplicates,
         "sampling": sampling.as_dict(),
+        "walls": wall_diagnostics(op),
         "timings": timings,
         "warnings": warnings,
     }
@@ -216,6 +219,32 @@ def analyze_cloud(
         diagnostics=diagnostics,
         operator=op,
     )
+
+
+def wall_diagnostics(op: LaplacianOperator) -> dict[str, Any]:
+    """The thinnest wall found and whether the sampling resolves it (JSON-ready).
+
+    ``thickness`` is None when no wall thinner than the neighbourhood was seen;
+    ``spacing_needed`` is the spacing at which the wall is ``MIN_WALL_SPACINGS``
+    spacings thick (None when it is already).
+    """
+    wall = op.wall_thickness
+    if not math.isfinite(wall):
+        return {
+            "thickness": None,
+            "spacings": None,
+            "fraction_of_points": op.thin_wall_fraction,
+            "resolved": True,
+            "spacing_needed": None,
+        }
+    resolved = wall >= MIN_WALL_SPACINGS * op.spacing
+    return {
+        "thickness": wall,
+        "spacings": wall / op.spacing,
+        "fraction_of_points": op.thin_wall_fraction,
+        "resolved": bool(resolved),
+        "spacing_needed": None if resolved else wall / MIN_WALL_SPACINGS,
+    }
 
 
 def analyze_points(
