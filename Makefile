@@ -41,6 +41,7 @@ run: setup
 
 bench: setup
 	$(BIN)/python bench/spectrum.py
+	$(BIN)/python bench/accuracy.py
 
 lint: setup
 	$(BIN)/ruff check .

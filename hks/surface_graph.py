@@ -139,15 +139,8 @@ def across_wall(
 
 
 def sheet_graph(
-    points: np.ndarray,
-    neighbors: np.ndarray,
-    distances: np.ndarray,
-    normals: np.ndarray,
-    e1: np.ndarray,
-    e2: np.ndarray,
-    k: int = GRAPH_NEIGHBORS,
-    other: np.ndarray | None = None,
-) -> tuple[sparse.csr_matrix, np.ndarray]:
+    points: np.ndarray, frames: LocalFrames, other: np.ndarray, k: int = GRAPH_NEIGHBORS
+) -> sparse.csr_matrix:
     """Symmetric surface graph (edge lengths) without the edges that cross a wall.
 
     Edges: among each point's neighbours that :func:`other_sheet` does not put
@@ -157,14 +150,11 @@ def sheet_graph(
     inside, the rest of the surface is reached only by a detour (measured on
     the sphere, 20k points, k=8: graph / straight distance up to 5.6); the
     sector neighbours close those gaps.  An edge that either end puts on the
-    other sheet is dropped.
-
-    Returns the graph and the :func:`other_sheet` mask.
+    other sheet (``other``, :func:`other_sheet`) is dropped.
     """
+    neighbors, e1, e2 = frames.neighbors, frames.e1, frames.e2
     n, kk = neighbors.shape
     k = min(k, kk)
-    if other is None:
-        other = other_sheet(points, neighbors, distances, normals)
     rows_all = np.repeat(np.arange(n), kk)
     cols_all = neighbors.ravel()
     ok = ~other.ravel()
@@ -196,7 +186,7 @@ def sheet_graph(
         shape=(n, n),
     )
     g.sort_indices()
-    return g, other
+    return g
 
 
 def default_slack(graph: sparse.csr_matrix) -> float:
@@ -455,9 +445,7 @@ def same_sheet(points: np.ndarray, frames: LocalFrames) -> Sheets:
     # once more with the better normals: the split sharpens
     other = other_sheet(points, own)
     own = _refit(points, frames, ~other)
-    graph, other = sheet_graph(
-        points, frames.neighbors, frames.distances, own.normals, own.e1, own.e2, other=other
-    )
+    graph = sheet_graph(points, own, other)
     valid = ~other & connected_mask(
         graph, np.arange(0, n * k + 1, k), frames.neighbors.ravel(), frames.distances.ravel()
     ).reshape(n, k)
@@ -498,6 +486,7 @@ def wall_thickness(
     cut = across_wall(
         points,
         frames.normals,
+        frames.planarity,
         np.repeat(np.arange(n), k),
         frames.neighbors.ravel(),
         np.repeat(tau, k),

@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -44,7 +45,7 @@ class Mesh:
         return float(self.triangle_areas.sum())
 
 
-def _manifold() -> object:
+def _manifold() -> Any:
     try:
         import manifold3d
     except ImportError as exc:  # pragma: no cover - dev extra
@@ -54,8 +55,8 @@ def _manifold() -> object:
     return manifold3d
 
 
-def _to_mesh(solid: object) -> Mesh:
-    m = solid.to_mesh64() if hasattr(solid, "to_mesh64") else solid.to_mesh()  # type: ignore[attr-defined]
+def _to_mesh(solid: Any) -> Mesh:
+    m = solid.to_mesh64() if hasattr(solid, "to_mesh64") else solid.to_mesh()
     v = np.asarray(m.vert_properties, dtype=np.float64)[:, :3]
     f = np.asarray(m.tri_verts, dtype=np.int64)
     if f.size == 0:
@@ -63,36 +64,36 @@ def _to_mesh(solid: object) -> Mesh:
     return Mesh(np.ascontiguousarray(v), np.ascontiguousarray(f))
 
 
-def _box(sx: float, sy: float, sz: float, at: tuple[float, float, float] = (0, 0, 0)) -> object:
+def _box(sx: float, sy: float, sz: float, at: tuple[float, float, float] = (0, 0, 0)) -> Any:
     mf = _manifold()
-    return mf.Manifold.cube((sx, sy, sz), center=True).translate(at)  # type: ignore[attr-defined]
+    return mf.Manifold.cube((sx, sy, sz), center=True).translate(at)
 
 
-def _cyl(r: float, h: float, at: tuple[float, float, float] = (0, 0, 0), seg: int = 64) -> object:
+def _cyl(r: float, h: float, at: tuple[float, float, float] = (0, 0, 0), seg: int = 64) -> Any:
     mf = _manifold()
-    return mf.Manifold.cylinder(h, r, r, seg, center=True).translate(at)  # type: ignore[attr-defined]
+    return mf.Manifold.cylinder(h, r, r, seg, center=True).translate(at)
 
 
 def plate_with_holes(thickness: float = 0.05) -> Mesh:
     """A 1 x 0.6 plate with three through-holes of different radii."""
     s = _box(1.0, 0.6, thickness)
     for x, r in ((-0.3, 0.08), (0.05, 0.12), (0.33, 0.05)):
-        s = s - _cyl(r, 2 * thickness + 0.1, (x, 0.0, 0.0))  # type: ignore[operator]
+        s = s - _cyl(r, 2 * thickness + 0.1, (x, 0.0, 0.0))
     return _to_mesh(s)
 
 
 def washer(thickness: float = 0.05, outer: float = 0.5, inner: float = 0.25) -> Mesh:
     """A flat ring: the thin-wall case where both faces share one tangent plane."""
-    s = _cyl(outer, thickness, seg=96) - _cyl(inner, thickness + 0.1, seg=64)  # type: ignore[operator]
+    s = _cyl(outer, thickness, seg=96) - _cyl(inner, thickness + 0.1, seg=64)
     return _to_mesh(s)
 
 
 def block_with_holes_and_pocket() -> Mesh:
     """A 1 x 0.7 x 0.4 block, two through-holes, a rectangular pocket 0.2 deep."""
     s = _box(1.0, 0.7, 0.4)
-    s = s - _cyl(0.07, 0.6, (-0.32, 0.18, 0.0))  # type: ignore[operator]
-    s = s - _cyl(0.07, 0.6, (-0.32, -0.18, 0.0))  # type: ignore[operator]
-    s = s - _box(0.4, 0.4, 0.3, (0.2, 0.0, 0.2))  # type: ignore[operator]
+    s = s - _cyl(0.07, 0.6, (-0.32, 0.18, 0.0))
+    s = s - _cyl(0.07, 0.6, (-0.32, -0.18, 0.0))
+    s = s - _box(0.4, 0.4, 0.3, (0.2, 0.0, 0.2))
     return _to_mesh(s)
 
 
@@ -100,8 +101,8 @@ def ribbed_plate(rib: float = 0.04) -> Mesh:
     """A base plate with three parallel ribs of width ``rib`` and a cross rib."""
     s = _box(1.0, 0.6, 0.06, (0, 0, -0.03))
     for y in (-0.2, 0.0, 0.2):
-        s = s + _box(0.9, rib, 0.15, (0.0, y, 0.075))  # type: ignore[operator]
-    s = s + _box(rib, 0.5, 0.15, (0.3, 0.0, 0.075))  # type: ignore[operator]
+        s = s + _box(0.9, rib, 0.15, (0.0, y, 0.075))
+    s = s + _box(rib, 0.5, 0.15, (0.3, 0.0, 0.075))
     return _to_mesh(s)
 
 
@@ -110,28 +111,28 @@ def filleted_box(radius: float, size: tuple[float, float, float] = (1.0, 0.6, 0.
     mf = _manifold()
     hx, hy, hz = (0.5 * s - radius for s in size)
     seg = max(24, math.ceil(2 * math.pi * radius / 0.01 / 4) * 4)
-    ball = mf.Manifold.sphere(radius, seg)  # type: ignore[attr-defined]
+    ball = mf.Manifold.sphere(radius, seg)
     corners = [
         ball.translate((sx * hx, sy * hy, sz * hz))
         for sx in (-1, 1)
         for sy in (-1, 1)
         for sz in (-1, 1)
     ]
-    return _to_mesh(mf.Manifold.batch_hull(corners))  # type: ignore[attr-defined]
+    return _to_mesh(mf.Manifold.batch_hull(corners))
 
 
 def tray(wall: float = 0.03) -> Mesh:
     """An open-top tray 1 x 0.7 x 0.3 with walls and floor of thickness ``wall``."""
     outer = _box(1.0, 0.7, 0.3)
     inner = _box(1.0 - 2 * wall, 0.7 - 2 * wall, 0.3, (0.0, 0.0, wall))
-    return _to_mesh(outer - inner)  # type: ignore[operator]
+    return _to_mesh(outer - inner)
 
 
 def hollow_box(wall: float = 0.04) -> Mesh:
     """A closed box 1 x 0.7 x 0.5 with a cavity: two shells, two components."""
     outer = _box(1.0, 0.7, 0.5)
     inner = _box(1.0 - 2 * wall, 0.7 - 2 * wall, 0.5 - 2 * wall)
-    return _to_mesh(outer - inner)  # type: ignore[operator]
+    return _to_mesh(outer - inner)
 
 
 def sheet_bracket(sheet: float = 0.03, bend_radius: float = 0.05) -> Mesh:
@@ -153,7 +154,7 @@ def sheet_bracket(sheet: float = 0.03, bend_radius: float = 0.05) -> Mesh:
         *arc_in[1:-1],
         (-flange, -ri),
     ]
-    cs = mf.CrossSection([profile])  # type: ignore[attr-defined]
+    cs = mf.CrossSection([profile])
     solid = cs.extrude(width).translate((0, 0, -width / 2)).rotate((90, 0, 0))
     # profile (x, z) in the extrusion's (x, y): after rotating about x by 90 the
     # extrusion axis is -y and the profile's second axis is z
@@ -161,7 +162,7 @@ def sheet_bracket(sheet: float = 0.03, bend_radius: float = 0.05) -> Mesh:
         solid = solid - _cyl(0.05, 0.4, (x, 0.0, -ri - sheet / 2))
     hole = (
         _cyl(0.05, 0.4, (0.0, 0.0, 0.0)).rotate((0, 90, 0)).translate((ri + sheet / 2, 0.0, 0.35))
-    )  # type: ignore[attr-defined]
+    )
     solid = solid - hole
     return _to_mesh(solid)
 
@@ -275,9 +276,7 @@ def refine_to_length(mesh: Mesh, length: float) -> Mesh:
     """
     try:
         mf = _manifold()
-        solid = mf.Manifold(  # type: ignore[attr-defined]
-            mf.Mesh(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32))  # type: ignore[attr-defined]
-        )
+        solid = mf.Manifold(mf.Mesh(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32)))
         if solid.status().name == "NoError" and not solid.is_empty():
             out = _to_mesh(solid.refine_to_length(length))
             if abs(out.area - mesh.area) <= 1e-5 * mesh.area:

@@ -11,6 +11,7 @@ plate's 0.84, with mean eigenvalue errors of 29 % and 24 %.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -27,7 +28,7 @@ N = 20_000
 N_EIG = 10
 
 
-def _part(build, spacings: float, n: int) -> cm.Mesh:  # type: ignore[no-untyped-def]
+def _part(build: Callable[[float], cm.Mesh], spacings: float, n: int) -> cm.Mesh:
     mesh, _ = cm.scaled_to_unit_area(build(cm.wall_for_spacings(build, spacings, n)))
     return mesh
 
