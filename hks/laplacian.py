@@ -335,14 +335,9 @@ def _vertex_areas(
             dist[:, 1:].ravel(),
             sources=redo,
         ).reshape(redo.size, kk)
-        ok &= ~surface_graph.across_wall(
-            pts,
-            frames.normals,
-            frames.planarity,
-            np.repeat(redo, kk),
-            idx.ravel(),
-            np.repeat(surface_graph.gap_threshold(frames.distances)[redo], kk),
-        ).reshape(redo.size, kk)
+        ok &= ~surface_graph.other_sheet(
+            pts, frames, centers=redo, neighbors=idx, distances=dist[:, 1:]
+        )
         a2, b2, c2 = _local_delaunay.star_areas(
             pts, redo, idx, ok, frames.e1[redo], frames.e2[redo], frames.normals[redo]
         )

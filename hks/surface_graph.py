@@ -54,7 +54,14 @@ def gap_threshold(distances: np.ndarray) -> np.ndarray:
     return SHEET_GAP * distances[:, min(3, distances.shape[1] - 1)]
 
 
-def other_sheet(points: np.ndarray, frames: LocalFrames) -> np.ndarray:
+def other_sheet(
+    points: np.ndarray,
+    frames: LocalFrames,
+    *,
+    centers: np.ndarray | None = None,
+    neighbors: np.ndarray | None = None,
+    distances: np.ndarray | None = None,
+) -> np.ndarray:
     """Which neighbours lie on the other face of a thin wall, shape (n, k) of bool.
 
     Along the normal, a neighbourhood that straddles a wall splits into two
@@ -66,10 +73,20 @@ def other_sheet(points: np.ndarray, frames: LocalFrames) -> np.ndarray:
     the faces of a wall are parallel, the faces of a crease are not, so creases
     are never cut.  On a smooth sheet the offsets grow continuously and no gap
     opens.  Plus the single pairs of :func:`across_wall`.
+
+    ``centers``, ``neighbors``, ``distances`` (all three) judge other
+    neighbour lists (rows of those centres) with the same frames.
     """
-    neighbors, distances, normals = frames.neighbors, frames.distances, frames.normals
+    normals = frames.normals
+    if neighbors is None or distances is None or centers is None:
+        centers, neighbors, distances = (
+            np.arange(points.shape[0]),
+            frames.neighbors,
+            frames.distances,
+        )
     n, k = neighbors.shape
-    z = np.einsum("nkj,nj->nk", points[neighbors] - points[:, None, :], normals)
+    cn = normals[centers]
+    z = np.einsum("nkj,nj->nk", points[neighbors] - points[centers][:, None, :], cn)
     zs = np.sort(np.concatenate([z, np.zeros((n, 1))], axis=1), axis=1)
     gaps = np.diff(zs, axis=1)  # gaps[:, i] lies between zs[:, i] and zs[:, i + 1]
     tau = gap_threshold(distances)
@@ -87,7 +104,7 @@ def other_sheet(points: np.ndarray, frames: LocalFrames) -> np.ndarray:
     lo = np.where(
         below.any(axis=1), np.take_along_axis(zs, (last_below + 1)[:, None], 1)[:, 0], -np.inf
     )
-    parallel = np.abs(np.einsum("nkj,nj->nk", normals[neighbors], normals)) > PARALLEL_COS
+    parallel = np.abs(np.einsum("nkj,nj->nk", normals[neighbors], cn)) > PARALLEL_COS
     # judged per layer (most of its normals parallel to p's): one badly fitted
     # normal on the far face must not keep a bridge; but near a rim the layer
     # also holds the rim face, whose points lie between the two faces: only
@@ -104,7 +121,7 @@ def other_sheet(points: np.ndarray, frames: LocalFrames) -> np.ndarray:
         points,
         normals,
         frames.planarity,
-        np.repeat(np.arange(n), k),
+        np.repeat(centers, k),
         neighbors.ravel(),
         np.repeat(tau, k),
     ).reshape(n, k)
