@@ -266,13 +266,14 @@ def wall_thickness(mesh: Mesh, n_samples: int = 20_000, seed: int = 1) -> float:
     return float(np.quantile(finite, 0.02))
 
 
-def refine_to_length(mesh: Mesh, length: float) -> Mesh:
+def refine_to_length(mesh: Mesh, length: float, max_faces: int = 1_500_000) -> Mesh:
     """The same flat-faceted surface with edges of about ``length`` at most.
 
     Watertight meshes go through manifold3d's conforming edge splitting; others
     (soups, non-manifold CAD exports) get midpoint 1-to-4 subdivision until the
     longest edge is below ``length``.  Both keep every vertex on the original
-    triangles, so the geometry is unchanged.
+    triangles, so the geometry is unchanged.  Subdivision stops before
+    ``max_faces`` triangles.
     """
     try:
         mf = _manifold()
@@ -289,8 +290,8 @@ def refine_to_length(mesh: Mesh, length: float) -> Mesh:
         longest = max(
             float(np.linalg.norm(v[:, i] - v[:, (i + 1) % 3], axis=1).max()) for i in range(3)
         )
-        if longest <= length:
-            return out
+        if longest <= length or 4 * out.faces.shape[0] > max_faces:
+            return out  # the bench prints the two levels' difference either way
         out = midpoint_subdivide(out)
 
 
