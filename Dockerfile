@@ -20,6 +20,7 @@ COPY api_schemas ./api_schemas
 COPY jobs ./jobs
 COPY service ./service
 COPY worker ./worker
+COPY synthetic ./synthetic
 RUN pip install .
 
 # non-root; /data is the artifact store (a named volume copies this ownership)
@@ -33,8 +34,8 @@ ENV NUMBA_CACHE_DIR=/app/numba-cache \
     DATA_DIR=/data \
     HOST=0.0.0.0 \
     PORT=8000
-RUN python -c "from hks import shapes; from hks.pipeline import AnalysisParams, analyze_points; analyze_points(shapes.sphere(1500), AnalysisParams(n_eigenpairs=8, n_scales=4))"
+RUN python -c "from synthetic import shapes; from hks.pipeline import AnalysisParams, analyze_points; analyze_points(shapes.sphere(1500), AnalysisParams(n_eigenpairs=8, n_scales=4))"
 VOLUME ["/data"]
 EXPOSE 8000
 
-CMD ["python", "-m", "uvicorn", "--factory", "service.app:app_from_env", "--host", "0.0.0.0", "--port", "8000"]
+CMD ["python", "-m", "service.serve", "--factory", "service.app:app_from_env", "--host", "0.0.0.0", "--port", "8000"]

@@ -41,8 +41,8 @@ import numpy as np
 import scipy.sparse.linalg as sla
 
 import hks
-from hks.shapes import random_rotation
 from synthetic import cad_meshes as cm
+from synthetic.shapes import random_rotation, sphere
 
 SHARED_PARTS = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "parts")
 N_EIG = 30
@@ -145,7 +145,7 @@ def main() -> None:
     if args.parts:
         pre = tuple(p.strip() for p in args.parts.split(","))
         parts = {k: v for k, v in parts.items() if k.startswith(pre)}
-    hks.analyze_points(hks.shapes.sphere(3000, seed=9))  # compile numba kernels first
+    hks.analyze_points(sphere(3000, seed=9))  # compile numba kernels first
     head = (
         f"{'part':<22} {'N':>6} {'wall/eps':>8} {'ref d mean/max':>15} "
         f"{'pipeline mean/max':>18} {'area':>6} {'s':>6} "

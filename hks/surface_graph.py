@@ -36,7 +36,7 @@ import numpy as np
 from numba import njit, prange
 from scipy import sparse
 
-from .neighbors import LocalFrames
+from .neighbors import LocalFrames, neighborhood_pca
 
 GRAPH_NEIGHBORS = 8
 SHEET_GAP = 0.5  # a gap along the normal this wide (x 4th-neighbour distance) splits two faces
@@ -392,13 +392,10 @@ def _connected(
 
 def _refit(points: np.ndarray, frames: LocalFrames, use_nb: np.ndarray) -> LocalFrames:
     """PCA frames of the neighbours in ``use_nb`` (rows with fewer than 5 keep theirs)."""
-    w = use_nb.astype(np.float64)
-    cnt = w.sum(axis=1)
-    nb = points[frames.neighbors] - points[:, None, :]
-    mean = np.einsum("nk,nki->ni", w, nb) / np.maximum(cnt, 1.0)[:, None]
-    centred = nb - mean[:, None, :]
-    cov = np.einsum("nk,nki,nkj->nij", w, centred, centred) / np.maximum(cnt, 1.0)[:, None, None]
-    ev, vecs = np.linalg.eigh(cov)
+    cnt = use_nb.sum(axis=1)
+    ev, vecs = neighborhood_pca(
+        points, frames.neighbors, relative_to=points, weights=use_nb.astype(np.float64)
+    )
     use = (cnt >= 5) & (ev[:, 1] > 0)
     normals = np.where(use[:, None], vecs[:, :, 0], frames.normals)
     e2 = np.where(use[:, None], vecs[:, :, 1], frames.e2)

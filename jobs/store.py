@@ -5,7 +5,7 @@ Layout under ``DATA_DIR``::
     uploads/<random>.part          an upload being received (same filesystem as
                                    clouds/, so adopting it is a rename)
     clouds/<cloud_id>/input.<fmt>  the file as uploaded
-    clouds/<cloud_id>/results/     one .npy per artifact, see ``Artifact``
+    clouds/<cloud_id>/results/     one .npy per artifact, see ``jobs.artifacts.Artifact``
 
 Results are written as a set: every file goes into a fresh staging directory,
 is fsynced, and the directory is renamed to ``results`` in one step, so a
@@ -27,44 +27,12 @@ import os
 import shutil
 import uuid
 from collections.abc import Mapping
-from enum import StrEnum
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
-from .errors import ArtifactMissing
-
-
-class Artifact(StrEnum):
-    """Names of the stored arrays (file stem = value)."""
-
-    POINTS = "points"  # (n, 3) float64, centred (add offset for input coordinates)
-    INPUT_INDEX = "input_index"  # (n,) int64, row of each point in the uploaded file
-    # (n_input,) int64: for every row of the uploaded file, the analysed point that
-    # represents it (itself, or the nearest kept point if it was dropped/thinned)
-    INPUT_MAP = "input_map"
-    EIGENVALUES = "eigenvalues"  # (k,) float64
-    EIGENVECTORS = "eigenvectors"  # (n, k) float64, M-orthonormal
-    MASS = "mass"  # (n,) float64, per-point area
-    TIMES = "times"  # (T,) float64
-    # (n, T) float64 stored in Fortran order: one scale (a column) is contiguous,
-    # which is what every per-scale query and maxima lookup reads
-    SIGNATURE = "signature"
-    NEIGHBORS = "neighbors"  # (n, k_nn) int64, the graph one-ring maxima are taken over
-    # one-ring maxima at every stored scale, ragged: indices of scale j are
-    # ONE_RING_INDEX[ONE_RING_OFFSETS[j]:ONE_RING_OFFSETS[j+1]], by decreasing value
-    ONE_RING_INDEX = "maxima_one_ring_index"
-    ONE_RING_OFFSETS = "maxima_one_ring_offsets"
-    # shape analysis (worker/features.py documents the dtypes): persistent maxima of
-    # the smoothed HKS at the columns PERSISTENT_SCALES, ragged like the one-ring ones
-    PERSISTENT_SCALES = "maxima_persistent_scales"
-    PERSISTENT_OFFSETS = "maxima_persistent_offsets"
-    PERSISTENT = "maxima_persistent"
-    SEGMENT_FIELD = "segment_field"  # (n,) the smoothed column the segmentation cuts
-    SEGMENT_LABELS = "segment_labels"  # (n,) int64, default segmentation
-    SEGMENTS = "segments"  # one structured row per segment
-    FEATURES = "features"  # hks.matching.FeatureSet: uint8 bytes of an .npz of its fields
+from .errors import ArtifactMissing, CloudGone
 
 
 class ArtifactStore(Protocol):
@@ -109,6 +77,7 @@ class DirectoryStore:
     def adopt_upload(self, cloud_id: str, part: Path, fmt: str) -> Path:
         d = self._dir(cloud_id)
         d.mkdir(parents=True, exist_ok=True)
+        _fsync_dir(self.clouds)  # the new directory's entry, before the 202 that names it
         dest = d / f"input.{fmt}"
         os.replace(part, dest)
         _fsync_dir(d)
@@ -123,12 +92,23 @@ class DirectoryStore:
 
     # -- results ------------------------------------------------------------
     def write_results(self, cloud_id: str, arrays: Mapping[str, np.ndarray]) -> None:
+        """Raises ``CloudGone`` (and leaves nothing behind) when the cloud's directory
+        was deleted before or while the set was written: never recreates it."""
         d = self._dir(cloud_id)
-        d.mkdir(parents=True, exist_ok=True)
+        if not d.is_dir():
+            raise CloudGone(cloud_id)
         for stale in d.glob(".results-*"):  # left by an attempt that died while storing
             shutil.rmtree(stale, ignore_errors=True)
         staging = d / f".results-{uuid.uuid4().hex}"
-        staging.mkdir()
+        try:
+            self._write_set(d, staging, arrays)
+        except FileNotFoundError:
+            if d.is_dir():
+                raise
+            raise CloudGone(cloud_id) from None  # deleted (renamed away) while we wrote
+
+    def _write_set(self, d: Path, staging: Path, arrays: Mapping[str, np.ndarray]) -> None:
+        staging.mkdir()  # not parents=True: a deleted cloud's directory stays deleted
         for name, arr in arrays.items():
             with open(staging / f"{name}.npy", "wb") as f:
                 # np.save keeps Fortran order when given an F-contiguous array

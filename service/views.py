@@ -2,17 +2,29 @@
 
 from __future__ import annotations
 
+import math
 from datetime import datetime
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import orjson
+from fastapi import Response
 
 from api_schemas.clouds import BBox, Cloud, CloudSummary, Diagnostics
 from api_schemas.jobs import Job, JobError, JobStatus
 from api_schemas.params import AnalysisParams
 from jobs import ids
-from jobs.errors import CloudNotFound, JobNotFound
+from jobs.errors import ArtifactMissing, CloudNotFound, JobNotFound
 from jobs.records import CloudRecord, JobRecord
+from jobs.store import ArtifactStore
 
-from .errors import ResultNotReady
+from .errors import ResultNotReady, ResultUnavailable
 from .state import AppState
+
+if TYPE_CHECKING:
+    from .library_cache import Snapshot
+
+JSON = "application/json"
 
 
 def _dt(value: str | None) -> datetime | None:
@@ -25,7 +37,8 @@ def job_view(j: JobRecord) -> Job:
         job_id=j.job_id,
         cloud_id=j.cloud_id,
         status=j.status,
-        stage=j.stage,
+        # a queued job (new, or waiting for a retry) is in the "queued" stage
+        stage="queued" if j.status == JobStatus.QUEUED else j.stage,
         progress=j.progress,
         error=err,
         attempts=j.attempts,
@@ -47,7 +60,7 @@ def summary_view(c: CloudRecord, j: JobRecord) -> CloudSummary:
     )
 
 
-def cloud_view(c: CloudRecord, j: JobRecord) -> Cloud:
+def cloud_view(c: CloudRecord, j: JobRecord, labels: list[str] | None = None) -> Cloud:
     s = c.summary or {}
     bbox = BBox(min=s["bbox"]["min"], max=s["bbox"]["max"]) if "bbox" in s else None
     diag = Diagnostics.model_validate(s["diagnostics"]) if "diagnostics" in s else None
@@ -68,6 +81,7 @@ def cloud_view(c: CloudRecord, j: JobRecord) -> Cloud:
         eigenvalues=s.get("eigenvalues"),
         times=s.get("times"),
         diagnostics=diag,
+        labels=labels or [],
         extra=s.get("extra", {}),
     )
 
@@ -95,3 +109,46 @@ def ready_cloud(state: AppState, cloud_id: str) -> CloudRecord:
     if job.status != JobStatus.SUCCEEDED or rec.summary is None:
         raise ResultNotReady(cloud_id, job.job_id, job.status.value)
     return rec
+
+
+def json_response(body: Any) -> Response:
+    """orjson straight to bytes: label arrays of 1e5 points would be slow through pydantic."""
+    return Response(orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY), media_type=JSON)
+
+
+def finite_or_none(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+def cloud_offset(rec: CloudRecord) -> np.ndarray:
+    """What to add to the analysed (centred) points for the client's coordinates."""
+    return np.asarray((rec.summary or {}).get("offset", [0.0, 0.0, 0.0]), dtype=np.float64)
+
+
+def open_artifact(store: ArtifactStore, cloud_id: str, name: str, what: str) -> np.ndarray:
+    """A stored array of the shape analysis, or 409 saying why the cloud has none."""
+    try:
+        return store.open_array(cloud_id, name)
+    except ArtifactMissing:
+        raise no_artifact(cloud_id, what) from None
+
+
+def no_artifact(cloud_id: str, what: str) -> ResultUnavailable:
+    return ResultUnavailable(
+        f"Cloud {cloud_id!r} has no {what}: see extra.analysis.feature_warnings of "
+        "the cloud (too large for it), or it was analysed before this server computed it."
+    )
+
+
+def library_row(state: AppState, snap: Snapshot, cloud_id: str) -> int:
+    """The cloud's row in the library; 404 / 409 (not ready) / 409 (no descriptor)."""
+    from hks.descriptors import DescriptorParams
+
+    i = snap.index.get(cloud_id)
+    if i is not None:
+        return i
+    ready_cloud(state, cloud_id)
+    raise ResultUnavailable(
+        f"Cloud {cloud_id!r} has no global descriptor: it needs at least "
+        f"{DescriptorParams().n_eigenvalues + 1} eigenpairs (re-upload with more)."
+    )

@@ -21,8 +21,8 @@ pytest.importorskip("robust_laplacian")
 
 import hks
 from hks.laplacian import MIN_WALL_SPACINGS
-from hks.shapes import random_rotation
 from synthetic import cad_meshes as cm
+from synthetic.shapes import random_rotation
 
 N = 20_000
 N_EIG = 10
