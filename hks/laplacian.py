@@ -318,6 +318,7 @@ def _vertex_areas(
     star, and its triangles are measured in 3-D.
     """
     n, k = frames.neighbors.shape
+    k0 = k
     centers = np.arange(n)
     areas, boundary, certain = _local_delaunay.star_areas(
         pts, centers, frames.neighbors, valid, frames.e1, frames.e2, frames.normals
@@ -345,6 +346,20 @@ def _vertex_areas(
         areas[redo], boundary[redo] = a2, b2
         certain[redo] = c2
         k = kk
+    # a point whose own-sheet neighbours do not surround it at all (isolated by
+    # the sheet tests: noise, a spike) keeps the star of all its neighbours
+    empty = np.flatnonzero(~(areas > 0))
+    if empty.size:
+        a3, b3, _ = _local_delaunay.star_areas(
+            pts,
+            empty,
+            np.ascontiguousarray(frames.neighbors[empty]),
+            np.ones((empty.size, k0), dtype=np.bool_),
+            frames.e1[empty],
+            frames.e2[empty],
+            frames.normals[empty],
+        )
+        areas[empty], boundary[empty] = a3, b3
     return areas, boundary
 
 
