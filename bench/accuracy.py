@@ -42,7 +42,8 @@ import scipy.sparse.linalg as sla
 
 import hks
 from synthetic import cad_meshes as cm
-from synthetic.shapes import random_rotation, sphere
+from synthetic.scans import random_rotation
+from synthetic.shapes import sphere
 
 SHARED_PARTS = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "parts")
 N_EIG = 30

@@ -22,7 +22,7 @@ pytest.importorskip("robust_laplacian")
 import hks
 from hks.laplacian import MIN_WALL_SPACINGS
 from synthetic import cad_meshes as cm
-from synthetic.shapes import random_rotation
+from synthetic.scans import random_rotation
 
 N = 20_000
 N_EIG = 10
