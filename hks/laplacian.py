@@ -30,6 +30,7 @@ Methods
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -88,6 +89,12 @@ class LaplacianOperator:
         no wall is thinner than the neighbourhood).
     thin_wall_fraction : float
         Fraction of points that see the opposite face of a wall.
+    points : ndarray of shape (n, 3), optional
+        The points the operator was built on: :func:`hks.laplacian_spectrum`
+        builds its reduced basis on them (the fast path for large clouds).
+
+    An operator unpacks as ``L, M = op`` (the older tuple form of
+    :func:`point_cloud_laplacian`).
     """
 
     L: sparse.csr_matrix
@@ -101,10 +108,14 @@ class LaplacianOperator:
     warnings: list[str] = field(default_factory=list)
     wall_thickness: float = math.inf
     thin_wall_fraction: float = 0.0
+    points: np.ndarray | None = None
 
     @property
     def total_area(self) -> float:
         return float(self.areas.sum())
+
+    def __iter__(self) -> Iterator[sparse.spmatrix]:
+        return iter((self.L, self.M))
 
 
 def resolve_time(spacing: float, *, t: float | None, t_factor: float, t_rule: TimeRule) -> float:
@@ -259,6 +270,7 @@ def estimate_operator(
         warnings=warnings,
         wall_thickness=wall,
         thin_wall_fraction=wall_frac,
+        points=pts,
     )
 
 
@@ -276,10 +288,15 @@ def thin_wall_warning(wall: float, fraction: float, spacing: float, n_points: in
 
 def point_cloud_laplacian(
     points: np.ndarray, *, method: Method = "spcl", **kwargs: object
-) -> tuple[sparse.csr_matrix, sparse.dia_matrix]:
-    """``(L, M)`` of ``points``; see :func:`estimate_operator` for the parameters."""
-    op = estimate_operator(points, method=method, **kwargs)  # type: ignore[arg-type]
-    return op.L, op.M
+) -> LaplacianOperator:
+    """The Laplacian of ``points``; see :func:`estimate_operator` for the parameters.
+
+    Pass the result to :func:`hks.laplacian_spectrum` whole: it carries the
+    points and areas that the fast (reduced-basis) eigensolve needs.  It still
+    unpacks as ``L, M = point_cloud_laplacian(points)``, but ``(L, M)`` alone
+    can only be solved exactly, which is slower for large clouds.
+    """
+    return estimate_operator(points, method=method, **kwargs)  # type: ignore[arg-type]
 
 
 def _moment_scale(rows: np.ndarray, d2: sparse.csr_matrix, kernel_mass: np.ndarray) -> np.ndarray:
@@ -393,6 +410,7 @@ def _robust(
         method="robust",
         n_boundary=n_boundary,
         mean_degree=float(L.nnz / pts.shape[0] - 1),
+        points=pts,
     )
 
 

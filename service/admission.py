@@ -26,6 +26,13 @@
   been canceled) instead of queueing the work again.
 * **Slow bodies**: a request body that stalls for ``BODY_IDLE_TIMEOUT_S`` or
   takes longer than ``UPLOAD_TIMEOUT_S`` in all is cut off with 408.
+* **Storage quotas** (per tenant, ``TENANT_MAX_CLOUDS`` / ``TENANT_MAX_BYTES``,
+  0 for none): a tenant at its quota gets 507 before the body is read (its
+  declared length counts), and again once the file's real size is known.
+* **Redis headroom**: above ``REDIS_ADMIT_FRACTION`` of Redis' ``maxmemory``,
+  uploads get 503 + ``Retry-After`` before anything is written, so that the
+  jobs already accepted keep the memory their remaining transitions need
+  (noeviction: a full Redis refuses writes).
 """
 
 from __future__ import annotations
@@ -45,9 +52,18 @@ from redis import Redis
 from rq.registry import StartedJobRegistry
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from hks.io.mesh import looks_like_ascii_stl
 from jobs import keys
+from jobs.retention import Policies, TenantPolicy
 
-from .errors import InvalidInput, RequestTimedOut, TooManyJobs, TooManyUploads
+from .errors import (
+    InvalidInput,
+    QuotaExceeded,
+    RequestTimedOut,
+    StoreFull,
+    TooManyJobs,
+    TooManyUploads,
+)
 
 log = logging.getLogger(__name__)
 
@@ -130,6 +146,8 @@ class Admission:
         retry_after_s: int,
         dedup: bool,
         dedup_ttl_s: int,
+        policies: Policies | None = None,
+        redis_admit_fraction: float = 0.9,
         max_uploads: int = 0,
         max_uploads_per_client: int = 0,
         reservation_ttl_s: float = 960.0,
@@ -147,6 +165,9 @@ class Admission:
         self._reserve = redis.register_script(_RESERVE)
         self._queue_key = f"rq:queue:{queue_name}"
         self._started = StartedJobRegistry(queue_name, connection=redis)
+        self.policies = policies or Policies(TenantPolicy())
+        self.redis_admit_fraction = redis_admit_fraction
+        self._memory: tuple[float, bool] = (0.0, False)  # (checked at, full)
 
     def active(self) -> int:
         return int(self.redis.llen(self._queue_key)) + int(self._started.count)
@@ -164,6 +185,32 @@ class Admission:
             n = self.active()
             if n >= self.max_active:
                 raise TooManyJobs("global", n, self.max_active, self.retry_after_s)
+
+    def check_quota(self, tenant: str, adding_bytes: int) -> None:
+        """Raise QuotaExceeded when one more cloud of ``adding_bytes`` would not fit."""
+        pol = self.policies.of(tenant)
+        if not (pol.max_clouds or pol.max_bytes):
+            return
+        h = self.redis.hmget(keys.tenant_usage(tenant), ["clouds", "bytes"])
+        clouds, nbytes = (int(x or 0) for x in h)
+        if pol.max_clouds and clouds + 1 > pol.max_clouds:
+            raise QuotaExceeded(tenant, "clouds", clouds, pol.max_clouds, 1)
+        if pol.max_bytes and nbytes + adding_bytes > pol.max_bytes:
+            raise QuotaExceeded(tenant, "bytes", nbytes, pol.max_bytes, adding_bytes)
+
+    def check_redis_memory(self) -> None:
+        """503 (store full) above the admit fraction of maxmemory; read once a second."""
+        if self.redis_admit_fraction >= 1.0:
+            return
+        at, full = self._memory
+        now = time.monotonic()
+        if now - at > 1.0:
+            info = self.redis.info("memory")
+            limit = int(info.get("maxmemory") or 0)
+            full = bool(limit) and int(info["used_memory"]) > self.redis_admit_fraction * limit
+            self._memory = (now, full)
+        if full:
+            raise StoreFull()
 
     # -- reservations: uploads in flight, counted atomically -------------------
     def reserve(self, client: str) -> str:
@@ -258,12 +305,22 @@ class Admission:
 # -- declared point counts, from the sniffed head ----------------------------
 _PLY_VERTEX = re.compile(rb"^element\s+vertex\s+([0-9]+)\s*$", re.M)
 _PCD_POINTS = re.compile(rb"^POINTS\s+([0-9]+)\s*$", re.M)
+_OFF_COUNTS = re.compile(rb"\A\s*\S*OFF\s+(?:#[^\n]*\n\s*)*([0-9]+)\s+[0-9]+")
 
 Sniffer = Callable[[bytes, "str | None"], str]
 
 
 def declared_points(head: bytes, fmt: str) -> int | None:
-    """The point count a PLY/PCD header declares within ``head`` (None if not seen)."""
+    """The point count a PLY/PCD/OFF header declares within ``head`` (None if not seen).
+
+    For a binary STL, its triangle count (the core bounds triangles by the point limit).
+    """
+    if fmt == "stl":
+        binary = len(head) >= 84 and not looks_like_ascii_stl(head)
+        return int.from_bytes(head[80:84], "little") if binary else None
+    if fmt == "off":
+        m = _OFF_COUNTS.search(head)
+        return int(m.group(1)) if m else None
     if fmt == "ply":
         end = head.find(b"end_header")
         m = _PLY_VERTEX.search(head if end < 0 else head[:end])
@@ -286,7 +343,8 @@ def capped_sniffer(sniff: Sniffer, max_points: int) -> Sniffer:
         n = declared_points(head, fmt)
         if n is not None and n > max_points:
             raise InvalidInput(
-                f"The file declares {n} points; this server accepts at most {max_points}.",
+                f"The file declares {n} {'triangles' if fmt == 'stl' else 'points'}; "
+                f"this server accepts at most {max_points}.",
                 declared_points=n,
                 max_points=max_points,
             )

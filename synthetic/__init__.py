@@ -9,10 +9,11 @@
 ``cad_meshes``  CAD-like parts as exact triangle meshes (CSG by manifold3d, a dev
             dependency imported on first use), binary STL, area-uniform sampling,
             refinement and the mesh FEM reference of ``bench/accuracy.py``
+``meshes``  polycube meshes (the asymmetric bracket), samples of a mesh, a bump
 
 It imports the core (``hks``) for its errors only; the core never imports it.
 """
 
-from . import cad_meshes, csg, parts, scans, shapes
+from . import cad_meshes, csg, meshes, parts, scans, shapes
 
-__all__ = ["cad_meshes", "csg", "parts", "scans", "shapes"]
+__all__ = ["cad_meshes", "csg", "meshes", "parts", "scans", "shapes"]

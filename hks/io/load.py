@@ -1,4 +1,4 @@
-"""Reading a file: dispatch on the (sniffed) format, then cleaning."""
+"""Reading a file: dispatch on the (sniffed) format, then cleaning (or a mesh)."""
 
 from __future__ import annotations
 
@@ -10,9 +10,11 @@ import numpy as np
 
 from ..cleaning import PointCloud, clean_points
 from ..errors import InvalidCloudError, UnsupportedFormatError
+from ..mesh import TriangleMesh
+from .mesh import MESH_FORMATS, read_obj, read_off, read_stl
 from .npy import _read_npy
 from .pcd import _read_pcd
-from .ply import _read_ply
+from .ply import _read_ply, _read_ply_faces
 from .scanners import _read_e57, _read_las
 from .sniff import SUPPORTED_FORMATS, sniff_format
 from .source import _HEAD_BYTES, LoadedPoints, _Source
@@ -87,8 +89,41 @@ def read_point_cloud(
     """
     loaded = load_file(path, format=format, max_points=max_points)
     cloud = clean_points(loaded.points, max_points=max_points, **clean_kwargs)
-    return dataclasses.replace(
-        cloud, format=loaded.format, warnings=(*loaded.warnings, *cloud.warnings)
+    warn = list(loaded.warnings)
+    if loaded.faces is not None:
+        warn.append(
+            f"the file is a mesh of {loaded.faces.shape[0]} triangles: these are its vertices; "
+            "hks.read_mesh reads the triangles and hks.analyze_file analyses them"
+        )
+    return dataclasses.replace(cloud, format=loaded.format, warnings=(*warn, *cloud.warnings))
+
+
+def read_mesh(
+    path: str | os.PathLike[str] | BinaryIO,
+    *,
+    format: str | None = None,
+    max_points: int | None = None,
+) -> TriangleMesh:
+    """Read a mesh file (STL, OBJ, OFF, or a PLY with faces) as it is (not welded).
+
+    See :mod:`hks.io.mesh` for the formats and :func:`hks.mesh.clean_mesh` for
+    welding; :func:`hks.pipeline.analyze_mesh` analyses it.
+
+    Raises
+    ------
+    InvalidCloudError
+        The file has no faces (a point cloud), or is not a valid mesh file.
+    """
+    loaded = load_file(path, format=format, max_points=max_points)
+    if loaded.faces is None:
+        raise InvalidCloudError(
+            f"the {loaded.format.upper()} file has no faces: it is a point cloud, not a mesh"
+        )
+    return TriangleMesh(
+        vertices=loaded.points,
+        faces=loaded.faces,
+        format=loaded.format,
+        warnings=tuple(loaded.warnings),
     )
 
 
@@ -110,8 +145,13 @@ def _load(
                     format=format,
                 )
         warn: list[str] = []
+        faces = None
         if fmt == "ply":
             pts = _read_ply(src, max_points)
+            faces = _read_ply_faces(src, pts.shape[0], max_points)
+        elif fmt in MESH_FORMATS:
+            reader = {"stl": read_stl, "obj": read_obj, "off": read_off}[fmt]
+            pts, faces = reader(src, max_points)
         elif fmt == "pcd":
             pts = _read_pcd(src, max_points, warn)
         elif fmt == "npy":
@@ -124,10 +164,12 @@ def _load(
             pts = _read_text(src, fmt, max_points, warn)
     finally:
         src.close()
-    if max_points is not None and pts.shape[0] > max_points:
+    # an STL's rows are triangle corners, about six per vertex: its limit is on
+    # the triangles (hks.io.mesh) and on the welded vertices (hks.mesh.clean_mesh)
+    if max_points is not None and pts.shape[0] > max_points and fmt != "stl":
         raise InvalidCloudError(
             f"the file has {pts.shape[0]} points; the limit is {max_points}",
             n_points=int(pts.shape[0]),
             max_points=max_points,
         )
-    return LoadedPoints(np.ascontiguousarray(pts, dtype=np.float64), fmt, warn)
+    return LoadedPoints(np.ascontiguousarray(pts, dtype=np.float64), fmt, warn, faces)

@@ -15,6 +15,7 @@ from api_schemas.analysis import (
 from jobs.artifacts import Artifact
 
 from ..errors import responses
+from ..heavy import heavy
 from ..state import State
 from ..views import (
     cloud_offset,
@@ -26,7 +27,14 @@ from .results import resolve_scale
 router = APIRouter(prefix="/v1/clouds", tags=["analysis"])
 
 
-@router.get("/{cloud_id}/highlights", response_model=Highlights, responses=responses(404, 409, 422))
+#: most points a highlights answer lists (``?limit=``; ``count`` is the full number)
+MAX_HIGHLIGHTS = 100_000
+
+
+@router.get(
+    "/{cloud_id}/highlights", response_model=Highlights, responses=responses(404, 409, 422, 503)
+)
+@heavy("highlights")
 def get_highlights(
     cloud_id: str,
     state: State,
@@ -36,6 +44,10 @@ def get_highlights(
     interpolate: Annotated[
         bool, Query(description="Interpolate between the two stored scales around t (log t).")
     ] = False,
+    limit: Annotated[
+        int,
+        Query(ge=1, le=MAX_HIGHLIGHTS, description="Most points listed (the highest values)."),
+    ] = 10_000,
 ) -> Response:
     """Points whose HKS at ``t`` is above its ``quantile`` over the cloud (Figure 1)."""
     rec = ready_cloud(state, cloud_id)
@@ -53,6 +65,9 @@ def get_highlights(
         used, values, t_used, interp = [col], np.asarray(sig[:, col]), float(times[col]), False
     thr = float(np.quantile(values, quantile))
     idx = np.flatnonzero(values > thr)
+    count = int(idx.size)
+    if count > limit:  # the best ``limit`` first, then the same order as for all
+        idx = idx[np.argpartition(-values[idx], limit - 1)[:limit]]
     idx = idx[np.lexsort((idx, -values[idx]))]
     xyz = np.asarray(state.store.open_array(cloud_id, Artifact.POINTS)[idx]) + cloud_offset(rec)
     inputs = np.asarray(state.store.open_array(cloud_id, Artifact.INPUT_INDEX)[idx])
@@ -62,7 +77,7 @@ def get_highlights(
         interpolated=interp,
         quantile=quantile,
         threshold=thr,
-        count=int(idx.size),
+        count=count,
         points=[],
     ).model_dump()
     vals = values[idx]
