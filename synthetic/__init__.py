@@ -6,6 +6,9 @@
             exact normals, areas, feature distances and reference meshes
 ``csg``     eight families of engineering parts as CSG solids, sampled by area
 ``scans``   scan simulation: plane cuts, limited views, noise, random poses
+``cad_meshes``  CAD-like parts as exact triangle meshes (CSG by manifold3d, a dev
+            dependency imported on first use), binary STL, area-uniform sampling,
+            refinement and the mesh FEM reference of ``bench/accuracy.py``
 ``meshes``  polycube meshes (the asymmetric bracket), samples of a mesh, a bump
 ``scanner`` what a scanner sees: single views (hidden point removal, incidence),
             a table under the part, islands, flying pixels, speckle
@@ -13,6 +16,6 @@
 It imports the core (``hks``) for its errors only; the core never imports it.
 """
 
-from . import csg, meshes, parts, scanner, scans, shapes
+from . import cad_meshes, csg, meshes, parts, scanner, scans, shapes
 
-__all__ = ["csg", "meshes", "parts", "scanner", "scans", "shapes"]
+__all__ = ["cad_meshes", "csg", "meshes", "parts", "scanner", "scans", "shapes"]
