@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..errors import InvalidCloudError
+from .ply import _PLY_TYPES
 
 if TYPE_CHECKING:
     from .source import _Source
@@ -372,20 +373,8 @@ def read_off(src: _Source, max_points: int | None) -> tuple[np.ndarray, np.ndarr
 
 # --------------------------------------------------------------------------- PLY faces
 
-_PLY_INT = {
-    "char": "i1",
-    "int8": "i1",
-    "uchar": "u1",
-    "uint8": "u1",
-    "short": "i2",
-    "int16": "i2",
-    "ushort": "u2",
-    "uint16": "u2",
-    "int": "i4",
-    "int32": "i4",
-    "uint": "u4",
-    "uint32": "u4",
-}
+#: the integer types of a PLY list property (its count and its indices)
+_PLY_INT = {name: code for name, code in _PLY_TYPES.items() if code[0] in "iu"}
 
 
 def read_ply_faces(
