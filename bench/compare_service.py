@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import os
 import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -38,14 +37,12 @@ sys.path.insert(0, str(REPO))
 import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bench._system import wait_ready  # noqa: E402
+from bench._system import running_system  # noqa: E402
 from hks.inspection import PointSurface, refine_pose, summarize  # noqa: E402
 from hks.io import write_ply  # noqa: E402
 from hks.registration import register  # noqa: E402
-from jobs import redis_server  # noqa: E402
 from jobs.artifacts import Artifact, decode_feature_set  # noqa: E402
 from jobs.store import DirectoryStore  # noqa: E402
-from service.run import api_command  # noqa: E402
 from synthetic import parts, scans  # noqa: E402
 
 
@@ -94,69 +91,38 @@ def main() -> int:
     args = ap.parse_args()
     params = f'{{"n_eigenpairs": {args.eigenpairs}, "n_scales": 24}}'
     tmp = Path(tempfile.mkdtemp(prefix="hks-bench-"))
-    redis_proc, url = redis_server.start(tmp / "redis")
-    port = redis_server.free_port()
-    env = {**os.environ, "REDIS_URL": url, "DATA_DIR": str(tmp / "data"), "WORKERS": "1"}
-    procs = [
-        subprocess.Popen(
-            [sys.executable, "-m", "worker.main", "--workers", "1"],
-            cwd=REPO,
-            env=env,
-            stdout=open(tmp / "worker.log", "wb"),  # noqa: SIM115
-            stderr=subprocess.STDOUT,
-        ),
-        subprocess.Popen(
-            api_command("127.0.0.1", port),
-            cwd=REPO,
-            env=env,
-            stdout=open(tmp / "http.log", "wb"),  # noqa: SIM115
-            stderr=subprocess.STDOUT,
-        ),
-    ]
-    base = f"http://127.0.0.1:{port}"
     store = DirectoryStore(tmp / "data")
     rows = []
-    try:
-        wait_ready(base, procs[1])
-        with httpx.Client(base_url=base, timeout=900) as client:
-            for n in [int(s) for s in args.sizes.split(",")]:
-                ref = parts.union_of_cubes(n, fillet_radius=0.15, seed=1).points
-                diag = float(np.linalg.norm(np.ptp(ref, axis=0)))
-                sigma = 0.002 * diag
-                scan = parts.union_of_cubes(n, fillet_radius=0.15, seed=2, noise=sigma).points
-                scan = scan @ scans.random_rotation(5).T + [30.0, -7.0, 2.0]
-                write_ply(tmp / "ref.ply", ref)
-                write_ply(tmp / "scan.ply", scan)
-                rid = _upload(client, tmp / "ref.ply", params)
-                sid = _upload(client, tmp / "scan.ply", params)
-                spacing = float(client.get(f"/v1/clouds/{rid}").json()["spacing"])
-                core_s = _core(store, sid, rid, spacing, 0.005 * diag)
-                t0 = time.perf_counter()
-                r = client.get(f"/v1/clouds/{sid}/compare/{rid}")
-                first_s = time.perf_counter() - t0
-                r.raise_for_status()
-                rms = r.json()["rms"] / sigma
-                cached = []
-                for k in range(20):
-                    t1 = time.perf_counter()
-                    client.get(
-                        f"/v1/clouds/{sid}/compare/{rid}",
-                        params={"tolerance": (0.002 + 0.0005 * k) * diag},
-                    ).raise_for_status()
-                    cached.append((time.perf_counter() - t1) * 1e3)
+    with running_system(tmp) as base, httpx.Client(base_url=base, timeout=900) as client:
+        for n in [int(s) for s in args.sizes.split(",")]:
+            ref = parts.union_of_cubes(n, fillet_radius=0.15, seed=1).points
+            diag = float(np.linalg.norm(np.ptp(ref, axis=0)))
+            sigma = 0.002 * diag
+            scan = parts.union_of_cubes(n, fillet_radius=0.15, seed=2, noise=sigma).points
+            scan = scan @ scans.random_rotation(5).T + [30.0, -7.0, 2.0]
+            write_ply(tmp / "ref.ply", ref)
+            write_ply(tmp / "scan.ply", scan)
+            rid = _upload(client, tmp / "ref.ply", params)
+            sid = _upload(client, tmp / "scan.ply", params)
+            spacing = float(client.get(f"/v1/clouds/{rid}").json()["spacing"])
+            core_s = _core(store, sid, rid, spacing, 0.005 * diag)
+            t0 = time.perf_counter()
+            r = client.get(f"/v1/clouds/{sid}/compare/{rid}")
+            first_s = time.perf_counter() - t0
+            r.raise_for_status()
+            rms = r.json()["rms"] / sigma
+            cached = []
+            for k in range(20):
                 t1 = time.perf_counter()
                 client.get(
-                    f"/v1/clouds/{sid}/render.png", params={"compare": rid}
+                    f"/v1/clouds/{sid}/compare/{rid}",
+                    params={"tolerance": (0.002 + 0.0005 * k) * diag},
                 ).raise_for_status()
-                render_ms = (time.perf_counter() - t1) * 1e3
-                rows.append((n, core_s, first_s, float(np.median(cached)), render_ms, rms))
-    finally:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            p.wait(60)
-        redis_proc.terminate()
-        redis_proc.wait(10)
+                cached.append((time.perf_counter() - t1) * 1e3)
+            t1 = time.perf_counter()
+            client.get(f"/v1/clouds/{sid}/render.png", params={"compare": rid}).raise_for_status()
+            render_ms = (time.perf_counter() - t1) * 1e3
+            rows.append((n, core_s, first_s, float(np.median(cached)), render_ms, rms))
     print(f"compare bench: {os.cpu_count()} cores, {args.eigenpairs} eigenpairs")
     print(
         "| points (scan = reference) | core s | first compare s | first / core | "

@@ -21,7 +21,6 @@ import argparse
 import json
 import os
 import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -39,11 +38,9 @@ set_thread_env(THREADS)
 import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bench._system import wait_ready  # noqa: E402
+from bench._system import running_system  # noqa: E402
 from hks.io import write_ply  # noqa: E402
 from hks.pipeline import analyze_file  # noqa: E402
-from jobs import redis_server  # noqa: E402
-from service.run import api_command  # noqa: E402
 from synthetic import shapes  # noqa: E402
 
 
@@ -61,75 +58,46 @@ def main() -> int:
     sizes = [int(s) for s in args.sizes.split(",")]
 
     tmp = Path(tempfile.mkdtemp(prefix="hks-bench-"))
-    redis_proc, url = redis_server.start(tmp / "redis")
-    port = redis_server.free_port()
-    env = {**os.environ, "REDIS_URL": url, "DATA_DIR": str(tmp / "data"), "WORKERS": "1"}
-    procs = [
-        subprocess.Popen(
-            [sys.executable, "-m", "worker.main", "--workers", "1"],
-            cwd=REPO,
-            env=env,
-            stdout=open(tmp / "worker.log", "wb"),  # noqa: SIM115
-            stderr=subprocess.STDOUT,
-        ),
-        subprocess.Popen(
-            api_command("127.0.0.1", port),
-            cwd=REPO,
-            env=env,
-            stdout=open(tmp / "http.log", "wb"),  # noqa: SIM115
-            stderr=subprocess.STDOUT,
-        ),
-    ]
-    base = f"http://127.0.0.1:{port}"
     rows = []
-    try:
-        wait_ready(base, procs[1])
-        with httpx.Client(base_url=base, timeout=600) as client:
-            for n in sizes:
-                path = tmp / f"sphere-{n}.ply"
-                write_ply(path, shapes.sphere(n, seed=0))
-                t0 = time.perf_counter()
-                analyze_file(str(path))
-                pipeline_s = time.perf_counter() - t0
+    with running_system(tmp) as base, httpx.Client(base_url=base, timeout=600) as client:
+        for n in sizes:
+            path = tmp / f"sphere-{n}.ply"
+            write_ply(path, shapes.sphere(n, seed=0))
+            t0 = time.perf_counter()
+            analyze_file(str(path))
+            pipeline_s = time.perf_counter() - t0
 
-                t0 = time.perf_counter()
-                with open(path, "rb") as f:
-                    r = client.post("/v1/clouds", files={"file": (path.name, f)})
-                r.raise_for_status()
-                job_url, cloud_id = r.headers["location"], r.json()["cloud_id"]
-                while (job := client.get(job_url).json())["status"] not in (
-                    "succeeded",
-                    "failed",
-                    "canceled",
-                ):
-                    time.sleep(0.02)
-                service_s = time.perf_counter() - t0
-                if job["status"] != "succeeded":
-                    raise RuntimeError(f"job {job}: see {tmp / 'worker.log'}")
+            t0 = time.perf_counter()
+            with open(path, "rb") as f:
+                r = client.post("/v1/clouds", files={"file": (path.name, f)})
+            r.raise_for_status()
+            job_url, cloud_id = r.headers["location"], r.json()["cloud_id"]
+            while (job := client.get(job_url).json())["status"] not in (
+                "succeeded",
+                "failed",
+                "canceled",
+            ):
+                time.sleep(0.02)
+            service_s = time.perf_counter() - t0
+            if job["status"] != "succeeded":
+                raise RuntimeError(f"job {job}: see {tmp / 'worker.log'}")
 
-                wt = client.get(f"/v1/clouds/{cloud_id}").json()["extra"]["worker_timings"]
-                lat: dict[str, list[float]] = {"maxima": [], "signature?scales=0": []}
-                for what in lat:
-                    for _ in range(args.requests):
-                        t1 = time.perf_counter()
-                        client.get(f"/v1/clouds/{cloud_id}/{what}").raise_for_status()
-                        lat[what].append((time.perf_counter() - t1) * 1e3)
-                rows.append(
-                    {
-                        "n": n,
-                        "pipeline_s": pipeline_s,
-                        "service_s": service_s,
-                        "in_job": wt,
-                        **{k: _percentiles(v) for k, v in lat.items()},
-                    }
-                )
-    finally:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            p.wait(60)
-        redis_proc.terminate()
-        redis_proc.wait(10)
+            wt = client.get(f"/v1/clouds/{cloud_id}").json()["extra"]["worker_timings"]
+            lat: dict[str, list[float]] = {"maxima": [], "signature?scales=0": []}
+            for what in lat:
+                for _ in range(args.requests):
+                    t1 = time.perf_counter()
+                    client.get(f"/v1/clouds/{cloud_id}/{what}").raise_for_status()
+                    lat[what].append((time.perf_counter() - t1) * 1e3)
+            rows.append(
+                {
+                    "n": n,
+                    "pipeline_s": pipeline_s,
+                    "service_s": service_s,
+                    "in_job": wt,
+                    **{k: _percentiles(v) for k, v in lat.items()},
+                }
+            )
 
     print(
         f"hks-service bench: {os.cpu_count()} cores, 1 worker x {THREADS} threads, default "
