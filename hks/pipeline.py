@@ -128,6 +128,8 @@ class AnalysisResult:
         For every input point, the analysed point that represents it (itself, or
         the nearest kept point when it was dropped as a duplicate or thinned by
         ``voxel_size``): ``signature[input_map]`` is a signature per input point.
+    faces : ndarray of shape (f, 3), optional
+        For a mesh input, its (refined) triangles over ``cloud.points``.
     """
 
     cloud: PointCloud
@@ -140,6 +142,8 @@ class AnalysisResult:
     diagnostics: dict[str, Any] = field(default_factory=dict)
     operator: LaplacianOperator | None = None
     input_map: np.ndarray | None = None
+    #: a mesh input's triangles over ``cloud.points`` (its refined vertices), else None
+    faces: np.ndarray | None = None
 
 
 def use_reduced_basis(n_points: int, params: AnalysisParams) -> bool:
@@ -255,7 +259,6 @@ def analyze_mesh(
         )
     t0 = time.perf_counter()
     progress("laplacian", _STAGE_START["laplacian"])
-    op = mesh_operator(refined)
     cloud = PointCloud(
         points=refined.vertices,
         input_index=np.asarray(refined.input_index, dtype=np.int64),
@@ -266,7 +269,10 @@ def analyze_mesh(
         format=mesh.format,
         warnings=tuple(warnings),
     )
-    result = _analyze(cloud, op, p, progress, {"laplacian": time.perf_counter() - t0}, "mesh")
+    with deterministic_blas():  # as for points: the same bits on any machine
+        op = mesh_operator(refined)
+        result = _analyze(cloud, op, p, progress, {"laplacian": time.perf_counter() - t0}, "mesh")
+    result.faces = np.asarray(refined.faces, dtype=np.int64)
     result.diagnostics["mesh"] = {
         **{k: v for k, v in refined.stats.items()},
         "n_faces": refined.n_faces,

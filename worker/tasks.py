@@ -236,6 +236,8 @@ def _arrays(r: AnalysisResult, *, keep_eigenvectors: bool) -> dict[str, np.ndarr
     }
     if keep_eigenvectors:
         arrays[Artifact.EIGENVECTORS] = np.asarray(r.eigenvectors, dtype=np.float64)
+    if r.faces is not None:  # a mesh upload: compare's exact reference surface
+        arrays[Artifact.MESH_FACES] = np.asarray(r.faces, dtype=np.int64)
     return arrays
 
 

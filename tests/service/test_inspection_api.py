@@ -3,9 +3,8 @@
 
 References are dense noiseless samples uploaded as point clouds (the surface is
 then the fitted local surface of their points), and a mesh reference: the
-bracket's vertices uploaded with its triangles stored as ``Artifact.MESH_FACES``
-(what the worker stores for a mesh upload; until mesh uploads are on main the
-test writes that one array itself, into the real store).  Scans are sparser,
+bracket uploaded as a binary STL, whose triangles the worker stores as
+``Artifact.MESH_FACES``.  Scans are sparser,
 noisy (0.2 % of the diagonal, as a scanner), in a random pose and far from the
 origin.
 """
@@ -19,6 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from mesh_parts import binary_stl_bytes
 from service_testkit import Env, assert_problem, ply_bytes, upload, wait_job
 
 from jobs.artifacts import Artifact
@@ -65,7 +65,11 @@ def pair(client: TestClient, env: Env) -> dict[str, Any]:
     }
     started = {}
     for name, p in clouds.items():
-        r = upload(client, ply_bytes(p), params=PARAMS, name=name)
+        if name == "bracket_mesh":  # the CAD model itself, as a mesh upload (STL)
+            body, filename = binary_stl_bytes(p, Fm), "bracket.stl"
+        else:
+            body, filename = ply_bytes(p), "part.ply"
+        r = upload(client, body, filename=filename, params=PARAMS, name=name)
         assert r.status_code == 202, r.text
         started[name] = r.json()
     ids = {}
@@ -73,16 +77,10 @@ def pair(client: TestClient, env: Env) -> dict[str, Any]:
         job, _ = wait_job(client, body["job_id"], timeout=300, poll=0.2, env=env)
         assert job["status"] == "succeeded", f"{name}: {job}\n{env.worker_log()}"
         ids[name] = body["cloud_id"]
-    # the mesh reference: its triangles over the analysed vertices (rows of the upload
-    # through input_index), as the worker stores them for a mesh upload
+    # the worker stored the mesh's triangles (compare's exact reference surface)
     store = DirectoryStore(env.data_dir)
-    mesh_id = ids["bracket_mesh"]
-    rows = np.asarray(store.open_array(mesh_id, Artifact.INPUT_INDEX))
-    analysed = np.full(Vm.shape[0], -1)
-    analysed[rows] = np.arange(rows.shape[0])
-    faces = analysed[Fm]
-    assert (faces >= 0).all(), "every vertex of the mesh is analysed"
-    np.save(store.clouds / mesh_id / "results" / f"{Artifact.MESH_FACES}.npy", faces)
+    faces = np.asarray(store.open_array(ids["bracket_mesh"], Artifact.MESH_FACES))
+    assert faces.ndim == 2 and faces.shape[1] == 3 and faces.shape[0] >= Fm.shape[0]
     return {
         "ids": ids,
         "union_sigma": NOISE * union_diag,

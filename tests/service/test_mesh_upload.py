@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from mesh_parts import binary_stl_bytes, box_mesh, box_samples, relative_errors
 from service_testkit import OFFSET, Finished, upload, wait_job
 
 from hks import AnalysisParams, analyze_points
+from jobs.artifacts import Artifact
+from jobs.errors import ArtifactMissing
+from jobs.store import DirectoryStore
 
 
 def test_mesh_upload_is_analysed_as_a_mesh_and_agrees_with_a_scan(client, env, cube: Finished):
@@ -37,6 +41,15 @@ def test_mesh_upload_is_analysed_as_a_mesh_and_agrees_with_a_scan(client, env, c
     assert err.mean() <= 0.04, err
     # and a point cloud says so
     assert client.get(f"/v1/clouds/{cube.cloud_id}").json()["source"] == "points"
+    # its triangles are stored over its analysed vertices (compare's mesh reference)
+    store = DirectoryStore(env.data_dir)
+    mesh_id = r.json()["cloud_id"]
+    faces = np.asarray(store.open_array(mesh_id, Artifact.MESH_FACES))
+    n = np.asarray(store.open_array(mesh_id, Artifact.POINTS)).shape[0]
+    assert faces.ndim == 2 and faces.shape[1] == 3 and faces.shape[0] >= 12
+    assert faces.min() >= 0 and faces.max() < n
+    with pytest.raises(ArtifactMissing):
+        store.open_array(cube.cloud_id, Artifact.MESH_FACES)
 
 
 def test_mesh_files_that_lie_are_refused_with_the_reason(client, env):
