@@ -13,8 +13,6 @@ import os
 import re
 import signal
 import stat
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -23,7 +21,7 @@ import pytest
 from make_corpus import FAST
 from redis import Redis
 from redis.exceptions import AuthenticationError, ResponseError
-from service_testkit import ply_bytes
+from service_testkit import ply_bytes, start_service_run, wait_ready
 
 from jobs.redis_server import free_port
 from synthetic import shapes
@@ -32,47 +30,21 @@ REPO = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.slow
 
 
-def _wait_ready(base: str, proc: subprocess.Popen[bytes], log: Path, timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while True:
-        assert proc.poll() is None, log.read_text()
-        try:
-            if httpx.get(base + "/readyz", timeout=1).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        assert time.monotonic() < deadline, log.read_text()
-        time.sleep(0.2)
-
-
 def test_private_redis_has_a_password_and_survives_kill_9(tmp_path: Path) -> None:
     port, redis_port = free_port(), free_port()
     data = tmp_path / "var"
-    env = {k: v for k, v in os.environ.items() if k not in ("REDIS_URL", "API_KEYS")}
-    env.update(
-        DATA_DIR=str(data),
-        PORT=str(port),
-        REDIS_PORT=str(redis_port),
-        WORKERS="1",
-        SHUTDOWN_GRACE_S="2",
-        PYTHONUNBUFFERED="1",
+    proc, log = start_service_run(
+        tmp_path,
+        port,
+        redis_port,
         # a job whose worker died with the Redis connection is found abandoned in seconds
         WORKER_MAINTENANCE_S="2",
         WORKER_MONITOR_S="1",
         WORKER_HEARTBEAT_SLACK_S="5",
     )
-    log = tmp_path / "run.log"
-    with open(log, "wb") as out:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "service.run"],
-            cwd=REPO,
-            env=env,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
     base = f"http://127.0.0.1:{port}"
     try:
-        _wait_ready(base, proc, log, 60)
+        wait_ready(base, proc, log, 60)
         # -- item 16: a password, kept 0600 in a 0700 directory, not on the command line
         rdir = data / "redis"
         pw_file = rdir / "password"

@@ -4,16 +4,13 @@ one upload end to end over real HTTP; SIGTERM stops everything."""
 from __future__ import annotations
 
 import json
-import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import httpx
 import pytest
-from service_testkit import FAST_PARAMS, ply_bytes
+from service_testkit import FAST_PARAMS, ply_bytes, start_service_run, wait_ready
 
 from jobs.redis_server import free_port
 from synthetic import shapes
@@ -32,36 +29,11 @@ def _port_open(port: int) -> bool:
 @pytest.mark.slow
 def test_run_starts_everything_and_stops_on_sigterm(tmp_path: Path) -> None:
     port, redis_port = free_port(), free_port()
-    env = {k: v for k, v in os.environ.items() if k != "REDIS_URL"}
-    env.update(
-        DATA_DIR=str(tmp_path / "var"),
-        PORT=str(port),
-        REDIS_PORT=str(redis_port),
-        WORKERS="1",
-        SHUTDOWN_GRACE_S="2",
-        PYTHONUNBUFFERED="1",
-    )
-    log = tmp_path / "run.log"
-    with open(log, "wb") as out:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "service.run"],
-            cwd=REPO,
-            env=env,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
+    proc, log = start_service_run(tmp_path, port, redis_port)
     base = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 60
-        while True:
-            assert proc.poll() is None, log.read_text()
-            try:
-                if httpx.get(base + "/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            assert time.monotonic() < deadline, log.read_text()
-            time.sleep(0.2)
+        wait_ready(base, proc, log)
         r = httpx.post(
             base + "/v1/clouds",
             files={"file": ("s.ply", ply_bytes(shapes.sphere(1500)))},
