@@ -37,6 +37,22 @@ class Diagnostics(BaseModel):
     warnings: list[str] = Field(default_factory=list)
 
 
+class CloudPart(BaseModel):
+    """A part of a scan split with ``keep_parts="separate"``: a cloud of its own."""
+
+    cloud_id: str
+    job_id: str
+    index: int = Field(description="0 the largest part, by decreasing size.")
+    n_points: int = Field(description="Points of the part (its upload).")
+
+
+class PartOf(BaseModel):
+    """The scan a part was split from."""
+
+    cloud_id: str = Field(description="The scan's cloud (deleting it leaves its parts).")
+    index: int = Field(description="The part's index among the scan's parts (0 the largest).")
+
+
 class CloudSummary(BaseModel):
     """One row of the cloud list."""
 
@@ -84,6 +100,14 @@ class Cloud(BaseModel):
     labels: list[str] = Field(
         default_factory=list,
         description="The cloud's labels (upload field `labels`, PATCH, GET .../labels).",
+    )
+    parts: list[CloudPart] | None = Field(
+        default=None,
+        description="A scan uploaded with keep_parts=separate, once split: its parts, each a "
+        "cloud of its own with its own job (the scan itself has no analysis results).",
+    )
+    part_of: PartOf | None = Field(
+        default=None, description="A part of a split scan: the scan and the part's index."
     )
     extra: dict[str, Any] = Field(
         default_factory=dict, description="Further summaries (e.g. maxima counts)."

@@ -20,7 +20,7 @@ TimeRule = Literal["factor", "absolute", "theory"]
 Normalization = Literal["moment", "analytic"]
 HKSNormalize = Literal["heat_trace"]
 Eigensolver = Literal["auto", "exact", "reduced"]
-KeepParts = Literal["all", "largest"]
+KeepParts = Literal["all", "largest", "separate"]
 Units = Literal["mm", "m", "in"]
 
 
@@ -90,7 +90,22 @@ class AnalysisParams(BaseModel):
     )
     keep_parts: KeepParts = Field(
         default="all",
-        description="all: every component above the size rule; largest: the largest only.",
+        description="all: every component above the size rule, analysed together; largest: "
+        "the largest only; separate: every component above min_part_points / "
+        "min_part_fraction becomes a part, a cloud of its own (the scan's `parts`).",
+    )
+    min_part_points: int = Field(
+        default=500,
+        ge=31,
+        le=10_000_000,
+        description="keep_parts=separate: components with fewer points (and fewer than "
+        "min_part_fraction of the scan) make no part.  More than n_eigenpairs.",
+    )
+    min_part_fraction: float = Field(
+        default=0.02,
+        ge=0,
+        le=1,
+        description="keep_parts=separate: relative size below which a component makes no part.",
     )
     remove_support_plane: bool = Field(
         default=False,
@@ -126,4 +141,14 @@ class AnalysisParams(BaseModel):
     def _t_rule_consistent(self) -> AnalysisParams:
         if self.t_rule == "absolute" and self.t is None:
             raise ValueError("t_rule 'absolute' needs t")
+        return self
+
+    @model_validator(mode="after")
+    def _parts_can_be_analysed(self) -> AnalysisParams:
+        # a part is analysed like an upload: it needs more points than eigenpairs
+        if self.keep_parts == "separate" and self.min_part_points <= self.n_eigenpairs:
+            raise ValueError(
+                f"min_part_points ({self.min_part_points}) must exceed n_eigenpairs "
+                f"({self.n_eigenpairs}): each part is analysed on its own"
+            )
         return self

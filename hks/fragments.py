@@ -21,6 +21,13 @@ the components below 10 points was already enough for a sane spectrum on the
 cube above; the defaults (50 points, 1 %) also drop the flying-pixel clusters
 and islands whose HKS would dominate every normalisation.  ``keep="largest"``
 keeps only the largest component (a part on a fixture, scanned with clutter).
+
+Several parts in one scan (two parts on the table, a part and a piece broken off
+it): ``keep="separate"`` makes each component of at least ``max(MIN_PART_POINTS,
+MIN_PART_FRACTION * n)`` points a part of its own (:func:`split_parts`), which the
+service analyses as a cloud of its own; smaller components are dropped like
+fragments.  Components are those of the heat kernel's graph: two parts closer than
+its reach (a few point spacings) are one component, one part.
 """
 
 from __future__ import annotations
@@ -32,7 +39,11 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse import csgraph
 
-KeepParts = Literal["all", "largest"]
+#: what a scan's connected components become (``AnalysisParams.keep_parts``): all of
+#: those above the fragment size analysed together, the largest only, or each part
+#: above the part size a cloud of its own (:func:`split_parts`)
+KeepParts = Literal["all", "largest", "separate"]
+KeepComponents = Literal["all", "largest"]
 
 MIN_COMPONENT_POINTS = 50
 MIN_COMPONENT_FRACTION = 0.01
@@ -108,7 +119,7 @@ def component_rule(
     *,
     min_points: int = MIN_COMPONENT_POINTS,
     min_fraction: float = MIN_COMPONENT_FRACTION,
-    keep: KeepParts = "all",
+    keep: KeepComponents = "all",
 ) -> ComponentRule:
     """Apply the rule of this module to the operator ``L`` of a cloud.
 
@@ -130,4 +141,99 @@ def component_rule(
         sizes=sizes,
         dropped_sizes=sizes[~kept_components],
         threshold=threshold if keep == "all" else int(sizes[0]),
+    )
+
+
+#: with ``keep_parts="separate"`` a connected component is a part of its own when it
+#: has at least ``max(min_part_points, min_part_fraction * n)`` points; the smaller ones
+#: are dropped like fragments.  500 points: a part needs more points than eigenpairs
+#: (100 by default) for a spectrum, and far more for a descriptor worth matching
+MIN_PART_POINTS = 500
+MIN_PART_FRACTION = 0.02
+#: at most this many parts of one scan (the largest); the rest are dropped, with a warning
+MAX_PARTS = 32
+
+
+@dataclass(frozen=True)
+class PartSplit:
+    """A scan split into parts: its connected components above a size.
+
+    Attributes
+    ----------
+    labels : ndarray of shape (n,), int64
+        The part of every point (0 the largest, by decreasing size, ties by the
+        lowest point index), -1 for points of no part.
+    sizes : ndarray of shape (p,), int64
+        Points of each part, largest first (``p >= 1``).
+    dropped_sizes : ndarray of shape (d,), int64
+        Sizes of the components that are no part, largest first.
+    threshold : int
+        Components with fewer points than this are no part.
+    capped : int
+        Components above the threshold left out by ``MAX_PARTS``.
+    """
+
+    labels: np.ndarray
+    sizes: np.ndarray
+    dropped_sizes: np.ndarray
+    threshold: int
+    capped: int = 0
+
+    @property
+    def n_parts(self) -> int:
+        return int(self.sizes.size)
+
+    def warnings(self) -> list[str]:
+        out = []
+        if self.capped:
+            out.append(
+                f"the scan has {self.n_parts + self.capped} components above {self.threshold} "
+                f"points: only the {self.n_parts} largest became parts (at most {MAX_PARTS})"
+            )
+        small = self.dropped_sizes.size - self.capped
+        if small > 0:
+            shown = ", ".join(str(int(s)) for s in self.dropped_sizes[self.capped :][:8])
+            more = ", ..." if small > 8 else ""
+            out.append(
+                f"{small} connected component{'s' if small != 1 else ''} below {self.threshold}"
+                f" points ({shown}{more}) made no part"
+            )
+        return out
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "n_parts": self.n_parts,
+            "sizes": [int(s) for s in self.sizes],
+            "n_dropped": int(self.dropped_sizes.size),
+            "n_dropped_points": int(self.dropped_sizes.sum()),
+            "dropped_sizes": [int(s) for s in self.dropped_sizes[:32]],
+            "threshold": int(self.threshold),
+        }
+
+
+def split_parts(
+    L: sparse.spmatrix,
+    *,
+    min_points: int = MIN_PART_POINTS,
+    min_fraction: float = MIN_PART_FRACTION,
+    max_parts: int = MAX_PARTS,
+) -> PartSplit:
+    """The parts of the cloud of operator ``L``: its components (:func:`component_labels`,
+    the same graph as the fragment rule) with at least ``max(min_points, min_fraction *
+    n)`` points, at most ``max_parts`` of them.  The largest component is always a part,
+    so a scan has at least one; the labels depend on the points' order and positions
+    only (the same scan gives the same parts in the same order)."""
+    lab = component_labels(L)
+    sizes = np.bincount(lab).astype(np.int64)
+    n = int(lab.size)
+    threshold = max(int(min_points), int(np.ceil(float(min_fraction) * n)))
+    n_above = max(1, int(np.count_nonzero(sizes >= threshold)))
+    n_parts = min(n_above, max(1, int(max_parts)))
+    labels = np.where(lab < n_parts, lab, -1).astype(np.int64)
+    return PartSplit(
+        labels=labels,
+        sizes=sizes[:n_parts],
+        dropped_sizes=sizes[n_parts:],
+        threshold=threshold,
+        capped=n_above - n_parts,
     )

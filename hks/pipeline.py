@@ -20,9 +20,13 @@ from .errors import HKSError, SolverError
 from .fragments import (
     MIN_COMPONENT_FRACTION,
     MIN_COMPONENT_POINTS,
+    MIN_PART_FRACTION,
+    MIN_PART_POINTS,
     ComponentRule,
     KeepParts,
+    PartSplit,
     component_rule,
+    split_parts,
 )
 from .laplacian import (
     DEFAULT_AREA_NEIGHBORS,
@@ -89,6 +93,9 @@ class AnalysisParams:
     min_component_points: int = MIN_COMPONENT_POINTS
     min_component_fraction: float = MIN_COMPONENT_FRACTION
     keep_parts: KeepParts = "all"
+    # keep_parts="separate": components of at least max(points, fraction * n) are parts
+    min_part_points: int = MIN_PART_POINTS
+    min_part_fraction: float = MIN_PART_FRACTION
     # scan preparation (hks.scanprep)
     remove_support_plane: bool = False
     units: Units | None = None
@@ -176,6 +183,11 @@ def analyze_cloud(
     (:mod:`hks.determinism`): the same cloud gives the same bits on any machine.
     """
     p = params or AnalysisParams()
+    if p.keep_parts == "separate":
+        raise HKSError(
+            "keep_parts='separate' makes a cloud of each part: split the scan with "
+            "hks.pipeline.split_scan and analyse each part's points"
+        )
     with deterministic_blas():
         t0 = time.perf_counter()
         progress("laplacian", _STAGE_START["laplacian"])
@@ -207,7 +219,7 @@ def _drop_small_components(
         op.L,
         min_points=p.min_component_points,
         min_fraction=p.min_component_fraction,
-        keep=p.keep_parts,
+        keep="largest" if p.keep_parts == "largest" else "all",  # "separate": refused above
     )
     message = rule.warning()
     if message is None:
@@ -433,6 +445,82 @@ def analyze_file(
     result.input_map = representatives(scaled, result.cloud)
     result.diagnostics["preparation"] = prep
     return result
+
+
+@dataclass(frozen=True)
+class ScanParts:
+    """A prepared scan split into its parts (``keep_parts="separate"``).
+
+    Attributes
+    ----------
+    points : list of ndarray of shape (n_i, 3)
+        Each part's points, largest part first, in the analysed unit (millimetres
+        with ``units`` declared) and the input's frame: analysing them with
+        ``remove_support_plane``, ``remove_outliers``, ``voxel_size`` and ``units``
+        left out gives each part's analysis (the preparation was done here).
+    rows : list of ndarray of shape (n_i,), int64
+        The input row of each part's points.
+    split : PartSplit
+        The rule's verdict (sizes, dropped components, threshold).
+    preparation : dict
+        ``diagnostics["preparation"]`` of the scan (units, flying pixels, support plane).
+    warnings : list of str
+    n_input : int
+    spacing : float
+        The prepared scan's sampling size.
+    """
+
+    points: list[np.ndarray]
+    rows: list[np.ndarray]
+    split: PartSplit
+    preparation: dict[str, Any]
+    warnings: list[str]
+    n_input: int
+    spacing: float
+
+
+def split_scan(points: np.ndarray, params: AnalysisParams | None = None) -> ScanParts:
+    """Prepare raw points as :func:`analyze_points` does (units, cleaning, flying
+    pixels, support plane) and split them into parts (:func:`hks.fragments.split_parts`:
+    the connected components of the heat kernel's graph above ``min_part_points`` /
+    ``min_part_fraction``).  Deterministic: the same points give the same parts, in
+    the same order (largest first)."""
+    p = params or AnalysisParams()
+    _, cloud, prep = _prepare(points, p)
+    return _split(cloud, prep, p)
+
+
+def split_file(
+    path: str, params: AnalysisParams | None = None, *, format: str | None = None
+) -> ScanParts | None:
+    """:func:`split_scan` of a point-cloud file; None for a mesh file (a model is one
+    part: analyse it with :func:`analyze_file`)."""
+    from .io import load_file
+
+    p = params or AnalysisParams()
+    loaded = load_file(path, format=format, max_points=p.max_points)
+    if loaded.faces is not None:
+        return None
+    _, cloud, prep = _prepare(loaded.points, p)
+    cloud = replace(cloud, warnings=(*loaded.warnings, *cloud.warnings))
+    return _split(cloud, prep, p)
+
+
+def _split(cloud: PointCloud, prep: dict[str, Any], p: AnalysisParams) -> ScanParts:
+    with deterministic_blas():
+        op = _operator(cloud.points, p)
+    split = split_parts(op.L, min_points=p.min_part_points, min_fraction=p.min_part_fraction)
+    order = np.arange(cloud.n_points)
+    members = [order[split.labels == i] for i in range(split.n_parts)]
+    return ScanParts(
+        points=[np.ascontiguousarray(cloud.points[m] + cloud.offset) for m in members],
+        rows=[np.asarray(cloud.input_index[m], dtype=np.int64) for m in members],
+        split=split,
+        preparation=prep,
+        warnings=[*cloud.warnings, *op.warnings, *split.warnings()],
+        n_input=cloud.n_input,
+        spacing=float(op.spacing),
+    )
 
 
 def _prepare(

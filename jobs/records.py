@@ -169,6 +169,10 @@ class CloudRecord:
     tenant: str = DEFAULT_TENANT
     #: kept by retention whatever its age (a reference cloud of the library)
     pinned: bool = False
+    #: a part of a scan split with keep_parts="separate": the scan's cloud and the
+    #: part's index there (0 the largest); None for an upload
+    parent_id: str | None = None
+    part_index: int | None = None
 
     @classmethod
     def from_hash(cls, h: Mapping[str, str]) -> CloudRecord:
@@ -186,6 +190,8 @@ class CloudRecord:
             idempotency_key=h.get("idempotency_key") or None,
             tenant=h.get("tenant") or DEFAULT_TENANT,
             pinned=h.get("pinned") == "1",
+            parent_id=h.get("parent_id") or None,
+            part_index=int(h["part_index"]) if h.get("part_index") else None,
         )
 
     def to_hash(self) -> dict[str, str]:
@@ -203,6 +209,8 @@ class CloudRecord:
             "idempotency_key": self.idempotency_key,
             "tenant": self.tenant,
             "pinned": "1" if self.pinned else "0",
+            "parent_id": self.parent_id,
+            "part_index": self.part_index,
         }
         return {k: "" if v is None else str(v) for k, v in d.items()}
 

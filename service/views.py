@@ -16,7 +16,7 @@ import numpy as np
 import orjson
 from fastapi import Response
 
-from api_schemas.clouds import BBox, Cloud, CloudSummary, Diagnostics
+from api_schemas.clouds import BBox, Cloud, CloudPart, CloudSummary, Diagnostics, PartOf
 from api_schemas.jobs import Job, JobError, JobStatus
 from api_schemas.params import AnalysisParams
 from jobs import ids
@@ -109,6 +109,8 @@ def cloud_view(c: CloudRecord, j: JobRecord, labels: list[str] | None = None) ->
         times=s.get("times"),
         diagnostics=diag,
         labels=labels or [],
+        parts=[CloudPart.model_validate(p) for p in s["parts"]] if "parts" in s else None,
+        part_of=PartOf(cloud_id=c.parent_id, index=c.part_index or 0) if c.parent_id else None,
         extra=s.get("extra", {}),
     )
 
@@ -142,6 +144,14 @@ def ready_cloud(state: AppState, cloud_id: str) -> CloudRecord:
     rec, job = get_cloud(state, cloud_id)
     if job.status != JobStatus.SUCCEEDED or rec.summary is None:
         raise ResultNotReady(cloud_id, job.job_id, job.status.value)
+    parts = rec.summary.get("parts")
+    if parts is not None:  # keep_parts=separate: the analyses are the parts'
+        raise ResultUnavailable(
+            f"Cloud {cloud_id!r} is a scan split into {len(parts)} part(s) "
+            "(keep_parts=separate): its results are those of its parts, "
+            + ", ".join(str(p["cloud_id"]) for p in parts)
+            + "."
+        )
     return rec
 
 

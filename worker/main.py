@@ -83,11 +83,13 @@ def run_worker(settings: WorkerSettings, name: str, burst: bool) -> None:
     check_task_path()  # the path the service enqueues (jobs.artifacts) names our task
     redis = Redis.from_url(settings.require_redis_url())
     store = DirectoryStore(settings.DATA_DIR)
+    policies = Policies.from_settings(settings)
     install_context(
         TaskContext(
             store=store,
             store_eigenvectors=settings.STORE_EIGENVECTORS,
             memory_limit_mb=settings.WORKER_MEMORY_LIMIT_MB or None,
+            policies=policies,
         )
     )
     w = AnalysisWorker(
@@ -103,7 +105,7 @@ def run_worker(settings: WorkerSettings, name: str, burst: bool) -> None:
         exception_handlers=[abandoned_job_handler],
     )
     w.heartbeat_slack_s = settings.WORKER_HEARTBEAT_SLACK_S
-    w.store, w.policies = store, Policies.from_settings(settings)
+    w.store, w.policies = store, policies
     w.sweep_grace_s = settings.SWEEP_GRACE_S
     # registering the worker writes to Redis: a full one would make it exit and be
     # restarted in a loop, so wait here instead

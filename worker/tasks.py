@@ -12,10 +12,19 @@ State changes of the job record, in order:
   would fail the same way again;
 * anything else propagates: RQ retries it (bounded) and ``worker.hooks``
   writes the outcome to the record, as it does when the work-horse is killed.
+
+A scan uploaded with ``keep_parts="separate"`` is split instead of analysed
+(:func:`_split_scan`): each part above the size becomes a cloud of its own
+(ids derived from the scan's, ``jobs.ids.part_ids``), with its points as its
+upload and its own job, queued here; then the scan's record succeeds with
+the list of its parts.  The parts are made first and found again by a retry,
+so a crash part way never makes a part twice nor loses one; a scan deleted or
+canceled meanwhile takes the parts made for it away with it.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -28,16 +37,19 @@ from rq import get_current_job
 from rq.timeouts import JobTimeoutException
 
 from api_schemas.jobs import FINAL_STAGE, JobStatus
+from api_schemas.params import AnalysisParams as WireParams
 from hks.errors import HKSError
 from hks.normals import oriented_normals
-from hks.pipeline import AnalysisResult, analyze_file
+from hks.pipeline import AnalysisResult, ScanParts, analyze_file, split_file
 from hks.shape_analysis import analyse_shape
-from jobs import telemetry
+from jobs import ids, telemetry
 from jobs.artifacts import ANALYSIS_TASK, AnalysisSummary, Artifact, shape_analysis_arrays
 from jobs.errors import CloudGone
 from jobs.library import publish_descriptor
 from jobs.log_config import set_log_context
-from jobs.records import Records, now_iso, when_not_full
+from jobs.queue import JobQueue, QueuePolicy
+from jobs.records import CloudRecord, Records, now_iso, when_not_full
+from jobs.retention import Policies
 from jobs.store import ArtifactStore
 
 from .params import to_core
@@ -61,6 +73,8 @@ class TaskContext:
     memory_limit_mb: int | None = None
     #: how long the job's record writes wait for a full Redis to accept them
     oom_wait_s: float = 600.0
+    #: the tenants' quotas, which the parts of a split scan count against
+    policies: Policies | None = None
 
 
 _context: TaskContext | None = None
@@ -122,6 +136,10 @@ def _run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str |
 
     # this process is the forked work-horse: the cap binds this job only
     limit_memory(ctx.memory_limit_mb)
+    if params.get("keep_parts") == "separate":
+        split = _split_scan(ctx, records, rq_job, job_id, cloud_id, params, fmt, progress)
+        if split is not None:  # None: a mesh, one part, analysed as it is
+            return split
     try:
         t0 = time.perf_counter()
         result = analyze_file(
@@ -192,6 +210,196 @@ def _run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str |
     if records.get_cloud(cloud_id) is None:
         ctx.store.delete(cloud_id)
     return "discarded"
+
+
+def _split_scan(
+    ctx: TaskContext,
+    records: Records,
+    rq_job: Any,
+    job_id: str,
+    cloud_id: str,
+    params: dict[str, Any],
+    fmt: str | None,
+    progress: Any,
+) -> str | None:
+    """Split the scan into parts, make each a cloud with its job, and succeed the
+    scan's job with the list of them; None when the upload is a mesh (one part)."""
+    progress("cleaning", 0.03)
+    try:
+        scan = split_file(str(ctx.store.input_path(cloud_id)), to_core(params), format=fmt)
+    except HKSError as e:
+        return _fail(records, job_id, e.code, e.detail)
+    except JobTimeoutException as e:
+        return _fail(records, job_id, "timeout", f"The analysis exceeded its time limit ({e}).")
+    except MemoryError:
+        return _fail(records, job_id, "memory_limit", memory_error_detail(ctx.memory_limit_mb or 0))
+    if scan is None:
+        return None
+    rec = records.get_cloud(cloud_id)
+    if rec is None:  # deleted while we split
+        ctx.store.delete(cloud_id)
+        return "discarded"
+    progress("storing", _STORING_AT)
+    quota = _parts_over_quota(ctx, records, rec, scan)
+    if quota is not None:
+        return _fail(records, job_id, "quota_exceeded", quota)
+    parts = _make_parts(ctx, records, rq_job, rec, scan)
+    summary = _split_summary(scan, parts)
+    if records.transition(
+        job_id,
+        JobStatus.SUCCEEDED,
+        allowed=(JobStatus.RUNNING,),
+        stage=FINAL_STAGE,
+        progress="1",
+        finished_at=now_iso(),
+        cloud_id=cloud_id,
+        cloud={"summary": _json(summary)},
+    ):
+        telemetry.record_outcome(rq_job.connection, JobStatus.SUCCEEDED.value)
+        return JobStatus.SUCCEEDED.value
+    # canceled or deleted meanwhile: the parts made for it go with it
+    queue = queue_of(rq_job, records)
+    for part in parts:
+        child = records.get_cloud(part["cloud_id"])
+        child_job = records.get_job(part["job_id"])
+        if child_job is not None and not child_job.terminal:
+            queue.cancel(child_job)
+        if child is not None:
+            records.delete(child)
+        ctx.store.delete(part["cloud_id"])
+    if records.get_cloud(cloud_id) is None:
+        ctx.store.delete(cloud_id)
+    return "discarded"
+
+
+def queue_of(rq_job: Any, records: Records) -> JobQueue:
+    """The queue the parts' jobs go to, with the scan job's own time limit and retries."""
+    rec = records.get_job(rq_job.id)
+    attempts = rec.attempts if rec is not None else 1
+    retries = int(rq_job.retries_left or 0) + max(0, attempts - 1)
+    policy = QueuePolicy(
+        timeout_s=int(rq_job.timeout or 3600),
+        retries=retries,
+        result_ttl_s=int(rq_job.result_ttl or 24 * 3600),
+    )
+    return JobQueue(rq_job.connection, records, policy)
+
+
+def part_params(params: dict[str, Any]) -> dict[str, Any]:
+    """A part's analysis parameters: the scan's, less the preparation the split did
+    (support plane, outliers, thinning, units: its points are prepared, in millimetres
+    when the scan declared units) and less the split itself."""
+    wire = WireParams.model_validate(params)
+    return wire.model_copy(
+        update={
+            "keep_parts": "all",
+            "remove_support_plane": False,
+            "remove_outliers": False,
+            "voxel_size": None,
+            "units": "mm" if wire.units is not None else None,
+        }
+    ).model_dump(mode="json")
+
+
+def _npy_bytes(points: np.ndarray) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(points, dtype=np.float64), allow_pickle=False)
+    return buf.getvalue()
+
+
+def _parts_over_quota(
+    ctx: TaskContext, records: Records, rec: CloudRecord, scan: ScanParts
+) -> str | None:
+    """Why the parts not made yet would take the tenant over its quota, or None."""
+    if ctx.policies is None:
+        return None
+    pol = ctx.policies.of(rec.tenant)
+    new = [
+        i
+        for i in range(len(scan.points))
+        if records.get_cloud(ids.part_ids(rec.cloud_id, i)[0]) is None
+    ]
+    clouds, nbytes = records.usage(rec.tenant)
+    adding = sum(len(_npy_bytes(scan.points[i])) for i in new)
+    if pol.max_clouds and clouds + len(new) > pol.max_clouds:
+        return (
+            f"The scan has {len(scan.points)} parts: {len(new)} more clouds would take tenant "
+            f"{rec.tenant!r} over its quota of {pol.max_clouds} clouds (it stores {clouds})."
+        )
+    if pol.max_bytes and nbytes + adding > pol.max_bytes:
+        return (
+            f"The scan's {len(scan.points)} parts ({adding} bytes) would take tenant "
+            f"{rec.tenant!r} over its quota of {pol.max_bytes} bytes (it stores {nbytes})."
+        )
+    return None
+
+
+def _make_parts(
+    ctx: TaskContext, records: Records, rq_job: Any, rec: CloudRecord, scan: ScanParts
+) -> list[dict[str, Any]]:
+    """Each part as a cloud (its points the upload) with its job queued; the parts an
+    earlier attempt made are found, not made again."""
+    queue = queue_of(rq_job, records)
+    params = part_params(rec.params)
+    base = rec.name or rec.filename or rec.cloud_id
+    parts: list[dict[str, Any]] = []
+    for i, pts in enumerate(scan.points):
+        part_id, part_job = ids.part_ids(rec.cloud_id, i)
+        parts.append(
+            {"cloud_id": part_id, "job_id": part_job, "index": i, "n_points": int(pts.shape[0])}
+        )
+        if records.get_cloud(part_id) is not None:
+            continue
+        data = _npy_bytes(pts)
+        child = CloudRecord(
+            cloud_id=part_id,
+            job_id=part_job,
+            name=f"{base} part {i + 1}"[:200],
+            created_at=now_iso(),
+            filename=None,
+            format="npy",
+            size_bytes=len(data),
+            sha256=hashlib.sha256(data).hexdigest(),
+            params=params,
+            tenant=rec.tenant,
+            parent_id=rec.cloud_id,
+            part_index=i,
+        )
+        path = ctx.store.new_upload_path()
+        try:
+            with open(path, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            ctx.store.adopt_upload(part_id, path, "npy")
+            queue.submit(child, "npy")
+        except BaseException:
+            path.unlink(missing_ok=True)
+            ctx.store.delete(part_id)
+            raise
+    return parts
+
+
+def _split_summary(scan: ScanParts, parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """The scan's summary: what its preparation and the split did, and its parts."""
+    every = np.vstack(scan.points)
+    return {
+        "n_points_input": int(scan.n_input),
+        "n_points": int(every.shape[0]),
+        "bbox": {"min": every.min(axis=0).tolist(), "max": every.max(axis=0).tolist()},
+        "spacing": scan.spacing,
+        "source": "points",
+        "diagnostics": {
+            "preparation": scan.preparation,
+            "parts": scan.split.as_dict(),
+            "warnings": scan.warnings,
+        },
+        "parts": parts,
+        "extra": {},
+        "stored_bytes": 0,
+    }
 
 
 def check_task_path() -> None:

@@ -14,7 +14,8 @@ import pytest
 
 from hks import AnalysisParams, analyze_points
 from hks.cleaning import robust_spacing
-from hks.fragments import component_rule
+from hks.errors import HKSError
+from hks.fragments import component_rule, split_parts
 from hks.laplacian import estimate_operator
 from hks.scanprep import find_support_plane, isolated_points, to_canonical_units
 from synthetic import csg, parts, shapes
@@ -77,6 +78,56 @@ def test_support_plane_is_removed_but_a_face_of_the_part_is_not() -> None:
     # a complete cube: every face is a plane with the cube on one side
     cube = shapes.cube(6000, seed=4)
     assert find_support_plane(cube, robust_spacing(cube)).n_removed == 0
+
+
+def test_split_parts_makes_a_part_of_each_component_above_the_size() -> None:
+    pts = _pieces()
+    op = estimate_operator(pts)
+    split = split_parts(op.L, min_points=300, min_fraction=0.0)
+    assert split.sizes.tolist() == [2000, 400] and split.n_parts == 2
+    assert sorted(split.dropped_sizes.tolist()) == [8, 30]
+    assert (split.labels[:2000] == 0).all() and np.count_nonzero(split.labels == 1) == 400
+    assert np.count_nonzero(split.labels == -1) == 38
+    assert any("made no part" in w for w in split.warnings())
+    # a fraction of the scan counts too; the largest is a part whatever the size
+    assert split_parts(op.L, min_points=1, min_fraction=0.5).n_parts == 1
+    assert split_parts(op.L, min_points=10_000).sizes.tolist() == [2000]
+    capped = split_parts(op.L, min_points=1, min_fraction=0.0, max_parts=2)
+    assert capped.n_parts == 2 and capped.capped == 2
+    assert any("only the 2 largest" in w for w in capped.warnings())
+
+
+def _two_parts_on_a_table(rng: np.random.Generator) -> tuple[np.ndarray, int, int]:
+    """An L-bracket and a hex nut side by side on a table, seen from above."""
+    bracket = csg.sample_part(csg.part("l_bracket", 0), 20000, seed=1, pose=False)
+    nut = csg.sample_part(csg.part("hex_nut", 0), 12000, seed=2, pose=False)
+    at = np.array([bracket[:, 0].max() + 0.6, 0.0, bracket[:, 2].min()])
+    nut = nut - [nut[:, 0].min(), 0.0, nut[:, 2].min()] + at
+    up = np.array([0.0, 0.0, 1.0])
+    a = single_view(bracket, up + 0.2 * random_direction(rng), rng)
+    b = single_view(nut, up + 0.2 * random_direction(rng), rng)
+    return add_table(np.vstack([a, b]), up, rng), a.shape[0], b.shape[0]
+
+
+def test_split_scan_of_two_parts_on_a_table_gives_each_part_in_the_same_order() -> None:
+    from hks.pipeline import split_scan
+
+    scan, n_a, n_b = _two_parts_on_a_table(np.random.default_rng(3))
+    params = AnalysisParams(remove_support_plane=True, keep_parts="separate")
+    split = split_scan(scan, params)
+    assert split.preparation["support_plane"]["removed_points"] > 0
+    assert len(split.points) == 2, split.split.as_dict()
+    # the bracket first (larger), then the nut; each part holds its own points only
+    rows_a, rows_b = split.rows
+    assert rows_a.max() < n_a <= rows_b.min() and rows_b.max() < n_a + n_b
+    assert 0.9 * n_a <= rows_a.size and 0.9 * n_b <= rows_b.size
+    # in the input's frame: a part's points are its rows of the scan
+    assert np.allclose(split.points[1], scan[rows_b], atol=1e-9)
+    again = split_scan(scan, params)
+    assert all(np.array_equal(x, y) for x, y in zip(split.points, again.points, strict=True))
+    # one analysis cannot hold separate parts: the pipeline says where to go
+    with pytest.raises(HKSError, match="split_scan"):
+        analyze_points(scan, params)
 
 
 def test_isolated_points_and_units() -> None:

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from service_testkit import Env, analyse, assert_problem, upload, wait_job
+from service_testkit import Env, analyse, assert_problem, ply_bytes, upload, wait_job
 
 from synthetic import csg
 from synthetic.scanner import add_islands, add_table, random_direction, single_view
@@ -139,3 +139,94 @@ def test_partial_similar_gives_the_pose_of_the_scan_on_the_part(
     assert angle < 2.0, angle
     centre = np.append(apply(T_scan, scan_pts).mean(axis=0), 1.0)
     assert np.linalg.norm((T @ centre - T_true @ centre)[:3]) < 0.01 * diag
+
+
+def _two_parts_scan() -> tuple[np.ndarray, int, int]:
+    """An L-bracket and a hex nut side by side (apart by a third of the bracket), and
+    an island of 60 points: one scan, two parts."""
+    bracket = csg.sample_part(csg.part("l_bracket", 0), 3000, seed=21, pose=False)
+    nut = csg.sample_part(csg.part("hex_nut", 0), 2000, seed=22, pose=False)
+    nut = nut - nut.min(axis=0) + [bracket[:, 0].max() + 0.6, 0.0, bracket[:, 2].min()]
+    island = np.random.default_rng(23).random((60, 3)) * [0.2, 0.2, 0.0] + [0.0, -3.0, 0.0]
+    return np.vstack([bracket, nut, island]), bracket.shape[0], nut.shape[0]
+
+
+SPLIT_PARAMS = {"n_eigenpairs": 40, "n_scales": 24}
+
+
+@pytest.mark.slow
+def test_a_scan_of_two_parts_is_split_into_two_clouds_each_like_its_part(
+    client: TestClient, env: Env
+) -> None:
+    from jobs import ids
+    from synthetic.scanner import apply, random_pose
+
+    rng = np.random.default_rng(24)
+    library = {}
+    for family, seed in (("l_bracket", 31), ("hex_nut", 32), ("flange", 33)):
+        model = csg.sample_part(csg.part(family, 0), 3000, seed=seed, pose=False)
+        f = analyse(
+            client, apply(random_pose(rng), model), env=env, params=SPLIT_PARAMS, name=family
+        )
+        assert f.job["status"] == "succeeded", f"{f.job}\n{env.worker_log()}"
+        library[f.cloud_id] = family
+    scan, n_bracket, n_nut = _two_parts_scan()
+    params = {**SPLIT_PARAMS, "keep_parts": "separate"}
+    r = upload(client, ply_bytes(scan), params=params, name="two parts")
+    assert r.status_code == 202, r.text
+    scan_id = r.json()["cloud_id"]
+    job, _ = wait_job(client, r.json()["job_id"], env=env, timeout=120)
+    assert job["status"] == "succeeded", f"{job}\n{env.worker_log()}"
+    meta = client.get(f"/v1/clouds/{scan_id}").json()
+    parts = meta["parts"]
+    # the larger part first; ids derived from the scan's: the same scan, the same ids
+    assert [p["index"] for p in parts] == [0, 1]
+    assert [p["n_points"] for p in parts] == [n_bracket, n_nut], parts
+    assert [(p["cloud_id"], p["job_id"]) for p in parts] == [
+        ids.part_ids(scan_id, i) for i in (0, 1)
+    ]
+    assert meta["diagnostics"]["parts"]["n_dropped"] == 1  # the island made no part
+    assert meta["part_of"] is None and meta["eigenvalues"] is None
+    # the scan itself has no analysis: its results are its parts'
+    body = assert_problem(client.get(f"/v1/clouds/{scan_id}/similar"), 409)
+    assert body["type"].endswith("result-unavailable") and parts[0]["cloud_id"] in body["detail"]
+    for part, family in zip(parts, ("l_bracket", "hex_nut"), strict=True):
+        pj, _ = wait_job(client, part["job_id"], env=env, timeout=120)
+        assert pj["status"] == "succeeded", f"{pj}\n{env.worker_log()}"
+        pm = client.get(f"/v1/clouds/{part['cloud_id']}").json()
+        assert pm["part_of"] == {"cloud_id": scan_id, "index": part["index"]}
+        assert pm["name"] == f"two parts part {part['index'] + 1}"
+        assert pm["params"]["keep_parts"] == "all" and pm["n_points"] == part["n_points"]
+        r = client.get(f"/v1/clouds/{part['cloud_id']}/similar", params={"limit": 1000})
+        assert r.status_code == 200, r.text
+        nearest = [h["cloud_id"] for h in r.json()["results"] if h["cloud_id"] in library]
+        assert library[nearest[0]] == family, (family, r.json()["results"][:5])
+    # deleting the scan leaves its parts: each is a cloud of its own
+    assert client.delete(f"/v1/clouds/{scan_id}").status_code == 204
+    for part in parts:
+        assert client.get(f"/v1/clouds/{part['cloud_id']}").status_code == 200
+
+
+@pytest.mark.slow
+def test_keep_parts_largest_analyses_one_part_of_the_scan(client: TestClient, env: Env) -> None:
+    scan, n_bracket, _ = _two_parts_scan()
+    f = analyse(client, scan, env=env, params={**SPLIT_PARAMS, "keep_parts": "largest"})
+    assert f.job["status"] == "succeeded", f"{f.job}\n{env.worker_log()}"
+    meta = client.get(f"/v1/clouds/{f.cloud_id}").json()
+    assert meta["parts"] is None and meta["n_points"] == n_bracket
+    assert meta["diagnostics"]["fragments"]["n_components"] == 3
+
+
+@pytest.mark.parametrize(
+    ("params", "message"),
+    [
+        ({"keep_parts": "separate", "min_part_points": 10}, "min_part_points"),
+        ({"keep_parts": "separate", "min_part_fraction": 1.5}, "min_part_fraction"),
+        ({"keep_parts": "separate", "min_part_points": 80, "n_eigenpairs": 100}, "n_eigenpairs"),
+        ({"keep_parts": "each"}, "keep_parts"),
+    ],
+)
+def test_a_bad_part_size_is_422(client: TestClient, params: dict[str, Any], message: str) -> None:
+    scan, _, _ = _two_parts_scan()
+    body = assert_problem(upload(client, ply_bytes(scan), params=params), 422)
+    assert message in body["detail"], body
