@@ -261,6 +261,27 @@ class HKSClient:
     def cloud(self, cloud_id: str) -> Cloud:
         return self._model(Cloud, "GET", f"/v1/clouds/{cloud_id}")
 
+    def parts(
+        self, cloud_id: str, *, timeout: float | None = 600.0, poll: float = 0.5
+    ) -> list[Cloud]:
+        """The clouds to query for an upload, once analysed: the parts of a scan
+        uploaded with ``keep_parts="separate"`` (largest first, each waited for), or
+        the cloud itself for any other upload.
+
+        Waits for the upload's job, then for each part's (``timeout`` for each);
+        raises :class:`JobFailed` like :meth:`wait` when one did not succeed.
+        """
+        first = self.cloud(cloud_id)
+        self.wait(first.job_id, timeout=timeout, poll=poll)
+        scan = self.cloud(cloud_id)
+        if scan.parts is None:
+            return [scan]
+        out = []
+        for part in scan.parts:
+            self.wait(part.job_id, timeout=timeout, poll=poll)
+            out.append(self.cloud(part.cloud_id))
+        return out
+
     def clouds(self, *, limit: int = 50, cursor: str | None = None) -> CloudList:
         """One page of the cloud list; see :meth:`iter_clouds` for all of them."""
         return self._model(

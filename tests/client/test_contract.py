@@ -266,6 +266,26 @@ def test_render(hc: HKSClient, clouds: dict[str, str]) -> None:
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@covers("parts")
+def test_parts_of_a_split_scan(hc: HKSClient, clouds: dict[str, str]) -> None:
+    two = np.vstack([shapes.cube(1500, seed=43), shapes.sphere(1000, seed=44) + [6.0, 0, 0]])
+    created = hc.upload(
+        ply_bytes(two), filename="two.ply", params={**DESCRIBED, "keep_parts": "separate"}
+    )
+    parts = hc.parts(created.cloud_id, timeout=180, poll=0.05)
+    assert_parsed_exactly(parts[-1], sent())
+    assert [p.part_of.index for p in parts if p.part_of] == [0, 1]
+    assert [p.n_points for p in parts] == [1500, 1000]
+    assert all(p.status == JobStatus.SUCCEEDED for p in parts)
+    scan = hc.cloud(created.cloud_id)
+    assert_parsed_exactly(scan, sent())
+    assert scan.parts is not None and [p.cloud_id for p in scan.parts] == [
+        p.cloud_id for p in parts
+    ]
+    # any other upload is its own one part
+    assert [c.cloud_id for c in hc.parts(clouds["a"])] == [clouds["a"]]
+
+
 def test_tolerant_models_do_not_weaken_the_servers() -> None:
     """The client ignores an unknown parameter in a reported cloud; the server's own
     model still refuses it in a request."""

@@ -20,6 +20,7 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from make_corpus import FAST
@@ -35,8 +36,11 @@ from synthetic import shapes
 
 pytestmark = pytest.mark.slow
 
-POLICY = "ret:keep_clouds=2;old:keep_days=0.00002;quota:max_clouds=2;bytes:max_bytes=60000"
-KEYS = {t: f"key-{t}" for t in ("ret", "old", "quota", "bytes", "plain")}
+POLICY = (
+    "ret:keep_clouds=2;old:keep_days=0.00002;quota:max_clouds=2;bytes:max_bytes=60000;"
+    "parts:max_clouds=2"
+)
+KEYS = {t: f"key-{t}" for t in ("ret", "old", "quota", "bytes", "plain", "parts")}
 ENTRIES = ",".join(f"st-{t}:{hash_key(k)}:{t}:station" for t, k in KEYS.items())
 
 
@@ -170,6 +174,29 @@ def test_quotas_answer_507(c: TestClient, own: tuple[Env, Any]) -> None:
     cid = first.json()["cloud_id"]
     assert c.delete(f"/v1/clouds/{cid}", headers={"X-API-Key": KEYS["bytes"]}).status_code == 204
     assert _up(c, "bytes", 316, n=2000).status_code == 202
+
+
+def test_parts_of_a_split_scan_count_against_the_quota(c: TestClient, own: tuple[Env, Any]) -> None:
+    """keep_parts=separate: each part is a cloud of the tenant; a scan whose parts would
+    take it over its quota fails with the reason, and makes no part."""
+    from jobs import ids
+
+    env, _ = own
+    two = np.vstack([shapes.sphere(1500, seed=501), shapes.sphere(1200, seed=502) + [5.0, 0, 0]])
+    r = c.post(
+        "/v1/clouds",
+        files={"file": ("two.ply", ply_bytes(two))},
+        data={"params": json.dumps({**FAST, "keep_parts": "separate"})},
+        headers={"X-API-Key": KEYS["parts"]},
+    )
+    assert r.status_code == 202, r.text  # the scan itself is one cloud: within the quota
+    job = _done(c, "parts", r.json()["job_id"], env)
+    assert job["status"] == "failed" and job["error"]["code"] == "quota_exceeded", job
+    assert "quota of 2 clouds" in job["error"]["detail"], job
+    for i in (0, 1):
+        part_id, _ = ids.part_ids(r.json()["cloud_id"], i)
+        assert not env.redis.exists(f"hks:cloud:{part_id}")
+        assert not (env.data_dir / "clouds" / part_id).exists()
 
 
 def test_sweeper_removes_orphans(c: TestClient, own: tuple[Env, Any]) -> None:
