@@ -180,7 +180,9 @@ class Admission:
         return (
             int(self.redis.llen(self._queue_key))
             + int(self.redis.llen(self._taken_key))
-            + int(self._started.count)
+            # no cleanup: RQ's count() would run the abandoned-job handling here, in
+            # the API, without the workers' hooks that record it (worker.hooks)
+            + int(self._started.get_job_count(cleanup=False))
         )
 
     def client_active(self, client: str) -> int:

@@ -21,23 +21,38 @@ Stopping: SIGINT/SIGTERM asks every worker for a warm shutdown (finish the
 current job, take no more); after ``--grace`` seconds a second signal makes it
 cold (the work-horse is killed and the job goes back to the queue through RQ's
 abandoned-job handling).
+
+A stop signal is never lost to a start-up: the supervisor holds SIGINT/SIGTERM
+blocked from its first line (the imports of the numerical stack take seconds)
+until its handler is installed, and a signal that came meanwhile stops it
+before it starts any worker (it used to die of the default action, exit -15,
+when a stop came during those seconds).  Each worker is forked with them
+blocked too, and unblocks them once it has dropped the supervisor's handler:
+a stop forwarded to a worker that is still starting ends it, rather than
+running the supervisor's handler in the child and being forgotten.
 """
 
 from __future__ import annotations
 
-import argparse
-import faulthandler
-import logging
-import os
 import signal
-import socket
-import sys
-import time
-from multiprocessing.process import BaseProcess
 
-from jobs.log_config import configure as configure_logging
-from jobs.redis_server import public_url
-from worker.settings import WorkerSettings
+#: the signals that stop the supervisor; blocked until its handler is installed
+STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+if __name__ == "__main__":  # first of all, before the slow imports below
+    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+
+import argparse  # noqa: E402
+import faulthandler  # noqa: E402
+import logging  # noqa: E402
+import os  # noqa: E402
+import socket  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from multiprocessing.process import BaseProcess  # noqa: E402
+
+from jobs.log_config import configure as configure_logging  # noqa: E402
+from jobs.redis_server import public_url  # noqa: E402
+from worker.settings import WorkerSettings  # noqa: E402
 
 THREAD_VARS = (
     "OMP_NUM_THREADS",
@@ -66,9 +81,11 @@ def set_thread_env(n_threads: int) -> None:
 
 def run_worker(settings: WorkerSettings, name: str, burst: bool) -> None:
     """Body of one worker process."""
-    # forked from the supervisor: drop its handlers until RQ installs its own
+    # forked from the supervisor with the stop signals blocked: drop its handlers
+    # (until RQ installs its own), then let a stop that came meanwhile end us
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
     # `kill -USR1 <pid>` prints every thread's stack: how to see where a worker hangs
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     from redis import Redis
@@ -142,7 +159,12 @@ class Supervisor:
             name=f"worker-{slot}",
             daemon=False,
         )
-        p.start()
+        # the child must not run our handler for a stop meant for it (see the module doc)
+        held = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+        try:
+            p.start()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, held)
         self.children[slot] = p
         self.started_at[slot] = time.monotonic()
         log.info("worker %d started: pid %s, name %s", slot, p.pid, name)
@@ -166,8 +188,11 @@ class Supervisor:
     def run(self) -> int:
         signal.signal(signal.SIGINT, self._on_stop)
         signal.signal(signal.SIGTERM, self._on_stop)
+        # a stop held since start-up is delivered here, and then no worker starts
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
         for slot in range(self.n):
-            self._spawn(slot)
+            if self.stopping_since is None:
+                self._spawn(slot)
         while self.children or (self.restart_at and self.stopping_since is None):
             time.sleep(0.2)
             now = time.monotonic()

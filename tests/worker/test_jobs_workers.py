@@ -119,7 +119,17 @@ def test_job_of_a_dead_worker_is_found_abandoned_and_retried(client, env: Env) -
     worker = _parent(horse)
     os.kill(worker, signal.SIGKILL)  # first: else it would see its horse die (case 2)
     os.kill(horse, signal.SIGKILL)
-    job, _ = wait_job(client, job_id, env=env, timeout=60)
+    # found abandoned within the heartbeat slack and a maintenance pass or two (5 + 2 s
+    # here); then the retry analyses BIG again, given the time the other BIG retries get
+    retried, _ = wait_job(
+        client,
+        job_id,
+        env=env,
+        timeout=60,
+        until=lambda j: j["attempts"] >= 2 or j["status"] in ("succeeded", "failed", "canceled"),
+    )
+    assert retried["attempts"] == 2, f"{retried}\n{env.worker_log()}"
+    job, _ = wait_job(client, job_id, env=env, timeout=120)
     assert job["status"] == "succeeded", f"{job}\n{env.worker_log()}"
     assert job["attempts"] == 2
     log = env.log_path.read_text(errors="replace")
@@ -151,25 +161,64 @@ def test_pool_still_serves_after_all_that(client, env: Env) -> None:
     assert len(live) >= 2
 
 
+def _supervisor(env: Env) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "worker.main", "--workers", "2", "--grace", "60"],
+        env=worker_env(env),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.STDOUT,
+    )
+
+
+def _idle_workers_of(env: Env, supervisor_pid: int) -> int:
+    """Workers of this supervisor (their names hold its pid) listening on the queue."""
+    tag = f".{supervisor_pid}."
+    return sum(1 for w in Worker.all(connection=env.redis) if tag in w.name and w.state == "idle")
+
+
+def _stop_signals_blocked(pid: int) -> bool:
+    """Whether ``pid`` holds SIGTERM blocked (its start-up, before the handler)."""
+    with open(f"/proc/{pid}/status") as f:
+        mask = next(line for line in f if line.startswith("SigBlk:")).split()[1]
+    return bool(int(mask, 16) & (1 << (signal.SIGTERM - 1)))
+
+
+def _stopped(proc: subprocess.Popen[bytes], within: float) -> float:
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(within + 7)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+    return time.monotonic() - t0
+
+
 def test_idle_workers_stop_promptly_on_sigterm(env: Env) -> None:
     """A warm shutdown of idle workers must not wait for the grace period
     (it used to hang in RQ's pub/sub teardown, see AnalysisWorker.subscribe)."""
     for _ in range(2):
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "worker.main", "--workers", "2", "--grace", "60"],
-            env=worker_env(env),
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.STDOUT,
-        )
-        time.sleep(3)  # both workers up and subscribed
-        t0 = time.monotonic()
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            raise
-        assert proc.returncode == 0 and time.monotonic() - t0 < 8
+        proc = _supervisor(env)
+        deadline = time.monotonic() + 120  # start-up imports the numerical stack
+        while _idle_workers_of(env, proc.pid) < 2:  # both up, subscribed and listening
+            assert proc.poll() is None, f"the supervisor exited: {proc.returncode}"
+            assert time.monotonic() < deadline, "the workers did not start"
+            time.sleep(0.1)
+        took = _stopped(proc, 8)
+        assert proc.returncode == 0 and took < 8, (proc.returncode, took)
+
+
+def test_sigterm_during_start_up_stops_the_supervisor_cleanly(env: Env) -> None:
+    """A stop that arrives while the supervisor still imports (seconds) is held, not
+    fatal: it exits 0 without starting a worker (it used to die with -15)."""
+    proc = _supervisor(env)
+    deadline = time.monotonic() + 30
+    while not _stop_signals_blocked(proc.pid):  # our first line has run
+        assert proc.poll() is None and time.monotonic() < deadline, proc.returncode
+        time.sleep(0.001)
+    took = _stopped(proc, 60)
+    assert proc.returncode == 0, proc.returncode
+    assert _idle_workers_of(env, proc.pid) == 0 and took < 60
 
 
 def test_delete_of_a_cloud_whose_job_is_running(client, env: Env) -> None:
