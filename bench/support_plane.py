@@ -93,7 +93,8 @@ def main() -> None:
         any_false += n_false
         print(
             f"| {family} | {false.size} | {n_false} | {false.max():.1%} | "
-            f"{int(np.count_nonzero(table >= 0.8))} / {table.size} | {np.percentile(lost, 95):.1%} |"
+            f"{int(np.count_nonzero(table >= 0.8))} / {table.size} | "
+            f"{np.percentile(lost, 95):.1%} |"
         )
     total = sum(len(r["false"]) for r in rows.values())
     verdict = "never ate" if any_false == 0 else f"ate a face of the part in {any_false} of"

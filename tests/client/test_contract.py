@@ -268,7 +268,9 @@ def test_render(hc: HKSClient, clouds: dict[str, str]) -> None:
 
 @covers("parts")
 def test_parts_of_a_split_scan(hc: HKSClient, clouds: dict[str, str]) -> None:
-    two = np.vstack([shapes.cube(1500, seed=43), shapes.sphere(1000, seed=44) + [6.0, 0, 0]])
+    two = np.vstack(
+        [shapes.cube(1500, seed=43), shapes.sphere(1000, seed=44) + np.array([6.0, 0, 0])]
+    )
     created = hc.upload(
         ply_bytes(two), filename="two.ply", params={**DESCRIBED, "keep_parts": "separate"}
     )

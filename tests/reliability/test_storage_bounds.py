@@ -182,7 +182,9 @@ def test_parts_of_a_split_scan_count_against_the_quota(c: TestClient, own: tuple
     from jobs import ids
 
     env, _ = own
-    two = np.vstack([shapes.sphere(1500, seed=501), shapes.sphere(1200, seed=502) + [5.0, 0, 0]])
+    two = np.vstack(
+        [shapes.sphere(1500, seed=501), shapes.sphere(1200, seed=502) + np.array([5.0, 0, 0])]
+    )
     r = c.post(
         "/v1/clouds",
         files={"file": ("two.ply", ply_bytes(two))},
