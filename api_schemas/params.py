@@ -111,7 +111,8 @@ class AnalysisParams(BaseModel):
         default=False,
         description="Remove the plane a part was scanned on (RANSAC; only a plane with the "
         "part on one side that surrounds and reaches beyond the part's footprint).  Off by "
-        "default: a flange's face seen from above, around its hub, looks like a table.",
+        "default: without a table, a top face around a hub, wall or hole seen from above "
+        "looks like one (18 of 90 simulated views, bench/support_plane.py).",
     )
     units: Units | None = Field(
         default=None,

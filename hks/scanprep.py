@@ -35,7 +35,13 @@ Support plane
     contact rim cannot be told from the table there).  What the rules cannot
     tell apart: a large flat face with the rest of the part standing in its
     middle (a flange's face around its hub) seen without any of its rims looks
-    like a table; give ``remove_support_plane=false`` for such scans.
+    like a table; give ``remove_support_plane=false`` for such scans.  Measured
+    (``bench/support_plane.py``, 2 instances of every generated family and a
+    plate, 4 views from above each and the complete sampling): every table of 90
+    scans removed, but a face of the part taken in 18 of the 90 scans without a
+    table (flange 8 of 10, stepped shaft 3, L-bracket, hex nut, gear 2 each, box
+    union 1; up to 90 % of the part's points; plates never): why the removal is
+    off by default in the pipeline.
 
 Isolated points
     A point farther than ISOLATED_SPACINGS spacings from its 8th nearest
