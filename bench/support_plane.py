@@ -18,7 +18,8 @@ on
 
 Printed per family: scans, false removals without a table (and the largest share
 of the part's points they took), tables removed, and the part's points lost with
-a removed table (p95).  The verdict line says whether a default of *on* would
+a removed table (p95: the complete samplings' bottom faces lie on the table and go
+with it, as the contact rim of a view does).  The verdict line says whether a default of *on* would
 have eaten a part in these scans.
 """
 
