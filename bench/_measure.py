@@ -1,4 +1,4 @@
-"""Helpers for the benches: wall time and peak resident memory of a block.
+"""Helpers for the benches: wall time, CPU time and peak resident memory of a block.
 
 Peak memory is sampled from /proc/self/statm by a background thread every
 10 ms, so allocations made in C (CHOLMOD, kd-trees, ARPACK) count too, which
@@ -25,6 +25,8 @@ def rss_bytes() -> int:
 @dataclass
 class Measure:
     seconds: float = 0.0
+    #: CPU seconds of the whole process (all its threads) during the block
+    cpu_seconds: float = 0.0
     peak_bytes: int = 0
 
 
@@ -43,10 +45,12 @@ def measure() -> Iterator[Measure]:
     th = threading.Thread(target=sample, daemon=True)
     th.start()
     t0 = time.perf_counter()
+    c0 = time.process_time()
     try:
         yield out
     finally:
         out.seconds = time.perf_counter() - t0
+        out.cpu_seconds = time.process_time() - c0
         stop.set()
         th.join()
         out.peak_bytes = max(peak[0], rss_bytes()) - start_rss

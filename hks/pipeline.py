@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
+from scipy import sparse
 
 from .cleaning import PointCloud, clean_points, representatives, robust_spacing
 from .determinism import deterministic_blas
@@ -35,7 +36,11 @@ from .laplacian import (
 )
 from .mesh import DEFAULT_MESH_VERTICES, TriangleMesh, clean_mesh, refine_mesh, target_edge_length
 from .neighbors import local_frames
-from .reduced_basis import CENTRES_PER_EIGENPAIR, reduced_basis_centres
+from .reduced_basis import (
+    CENTRES_PER_EIGENPAIR,
+    partition_of_unity_basis,
+    reduced_basis_centres,
+)
 from .sampling_criterion import sampling_criterion
 from .scanprep import (
     CANONICAL_UNIT,
@@ -45,7 +50,7 @@ from .scanprep import (
     to_canonical_units,
 )
 from .signature import default_times, heat_kernel_signature
-from .spectrum import ZERO_TOL, Spectrum, laplacian_spectrum
+from .spectrum import laplacian_spectrum
 
 STAGES = ("reading", "cleaning", "laplacian", "eigensolve", "signature", "features", "storing")
 # fraction of the job's time each stage typically takes (measured at 20k points),
@@ -217,18 +222,6 @@ def _drop_small_components(
     return kept, _operator(kept.points, p), rule
 
 
-def _spectrum_is_sane(spec: Spectrum) -> bool:
-    """Finite, non-negative (to the zero tolerance), small residuals."""
-    vals = spec.eigenvalues
-    lam_k = max(abs(float(vals[-1])), 1e-300) if vals.size else 1.0
-    return bool(
-        vals.size
-        and np.all(np.isfinite(vals))
-        and spec.diagnostics.min_eigenvalue >= -ZERO_TOL * lam_k
-        and spec.diagnostics.max_residual <= 1e-6
-    )
-
-
 def analyze_mesh(
     mesh: TriangleMesh, params: AnalysisParams | None = None, *, progress: Progress = _noop
 ) -> AnalysisResult:
@@ -313,23 +306,16 @@ def _analyze(
     progress("eigensolve", _STAGE_START["eigensolve"])
     t1 = time.perf_counter()
     n_centres = _basis_centres(cloud.points.shape[0], p)
+    # "auto" is laplacian_spectrum(op)'s own path (the README's): the reduced
+    # basis by the same rule, the exact solve when its result is not sane
+    basis: sparse.csr_matrix | str | None = "auto"
+    if n_centres is None:
+        basis = None
+    elif p.eigensolver == "reduced" and op.points is not None:  # forced: no fallback
+        basis = partition_of_unity_basis(op.points, op.areas, n_centres=n_centres)
     spec = laplacian_spectrum(
-        op,
-        n_eigenpairs=p.n_eigenpairs,
-        seed=p.seed,
-        basis=None if n_centres is None else "auto",
-        n_centres=n_centres,
+        op, n_eigenpairs=p.n_eigenpairs, seed=p.seed, basis=basis, n_centres=n_centres
     )
-    solver_warnings: list[str] = []
-    if n_centres is not None and p.eigensolver == "auto" and not _spectrum_is_sane(spec):
-        # a reduced problem that is not positive definite (basis functions on
-        # too few points) gives garbage, never an error: solve the full one
-        solver_warnings.append(
-            f"the reduced-basis eigensolve was not sane (min eigenvalue "
-            f"{spec.diagnostics.min_eigenvalue:.3g}, residual {spec.diagnostics.max_residual:.3g}):"
-            " solved the full problem instead"
-        )
-        spec = laplacian_spectrum(op, n_eigenpairs=p.n_eigenpairs, seed=p.seed)
     timings["eigensolve"] = time.perf_counter() - t1
     progress("signature", _STAGE_START["signature"])
     t2 = time.perf_counter()
@@ -353,7 +339,7 @@ def _analyze(
     t3 = time.perf_counter()
     sampling = sampling_criterion(cloud.points, spacing=op.spacing)
     timings["sampling_criterion"] = time.perf_counter() - t3
-    warnings = [*cloud.warnings, *op.warnings, *solver_warnings, *spec.diagnostics.warnings]
+    warnings = [*cloud.warnings, *op.warnings, *spec.diagnostics.warnings]
     if sampling.warning:
         warnings.append(sampling.warning)
     diagnostics: dict[str, Any] = {

@@ -7,20 +7,25 @@ factored by a sparse Cholesky (CHOLMOD) — much faster than SuperLU on these
 wide-stencil matrices.  Fallbacks, each tested: SuperLU shift-invert when
 CHOLMOD is unavailable or the matrix is not numerically PD, then LOBPCG.
 
-Determinism: the Lanczos start vector comes from a seeded generator, and each
-eigenvector's sign is fixed so that its largest-magnitude entry is positive.
+Determinism: the Lanczos start vector comes from a seeded generator, each
+eigenvector's sign is fixed so that its largest-magnitude entry is positive, and
+the whole solve runs with one BLAS thread (:mod:`hks.determinism`): ARPACK's
+reorthogonalisation and CHOLMOD's supernodal solves are BLAS calls whose last
+bits depend on the thread count, so without the pin ``laplacian_spectrum(op)``
+called directly (the README's form) could differ from the worker's result.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
 from scipy import sparse
 from scipy.sparse import linalg as sla
 
+from .determinism import deterministic_blas
 from .errors import HKSError, SolverError
 from .laplacian import LaplacianOperator
 from .reduced_basis import partition_of_unity_basis, reduced_basis_centres
@@ -138,21 +143,88 @@ def laplacian_spectrum(
         of the reduced problem; ``full_residual`` measures the approximation.
         ``"auto"`` (default): for an operator that carries its points, the
         partition-of-unity basis the pipeline uses when the cloud is large enough
-        (:func:`hks.reduced_basis.reduced_basis_centres`), else the exact solve.
-        ``None``: always the exact solve.
+        (:func:`hks.reduced_basis.reduced_basis_centres`), else the exact solve;
+        a reduced result that is not sane (:func:`spectrum_is_sane`) is replaced
+        by the exact solve, with a warning.  This is exactly what
+        :func:`hks.analyze_points` runs.  ``None``: always the exact solve.
     n_centres : int, optional
         With ``"auto"``: solve in a basis of this many centres, whatever the
         cloud's size (default: the pipeline's rule, 10 per eigenpair, fewer for a
         few thousand points, none below).
+
+    BLAS runs single-threaded inside (:mod:`hks.determinism`): the same input
+    gives the same bits whatever the machine's or the caller's thread settings.
     """
+    with deterministic_blas():
+        if isinstance(L, LaplacianOperator):
+            if M is not None:
+                raise HKSError("pass either an operator or (L, M), not both")
+            if isinstance(basis, str) and basis == "auto":
+                return _auto_spectrum(L, n_eigenpairs, seed, solver, tol, n_centres)
+            L, M = L.L, L.M
+        return _spectrum(L, M, n_eigenpairs, seed, solver, tol, basis)
+
+
+def _auto_spectrum(
+    op: LaplacianOperator,
+    n_eigenpairs: int,
+    seed: int,
+    solver: str,
+    tol: float,
+    n_centres: int | None,
+) -> Spectrum:
+    """The pipeline's solve of ``op``: the reduced basis where the rule gives one,
+    the exact solve when it does not or when the reduced result is not sane."""
     t0 = time.perf_counter()
-    if isinstance(L, LaplacianOperator):
-        if M is not None:
-            raise HKSError("pass either an operator or (L, M), not both")
-        op = L
-        L, M = op.L, op.M
-        if isinstance(basis, str) and basis == "auto":
-            basis = _auto_basis(op, n_eigenpairs, n_centres)
+    basis = _auto_basis(op, n_eigenpairs, n_centres)
+    if basis is None:
+        return _spectrum(op.L, op.M, n_eigenpairs, seed, solver, tol, None)
+    # a reduced problem that is not positive definite (basis functions on too
+    # few points) gives garbage or no result: then solve the full one
+    try:
+        spec = _spectrum(op.L, op.M, n_eigenpairs, seed, solver, tol, basis)
+    except SolverError as exc:
+        note = f"the reduced-basis eigensolve failed ({exc}): solved the full problem instead"
+    else:
+        if spectrum_is_sane(spec):
+            return spec
+        note = (
+            f"the reduced-basis eigensolve was not sane (min eigenvalue "
+            f"{spec.diagnostics.min_eigenvalue:.3g}, residual "
+            f"{spec.diagnostics.max_residual:.3g}): solved the full problem instead"
+        )
+    exact = _spectrum(op.L, op.M, n_eigenpairs, seed, solver, tol, None)
+    diag = replace(
+        exact.diagnostics,
+        seconds=time.perf_counter() - t0,
+        warnings=[note, *exact.diagnostics.warnings],
+    )
+    return replace(exact, diagnostics=diag)
+
+
+def spectrum_is_sane(spec: Spectrum) -> bool:
+    """Finite, non-negative (to the zero tolerance), small residuals."""
+    vals = spec.eigenvalues
+    lam_k = max(abs(float(vals[-1])), 1e-300) if vals.size else 1.0
+    return bool(
+        vals.size
+        and np.all(np.isfinite(vals))
+        and spec.diagnostics.min_eigenvalue >= -ZERO_TOL * lam_k
+        and spec.diagnostics.max_residual <= 1e-6
+    )
+
+
+def _spectrum(
+    L: sparse.spmatrix,
+    M: sparse.spmatrix | None,
+    n_eigenpairs: int,
+    seed: int,
+    solver: str,
+    tol: float,
+    basis: sparse.spmatrix | str | None,
+) -> Spectrum:
+    """Eigenpairs of the pencil (L, M), in the span of ``basis`` when it is a matrix."""
+    t0 = time.perf_counter()
     if isinstance(basis, str):
         if basis != "auto":
             raise HKSError(f"unknown basis {basis!r}; use 'auto', None or a sparse matrix")

@@ -101,3 +101,38 @@ def test_identity_mass_and_bad_mass():
     np.testing.assert_allclose(spec.eigenvalues, path[:2], atol=1e-12)
     with pytest.raises(Exception, match="mass"):
         laplacian_spectrum(L, sparse.diags([1.0, 0.0, 1.0, 1.0]), n_eigenpairs=2)
+
+
+def test_operator_solve_is_the_pipelines_bit_for_bit():
+    # the README's laplacian_spectrum(op) is the path analyze_points takes (the
+    # reduced basis here: 2000 points, 20 eigenpairs -> 200 centres)
+    res = analyze_points(shapes.sphere(2000, seed=11), AnalysisParams(n_eigenpairs=20))
+    spec = laplacian_spectrum(res.operator, n_eigenpairs=20, seed=0)
+    assert spec.diagnostics.solver == res.diagnostics["solver"]
+    assert spec.diagnostics.solver.startswith("reduced[600]")
+    np.testing.assert_array_equal(spec.eigenvalues, res.eigenvalues)
+    np.testing.assert_array_equal(spec.eigenvectors, res.eigenvectors)
+
+
+def test_operator_solve_does_not_depend_on_the_callers_blas_threads():
+    from threadpoolctl import threadpool_limits
+
+    op = estimate_operator(shapes.sphere(3000, seed=12))
+    runs = []
+    for threads in (1, 2):
+        with threadpool_limits(limits=threads, user_api="blas"):
+            runs.append(laplacian_spectrum(op, n_eigenpairs=40, seed=0, basis=None))
+    np.testing.assert_array_equal(runs[0].eigenvalues, runs[1].eigenvalues)
+    np.testing.assert_array_equal(runs[0].eigenvectors, runs[1].eigenvectors)
+
+
+def test_an_unsound_reduced_basis_falls_back_to_the_exact_solve():
+    # 150 centres x 3 functions on 400 points: the basis is rank deficient, the
+    # reduced pencil singular; the answer must be the exact solve, with a warning
+    op = estimate_operator(shapes.sphere(400, seed=3))
+    spec = laplacian_spectrum(op, n_eigenpairs=20, n_centres=150)
+    exact = laplacian_spectrum(op, n_eigenpairs=20, basis=None)
+    assert spec.diagnostics.solver == "cholmod"
+    assert any("reduced-basis eigensolve" in w for w in spec.diagnostics.warnings)
+    np.testing.assert_array_equal(spec.eigenvalues, exact.eigenvalues)
+    assert spec.diagnostics.max_residual < 1e-8
