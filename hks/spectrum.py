@@ -320,7 +320,9 @@ def _solve(
             if name == "lobpcg":
                 vals, vecs = _lobpcg(A, B, k, seed)
             else:
-                opinv = _shift_invert_operator((A - sigma * Bm).tocsc(), name)
+                opinv = _shift_invert_operator(
+                    (A - sigma * Bm).tocsc(), name, reduced=B is not None
+                )
                 vals, vecs = sla.eigsh(
                     A,
                     k=k,
@@ -349,10 +351,33 @@ def _cholmod_errors() -> tuple[type[BaseException], ...]:
     return (CholmodError, CholmodNotPositiveDefiniteError) if HAVE_CHOLMOD else ()
 
 
-def _shift_invert_operator(A: sparse.csc_matrix, name: str) -> sla.LinearOperator:
+# A reduced problem up to this size gets a simplicial CHOLMOD factor with a METIS
+# ordering instead of the default supernodal one.  Its ~250 Lanczos solves
+# dominate (a factor of 0.7 M entries at 5k points, 1.1 M at 20k, 100
+# eigenpairs): the supernodal solve goes through the system's reference BLAS
+# (libblas3, not OpenBLAS) one small front at a time, the simplicial one is a
+# plain loop over the columns, and METIS leaves 3-8 % less fill than AMD.
+# Whole laplacian_spectrum(op), one thread, fastest of 3 on a loaded machine:
+# 0.89 s against 1.04 s at 5k points (1875 unknowns), 2.52 s against 2.91 s at
+# 20k (3000).  The simplicial factorisation itself is 2-3x slower, so larger
+# problems (not measured) and the exact solve keep the supernodal factor.
+SIMPLICIAL_MAX_UNKNOWNS = 3000
+
+
+def _shift_invert_operator(A: sparse.csc_matrix, name: str, *, reduced: bool) -> sla.LinearOperator:
     """``x -> A^-1 x`` for the shifted, positive definite ``A``."""
     n = A.shape[0]
-    solve = _cholmod_cholesky(A) if name == "cholmod" else sla.splu(A, permc_spec="COLAMD").solve
+    if name == "cholmod" and reduced and n <= SIMPLICIAL_MAX_UNKNOWNS:
+        try:
+            solve = _cholmod_cholesky(A, mode="simplicial", ordering_method="metis")
+        except CholmodNotPositiveDefiniteError:
+            raise
+        except CholmodError:  # a CHOLMOD built without METIS
+            solve = _cholmod_cholesky(A, mode="simplicial")
+    elif name == "cholmod":
+        solve = _cholmod_cholesky(A)
+    else:
+        solve = sla.splu(A, permc_spec="COLAMD").solve
     return sla.LinearOperator(
         (n, n), matvec=lambda x: solve(np.asarray(x, dtype=np.float64)), dtype=np.float64
     )
