@@ -7,20 +7,25 @@ factored by a sparse Cholesky (CHOLMOD) — much faster than SuperLU on these
 wide-stencil matrices.  Fallbacks, each tested: SuperLU shift-invert when
 CHOLMOD is unavailable or the matrix is not numerically PD, then LOBPCG.
 
-Determinism: the Lanczos start vector comes from a seeded generator, and each
-eigenvector's sign is fixed so that its largest-magnitude entry is positive.
+Determinism: the Lanczos start vector comes from a seeded generator, each
+eigenvector's sign is fixed so that its largest-magnitude entry is positive, and
+the whole solve runs with one BLAS thread (:mod:`hks.determinism`): ARPACK's
+reorthogonalisation and CHOLMOD's supernodal solves are BLAS calls whose last
+bits depend on the thread count, so without the pin ``laplacian_spectrum(op)``
+called directly (the README's form) could differ from the worker's result.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
 from scipy import sparse
 from scipy.sparse import linalg as sla
 
+from .determinism import deterministic_blas
 from .errors import HKSError, SolverError
 from .laplacian import LaplacianOperator
 from .reduced_basis import partition_of_unity_basis, reduced_basis_centres
@@ -138,21 +143,88 @@ def laplacian_spectrum(
         of the reduced problem; ``full_residual`` measures the approximation.
         ``"auto"`` (default): for an operator that carries its points, the
         partition-of-unity basis the pipeline uses when the cloud is large enough
-        (:func:`hks.reduced_basis.reduced_basis_centres`), else the exact solve.
-        ``None``: always the exact solve.
+        (:func:`hks.reduced_basis.reduced_basis_centres`), else the exact solve;
+        a reduced result that is not sane (:func:`spectrum_is_sane`) is replaced
+        by the exact solve, with a warning.  This is exactly what
+        :func:`hks.analyze_points` runs.  ``None``: always the exact solve.
     n_centres : int, optional
         With ``"auto"``: solve in a basis of this many centres, whatever the
         cloud's size (default: the pipeline's rule, 10 per eigenpair, fewer for a
         few thousand points, none below).
+
+    BLAS runs single-threaded inside (:mod:`hks.determinism`): the same input
+    gives the same bits whatever the machine's or the caller's thread settings.
     """
+    with deterministic_blas():
+        if isinstance(L, LaplacianOperator):
+            if M is not None:
+                raise HKSError("pass either an operator or (L, M), not both")
+            if isinstance(basis, str) and basis == "auto":
+                return _auto_spectrum(L, n_eigenpairs, seed, solver, tol, n_centres)
+            L, M = L.L, L.M
+        return _spectrum(L, M, n_eigenpairs, seed, solver, tol, basis)
+
+
+def _auto_spectrum(
+    op: LaplacianOperator,
+    n_eigenpairs: int,
+    seed: int,
+    solver: str,
+    tol: float,
+    n_centres: int | None,
+) -> Spectrum:
+    """The pipeline's solve of ``op``: the reduced basis where the rule gives one,
+    the exact solve when it does not or when the reduced result is not sane."""
     t0 = time.perf_counter()
-    if isinstance(L, LaplacianOperator):
-        if M is not None:
-            raise HKSError("pass either an operator or (L, M), not both")
-        op = L
-        L, M = op.L, op.M
-        if isinstance(basis, str) and basis == "auto":
-            basis = _auto_basis(op, n_eigenpairs, n_centres)
+    basis = _auto_basis(op, n_eigenpairs, n_centres)
+    if basis is None:
+        return _spectrum(op.L, op.M, n_eigenpairs, seed, solver, tol, None)
+    # a reduced problem that is not positive definite (basis functions on too
+    # few points) gives garbage or no result: then solve the full one
+    try:
+        spec = _spectrum(op.L, op.M, n_eigenpairs, seed, solver, tol, basis)
+    except SolverError as exc:
+        note = f"the reduced-basis eigensolve failed ({exc}): solved the full problem instead"
+    else:
+        if spectrum_is_sane(spec):
+            return spec
+        note = (
+            f"the reduced-basis eigensolve was not sane (min eigenvalue "
+            f"{spec.diagnostics.min_eigenvalue:.3g}, residual "
+            f"{spec.diagnostics.max_residual:.3g}): solved the full problem instead"
+        )
+    exact = _spectrum(op.L, op.M, n_eigenpairs, seed, solver, tol, None)
+    diag = replace(
+        exact.diagnostics,
+        seconds=time.perf_counter() - t0,
+        warnings=[note, *exact.diagnostics.warnings],
+    )
+    return replace(exact, diagnostics=diag)
+
+
+def spectrum_is_sane(spec: Spectrum) -> bool:
+    """Finite, non-negative (to the zero tolerance), small residuals."""
+    vals = spec.eigenvalues
+    lam_k = max(abs(float(vals[-1])), 1e-300) if vals.size else 1.0
+    return bool(
+        vals.size
+        and np.all(np.isfinite(vals))
+        and spec.diagnostics.min_eigenvalue >= -ZERO_TOL * lam_k
+        and spec.diagnostics.max_residual <= 1e-6
+    )
+
+
+def _spectrum(
+    L: sparse.spmatrix,
+    M: sparse.spmatrix | None,
+    n_eigenpairs: int,
+    seed: int,
+    solver: str,
+    tol: float,
+    basis: sparse.spmatrix | str | None,
+) -> Spectrum:
+    """Eigenpairs of the pencil (L, M), in the span of ``basis`` when it is a matrix."""
+    t0 = time.perf_counter()
     if isinstance(basis, str):
         if basis != "auto":
             raise HKSError(f"unknown basis {basis!r}; use 'auto', None or a sparse matrix")
@@ -248,7 +320,9 @@ def _solve(
             if name == "lobpcg":
                 vals, vecs = _lobpcg(A, B, k, seed)
             else:
-                opinv = _shift_invert_operator((A - sigma * Bm).tocsc(), name)
+                opinv = _shift_invert_operator(
+                    (A - sigma * Bm).tocsc(), name, reduced=B is not None
+                )
                 vals, vecs = sla.eigsh(
                     A,
                     k=k,
@@ -277,10 +351,33 @@ def _cholmod_errors() -> tuple[type[BaseException], ...]:
     return (CholmodError, CholmodNotPositiveDefiniteError) if HAVE_CHOLMOD else ()
 
 
-def _shift_invert_operator(A: sparse.csc_matrix, name: str) -> sla.LinearOperator:
+# A reduced problem up to this size gets a simplicial CHOLMOD factor with a METIS
+# ordering instead of the default supernodal one.  Its ~250 Lanczos solves
+# dominate (a factor of 0.7 M entries at 5k points, 1.1 M at 20k, 100
+# eigenpairs): the supernodal solve goes through the system's reference BLAS
+# (libblas3, not OpenBLAS) one small front at a time, the simplicial one is a
+# plain loop over the columns, and METIS leaves 3-8 % less fill than AMD.
+# Whole laplacian_spectrum(op), one thread, fastest of 3 on a loaded machine:
+# 0.89 s against 1.04 s at 5k points (1875 unknowns), 2.52 s against 2.91 s at
+# 20k (3000).  The simplicial factorisation itself is 2-3x slower, so larger
+# problems (not measured) and the exact solve keep the supernodal factor.
+SIMPLICIAL_MAX_UNKNOWNS = 3000
+
+
+def _shift_invert_operator(A: sparse.csc_matrix, name: str, *, reduced: bool) -> sla.LinearOperator:
     """``x -> A^-1 x`` for the shifted, positive definite ``A``."""
     n = A.shape[0]
-    solve = _cholmod_cholesky(A) if name == "cholmod" else sla.splu(A, permc_spec="COLAMD").solve
+    if name == "cholmod" and reduced and n <= SIMPLICIAL_MAX_UNKNOWNS:
+        try:
+            solve = _cholmod_cholesky(A, mode="simplicial", ordering_method="metis")
+        except CholmodNotPositiveDefiniteError:
+            raise
+        except CholmodError:  # a CHOLMOD built without METIS
+            solve = _cholmod_cholesky(A, mode="simplicial")
+    elif name == "cholmod":
+        solve = _cholmod_cholesky(A)
+    else:
+        solve = sla.splu(A, permc_spec="COLAMD").solve
     return sla.LinearOperator(
         (n, n), matvec=lambda x: solve(np.asarray(x, dtype=np.float64)), dtype=np.float64
     )
