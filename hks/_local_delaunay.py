@@ -28,7 +28,7 @@ def _cross(ox: float, oy: float, ax: float, ay: float, bx: float, by: float) -> 
 
 @njit(cache=True)
 def star_area_2d(
-    u: np.ndarray, v: np.ndarray, c: int, work: np.ndarray
+    u: np.ndarray, v: np.ndarray, w: np.ndarray, c: int, work: np.ndarray, lift: bool
 ) -> tuple[float, bool, float]:
     """Area of the star of vertex ``c`` in the Delaunay triangulation of (u, v).
 
@@ -36,6 +36,13 @@ def star_area_2d(
     ----------
     u, v : ndarray of shape (m,)
         Planar coordinates of the patch.
+    w : ndarray of shape (m,)
+        Offsets along the normal.  The connectivity is the planar Delaunay of
+        (u, v); each triangle's area is measured on (u, v, w), i.e. in 3-D, so a
+        star that folds over a crease keeps its true area (its projection
+        loses the cosine of the fold).  Used only when ``lift``: elsewhere the
+        planar area, bit for bit as before (on a smooth sheet the two differ by
+        O(r^2 kappa^2), a small upward bias).
     c : int
         Index of the centre vertex.
     work : ndarray of shape (m + 1, 3)
@@ -131,10 +138,17 @@ def star_area_2d(
         jb = int(ib)
         au = u[ja] - cu
         av = v[ja] - cv
+        aw = w[ja] - w[c]
         bu = u[jb] - cu
         bv = v[jb] - cv
+        bw = w[jb] - w[c]
         tri = 0.5 * abs(au * bv - av * bu)
-        area += tri
+        if lift:
+            area += 0.5 * np.sqrt(
+                (av * bw - aw * bv) ** 2 + (aw * bu - au * bw) ** 2 + (au * bv - av * bu) ** 2
+            )
+        else:
+            area += tri
         # circumdiameter 2R = |a| |b| |a - b| / (2 * area)
         la = np.sqrt(au * au + av * av)
         lb = np.sqrt(bu * bu + bv * bv)
@@ -149,9 +163,20 @@ def star_area_2d(
 
 @njit(cache=True, parallel=True)
 def star_areas(
-    points: np.ndarray, centers: np.ndarray, neighbors: np.ndarray, e1: np.ndarray, e2: np.ndarray
+    points: np.ndarray,
+    centers: np.ndarray,
+    neighbors: np.ndarray,
+    valid: np.ndarray,
+    e1: np.ndarray,
+    e2: np.ndarray,
+    normals: np.ndarray,
+    lift: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-point star area in the local Delaunay of its projected neighbours.
+
+    The connectivity comes from the projection onto the tangent plane, the
+    triangle areas from the 3-D points on the rows of ``lift`` (see
+    :func:`star_area_2d`).
 
     Parameters
     ----------
@@ -160,8 +185,13 @@ def star_areas(
         Index of the centre point of each row.
     neighbors : ndarray of shape (n, k)
         Indices of each centre's neighbours, the centre itself excluded.
-    e1, e2 : ndarray of shape (n, 3)
-        Orthonormal tangent basis at each centre.
+    valid : ndarray of shape (n, k) of bool
+        Which neighbours take part (those on the centre's own sheet).
+    e1, e2, normals : ndarray of shape (n, 3)
+        Orthonormal frame at each centre.
+    lift : ndarray of shape (n,) of bool
+        Rows whose triangles are measured in 3-D (walls and creases); the
+        others keep the planar area.
 
     Returns
     -------
@@ -179,25 +209,32 @@ def star_areas(
     for i in prange(n):
         u = np.empty(k + 1)
         v = np.empty(k + 1)
+        w = np.empty(k + 1)
         u[0] = 0.0
         v[0] = 0.0
+        w[0] = 0.0
         p = centers[i]
+        m = 1
         for j in range(k):
+            if not valid[i, j]:
+                continue
             q = neighbors[i, j]
             d0 = points[q, 0] - points[p, 0]
             d1 = points[q, 1] - points[p, 1]
             d2 = points[q, 2] - points[p, 2]
-            u[j + 1] = d0 * e1[i, 0] + d1 * e1[i, 1] + d2 * e1[i, 2]
-            v[j + 1] = d0 * e2[i, 0] + d1 * e2[i, 1] + d2 * e2[i, 2]
-        work = np.empty((k + 2, 3))
-        a, b, reach = star_area_2d(u, v, 0, work)
+            u[m] = d0 * e1[i, 0] + d1 * e1[i, 1] + d2 * e1[i, 2]
+            v[m] = d0 * e2[i, 0] + d1 * e2[i, 1] + d2 * e2[i, 2]
+            w[m] = d0 * normals[i, 0] + d1 * normals[i, 1] + d2 * normals[i, 2]
+            m += 1
+        work = np.empty((m + 1, 3))
+        a, b, reach = star_area_2d(u[:m], v[:m], w[:m], 0, work, lift[i])
         areas[i] = a / 3.0
         boundary[i] = b
         # the farthest neighbour bounds the region the patch covers (3-D distance
         # >= in-plane distance, so this is conservative)
         far = 0.0
-        for j in range(k):
-            r = np.sqrt(u[j + 1] ** 2 + v[j + 1] ** 2)
+        for j in range(1, m):
+            r = np.sqrt(u[j] ** 2 + v[j] ** 2)
             if r > far:
                 far = r
         certain[i] = reach < 0.95 * far
@@ -237,7 +274,8 @@ def patch_areas(
             u[j + 1] = d0 * e1[i, 0] + d1 * e1[i, 1] + d2 * e1[i, 2]
             v[j + 1] = d0 * e2[i, 0] + d1 * e2[i, 1] + d2 * e2[i, 2]
         work = np.empty((m + 2, 3))
+        flat = np.zeros(m + 1)
         for j in range(m):
-            a, _, _ = star_area_2d(u, v, j + 1, work)
+            a, _, _ = star_area_2d(u, v, flat, j + 1, work, False)
             out[start + j] = a / 3.0
     return out

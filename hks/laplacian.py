@@ -38,7 +38,7 @@ import numpy as np
 from scipy import sparse
 from scipy.spatial import cKDTree
 
-from . import _local_delaunay
+from . import _local_delaunay, surface_graph
 from .errors import DegenerateGeometryError, HKSError, TooFewPointsError
 from .neighbors import LocalFrames, build_tree, local_frames, radius_graph
 
@@ -58,6 +58,9 @@ DEFAULT_T_FACTOR = 2.0
 # row, 0.43 % at 2.5 sigma / 79 a row).
 DEFAULT_KERNEL_RADIUS = {"moment": 2.0, "analytic": 4.0}
 MIN_POINTS = 30
+# Walls thinner than this many sample spacings are not resolved (bench/accuracy.py,
+# docs/accuracy.md): the diagnostics say so with the thickness found.
+MIN_WALL_SPACINGS = 2.0
 
 
 @dataclass(frozen=True)
@@ -81,6 +84,11 @@ class LaplacianOperator:
         Points whose local star is open (on a scan boundary or a thin part).
     mean_degree : float
         Average neighbours per row.
+    wall_thickness : float
+        Thinnest wall found (:func:`hks.surface_graph.wall_thickness`; inf when
+        no wall is thinner than the neighbourhood).
+    thin_wall_fraction : float
+        Fraction of points that see the opposite face of a wall.
     points : ndarray of shape (n, 3), optional
         The points the operator was built on: :func:`hks.laplacian_spectrum`
         builds its reduced basis on them (the fast path for large clouds).
@@ -98,6 +106,8 @@ class LaplacianOperator:
     n_boundary: int
     mean_degree: float
     warnings: list[str] = field(default_factory=list)
+    wall_thickness: float = math.inf
+    thin_wall_fraction: float = 0.0
     points: np.ndarray | None = None
 
     @property
@@ -186,12 +196,22 @@ def estimate_operator(
             required=max(MIN_POINTS, n_neighbors + 1),
         )
     tree = build_tree(pts)
-    frames = local_frames(pts, n_neighbors, tree)
-    areas, boundary = _vertex_areas(pts, frames, tree)
+    # neighbourhoods restricted to the point's own sheet (hks.surface_graph):
+    # on a wall thinner than the neighbourhood the other face stays out of the
+    # tangent plane, the area star and the kernel; away from walls nothing changes
+    sheets = surface_graph.same_sheet(pts, local_frames(pts, n_neighbors, tree))
+    frames = sheets.frames
+    lift = sheets.walled
+    areas, boundary = _vertex_areas(pts, frames, tree, sheets, lift)
     warnings: list[str] = []
     if not np.all(np.isfinite(areas)) or areas.sum() <= 0:
         raise DegenerateGeometryError("the points span no area: they are collinear or identical")
     spacing = float(math.sqrt(areas.mean()))
+    wall, wall_frac = (
+        surface_graph.wall_thickness(pts, frames) if sheets.any else (math.inf, 0.0)
+    )
+    if wall < MIN_WALL_SPACINGS * spacing:
+        warnings.append(thin_wall_warning(wall, wall_frac, spacing, n))
     if method == "robust":
         return _robust(pts, n_neighbors, areas, spacing, int(boundary.sum()))
     tt = resolve_time(spacing, t=t, t_factor=t_factor, t_rule=rule)
@@ -210,14 +230,16 @@ def estimate_operator(
             t=tt,
             spacing=spacing,
         )
-    d2 = radius_graph(pts, radius, tree=tree, k_guess=k_guess)
+    d2 = surface_graph.restrict_to_sheet(
+        radius_graph(pts, radius, tree=tree, k_guess=k_guess), sheets, pts
+    )
     gauss = np.exp(-d2.data / (4.0 * tt)) / (4.0 * math.pi * tt * tt)
     rows = np.repeat(np.arange(n), np.diff(d2.indptr))
     mean_degree = float(d2.nnz / n)
     if method == "spcl":
         w = areas[rows] * areas[d2.indices] * gauss
         if norm == "moment":
-            w *= _moment_scale(pts, frames.normals, rows, d2, w / areas[rows])
+            w *= _moment_scale(pts, frames.normals, rows, d2, w / areas[rows], lift)
         W = sparse.csr_matrix((w, d2.indices, d2.indptr), shape=(n, n))
         # the pattern is symmetric and so are the weights, up to rounding of the
         # product order; symmetrise exactly so that L == L.T bit for bit
@@ -249,7 +271,21 @@ def estimate_operator(
         n_boundary=int(boundary.sum()),
         mean_degree=mean_degree,
         warnings=warnings,
+        wall_thickness=wall,
+        thin_wall_fraction=wall_frac,
         points=pts,
+    )
+
+
+def thin_wall_warning(wall: float, fraction: float, spacing: float, n_points: int) -> str:
+    """The diagnostic for walls thinner than ``MIN_WALL_SPACINGS`` sample spacings."""
+    need = wall / MIN_WALL_SPACINGS
+    return (
+        f"thin walls: the thinnest wall is {wall:.3g} thick, {wall / spacing:.2g} sample "
+        f"spacings (seen by {100 * fraction:.0f} % of the points); below "
+        f"{MIN_WALL_SPACINGS:g} spacings the two faces of a wall are not told apart reliably "
+        f"and the spectrum is off: sample with a spacing of at most {need:.3g} "
+        f"(about {n_points * (spacing / need) ** 2:.3g} points), now {spacing:.3g}"
     )
 
 
@@ -272,15 +308,22 @@ def _moment_scale(
     rows: np.ndarray,
     d2: sparse.csr_matrix,
     kernel_mass: np.ndarray,
+    lift: np.ndarray,
 ) -> np.ndarray:
     """Per-edge factor (s_p + s_q)/2 with s_p = 4 / sum_q A_q G_pq |P_p(q - p)|^2.
 
     In the plane, the integral of G_t(r) r^2 is 4 exactly; P_p projects onto
     p's tangent plane.  ``kernel_mass`` holds A_q G_pq for every stored edge.
+    On the rows of ``lift`` (walls, creases) the moment is taken of the 3-D
+    distance the Gaussian uses instead: there the tangential projection
+    shrinks the other face's distances, inflates s_p and stiffens the
+    operator; on a smooth sheet the two differ by O(r^4 kappa^2) and the
+    tangential one is kept (it is the more accurate on the sphere: 0.39 %
+    against 0.53 % mean error at 20k points).
     """
     diff = pts[d2.indices] - pts[rows]
     normal_part = np.einsum("ij,ij->i", diff, normals[rows])
-    tangential2 = d2.data - normal_part**2
+    tangential2 = np.where(lift[rows], d2.data, d2.data - normal_part**2)
     m2 = np.bincount(rows, weights=kernel_mass * tangential2, minlength=pts.shape[0])
     s = 4.0 / np.where(m2 > 0, m2, np.inf)
     s[~np.isfinite(s) | (s == 0)] = 1.0  # isolated points keep the analytic factor
@@ -288,7 +331,11 @@ def _moment_scale(
 
 
 def _vertex_areas(
-    pts: np.ndarray, frames: LocalFrames, tree: cKDTree
+    pts: np.ndarray,
+    frames: LocalFrames,
+    tree: cKDTree,
+    sheets: surface_graph.Sheets,
+    lift: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Star area / 3 of every point in its local Delaunay, grown until certain.
 
@@ -296,25 +343,58 @@ def _vertex_areas(
     nearest neighbours (long thin triangles) and an incomplete star loses area
     (measured: -0.9 % total area on the sphere at k=24).  A star is certain once
     all its circumcircles lie inside the patch; the uncertain ones are redone with
-    a patch four times as large (same PCA frame), then eight times.
+    a patch four times as large (same PCA frame), then eight times.  Near a
+    wall only surface-connected neighbours (``sheets.valid``,
+    :mod:`hks.surface_graph`) enter a star; on the rows of ``lift`` its
+    triangles are measured in 3-D.
     """
     n, k = frames.neighbors.shape
+    k0 = k
     centers = np.arange(n)
     areas, boundary, certain = _local_delaunay.star_areas(
-        pts, centers, frames.neighbors, frames.e1, frames.e2
+        pts, centers, frames.neighbors, sheets.valid, frames.e1, frames.e2, frames.normals, lift
     )
     for grow in (4, 8):
         redo = np.flatnonzero(~certain)
         kk = min(grow * k, n - 1)
         if redo.size == 0 or kk <= k:
             break
-        _, idx = tree.query(pts[redo], k=kk + 1, workers=-1)
+        dist, idx = tree.query(pts[redo], k=kk + 1, workers=-1)
+        idx = np.ascontiguousarray(idx[:, 1:].astype(np.int64))
+        ok = np.ones(idx.shape, dtype=np.bool_)
+        near = np.flatnonzero(sheets.walled[redo])
+        if near.size and sheets.graph is not None:
+            ok[near] = surface_graph.connected_mask(
+                sheets.graph,
+                np.arange(0, near.size * kk + 1, kk),
+                idx[near].ravel(),
+                dist[near, 1:].ravel(),
+                sources=redo[near],
+            ).reshape(near.size, kk)
+            ok[near] &= ~surface_graph.other_sheet(
+                pts, frames, centers=redo[near], neighbors=idx[near], distances=dist[near, 1:]
+            )
         a2, b2, c2 = _local_delaunay.star_areas(
-            pts, redo, idx[:, 1:].astype(np.int64), frames.e1[redo], frames.e2[redo]
+            pts, redo, idx, ok, frames.e1[redo], frames.e2[redo], frames.normals[redo], lift[redo]
         )
         areas[redo], boundary[redo] = a2, b2
         certain[redo] = c2
         k = kk
+    # a point whose own-sheet neighbours do not surround it at all (isolated by
+    # the sheet tests: noise, a spike) keeps the star of all its neighbours
+    empty = np.flatnonzero(~(areas > 0) & sheets.walled)
+    if empty.size:
+        a3, b3, _ = _local_delaunay.star_areas(
+            pts,
+            empty,
+            np.ascontiguousarray(frames.neighbors[empty]),
+            np.ones((empty.size, k0), dtype=np.bool_),
+            frames.e1[empty],
+            frames.e2[empty],
+            frames.normals[empty],
+            lift[empty],
+        )
+        areas[empty], boundary[empty] = a3, b3
     return areas, boundary
 
 

@@ -72,7 +72,11 @@ def local_frames(points: np.ndarray, k: int, tree: cKDTree | None = None) -> Loc
 
 
 def neighborhood_pca(
-    points: np.ndarray, neighborhoods: np.ndarray, *, relative_to: np.ndarray | None = None
+    points: np.ndarray,
+    neighborhoods: np.ndarray,
+    *,
+    relative_to: np.ndarray | None = None,
+    weights: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """PCA of each neighbourhood: the one normal estimator of the core.
 
@@ -84,6 +88,10 @@ def neighborhood_pca(
     relative_to : ndarray of shape (m, 3), optional
         Subtract these (the neighbourhoods' centres) before centring: the same
         covariance, with less cancellation far from the origin.
+    weights : ndarray of shape (m, k), optional
+        Per-member weights (a 0/1 mask keeps a subset: the same-sheet
+        neighbours of :mod:`hks.surface_graph`); the covariance is then divided
+        by the row's total weight (rows of weight 0 give a zero covariance).
 
     Returns
     -------
@@ -96,8 +104,14 @@ def neighborhood_pca(
     nb = points[neighborhoods]
     if relative_to is not None:
         nb = nb - relative_to[:, None, :]
-    centred = nb - nb.mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", centred, centred) / neighborhoods.shape[1]
+    if weights is None:
+        centred = nb - nb.mean(axis=1, keepdims=True)
+        cov = np.einsum("nki,nkj->nij", centred, centred) / neighborhoods.shape[1]
+    else:
+        total = np.maximum(weights.sum(axis=1), 1e-300)
+        mean = np.einsum("nk,nki->ni", weights, nb) / total[:, None]
+        centred = nb - mean[:, None, :]
+        cov = np.einsum("nk,nki,nkj->nij", weights, centred, centred) / total[:, None, None]
     w, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
     return w, vecs
 

@@ -1,0 +1,638 @@
+"""Which neighbours of a point lie on its own sheet of the surface.
+
+A Euclidean ball around a point on a thin wall (a washer, a tray, sheet metal)
+holds points of *both* faces of the wall once the wall is thinner than the
+ball.  Then the local Delaunay star interleaves the two sides (the area halves),
+the PCA plane and the Gaussian kernel couple points that are far apart along
+the surface, and the operator is wrong whatever the density.
+
+The remedy here: a small kNN graph whose edges do not cross a wall, and, per
+point, a Dijkstra bounded to the neighbourhood in question.  A neighbour ``q``
+of ``p`` is *surface-connected* when the graph distance satisfies
+``d_G(p, q) <= KAPPA |p - q| + slack``: on a smooth sheet the graph distance
+over-estimates the straight line by 10-20 % and across a 90 degree crease by at
+most sqrt(2) (the two legs of the right angle against the hypotenuse), so both
+stay connected, while a point on the opposite face of a wall is only reached
+around the rim, far longer than the wall thickness.  The Euclidean distances
+themselves are kept for the kernel (exact on smooth parts); only membership
+changes.
+
+The graph: each point's ``GRAPH_NEIGHBORS`` nearest neighbours, minus the
+edges that run mostly along *both* end points' PCA normals (|d.n| > SHEET_COS
+|d| at each end): those jump straight across a wall; an edge over a crease is
+along at most one of the two faces' normals and is kept.  Symmetrised (union),
+weighted by length.
+
+Everything is deterministic: the kNN lists are sorted by (distance, index) and
+Dijkstra's ties are broken by index.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from numba import njit, prange
+from scipy import sparse
+
+from .neighbors import LocalFrames, neighborhood_pca
+
+GRAPH_NEIGHBORS = 8
+SHEET_GAP = 0.5  # a gap along the normal this wide (x 4th-neighbour distance) splits two faces
+OPPOSITE_COS = 0.95  # ... and a single neighbour that parallel and that far off is across
+FLAT_PLANARITY = 0.1  # smallest / middle PCA variance: a plane, not a crease
+PARALLEL_COS = 0.8  # the two faces of a wall have parallel normals; a crease's do not
+KAPPA = 1.5  # > sqrt(2): a 90 degree crease stays connected
+SECTORS = 6
+SMALL_PCA = 8  # neighbours of the first normal estimate
+SLACK = 1.0  # in units of the graph's median edge length
+# a point sees a wall when at least this many neighbours are across it from both
+# ends: a single pair is what a badly fitted normal fakes (20k points: none on
+# the sphere, torus, cylinder, cube; 5 on a block whose walls are 7.8 spacings
+# thick, against 15658 on a washer 2 spacings thick)
+MIN_ACROSS = 2
+
+
+def gap_threshold(distances: np.ndarray) -> np.ndarray:
+    """Per point, the offset along the normal that separates two faces (SHEET_GAP x d_4)."""
+    return SHEET_GAP * distances[:, min(3, distances.shape[1] - 1)]
+
+
+def other_sheet(
+    points: np.ndarray,
+    frames: LocalFrames,
+    *,
+    centers: np.ndarray | None = None,
+    neighbors: np.ndarray | None = None,
+    distances: np.ndarray | None = None,
+) -> np.ndarray:
+    """Which neighbours lie on the other face of a thin wall, shape (n, k) of bool.
+
+    Along the normal, a neighbourhood that straddles a wall splits into two
+    layers: the offsets ``(q - p).n`` of p's own face cluster around 0, those
+    of the opposite face around the thickness, with a gap between.  A gap wider
+    than ``SHEET_GAP`` times the point's 4th-neighbour distance, on either side
+    of 0, cuts the neighbourhood there; a neighbour beyond the cut is on the
+    other sheet when its normal is parallel to p's (|n_p.n_q| > PARALLEL_COS):
+    the faces of a wall are parallel, the faces of a crease are not, so creases
+    are never cut.  On a smooth sheet the offsets grow continuously and no gap
+    opens.  Plus the single pairs of :func:`across_wall`.
+
+    ``centers``, ``neighbors``, ``distances`` (all three) judge other
+    neighbour lists (rows of those centres) with the same frames.
+    """
+    normals = frames.normals
+    if neighbors is None or distances is None or centers is None:
+        centers, neighbors, distances = (
+            np.arange(points.shape[0]),
+            frames.neighbors,
+            frames.distances,
+        )
+    n, k = neighbors.shape
+    cn = normals[centers]
+    z = np.einsum("nkj,nj->nk", points[neighbors] - points[centers][:, None, :], cn)
+    zs = np.sort(np.concatenate([z, np.zeros((n, 1))], axis=1), axis=1)
+    gaps = np.diff(zs, axis=1)  # gaps[:, i] lies between zs[:, i] and zs[:, i + 1]
+    tau = gap_threshold(distances)
+    big = gaps > tau[:, None]
+    centre = np.argmax(zs == 0.0, axis=1)  # the centre's (first) position in zs
+    pos = np.arange(k)[None, :]
+    above = big & (pos >= centre[:, None])
+    below = big & (pos < centre[:, None])
+    hi = np.where(
+        above.any(axis=1),
+        np.take_along_axis(zs, np.argmax(above, axis=1)[:, None], 1)[:, 0],
+        np.inf,
+    )
+    last_below = k - 1 - np.argmax(below[:, ::-1], axis=1)
+    lo = np.where(
+        below.any(axis=1), np.take_along_axis(zs, (last_below + 1)[:, None], 1)[:, 0], -np.inf
+    )
+    parallel = np.abs(np.einsum("nkj,nj->nk", normals[neighbors], cn)) > PARALLEL_COS
+    # judged per layer (most of its normals parallel to p's): one badly fitted
+    # normal on the far face must not keep a bridge; but near a rim the layer
+    # also holds the rim face, whose points lie between the two faces: only
+    # those at least half as far off as the layer's parallel ones go
+    out = np.zeros((n, k), dtype=np.bool_)
+    az = np.abs(z)
+    for layer in (z > hi[:, None], z < lo[:, None]):
+        cnt = layer.sum(axis=1)
+        lp = layer & parallel
+        par = lp.sum(axis=1)
+        depth = np.where(lp, az, 0.0).sum(axis=1) / np.maximum(par, 1)
+        out |= layer & (2 * par > cnt)[:, None] & (az >= 0.5 * depth[:, None])
+    out |= across_wall(
+        points,
+        normals,
+        frames.planarity,
+        np.repeat(centers, k),
+        neighbors.ravel(),
+        np.repeat(tau, k),
+    ).reshape(n, k)
+    return out
+
+
+def across_wall(
+    points: np.ndarray,
+    normals: np.ndarray,
+    planarity: np.ndarray,
+    rows: np.ndarray,
+    cols: np.ndarray,
+    tau: np.ndarray,
+) -> np.ndarray:
+    """Pairs (rows[i], cols[i]) whose planes are parallel and offset: the two faces of a wall.
+
+    Near a rim the rim face fills the gap of :func:`other_sheet`, but a
+    neighbour whose normal is within ~18 degrees of p's (OPPOSITE_COS) and which
+    lies off p's plane by more than ``tau`` and a quarter of its distance is
+    still across the wall, when both ends have a clear plane (planarity below
+    FLAT_PLANARITY): on a smooth sheet the offset is d^2 / 2R while the
+    normals turn by d / R, so parallel normals come with offsets below d / 6.
+    """
+    d = points[cols] - points[rows]
+    z = np.abs(np.einsum("ij,ij->i", d, normals[rows]))
+    par = np.abs(np.einsum("ij,ij->i", normals[cols], normals[rows])) > OPPOSITE_COS
+    # both ends must have a plane: at a crease the PCA normals of neighbours on
+    # one face tilt alike and fake an offset (block, 20k points: 5 % of the
+    # points before this test)
+    flat = (planarity[rows] < FLAT_PLANARITY) & (planarity[cols] < FLAT_PLANARITY)
+    return par & flat & (z > tau) & (z > 0.25 * np.linalg.norm(d, axis=1))
+
+
+def sheet_graph(
+    points: np.ndarray, frames: LocalFrames, other: np.ndarray, k: int = GRAPH_NEIGHBORS
+) -> sparse.csr_matrix:
+    """Symmetric surface graph (edge lengths) without the edges that cross a wall.
+
+    Edges: among each point's neighbours that :func:`other_sheet` does not put
+    on the opposite face, the ``k`` nearest, plus the nearest in each of
+    ``SECTORS`` angular sectors of the tangent plane.  A plain kNN graph of a
+    random sampling has tight clusters whose k nearest are each other: from
+    inside, the rest of the surface is reached only by a detour (measured on
+    the sphere, 20k points, k=8: graph / straight distance up to 5.6); the
+    sector neighbours close those gaps.  An edge that either end puts on the
+    other sheet (``other``, :func:`other_sheet`) is dropped.
+    """
+    neighbors, e1, e2 = frames.neighbors, frames.e1, frames.e2
+    n, kk = neighbors.shape
+    k = min(k, kk)
+    rows_all = np.repeat(np.arange(n), kk)
+    cols_all = neighbors.ravel()
+    ok = ~other.ravel()
+    d_all = points[cols_all] - points[rows_all]
+    ang = np.arctan2(
+        np.einsum("ij,ij->i", d_all, e2[rows_all]), np.einsum("ij,ij->i", d_all, e1[rows_all])
+    )
+    sector = np.minimum(((ang + np.pi) * (SECTORS / (2 * np.pi))).astype(np.int64), SECTORS - 1)
+    # neighbours are sorted by distance, so the first of each (row, sector) is the nearest
+    cand = np.flatnonzero(ok)
+    _, first = np.unique(rows_all[cand] * SECTORS + sector[cand], return_index=True)
+    rank = np.cumsum(ok.reshape(n, kk), axis=1) - 1  # rank among the same-sheet ones
+    chosen = ok & (rank.ravel() < k)
+    chosen[cand[first]] = True
+    r, c = rows_all[chosen], cols_all[chosen]
+    w = np.linalg.norm(d_all[chosen], axis=1)
+    lo, hi = np.minimum(r, c), np.maximum(r, c)
+    key = lo * n + hi
+    bad = np.flatnonzero(~ok)
+    cut = np.unique(
+        np.minimum(rows_all[bad], cols_all[bad]) * n + np.maximum(rows_all[bad], cols_all[bad])
+    )
+    keep = ~np.isin(key, cut) & (w > 0)
+    key, lo, hi, w = key[keep], lo[keep], hi[keep], w[keep]
+    _, first = np.unique(key, return_index=True)  # an edge chosen from both ends once
+    lo, hi, w = lo[first], hi[first], w[first]
+    g = sparse.csr_matrix(
+        (np.concatenate([w, w]), (np.concatenate([lo, hi]), np.concatenate([hi, lo]))),
+        shape=(n, n),
+    )
+    g.sort_indices()
+    return g
+
+
+def default_slack(graph: sparse.csr_matrix) -> float:
+    return SLACK * float(np.median(graph.data)) if graph.nnz else 0.0
+
+
+def connected_mask(
+    graph: sparse.csr_matrix,
+    cand_indptr: np.ndarray,
+    cand_indices: np.ndarray,
+    cand_dist: np.ndarray,
+    *,
+    sources: np.ndarray | None = None,
+    kappa: float = KAPPA,
+    slack: float | None = None,
+) -> np.ndarray:
+    """For each candidate pair (source i, cand_indices[j]), whether it is surface-connected.
+
+    Parameters
+    ----------
+    graph : csr_matrix
+        :func:`sheet_graph`.
+    cand_indptr, cand_indices, cand_dist
+        CSR-like candidate lists: row r holds the candidates of point
+        ``sources[r]`` (default: row r is point r) and their Euclidean distances.
+
+    Returns
+    -------
+    ndarray of bool, aligned with ``cand_indices``.
+    """
+    s = default_slack(graph) if slack is None else float(slack)
+    src = np.arange(cand_indptr.size - 1) if sources is None else np.asarray(sources, np.int64)
+    return _connected(
+        graph.indptr.astype(np.int64),
+        graph.indices.astype(np.int64),
+        graph.data.astype(np.float64),
+        src.astype(np.int64),
+        cand_indptr.astype(np.int64),
+        cand_indices.astype(np.int64),
+        cand_dist.astype(np.float64),
+        float(kappa),
+        s,
+        4 * numba.get_num_threads(),
+    )
+
+
+@njit(cache=True)
+def _heap_push(hd: np.ndarray, hn: np.ndarray, size: int, d: float, node: int) -> int:
+    i = size
+    hd[i] = d
+    hn[i] = node
+    while i > 0:
+        parent = (i - 1) // 2
+        if hd[parent] > hd[i] or (hd[parent] == hd[i] and hn[parent] > hn[i]):
+            hd[parent], hd[i] = hd[i], hd[parent]
+            hn[parent], hn[i] = hn[i], hn[parent]
+            i = parent
+        else:
+            break
+    return size + 1
+
+
+@njit(cache=True)
+def _heap_pop(hd: np.ndarray, hn: np.ndarray, size: int) -> tuple[float, int, int]:
+    d = hd[0]
+    node = hn[0]
+    size -= 1
+    hd[0] = hd[size]
+    hn[0] = hn[size]
+    i = 0
+    while True:
+        left = 2 * i + 1
+        if left >= size:
+            break
+        best = left
+        right = left + 1
+        if right < size and (
+            hd[right] < hd[left] or (hd[right] == hd[left] and hn[right] < hn[left])
+        ):
+            best = right
+        if hd[best] < hd[i] or (hd[best] == hd[i] and hn[best] < hn[i]):
+            hd[best], hd[i] = hd[i], hd[best]
+            hn[best], hn[i] = hn[i], hn[best]
+            i = best
+        else:
+            break
+    return d, node, size
+
+
+@njit(cache=True)
+def bounded_dijkstra(
+    indptr: np.ndarray,
+    indices: np.ndarray,
+    weights: np.ndarray,
+    source: int,
+    bound: float,
+    dist: np.ndarray,
+    touched: np.ndarray,
+) -> int:
+    """Graph distances from ``source`` up to ``bound``, written into ``dist``.
+
+    ``dist`` must be all-inf on entry; the nodes written are ``touched[:count]``
+    (the return value), so the caller resets just those.
+    """
+    cap = 64
+    hd = np.empty(cap)
+    hn = np.empty(cap, dtype=np.int64)
+    size = 0
+    count = 0
+    dist[source] = 0.0
+    touched[count] = source
+    count += 1
+    size = _heap_push(hd, hn, size, 0.0, source)
+    while size > 0:
+        d, u, size = _heap_pop(hd, hn, size)
+        if d > dist[u]:
+            continue
+        for e in range(indptr[u], indptr[u + 1]):
+            v = indices[e]
+            nd = d + weights[e]
+            if nd < dist[v] and nd <= bound:
+                if dist[v] == np.inf:
+                    if count >= touched.shape[0]:
+                        return -1
+                    touched[count] = v
+                    count += 1
+                dist[v] = nd
+                if size >= cap:
+                    cap *= 2
+                    hd2 = np.empty(cap)
+                    hn2 = np.empty(cap, dtype=np.int64)
+                    hd2[:size] = hd[:size]
+                    hn2[:size] = hn[:size]
+                    hd = hd2
+                    hn = hn2
+                size = _heap_push(hd, hn, size, nd, v)
+    return count
+
+
+@njit(cache=True, parallel=True)
+def _connected(
+    indptr: np.ndarray,
+    indices: np.ndarray,
+    weights: np.ndarray,
+    sources: np.ndarray,
+    cand_indptr: np.ndarray,
+    cand_indices: np.ndarray,
+    cand_dist: np.ndarray,
+    kappa: float,
+    slack: float,
+    n_chunks: int,
+) -> np.ndarray:
+    """Row r: Dijkstra from sources[r] bounded by its farthest candidate; see connected_mask.
+
+    Rows are processed in ``n_chunks`` chunks, each with its own dense distance
+    array (reset after every row through the touched list); results do not
+    depend on the chunking.
+    """
+    n = indptr.shape[0] - 1
+    rows = sources.shape[0]
+    out = np.zeros(cand_indices.shape[0], dtype=np.bool_)
+    n_chunks = max(1, min(rows, n_chunks))
+    for c in prange(n_chunks):
+        dist = np.full(n, np.inf)
+        touched = np.empty(n, dtype=np.int64)
+        lo = c * rows // n_chunks
+        hi = (c + 1) * rows // n_chunks
+        for r in range(lo, hi):
+            a = cand_indptr[r]
+            b = cand_indptr[r + 1]
+            if b == a:
+                continue
+            far = 0.0
+            for j in range(a, b):
+                if cand_dist[j] > far:
+                    far = cand_dist[j]
+            count = bounded_dijkstra(
+                indptr, indices, weights, sources[r], kappa * far + slack, dist, touched
+            )
+            for j in range(a, b):
+                out[j] = dist[cand_indices[j]] <= kappa * cand_dist[j] + slack
+            for t in range(count):
+                dist[touched[t]] = np.inf
+    return out
+
+
+def _refit(points: np.ndarray, frames: LocalFrames, use_nb: np.ndarray) -> LocalFrames:
+    """PCA frames of the neighbours in ``use_nb`` (rows with fewer than 5 keep theirs)."""
+    cnt = use_nb.sum(axis=1)
+    ev, vecs = neighborhood_pca(
+        points, frames.neighbors, relative_to=points, weights=use_nb.astype(np.float64)
+    )
+    use = (cnt >= 5) & (ev[:, 1] > 0)
+    normals = np.where(use[:, None], vecs[:, :, 0], frames.normals)
+    e2 = np.where(use[:, None], vecs[:, :, 1], frames.e2)
+    e1 = np.where(use[:, None], vecs[:, :, 2], frames.e1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        planarity = np.where(
+            use, ev[:, 0] / np.where(ev[:, 1] > 0, ev[:, 1], 1.0), frames.planarity
+        )
+    return LocalFrames(
+        frames.neighbors,
+        frames.distances,
+        np.ascontiguousarray(normals),
+        np.ascontiguousarray(e1),
+        np.ascontiguousarray(e2),
+        planarity,
+    )
+
+
+@dataclass(frozen=True)
+class Sheets:
+    """What :func:`same_sheet` found.
+
+    Attributes
+    ----------
+    frames : LocalFrames
+        Same neighbours; on the walled rows, normals, tangents and planarity
+        from the PCA of the point's surface-connected neighbours; elsewhere the
+        frames given, unchanged.
+    valid : ndarray of shape (n, k) of bool
+        Which of ``frames.neighbors`` are on the point's own sheet and
+        surface-connected to it (all of them outside the walled rows).
+    seen : ndarray of shape (n,) of bool
+        Points with a neighbour on the opposite face of a wall, or that are
+        such a neighbour: where a wall is.
+    walled : ndarray of shape (n,) of bool
+        ``seen`` and their neighbours: the rows the surface tests ran on.
+    graph : csr_matrix or None
+        :func:`sheet_graph` (None when no wall was seen).
+    """
+
+    frames: LocalFrames
+    valid: np.ndarray
+    seen: np.ndarray
+    walled: np.ndarray
+    graph: sparse.csr_matrix | None
+
+    @property
+    def any(self) -> bool:
+        return bool(self.seen.any())
+
+
+def _merge(frames: LocalFrames, new: LocalFrames, rows: np.ndarray) -> LocalFrames:
+    """``frames`` with the rows ``rows`` (bool) taken from ``new``."""
+    r = rows[:, None]
+    return LocalFrames(
+        frames.neighbors,
+        frames.distances,
+        np.ascontiguousarray(np.where(r, new.normals, frames.normals)),
+        np.ascontiguousarray(np.where(r, new.e1, frames.e1)),
+        np.ascontiguousarray(np.where(r, new.e2, frames.e2)),
+        np.where(rows, new.planarity, frames.planarity),
+    )
+
+
+def _small_frames(points: np.ndarray, frames: LocalFrames) -> LocalFrames:
+    """Frames from the ``SMALL_PCA`` nearest neighbours (same neighbour lists)."""
+    ev, vecs = neighborhood_pca(points, frames.neighbors[:, :SMALL_PCA], relative_to=points)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        planarity = np.where(ev[:, 1] > 0, ev[:, 0] / ev[:, 1], np.inf)
+    return LocalFrames(
+        frames.neighbors,
+        frames.distances,
+        np.ascontiguousarray(vecs[:, :, 0]),
+        np.ascontiguousarray(vecs[:, :, 2]),
+        np.ascontiguousarray(vecs[:, :, 1]),
+        planarity,
+    )
+
+
+def _offset_both_ways(points: np.ndarray, frames: LocalFrames) -> np.ndarray:
+    """Pairs (p, q) of the kNN that each lie off the other's plane, shape (n, k) of bool.
+
+    Across a wall both ends see the other one a wall thickness off their
+    plane, with parallel normals and a clear plane at each end.  A normal
+    tilted by a crease nearby (the 8-neighbour PCA of a point next to a
+    cube's edge leans 15-20 degrees) or badly fitted on a small, strongly
+    curved tube puts a neighbour off p's plane, but then p lies on q's; and
+    a point on the edge itself has no plane (planarity above
+    ``FLAT_PLANARITY``).  Measured on a cube, a cylinder and a torus of 8000
+    points: 1-2 points left with one such pair, none with two
+    (``MIN_ACROSS``).  Cheap (a few products per pair): it is what decides
+    where the sheet tests run at all.
+    """
+    q = frames.neighbors
+    d = points[q] - points[:, None, :]
+    tau = gap_threshold(frames.distances)
+    fwd = np.abs(np.einsum("nkj,nj->nk", d, frames.normals)) > tau[:, None]
+    back = np.abs(np.einsum("nkj,nkj->nk", d, frames.normals[q])) > tau[q]
+    par = np.abs(np.einsum("nkj,nj->nk", frames.normals[q], frames.normals)) > PARALLEL_COS
+    flat = frames.planarity < FLAT_PLANARITY
+    return fwd & back & par & flat[:, None] & flat[q]
+
+
+def find_walls(points: np.ndarray, frames: LocalFrames) -> np.ndarray:
+    """Points near a wall thinner than the neighbourhood, shape (n,) of bool.
+
+    A point sees a wall when at least ``MIN_ACROSS`` of its neighbours are on
+    the other face (:func:`other_sheet`, with normals of the ``SMALL_PCA``
+    nearest) and see it off their own plane too (:func:`_offset_both_ways`);
+    those neighbours are near the wall as well.  The exact split runs only on
+    the rows the cheap test lets through: on a smooth or creased part none.
+    """
+    small = _small_frames(points, frames)
+    both = _offset_both_ways(points, small)
+    rows = np.flatnonzero(both.sum(axis=1) >= MIN_ACROSS)
+    seen = np.zeros(points.shape[0], dtype=np.bool_)
+    if rows.size == 0:
+        return seen
+    across = both[rows] & other_sheet(
+        points,
+        small,
+        centers=rows,
+        neighbors=small.neighbors[rows],
+        distances=small.distances[rows],
+    )
+    across &= (across.sum(axis=1) >= MIN_ACROSS)[:, None]
+    seen[rows[across.any(axis=1)]] = True
+    seen[small.neighbors[rows][across]] = True
+    return seen
+
+
+def same_sheet(points: np.ndarray, frames: LocalFrames) -> Sheets:
+    """Find the walls, then split the neighbourhoods of the points near them.
+
+    The detection (:func:`find_walls`) is cheap and runs everywhere.  On a
+    smooth sheet or a crease it finds nothing (sphere, torus, cylinder, cube:
+    no point), and the frames, neighbourhoods and therefore the operator are
+    exactly those of the plain kNN.  Only the rows near a wall (``walled``: the points that see the
+    other face or are seen from it, and their neighbours) pay for the rest:
+    on a wall about as thick as the neighbourhood the PCA of all k neighbours
+    has no plane to find (measured: washer 2 spacings thick, 24 neighbours,
+    mean normal error 29 degrees), so a PCA of the same-face neighbours, the
+    split again with the better normals, the surface graph, the bounded
+    Dijkstra, and a last PCA of the surface-connected neighbours.
+    """
+    n, k = frames.neighbors.shape
+    seen = find_walls(points, frames)
+    if not seen.any():
+        return Sheets(frames, np.ones((n, k), dtype=np.bool_), seen, seen.copy(), None)
+    walled = np.array(seen, dtype=np.bool_)
+    walled[frames.neighbors[seen].ravel()] = True
+    rows = np.flatnonzero(walled)
+    first = np.zeros((n, k), dtype=np.bool_)
+    first[:, : min(SMALL_PCA, k)] = True
+    other = other_sheet(points, _refit(points, frames, first)) & walled[:, None]
+    own = _merge(frames, _refit(points, frames, ~other), walled)
+    # once more with the better normals: the split sharpens
+    other = other_sheet(points, own) & walled[:, None]
+    own = _merge(frames, _refit(points, frames, ~other), walled)
+    graph = sheet_graph(points, own, other)
+    m = rows.size
+    valid = np.ones((n, k), dtype=np.bool_)
+    valid[rows] = ~other[rows] & connected_mask(
+        graph,
+        np.arange(0, m * k + 1, k),
+        frames.neighbors[rows].ravel(),
+        frames.distances[rows].ravel(),
+        sources=rows,
+    ).reshape(m, k)
+    final = _merge(frames, _refit(points, frames, valid), walled)
+    valid[rows] &= ~other_sheet(points, final)[rows]
+    return Sheets(_merge(frames, _refit(points, frames, valid), walled), valid, seen, walled, graph)
+
+
+def restrict_to_sheet(
+    d2: sparse.csr_matrix, sheets: Sheets, points: np.ndarray
+) -> sparse.csr_matrix:
+    """The squared-distance pattern ``d2`` without pairs across a wall or not surface-connected.
+
+    Only rows that reach a point near a wall (``sheets.seen``) are tested; the
+    others are returned as they are.
+    """
+    if sheets.graph is None:
+        return d2
+    n = d2.shape[0]
+    pattern = sparse.csr_matrix((np.ones(d2.nnz), d2.indices, d2.indptr), shape=d2.shape)
+    test = sheets.walled | (pattern @ sheets.seen.astype(np.float64) > 0)
+    rows = np.repeat(np.arange(n), np.diff(d2.indptr))
+    in_test = test[rows]
+    sel = np.flatnonzero(test)
+    counts = np.diff(d2.indptr)[sel]
+    sub_indptr = np.concatenate([[0], np.cumsum(counts)])
+    keep = np.ones(d2.nnz, dtype=np.bool_)
+    conn = connected_mask(
+        sheets.graph, sub_indptr, d2.indices[in_test], np.sqrt(d2.data[in_test]), sources=sel
+    )
+    frames = sheets.frames
+    tau = gap_threshold(frames.distances)
+    r, c = rows[in_test], d2.indices[in_test]
+    for a, b in ((r, c), (c, r)):
+        conn &= ~across_wall(points, frames.normals, frames.planarity, a, b, tau[a])
+    keep[in_test] = conn
+    out = sparse.csr_matrix((d2.data[keep], (rows[keep], d2.indices[keep])), shape=d2.shape)
+    out.sort_indices()
+    return out
+
+
+def wall_thickness(
+    points: np.ndarray, frames: LocalFrames, quantile: float = 0.05
+) -> tuple[float, float]:
+    """Thinnest wall seen, and the fraction of points that see one.
+
+    Per point, the distance to the nearest neighbour that :func:`across_wall`
+    puts on the opposite face (parallel plane, offset along the normal) is the
+    local wall thickness; the ``quantile`` over the points that have one is the
+    cloud's thinnest wall (robust to a few stray pairs).  Only walls thinner
+    than the neighbourhood (about 3 spacings for 24 neighbours) are seen: (inf,
+    fraction) when under 1 % of the points see one.
+    """
+    n, k = frames.neighbors.shape
+    tau = gap_threshold(frames.distances)
+    cut = across_wall(
+        points,
+        frames.normals,
+        frames.planarity,
+        np.repeat(np.arange(n), k),
+        frames.neighbors.ravel(),
+        np.repeat(tau, k),
+    ).reshape(n, k)
+    local = np.where(cut, frames.distances, np.inf).min(axis=1)
+    seen = np.isfinite(local)
+    frac = float(seen.mean())
+    if frac < 0.01:
+        return float("inf"), frac
+    return float(np.quantile(local[seen], quantile)), frac
