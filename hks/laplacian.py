@@ -41,6 +41,7 @@ from scipy.spatial import cKDTree
 from . import _local_delaunay, surface_graph
 from .errors import DegenerateGeometryError, HKSError, TooFewPointsError
 from .neighbors import LocalFrames, build_tree, local_frames, radius_graph
+from .sampling_criterion import WallReport
 
 Method = Literal["pcl", "spcl", "spcl_average", "robust"]
 TimeRule = Literal["factor", "absolute", "theory"]
@@ -58,9 +59,6 @@ DEFAULT_T_FACTOR = 2.0
 # row, 0.43 % at 2.5 sigma / 79 a row).
 DEFAULT_KERNEL_RADIUS = {"moment": 2.0, "analytic": 4.0}
 MIN_POINTS = 30
-# Walls thinner than this many sample spacings are not resolved (bench/accuracy.py,
-# docs/accuracy.md): the diagnostics say so with the thickness found.
-MIN_WALL_SPACINGS = 2.0
 
 
 @dataclass(frozen=True)
@@ -201,17 +199,18 @@ def estimate_operator(
     # tangent plane, the area star and the kernel; away from walls nothing changes
     sheets = surface_graph.same_sheet(pts, local_frames(pts, n_neighbors, tree))
     frames = sheets.frames
+    # triangles and the moment in 3-D only there: on noisy scans a 3-D star
+    # inflates the area (docs/accuracy.md)
     lift = sheets.walled
     areas, boundary = _vertex_areas(pts, frames, tree, sheets, lift)
     warnings: list[str] = []
     if not np.all(np.isfinite(areas)) or areas.sum() <= 0:
         raise DegenerateGeometryError("the points span no area: they are collinear or identical")
     spacing = float(math.sqrt(areas.mean()))
-    wall, wall_frac = (
-        surface_graph.wall_thickness(pts, frames) if sheets.any else (math.inf, 0.0)
-    )
-    if wall < MIN_WALL_SPACINGS * spacing:
-        warnings.append(thin_wall_warning(wall, wall_frac, spacing, n))
+    wall, wall_frac = surface_graph.wall_thickness(pts, frames) if sheets.any else (math.inf, 0.0)
+    wall_warning = WallReport(wall, spacing, wall_frac, n).warning
+    if wall_warning:
+        warnings.append(wall_warning)
     if method == "robust":
         return _robust(pts, n_neighbors, areas, spacing, int(boundary.sum()))
     tt = resolve_time(spacing, t=t, t_factor=t_factor, t_rule=rule)
@@ -277,18 +276,6 @@ def estimate_operator(
     )
 
 
-def thin_wall_warning(wall: float, fraction: float, spacing: float, n_points: int) -> str:
-    """The diagnostic for walls thinner than ``MIN_WALL_SPACINGS`` sample spacings."""
-    need = wall / MIN_WALL_SPACINGS
-    return (
-        f"thin walls: the thinnest wall is {wall:.3g} thick, {wall / spacing:.2g} sample "
-        f"spacings (seen by {100 * fraction:.0f} % of the points); below "
-        f"{MIN_WALL_SPACINGS:g} spacings the two faces of a wall are not told apart reliably "
-        f"and the spectrum is off: sample with a spacing of at most {need:.3g} "
-        f"(about {n_points * (spacing / need) ** 2:.3g} points), now {spacing:.3g}"
-    )
-
-
 def point_cloud_laplacian(
     points: np.ndarray, *, method: Method = "spcl", **kwargs: object
 ) -> LaplacianOperator:
@@ -314,12 +301,15 @@ def _moment_scale(
 
     In the plane, the integral of G_t(r) r^2 is 4 exactly; P_p projects onto
     p's tangent plane.  ``kernel_mass`` holds A_q G_pq for every stored edge.
-    On the rows of ``lift`` (walls, creases) the moment is taken of the 3-D
-    distance the Gaussian uses instead: there the tangential projection
-    shrinks the other face's distances, inflates s_p and stiffens the
-    operator; on a smooth sheet the two differ by O(r^4 kappa^2) and the
-    tangential one is kept (it is the more accurate on the sphere: 0.39 %
-    against 0.53 % mean error at 20k points).
+    On the rows of ``lift`` (near a wall) the moment is taken of the 3-D
+    distance the Gaussian uses instead: the tangential projection shrinks the
+    distances to the rim face and inflates s_p there.  Elsewhere the
+    tangential one is kept: on a smooth sheet the two differ by
+    O(r^4 kappa^2) and the tangential is the more accurate (sphere, 20k
+    points: 0.39 % against 0.53 % mean error); at creases the 3-D moment helps
+    (block with holes: 7.1 % -> 3.2 % mean error) but it moves the heat
+    kernel signature near a cube's corners enough to break the corner tests
+    (docs/accuracy.md).
     """
     diff = pts[d2.indices] - pts[rows]
     normal_part = np.einsum("ij,ij->i", diff, normals[rows])

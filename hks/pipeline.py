@@ -36,7 +36,7 @@ from .laplacian import (
 from .mesh import DEFAULT_MESH_VERTICES, TriangleMesh, clean_mesh, refine_mesh, target_edge_length
 from .neighbors import local_frames
 from .reduced_basis import CENTRES_PER_EIGENPAIR, reduced_basis_centres
-from .sampling_criterion import sampling_criterion
+from .sampling_criterion import WallReport, sampling_criterion
 from .scanprep import (
     CANONICAL_UNIT,
     Units,
@@ -372,6 +372,10 @@ def _analyze(
         "n_points": int(cloud.points.shape[0]),
         "n_duplicates": cloud.n_duplicates,
         "sampling": sampling.as_dict(),
+        # walls too thin for the sampling, beside the eps < rho/16 verdict
+        "walls": WallReport(
+            op.wall_thickness, op.spacing, op.thin_wall_fraction, int(cloud.points.shape[0])
+        ).as_dict(),
         "timings": timings,
         "warnings": warnings,
     }

@@ -163,6 +163,81 @@ class SamplingReport:
         }
 
 
+MIN_WALL_SPACINGS = 2.0
+"""Walls thinner than this many sample spacings are not resolved (docs/accuracy.md)."""
+
+
+@dataclass(frozen=True)
+class WallReport:
+    """The thinnest wall found and whether the sampling resolves it.
+
+    Beside the ``eps < rho / 16`` verdict: a wall thinner than
+    ``MIN_WALL_SPACINGS`` sample spacings puts both of its faces in one
+    neighbourhood, which no operator built from the points alone untangles
+    reliably (bench/accuracy.py: washer 0.9 spacings thick, 17-22 % mean
+    eigenvalue error), so the report says which spacing would resolve it.
+
+    Attributes
+    ----------
+    thickness : float
+        Thinnest wall found (:func:`hks.surface_graph.wall_thickness`); inf
+        when none thinner than the neighbourhood (about 3 spacings) was seen.
+    spacing : float
+        The cloud's sampling size ``sqrt(mean A_p)``.
+    fraction_of_points : float
+        Fraction of the points that see the other face of a wall.
+    n_points : int
+    warning : str or None
+        One sentence with the numbers, when the wall is not resolved.
+    """
+
+    thickness: float
+    spacing: float
+    fraction_of_points: float
+    n_points: int
+
+    @property
+    def resolved(self) -> bool:
+        return not self.thickness < MIN_WALL_SPACINGS * self.spacing
+
+    @property
+    def spacing_needed(self) -> float | None:
+        return None if self.resolved else self.thickness / MIN_WALL_SPACINGS
+
+    @property
+    def n_points_needed(self) -> int | None:
+        need = self.spacing_needed
+        return None if need is None else math.ceil(self.n_points * (self.spacing / need) ** 2)
+
+    @property
+    def warning(self) -> str | None:
+        need = self.spacing_needed
+        if need is None:
+            return None
+        return (
+            f"thin walls: the thinnest wall is {self.thickness:.3g} thick, "
+            f"{self.thickness / self.spacing:.2g} sample spacings (seen by "
+            f"{100 * self.fraction_of_points:.0f} % of the points); below "
+            f"{MIN_WALL_SPACINGS:g} spacings the two faces of a wall are not told apart "
+            f"reliably and the spectrum is off: sample with a spacing of at most {need:.3g} "
+            f"(about {self.n_points_needed:.3g} points), now {self.spacing:.3g}"
+        )
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready (``thickness`` and ``spacings`` None when no thin wall was seen)."""
+        seen = math.isfinite(self.thickness)
+        return {
+            "thickness": float(self.thickness) if seen else None,
+            "spacings": float(self.thickness / self.spacing) if seen else None,
+            "fraction_of_points": float(self.fraction_of_points),
+            "min_spacings": MIN_WALL_SPACINGS,
+            "resolved": self.resolved,
+            "spacing_needed": self.spacing_needed,
+            "n_points_needed": self.n_points_needed,
+            "warning": self.warning,
+        }
+
+
 def sampling_criterion(
     points: np.ndarray,
     *,

@@ -52,6 +52,17 @@ SLACK = 1.0  # in units of the graph's median edge length
 # the sphere, torus, cylinder, cube; 5 on a block whose walls are 7.8 spacings
 # thick, against 15658 on a washer 2 spacings thick)
 MIN_ACROSS = 2
+# the other face must stand this many times the point's own spread along the
+# normal off its plane: noise of 0.4 spacings (a cube of 10k points, sigma 1 %
+# of the edge) faked 336 wall points with no clearance, 3 with 4, none with 6
+NOISE_CLEARANCE = 6.0
+# the sheet tests run on the points that see a wall and this many kNN rings
+# around them: at 3 spacings the kernel (radius 4 spacings) reaches the other
+# face from everywhere, but only 15 % of the points have it among their 24
+# nearest (plate 3 spacings thick, 20k points, planar stars and moment: 16.3 %
+# mean error with one ring, 12.8 % with two, 10.3 % with three, 10.2 % with the
+# tests on every point)
+WALL_RINGS = 3
 
 
 def gap_threshold(distances: np.ndarray) -> np.ndarray:
@@ -496,10 +507,14 @@ def _offset_both_ways(points: np.ndarray, frames: LocalFrames) -> np.ndarray:
     """
     q = frames.neighbors
     d = points[q] - points[:, None, :]
-    tau = gap_threshold(frames.distances)
-    fwd = np.abs(np.einsum("nkj,nj->nk", d, frames.normals)) > tau[:, None]
+    z = np.abs(np.einsum("nkj,nj->nk", d, frames.normals))
+    # noise spreads the point's own face along the normal: the other face must
+    # stand clear of that spread too
+    spread = np.median(z[:, :SMALL_PCA], axis=1)
+    tau = np.maximum(gap_threshold(frames.distances), NOISE_CLEARANCE * spread)
+    fwd = z > tau[:, None]
     back = np.abs(np.einsum("nkj,nkj->nk", d, frames.normals[q])) > tau[q]
-    par = np.abs(np.einsum("nkj,nj->nk", frames.normals[q], frames.normals)) > PARALLEL_COS
+    par = np.abs(np.einsum("nkj,nj->nk", frames.normals[q], frames.normals)) > OPPOSITE_COS
     flat = frames.planarity < FLAT_PLANARITY
     return fwd & back & par & flat[:, None] & flat[q]
 
@@ -551,7 +566,8 @@ def same_sheet(points: np.ndarray, frames: LocalFrames) -> Sheets:
     if not seen.any():
         return Sheets(frames, np.ones((n, k), dtype=np.bool_), seen, seen.copy(), None)
     walled = np.array(seen, dtype=np.bool_)
-    walled[frames.neighbors[seen].ravel()] = True
+    for _ in range(WALL_RINGS):
+        walled[frames.neighbors[walled].ravel()] = True
     rows = np.flatnonzero(walled)
     first = np.zeros((n, k), dtype=np.bool_)
     first[:, : min(SMALL_PCA, k)] = True

@@ -1,0 +1,130 @@
+"""Thin walls: the operator keeps the two faces of a wall apart (issue 12).
+
+A washer and a plate 3 sample spacings thick, 20k area-uniform points on their
+exact meshes (synthetic.cad_meshes), scaled to unit area.  Reference: the
+intrinsic-Delaunay cotan FEM of the same mesh refined to edges of 0.012
+(converged to about 0.2 %: bench/accuracy.py prints the two-level difference).
+Before the same-sheet neighbourhoods (hks.surface_graph) the plate's area came
+out 0.84 and its mean error on the first 30 eigenvalues was 24 %; measured
+after: washer area 1.009, first 10 eigenvalues 3.3 % mean, plate 1.011 and
+3.7 %.  Targets of the issue at 20k points: area within 2 % here, mean error
+<= 4 %.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+pytest.importorskip("manifold3d")
+pytest.importorskip("robust_laplacian")
+
+import hks
+from hks import surface_graph
+from hks.neighbors import local_frames
+from hks.sampling_criterion import MIN_WALL_SPACINGS
+from synthetic import cad_meshes as cm
+from synthetic.scans import random_rotation
+from synthetic.shapes import cube, sphere, torus
+
+N = 20_000
+N_EIG = 10
+
+
+def _part(build: Callable[[float], cm.Mesh], spacings: float, n: int) -> cm.Mesh:
+    mesh, _ = cm.scaled_to_unit_area(build(cm.wall_for_spacings(build, spacings, n)))
+    return mesh
+
+
+def _sample(mesh: cm.Mesh, n: int, seed: int) -> np.ndarray:
+    pts, _ = cm.sample_on_mesh(mesh, n, seed=seed)
+    return pts @ random_rotation(seed).T
+
+
+@pytest.fixture(scope="module", params=["washer", "plate"])
+def thick3(request: pytest.FixtureRequest) -> tuple[str, np.ndarray, hks.AnalysisResult]:
+    build = {"washer": cm.washer, "plate": cm.plate_with_holes}[request.param]
+    mesh = _part(build, 3.0, N)
+    ref = cm.fem_eigenvalues(cm.refine_to_length(mesh, 0.012), N_EIG)
+    return request.param, ref, hks.analyze_points(_sample(mesh, N, seed=3))
+
+
+@pytest.mark.slow
+def test_area_of_a_wall_three_spacings_thick(
+    thick3: tuple[str, np.ndarray, hks.AnalysisResult],
+) -> None:
+    name, _, res = thick3
+    assert abs(res.diagnostics["area"] - 1.0) <= 0.02, (name, res.diagnostics["area"])
+
+
+@pytest.mark.slow
+def test_first_eigenvalues_of_a_wall_three_spacings_thick(
+    thick3: tuple[str, np.ndarray, hks.AnalysisResult],
+) -> None:
+    name, ref, res = thick3
+    vals = res.eigenvalues[res.eigenvalues > 1e-6 * res.eigenvalues[-1]][:N_EIG]
+    rel = np.abs(vals - ref) / ref
+    assert rel.mean() <= 0.04, (name, np.round(rel, 3))
+    # the wall is seen, and 3 spacings is resolved: no thin-wall warning
+    walls = res.diagnostics["walls"]
+    assert walls["spacings"] == pytest.approx(3.0, rel=0.15), (name, walls)
+    assert walls["resolved"] and walls["spacing_needed"] is None
+    assert not any(w.startswith("thin walls") for w in res.diagnostics["warnings"]), name
+
+
+def test_a_cloud_too_coarse_for_its_wall_says_so_with_numbers() -> None:
+    n = 12_000
+    mesh = _part(cm.washer, 0.9, n)  # 0.9 spacings at 12k points
+    true_wall = cm.wall_thickness(mesh)
+    assert true_wall == pytest.approx(0.9 / math.sqrt(n), rel=0.1)
+    res = hks.analyze_points(_sample(mesh, n, seed=5))
+    op = res.operator
+    assert op is not None
+    assert op.wall_thickness == pytest.approx(true_wall, rel=0.35)
+    walls = res.diagnostics["walls"]
+    assert walls["thickness"] == pytest.approx(op.wall_thickness)
+    assert walls["spacings"] == pytest.approx(op.wall_thickness / op.spacing)
+    assert walls["spacings"] < MIN_WALL_SPACINGS and not walls["resolved"]
+    assert walls["spacing_needed"] == pytest.approx(op.wall_thickness / MIN_WALL_SPACINGS)
+    assert walls["n_points_needed"] > n * (MIN_WALL_SPACINGS / walls["spacings"]) ** 2 - 1
+    # the warning, among the result's warnings, carries the numbers
+    (warning,) = [w for w in res.diagnostics["warnings"] if w.startswith("thin walls")]
+    assert walls["warning"] == warning
+    assert f"{op.wall_thickness:.3g}" in warning  # the thickness found
+    assert f"{walls['spacing_needed']:.3g}" in warning  # the spacing needed
+    assert f"{op.spacing:.3g}" in warning  # the spacing now
+
+
+def test_a_thick_part_gets_no_thin_wall_diagnostic() -> None:
+    mesh, _ = cm.scaled_to_unit_area(cm.filleted_box(0.08))
+    op = hks.estimate_operator(_sample(mesh, 8_000, seed=2))
+    assert not any(w.startswith("thin walls") for w in op.warnings)
+    assert math.isinf(op.wall_thickness) and op.thin_wall_fraction == 0.0
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["sphere", "torus", "cube", "noisy cube"],
+)
+def test_no_wall_is_found_on_smooth_creased_or_noisy_clouds(name: str) -> None:
+    """Where there is no wall the surface tests do not run and change nothing.
+
+    The noisy cube (noise 0.4 spacings, the corner tests' cloud) put 336
+    points on "walls" before the detection asked the other face to stand
+    clear of the noise.
+    """
+    rng = np.random.default_rng(1)
+    pts = {
+        "sphere": lambda: sphere(4000, seed=1),
+        "torus": lambda: torus(3000, seed=0),
+        "cube": lambda: cube(3000, seed=0),
+        "noisy cube": lambda: cube(10_000, edge=2.0, seed=1) + rng.normal(0.0, 0.02, (10_000, 3)),
+    }[name]()
+    frames = local_frames(pts, 24)
+    sheets = surface_graph.same_sheet(pts, frames)
+    assert not sheets.seen.any() and not sheets.walled.any() and sheets.graph is None
+    assert sheets.valid.all()
+    assert sheets.frames is frames  # the plain kNN frames, untouched
