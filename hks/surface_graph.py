@@ -53,9 +53,11 @@ SLACK = 1.0  # in units of the graph's median edge length
 # thick, against 15658 on a washer 2 spacings thick)
 MIN_ACROSS = 2
 # the other face must stand this many times the point's own spread along the
-# normal off its plane: noise of 0.4 spacings (a cube of 10k points, sigma 1 %
-# of the edge) faked 336 wall points with no clearance, 3 with 4, none with 6
-NOISE_CLEARANCE = 6.0
+# normal (median |offset| of its 8 nearest) off its plane: noise of 0.4
+# spacings (cubes of 10k points, sigma 1 % of the edge, seeds 0-4) faked 336
+# wall points with no clearance, 0-5 with 6, none with 8; the walls of a washer
+# or a plate 2-3 spacings thick are seen alike with 6 and 12 (20k points)
+NOISE_CLEARANCE = 10.0
 # the sheet tests run on the points that see a wall and this many kNN rings
 # around them: at 3 spacings the kernel (radius 4 spacings) reaches the other
 # face from everywhere, but only 15 % of the points have it among their 24

@@ -107,22 +107,22 @@ def test_a_thick_part_gets_no_thin_wall_diagnostic() -> None:
 
 @pytest.mark.parametrize(
     "name",
-    ["sphere", "torus", "cube", "noisy cube"],
+    ["sphere", "torus", "cube", "noisy cube 0", "noisy cube 3"],
 )
 def test_no_wall_is_found_on_smooth_creased_or_noisy_clouds(name: str) -> None:
     """Where there is no wall the surface tests do not run and change nothing.
 
-    The noisy cube (noise 0.4 spacings, the corner tests' cloud) put 336
-    points on "walls" before the detection asked the other face to stand
-    clear of the noise.
+    The noisy cubes (noise 0.4 spacings, the corner tests' clouds) put up to
+    336 points on "walls" before the detection asked the other face to stand
+    clear of the noise, and 3-5 (seeds 0 and 3) with too little clearance.
     """
-    rng = np.random.default_rng(1)
-    pts = {
-        "sphere": lambda: sphere(4000, seed=1),
-        "torus": lambda: torus(3000, seed=0),
-        "cube": lambda: cube(3000, seed=0),
-        "noisy cube": lambda: cube(10_000, edge=2.0, seed=1) + rng.normal(0.0, 0.02, (10_000, 3)),
-    }[name]()
+    if name.startswith("noisy cube"):
+        seed = int(name[-1])
+        rng = np.random.default_rng(seed)
+        pts = cube(10_000, edge=2.0, seed=seed) + rng.normal(0.0, 0.02, (10_000, 3))
+    else:
+        clean = {"sphere": sphere(4000, seed=1), "torus": torus(3000, seed=0), "cube": cube(3000)}
+        pts = clean[name]
     frames = local_frames(pts, 24)
     sheets = surface_graph.same_sheet(pts, frames)
     assert not sheets.seen.any() and not sheets.walled.any() and sheets.graph is None
