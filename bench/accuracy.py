@@ -45,6 +45,7 @@ from synthetic import cad_meshes as cm
 from synthetic.scans import random_rotation
 from synthetic.shapes import sphere
 
+# ../shared/parts of the checkout (a worktree passes --shared-dir)
 SHARED_PARTS = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "parts")
 N_EIG = 30
 
@@ -71,9 +72,9 @@ def generated_parts() -> dict[str, Callable[[], cm.Mesh]]:
     }
 
 
-def shared_parts() -> dict[str, Callable[[], cm.Mesh]]:
+def shared_parts(folder: str = SHARED_PARTS) -> dict[str, Callable[[], cm.Mesh]]:
     out: dict[str, Callable[[], cm.Mesh]] = {}
-    for path in sorted(glob.glob(os.path.join(SHARED_PARTS, "*.stl"))):
+    for path in sorted(glob.glob(os.path.join(folder, "*.stl"))):
         out[os.path.basename(path)] = lambda p=path: cm.read_binary_stl(p)  # type: ignore[misc]
     return out
 
@@ -132,6 +133,7 @@ def main() -> None:
     ap.add_argument("--parts", default="", help="comma-separated name prefixes")
     ap.add_argument("--no-robust", action="store_true")
     ap.add_argument("--no-shared", action="store_true", help="skip ../shared/parts")
+    ap.add_argument("--shared-dir", default=SHARED_PARTS, help="folder of the shared STL parts")
     ap.add_argument("--robust-k", type=int, default=100, help="eigenpairs of the baseline")
     ap.add_argument("--ref-h", type=float, default=0.01, help="coarse reference edge length")
     ap.add_argument("--cache", default="var/accuracy-cache", help="reference cache ('' = none)")
@@ -139,7 +141,7 @@ def main() -> None:
     sizes = [20_000] if args.quick else [int(s) for s in args.sizes.split(",")]
     parts = generated_parts()
     if not args.no_shared:
-        parts.update(shared_parts())
+        parts.update(shared_parts(args.shared_dir))
     if args.quick and not args.parts:
         keep = ("plate 3", "washer 2 eps@20k", "block", "fillet r=0.08", "tray", "sheet")
         parts = {k: v for k, v in parts.items() if k.startswith(keep) or k.endswith(".stl")}
@@ -184,7 +186,9 @@ def main() -> None:
                 f"{100 * rm:>7.2f}%/{100 * rx:>6.2f}% {ra:>6.3f} {rs:>6.1f}  {verdict}",
                 flush=True,
             )
-            _ = diag
+            walls_found = diag["walls"]
+            if isinstance(walls_found, dict) and walls_found.get("warning"):
+                print(f"{'':<22} diagnostics: {walls_found['warning']}", flush=True)
 
 
 if __name__ == "__main__":

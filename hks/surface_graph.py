@@ -507,18 +507,65 @@ def _offset_both_ways(points: np.ndarray, frames: LocalFrames) -> np.ndarray:
     (``MIN_ACROSS``).  Cheap (a few products per pair): it is what decides
     where the sheet tests run at all.
     """
-    q = frames.neighbors
-    d = points[q] - points[:, None, :]
-    z = np.abs(np.einsum("nkj,nj->nk", d, frames.normals))
-    # noise spreads the point's own face along the normal: the other face must
-    # stand clear of that spread too
-    spread = np.median(z[:, :SMALL_PCA], axis=1)
-    tau = np.maximum(gap_threshold(frames.distances), NOISE_CLEARANCE * spread)
-    fwd = z > tau[:, None]
-    back = np.abs(np.einsum("nkj,nkj->nk", d, frames.normals[q])) > tau[q]
-    par = np.abs(np.einsum("nkj,nj->nk", frames.normals[q], frames.normals)) > OPPOSITE_COS
-    flat = frames.planarity < FLAT_PLANARITY
-    return fwd & back & par & flat[:, None] & flat[q]
+    return _offset_both_ways_kernel(
+        points,
+        frames.neighbors,
+        frames.normals,
+        frames.planarity,
+        gap_threshold(frames.distances),
+        SMALL_PCA,
+        NOISE_CLEARANCE,
+        OPPOSITE_COS,
+        FLAT_PLANARITY,
+    )
+
+
+@njit(cache=True, parallel=True)
+def _offset_both_ways_kernel(
+    points: np.ndarray,
+    neighbors: np.ndarray,
+    normals: np.ndarray,
+    planarity: np.ndarray,
+    gap: np.ndarray,
+    n_spread: int,
+    clearance: float,
+    parallel_cos: float,
+    flat_planarity: float,
+) -> np.ndarray:
+    """See :func:`_offset_both_ways`; one pass over the pairs (it runs on every cloud)."""
+    n, k = neighbors.shape
+    m = min(n_spread, k)
+    # per point: the offset it asks of the other face (gap, or clear of its noise)
+    tau = np.empty(n)
+    for i in prange(n):
+        z = np.empty(m)
+        for j in range(m):
+            q = neighbors[i, j]
+            z[j] = abs(
+                (points[q, 0] - points[i, 0]) * normals[i, 0]
+                + (points[q, 1] - points[i, 1]) * normals[i, 1]
+                + (points[q, 2] - points[i, 2]) * normals[i, 2]
+            )
+        tau[i] = max(gap[i], clearance * np.median(z))
+    out = np.zeros((n, k), dtype=np.bool_)
+    for i in prange(n):
+        if not planarity[i] < flat_planarity:
+            continue
+        for j in range(k):
+            q = neighbors[i, j]
+            if not planarity[q] < flat_planarity:
+                continue
+            d0 = points[q, 0] - points[i, 0]
+            d1 = points[q, 1] - points[i, 1]
+            d2 = points[q, 2] - points[i, 2]
+            par = normals[q, 0] * normals[i, 0] + normals[q, 1] * normals[i, 1]
+            par += normals[q, 2] * normals[i, 2]
+            if abs(par) <= parallel_cos:
+                continue
+            fwd = abs(d0 * normals[i, 0] + d1 * normals[i, 1] + d2 * normals[i, 2])
+            back = abs(d0 * normals[q, 0] + d1 * normals[q, 1] + d2 * normals[q, 2])
+            out[i, j] = fwd > tau[i] and back > tau[q]
+    return out
 
 
 def find_walls(points: np.ndarray, frames: LocalFrames) -> np.ndarray:
