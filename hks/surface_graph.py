@@ -23,6 +23,13 @@ edges that run mostly along *both* end points' PCA normals (|d.n| > SHEET_COS
 along at most one of the two faces' normals and is kept.  Symmetrised (union),
 weighted by length.
 
+All of this runs only near a wall.  A cheap test on every cloud
+(:func:`find_walls`: pairs that see each other off their planes, clear of
+the noise) finds the points that see the other face of a wall; the sheet
+split, the graph and the Dijkstra run on those and a few kNN rings around
+them (:func:`same_sheet`, :func:`restrict_to_sheet`).  On a cloud without a
+wall the operator is the plain kNN one, bit for bit.
+
 Everything is deterministic: the kNN lists are sorted by (distance, index) and
 Dijkstra's ties are broken by index.
 """
@@ -61,9 +68,9 @@ NOISE_CLEARANCE = 10.0
 # the sheet tests run on the points that see a wall and this many kNN rings
 # around them: at 3 spacings the kernel (radius 4 spacings) reaches the other
 # face from everywhere, but only 15 % of the points have it among their 24
-# nearest (plate 3 spacings thick, 20k points, planar stars and moment: 16.3 %
-# mean error with one ring, 12.8 % with two, 10.3 % with three, 10.2 % with the
-# tests on every point)
+# nearest (plate 3 spacings thick, 20k points: 16.3 % mean error with one ring;
+# with planar stars and moment, 12.8 % with two, 10.3 % with three, 10.2 % with
+# the tests on every point)
 WALL_RINGS = 3
 
 
