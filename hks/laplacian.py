@@ -197,17 +197,28 @@ def estimate_operator(
     # neighbourhoods restricted to the point's own sheet (hks.surface_graph):
     # on a wall thinner than the neighbourhood the other face stays out of the
     # tangent plane, the area star and the kernel; away from walls nothing changes
-    sheets = surface_graph.same_sheet(pts, local_frames(pts, n_neighbors, tree))
-    frames = sheets.frames
-    # triangles and the moment in 3-D only there: on noisy scans a 3-D star
-    # inflates the area (docs/accuracy.md)
-    lift = sheets.walled
-    areas, boundary = _vertex_areas(pts, frames, tree, sheets, lift)
-    warnings: list[str] = []
+    knn = local_frames(pts, n_neighbors, tree)
+    sheets = surface_graph.same_sheet(pts, knn)
+    areas, boundary = _vertex_areas(pts, sheets.frames, tree, sheets, sheets.walled)
     if not np.all(np.isfinite(areas)) or areas.sum() <= 0:
         raise DegenerateGeometryError("the points span no area: they are collinear or identical")
     spacing = float(math.sqrt(areas.mean()))
-    wall, wall_frac = surface_graph.wall_thickness(pts, frames) if sheets.any else (math.inf, 0.0)
+    wall, wall_frac = (
+        surface_graph.wall_thickness(pts, sheets.frames) if sheets.any else (math.inf, 0.0)
+    )
+    if not WallReport(wall, spacing, wall_frac, n).resolved and not sheets.walled.all():
+        # a wall under 2 spacings has both faces among the 8 nearest: the
+        # detection sees few of its points (washer 0.9 spacings: 6 %), so the
+        # sheet tests run on every point (area 0.56 -> 0.85 of the true one)
+        sheets = surface_graph.same_sheet(pts, knn, everywhere=True)
+        areas, boundary = _vertex_areas(pts, sheets.frames, tree, sheets, sheets.walled)
+        spacing = float(math.sqrt(areas.mean()))
+        wall, wall_frac = surface_graph.wall_thickness(pts, sheets.frames)
+    frames = sheets.frames
+    # triangles and the moment in 3-D only near walls: on noisy scans a 3-D
+    # star inflates the area (docs/accuracy.md)
+    lift = sheets.walled
+    warnings: list[str] = []
     wall_warning = WallReport(wall, spacing, wall_frac, n).warning
     if wall_warning:
         warnings.append(wall_warning)

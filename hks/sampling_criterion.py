@@ -216,7 +216,7 @@ class WallReport:
             return None
         return (
             f"thin walls: the thinnest wall is {self.thickness:.3g} thick, "
-            f"{self.thickness / self.spacing:.2g} sample spacings (seen by "
+            f"{self.thickness / self.spacing:.3g} sample spacings (seen by "
             f"{100 * self.fraction_of_points:.0f} % of the points); below "
             f"{MIN_WALL_SPACINGS:g} spacings the two faces of a wall are not told apart "
             f"reliably and the spectrum is off: sample with a spacing of at most {need:.3g} "

@@ -603,7 +603,7 @@ def find_walls(points: np.ndarray, frames: LocalFrames) -> np.ndarray:
     return seen
 
 
-def same_sheet(points: np.ndarray, frames: LocalFrames) -> Sheets:
+def same_sheet(points: np.ndarray, frames: LocalFrames, *, everywhere: bool = False) -> Sheets:
     """Find the walls, then split the neighbourhoods of the points near them.
 
     The detection (:func:`find_walls`) is cheap and runs everywhere.  On a
@@ -616,9 +616,11 @@ def same_sheet(points: np.ndarray, frames: LocalFrames) -> Sheets:
     mean normal error 29 degrees), so a PCA of the same-face neighbours, the
     split again with the better normals, the surface graph, the bounded
     Dijkstra, and a last PCA of the surface-connected neighbours.
+    ``everywhere`` runs all that on every point (walls too thin to be found
+    reliably).
     """
     n, k = frames.neighbors.shape
-    seen = find_walls(points, frames)
+    seen = np.ones(n, dtype=np.bool_) if everywhere else find_walls(points, frames)
     if not seen.any():
         return Sheets(frames, np.ones((n, k), dtype=np.bool_), seen, seen.copy(), None)
     walled = np.array(seen, dtype=np.bool_)

@@ -13,6 +13,7 @@ after: washer area 1.009, first 10 eigenvalues 3.3 % mean, plate 1.011 and
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable
 
@@ -96,6 +97,8 @@ def test_a_cloud_too_coarse_for_its_wall_says_so_with_numbers() -> None:
     assert f"{op.wall_thickness:.3g}" in warning  # the thickness found
     assert f"{walls['spacing_needed']:.3g}" in warning  # the spacing needed
     assert f"{op.spacing:.3g}" in warning  # the spacing now
+    # JSON-ready: the worker stores the diagnostics as they are (service metadata)
+    assert json.loads(json.dumps(walls, allow_nan=False)) == walls
 
 
 def test_a_thick_part_gets_no_thin_wall_diagnostic() -> None:
