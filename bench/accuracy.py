@@ -186,7 +186,7 @@ def main() -> None:
                 f"{100 * rm:>7.2f}%/{100 * rx:>6.2f}% {ra:>6.3f} {rs:>6.1f}  {verdict}",
                 flush=True,
             )
-            walls_found = diag["walls"]
+            walls_found = diag.get("walls")
             if isinstance(walls_found, dict) and walls_found.get("warning"):
                 print(f"{'':<22} diagnostics: {walls_found['warning']}", flush=True)
 
