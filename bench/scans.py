@@ -115,6 +115,68 @@ def _parts(quick: bool, rng: np.random.Generator) -> list[Part]:
     return out
 
 
+def _distractors(n: int, rng: np.random.Generator) -> list[Part]:
+    """``n`` other parts for a large library: the generated families with every
+    dimension redrawn (``jitter`` 0.3, instances 1, 2, ...) and the meshes of
+    ``../shared/parts`` stretched by 0.7-1.4 along each axis: parts a shop could
+    own, none a copy of a judged one."""
+    meshes = []
+    found = [d for d in PARTS_DIRS if d.is_dir()]
+    if found:
+        meshes = [_stl_surface(p, DENSE // 4, rng) for p in sorted(found[0].glob("*.stl"))]
+    out = []
+    for k in range(n):
+        if meshes and k % 4 == 3:
+            s = meshes[(k // 4) % len(meshes)] * rng.uniform(0.7, 1.4, 3)
+            name = f"d{k}-mesh"
+        else:
+            fam = csg.FAMILIES[k % len(csg.FAMILIES)]
+            s = csg.sample_part(csg.part(fam, k + 1, jitter=0.3), DENSE // 4, seed=k, pose=False)
+            name = f"d{k}-{fam}"
+        out.append(Part(name, s, sc.diagonal(s)))
+    return out
+
+
+def _upload_many(
+    client: httpx.Client, clouds: list[tuple[str, np.ndarray]], window: int = 48
+) -> list[str]:
+    """Upload every cloud, at most ``window`` jobs outstanding; their cloud ids in order."""
+    ids: list[str] = []
+    jobs: list[tuple[str, str]] = []
+    done = 0
+    for k, (name, pts) in enumerate(clouds):
+        while len(jobs) - done >= window:
+            done = _reap(client, jobs, done)
+            time.sleep(0.2)
+        r = client.post(
+            "/v1/clouds",
+            files={"file": (f"{name}.ply", _ply(pts))},
+            data={"params": json.dumps({"units": "mm"}), "name": name},
+        )
+        r.raise_for_status()
+        jobs.append((name, r.headers["location"]))
+        ids.append(r.json()["cloud_id"])
+        if (k + 1) % 100 == 0:
+            print(f"  uploaded {k + 1} / {len(clouds)}", flush=True)
+    while done < len(jobs):
+        done = _reap(client, jobs, done)
+        time.sleep(0.5)
+    return ids
+
+
+def _reap(client: httpx.Client, jobs: list[tuple[str, str]], done: int) -> int:
+    """Advance past the finished jobs at the head of ``jobs``; a failed one raises."""
+    while done < len(jobs):
+        name, url = jobs[done]
+        job = client.get(url).json()
+        if job["status"] not in ("succeeded", "failed", "canceled"):
+            break
+        if job["status"] != "succeeded":
+            raise RuntimeError(f"{name}: {job.get('error')}")
+        done += 1
+    return done
+
+
 def _subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     return points[rng.permutation(points.shape[0])[:n]] if points.shape[0] > n else points
 
@@ -276,6 +338,23 @@ def main() -> int:
         default=1,
         help="queries for every k-th part only (all in the library)",
     )
+    ap.add_argument(
+        "--library",
+        type=int,
+        default=0,
+        help="fill the library up to N clouds with distractors (other parts; 0: none)",
+    )
+    ap.add_argument(
+        "--distractor-points", type=int, default=1500, help="points of a distractor upload"
+    )
+    ap.add_argument(
+        "--state",
+        type=Path,
+        help="keep Redis and the data here; a later run with the same directory reuses "
+        "the library it holds (fill once, query many times)",
+    )
+    ap.add_argument("--workers", type=int, default=1, help="analysis worker processes")
+    ap.add_argument("--fill-only", action="store_true", help="fill the library and stop")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     parts = _parts(args.quick, rng)
@@ -283,7 +362,9 @@ def main() -> int:
         parts = parts[: args.parts]
     n_single = 1 if args.quick else args.views
 
-    tmp = Path(tempfile.mkdtemp(prefix="hks-bench-scans-"))
+    tmp = args.state or Path(tempfile.mkdtemp(prefix="hks-bench-scans-"))
+    tmp.mkdir(parents=True, exist_ok=True)
+    saved = tmp / "bench-library.npz"
     redis_proc, url = redis_server.start(tmp / "redis")
     port = redis_server.free_port()
     env = {**os.environ, "REDIS_URL": url, "DATA_DIR": str(tmp / "data"), "WORKERS": "1"}
@@ -291,7 +372,7 @@ def main() -> int:
     logs = [open(tmp / "worker.log", "wb"), open(tmp / "http.log", "wb")]  # noqa: SIM115
     procs = [
         subprocess.Popen(
-            [sys.executable, "-m", "worker.main", "--workers", "1"],
+            [sys.executable, "-m", "worker.main", "--workers", str(args.workers)],
             cwd=REPO,
             env=env,
             stdout=logs[0],
@@ -306,6 +387,7 @@ def main() -> int:
         ),
     ]
     base = f"http://127.0.0.1:{port}"
+    n_lib, fill_s = len(parts), math.nan
     outcomes: dict[str, list[Outcome]] = {"service (partial)": [], "open3d fpfh+ransac+icp": []}
     try:
         wait_ready(base, procs[1])
@@ -313,14 +395,65 @@ def main() -> int:
             lib_pts: list[tuple[str, np.ndarray]] = []
             lib_pose: dict[str, np.ndarray] = {}
             lib_ids: dict[str, str] = {}
-            for part in parts:
-                T = sc.random_pose(rng, scale=2.0 * part.diag)
-                pts = sc.apply(T, _subsample(part.surface, args.points * 2, rng))
-                cid, _ = _upload(client, pts, part.name, {"units": "mm"})
-                lib_pts.append((part.name, pts))
-                lib_pose[part.name], lib_ids[cid] = T, part.name
+            if saved.exists():  # a library this state directory holds already
+                z = np.load(saved)
+                for k, name in enumerate(z["names"].tolist()):
+                    lib_pts.append((name, z[f"pts{k}"]))
+                    lib_pose[name], lib_ids[str(z["ids"][k])] = z[f"pose{k}"], name
+                fill_s, n_lib = float(z["fill_s"]), int(z["library_size"])
+                rng = np.random.default_rng([args.seed, 1])  # queries differ from the fill's
+            else:
+                for part in parts:
+                    T = sc.random_pose(rng, scale=2.0 * part.diag)
+                    pts = sc.apply(T, _subsample(part.surface, args.points * 2, rng))
+                    cid, _ = _upload(client, pts, part.name, {"units": "mm"})
+                    lib_pts.append((part.name, pts))
+                    lib_pose[part.name], lib_ids[cid] = T, part.name
+                extra = _distractors(max(args.library - len(parts), 0), rng)
+                t0 = time.perf_counter()
+                clouds = [
+                    (
+                        d.name,
+                        sc.apply(
+                            sc.random_pose(rng, scale=2.0 * d.diag),
+                            _subsample(d.surface, args.distractor_points, rng),
+                        ),
+                    )
+                    for d in extra
+                ]
+                _upload_many(client, clouds)
+                fill_s, n_lib = time.perf_counter() - t0, len(parts) + len(extra)
+                ids = {n: c for c, n in lib_ids.items()}
+                np.savez(
+                    saved,
+                    names=np.array([n for n, _ in lib_pts]),
+                    ids=np.array([ids[n] for n, _ in lib_pts]),
+                    fill_s=fill_s,
+                    library_size=n_lib,
+                    **{f"pts{k}": p for k, (_, p) in enumerate(lib_pts)},
+                    **{f"pose{k}": lib_pose[n] for k, (n, _) in enumerate(lib_pts)},
+                )
             lib_map = dict(lib_pts)
-            print(f"library: {len(parts)} clouds ({', '.join(p.name for p in parts)})", flush=True)
+            print(
+                f"library: {n_lib} clouds ({', '.join(p.name for p in parts)}"
+                + (
+                    f" and {n_lib - len(parts)} distractors, filled in {fill_s:.0f} s"
+                    if n_lib > len(parts)
+                    else ""
+                )
+                + ")",
+                flush=True,
+            )
+            if args.fill_only:
+                return 0
+            # the API builds its index entries on the first partial query (every
+            # cloud's descriptors, once): timed apart from the queries
+            t0 = time.perf_counter()
+            client.get(
+                f"/v1/clouds/{next(iter(lib_ids))}/similar", params={"mode": "partial", "limit": 3}
+            ).raise_for_status()
+            warm_s = time.perf_counter() - t0
+            print(f"first partial query (index entries of {n_lib} clouds): {warm_s:.1f} s")
             for part in parts[:: max(1, args.query_every)]:
                 kinds = ["single"] * n_single + ["two-view", "table+1%", "metres"]
                 for kind in kinds:
@@ -343,9 +476,9 @@ def main() -> int:
                         )
                         o.query_s = time.perf_counter() - t0
                         r.raise_for_status()
-                        hits = [h for h in r.json()["results"] if h["cloud_id"] in lib_ids]
+                        hits = r.json()["results"]  # the distractors compete too
                         if hits:
-                            o.hit = lib_ids[hits[0]["cloud_id"]]
+                            o.hit = lib_ids.get(hits[0]["cloud_id"], hits[0]["name"])
                             if o.hit == part.name and hits[0]["pose"] is not None:
                                 T_est = np.asarray(hits[0]["pose"])
                                 o.rot_deg, o.trans_pct = _pose_error(
@@ -393,10 +526,12 @@ def main() -> int:
     up = np.array([o.upload_s for o in outcomes["service (partial)"] if math.isfinite(o.upload_s)])
     print()
     print(
-        f"bench/scans.py: {len(parts)} library clouds, {os.cpu_count()} cores, seed {args.seed}; "
+        f"bench/scans.py: {n_lib} library clouds"
+        + (f" (filled in {fill_s:.0f} s)" if math.isfinite(fill_s) else "")
+        + f", {os.cpu_count()} cores, seed {args.seed}; "
         f"service upload->succeeded p50 {np.median(up):.1f} s, p95 {np.percentile(up, 95):.1f} s"
     )
-    print(_table(outcomes, len(parts)))
+    print(_table(outcomes, n_lib))
     print(
         "rot/tr: errors of the correct hits' poses against the truth; pose ok: rot <= 2 deg, or "
         "the scan lies on the part as well as under the true pose (ADD-S within 0.25 % of the "

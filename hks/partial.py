@@ -13,7 +13,8 @@ a third of the scans of bench/matching.py (see the comment above
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -29,6 +30,7 @@ from .correspondences import (
 )
 from .errors import HKSError
 from .feature_sets import FeatureSet
+from .part_index import PartIndex, coarse_poses, model_entry, query_entry
 from .registration import Registration, _no_correspondences, register
 
 if TYPE_CHECKING:
@@ -128,26 +130,104 @@ def feature_distance(
     )
 
 
+#: library clouds shortlisted by the index's vote for a partial query
+VOTED = 24
+#: of those, registered (the best-voted): 0.1-0.5 s each.  The vote ranked the
+#: right part within the first 4 for 28 of 28 single views of the 14 parts of
+#: bench/scans.py; the coarse poses' overlap did worse (it ranked it 4th-6th for 4
+#: of them: a face of a wrong part holds a scan's face as well)
+VERIFIED = 4
+
+
+@dataclass(frozen=True)
+class Identification:
+    """One ranked library cloud of :func:`identify`.
+
+    ``registration`` is None for a cloud that was shortlisted but not registered
+    (it follows the registered ones, by votes).
+    """
+
+    key: str
+    votes: float
+    registration: Registration | None
+
+    @property
+    def distance(self) -> float:
+        """:attr:`Registration.support_residual` (``inf`` when not registered)."""
+        return self.registration.support_residual if self.registration else math.inf
+
+
+def identify(
+    partial: FeatureSet,
+    index: PartIndex,
+    features: Callable[[str], FeatureSet],
+    *,
+    exclude: Iterable[str] = (),
+    voted: int = VOTED,
+    verified: int = VERIFIED,
+    points: np.ndarray | None = None,
+) -> list[Identification]:
+    """Which library clouds is a (partial) scan a piece of, best first.
+
+    1. The scan's local shape descriptors vote in the shared index
+       (:meth:`hks.part_index.PartIndex.shortlist`): the ``voted`` best clouds.
+    2. The ``verified`` best-voted are posed coarsely
+       (:func:`hks.part_index.coarse_poses`, a few ms) and registered
+       (:func:`hks.registration.register`, the coarse poses among its starts),
+       then ranked by :attr:`Registration.support_residual`: how well *all* of
+       the scan lies on the model.
+
+    Parameters
+    ----------
+    partial : FeatureSet
+    index : PartIndex
+    features : callable
+        The feature set of a library key (the clouds registered).
+    exclude : keys left out (the scan itself when it is in the library)
+    voted, verified : int
+    points : ndarray of shape (n, 3), optional
+        The scan's analysed cloud, for its descriptors (see
+        :func:`hks.part_index.model_entry`); the index's entries should be made
+        the same way.
+
+    Returns
+    -------
+    list of Identification
+        The registered clouds by ``distance`` (ties by key), then the other
+        shortlisted ones; clouds without a vote are not listed.
+    """
+    q = query_entry(partial, points)
+    out: list[Identification] = []
+    for rank, (key, v) in enumerate(index.shortlist(q, voted, exclude=exclude)):
+        reg = None
+        if rank < verified:
+            starts = [(c.rotation, c.translation) for c in coarse_poses(q, index.entry(key))]
+            reg = register(partial, features(key), starts=starts)
+        out.append(Identification(key, v, reg))
+    head = sorted(out[:verified], key=lambda h: (h.distance, h.key))
+    return head + out[verified:]
+
+
 def rank_partial(
     partial: FeatureSet, library: Sequence[FeatureSet], *, shortlist: int | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Rank complete models for a (partial) scan, best first (``similar?mode=partial``).
+    """Rank complete models for a (partial) scan, best first.
 
     Parameters
     ----------
     partial : FeatureSet
     library : sequence of FeatureSet
     shortlist : int, optional
-        Register only against the ``shortlist`` models nearest by the pose-free
-        descriptor distance (the others follow, ranked by it, with distance
-        ``inf``); default all.  Registration costs ~50-100 ms a pair.
+        Register only against the ``shortlist`` models :func:`identify` shortlists
+        (the others follow with distance ``inf``); default all.  Registration costs
+        0.1-0.5 s a pair.
 
     Returns
     -------
     order : ndarray of shape (m,), int64
         Library indices, nearest first (ties by index).
     distances : ndarray of shape (m,)
-        :func:`partial_distance` (registration residual) in that order.
+        :attr:`Registration.support_residual` in that order.
     """
     order, dist, _ = rank_partial_poses(partial, library, shortlist=shortlist)
     return order, dist
@@ -158,24 +238,33 @@ def rank_partial_poses(
 ) -> tuple[np.ndarray, np.ndarray, list[Registration | None]]:
     """:func:`rank_partial` with the registration of every ranked model.
 
+    With ``shortlist``, :func:`identify` over an index of ``library`` (built here:
+    a service keeps one); without, every model is registered.
+
     Returns
     -------
     order, distances : as :func:`rank_partial`
     registrations : list of Registration or None
         In ``order``: the pose mapping the scan onto that model (analysed-cloud
-        frames), its residual and overlap; None for a model left out of the
-        shortlist.
+        frames), its residual and overlap; None for a model not registered.
     """
     m = len(library)
     d = np.full(m, np.inf)
     regs: dict[int, Registration] = {}
-    todo = np.arange(m)
     if shortlist is not None and shortlist < m:
-        pre = np.array([partial_distance(partial, f, method="descriptor") for f in library])
-        todo = np.lexsort((np.arange(m), pre))[: max(int(shortlist), 0)]
-    for i in todo.tolist():
-        regs[i] = register(partial, library[i])
-        d[i] = regs[i].residual
+        keys = [f"{i:09d}" for i in range(m)]
+        index = PartIndex({k: model_entry(f) for k, f in zip(keys, library, strict=True)})
+        n = max(int(shortlist), 0)
+        for h in identify(
+            partial, index, lambda k: library[int(k)], voted=max(n, VOTED), verified=n
+        ):
+            if h.registration is not None:
+                regs[int(h.key)] = h.registration
+    else:
+        for i in range(m):
+            regs[i] = register(partial, library[i])
+    for i, r in regs.items():
+        d[i] = r.support_residual
     order = np.lexsort((np.arange(m), d)).astype(np.int64)
     return order, d[order], [regs.get(int(i)) for i in order]
 

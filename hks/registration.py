@@ -4,6 +4,7 @@ correspondence triangles, then trimmed point-to-plane ICP)."""
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -37,7 +38,7 @@ if TYPE_CHECKING:
 REGISTRATION_KEEP = 0.8  # fraction of the scan's points scored (the rest: noise, the cut)
 REGISTRATION_SOURCE = 384  # scan points used by ICP (a farthest-point prefix)
 #: poses refined to convergence after the coarse ICP pass
-REFINED = 3
+REFINED = 4
 MAX_TRIANGLES = 4000
 
 
@@ -58,6 +59,13 @@ class Registration:
     overlap : float
         Fraction of the scan's sample within two model sample spacings of the
         model after alignment.
+    support_residual : float
+        RMS point-to-plane distance over *all* of the scan's sample, a point off
+        the model counting the gate (two sample spacings), in the same unit: what
+        ranks candidate models.  The trimmed ``residual`` forgives the worst 20 %
+        of the points, which is as much as an open box's inside (the ``bin`` of
+        ``../shared/parts``) that a closed box of the same size lacks; this does
+        not.
     inliers : int
         Scan features whose candidate match the pose confirms.
     correspondences : Correspondences
@@ -71,6 +79,7 @@ class Registration:
     overlap: float
     inliers: int
     correspondences: Correspondences
+    support_residual: float = math.inf
 
 
 def _kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -125,11 +134,17 @@ def _icp(
     for _ in range(iterations):
         X = src @ R.T + t
         d, j = tree.query(X)
-        o = np.argsort(d, kind="stable")[:keep]
+        # the kept pairs as a set (their order does not change the normal equations
+        # beyond rounding): a partition, not a sort
+        o = np.sort(np.argpartition(d, keep - 1)[:keep]) if keep < d.shape[0] else slice(None)
         n, q, x = normals[j[o]], dst[j[o]], X[o]
-        J = np.hstack([np.cross(x, n), n])
+        J = np.empty((n.shape[0], 6))
+        J[:, 0] = x[:, 1] * n[:, 2] - x[:, 2] * n[:, 1]  # x cross n, unrolled (np.cross
+        J[:, 1] = x[:, 2] * n[:, 0] - x[:, 0] * n[:, 2]  # costs more than the rest of
+        J[:, 2] = x[:, 0] * n[:, 1] - x[:, 1] * n[:, 0]  # the step on 128-384 points)
+        J[:, 3:] = n
         r = np.einsum("ij,ij->i", n, q - x)
-        step = np.linalg.lstsq(J.T @ J + 1e-12 * np.eye(6), J.T @ r, rcond=None)[0]
+        step = np.linalg.solve(J.T @ J + 1e-12 * np.eye(6), J.T @ r)
         dR = _rodrigues(step[:3])
         R, t = dR @ R, dR @ t + step[3:]
         if float(np.linalg.norm(step[:3])) * extent + float(np.linalg.norm(step[3:])) < 1e-4 * gate:
@@ -148,6 +163,7 @@ def register(
     tolerance: float = 4.0,
     hypotheses: int = 8,
     iterations: int = 30,
+    starts: Sequence[tuple[np.ndarray, np.ndarray]] = (),
 ) -> Registration:
     """Rigidly align a (partial) scan to a complete model through its HKS features.
 
@@ -171,6 +187,9 @@ def register(
     hypotheses : int
     iterations : int
         ICP steps per pose.
+    starts : sequence of (rotation, translation)
+        More starting poses (e.g. :func:`hks.part_index.coarse_poses`), refined
+        and ranked with the feature triangles' ones.
 
     Returns
     -------
@@ -245,6 +264,18 @@ def register(
             max(iterations // 4, 1),
         )
         coarse.append((_trimmed_rms(err), h, Rh, th))
+    for k, (Rs, ts) in enumerate(starts):  # after every triangle pose in ties
+        Rh, th, err = _icp(
+            src[: REGISTRATION_SOURCE // 3],
+            dst,
+            tree,
+            normals,
+            np.asarray(Rs, dtype=np.float64),
+            np.asarray(ts, dtype=np.float64),
+            gate,
+            max(iterations // 4, 1),
+        )
+        coarse.append((_trimmed_rms(err), R.shape[0] + k, Rh, th))
     coarse.sort(key=lambda c: (c[0], c[1]))
     # a partial view of a plate-like part also lies well on its model turned over
     # (upside down about one of its principal axes), and the feature triangles of
@@ -266,14 +297,24 @@ def register(
             )
             flipped.append((_trimmed_rms(err), h, Rf, tf))
     coarse = sorted(coarse + flipped, key=lambda c: (c[0], c[1]))
-    found: tuple[float, np.ndarray, np.ndarray, np.ndarray, int] | None = None
+    # the refined poses compete on the RMS over all points (a point off the model
+    # counting the gate): the trimmed one let a pose of an open box turned a quarter
+    # (its inside off the model, 20 % of the points) beat the right one
+    found: tuple[float, float, np.ndarray, np.ndarray, np.ndarray, int] | None = None
     for _, h, Rh, th in coarse[:REFINED]:
         Rh, th, err = _icp(src, dst, tree, normals, Rh, th, gate, iterations)
-        res = _trimmed_rms(err)
-        if found is None or res < found[0]:
-            found = (res, Rh, th, err, int(score[h]))
+        sup = float(np.mean(err**2))
+        if found is None or sup < found[0]:
+            found = (
+                sup,
+                _trimmed_rms(err),
+                Rh,
+                th,
+                err,
+                int(score[h]) if h < score.shape[0] else 0,
+            )
     assert found is not None
-    res, Rb, tb, err, n_in = found
+    _, res, Rb, tb, err, n_in = found
     unit = _finite(partial.sample_spacing, spacing)
     # correspondences: each scan feature with its nearest same-sign model feature
     Xf = partial.xyz @ Rb.T + tb
@@ -294,6 +335,7 @@ def register(
         overlap=float(np.mean(err < gate)),
         inliers=n_in,
         correspondences=corr,
+        support_residual=float(np.sqrt(np.mean(err**2))) / unit,
     )
 
 

@@ -9,6 +9,14 @@ held by the service state (``AppState.library``).
 Each row knows its cloud's tenant; a request ranks only its caller's tenant's
 rows (``Snapshot.view``, reached through ``service.views.library_view``), so no
 name or label of another tenant's cloud reaches it.
+
+Partial queries (``similar?mode=partial``) vote in a :class:`hks.part_index.PartIndex`
+of the view's clouds (:meth:`LibraryCache.part_index`): each cloud's index entry
+(its local shape descriptors at its feature set's sample points, over its
+analysed points: 20-50 ms) is
+made once and kept while the cloud is in the library; an index is built per
+snapshot and tenant from those entries, reusing the previous index's KD-trees of
+the radii that no added or deleted cloud touches.
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ from redis import Redis
 
 from hks.descriptors import DESCRIPTOR_VERSION, DescriptorParams, GlobalDescriptor
 from hks.feature_sets import FeatureSet
+from hks.part_index import IndexEntry, PartIndex, model_entry
 from jobs import library
 from jobs.artifacts import Artifact, decode_feature_set
 from jobs.errors import ArtifactMissing
@@ -131,6 +140,10 @@ class LibraryCache:
         # cloud id -> (raw entry, name, descriptor, vector, scale-invariant vector):
         # a rebuild parses only new or changed entries
         self._parsed: dict[str, _Entry] = {}
+        # partial matching's index: an entry per cloud, the last index per tenant
+        self._index_entries: dict[str, IndexEntry] = {}
+        self._indexes: dict[str | None, PartIndex] = {}
+        self._index_lock = threading.Lock()
 
     def snapshot(self, redis: Redis) -> Snapshot:
         v = library.version(redis)
@@ -143,6 +156,7 @@ class LibraryCache:
             snap = self._build(library.load(redis))
             self._snap = snap
             self._features = {k: f for k, f in self._features.items() if k in snap.index}
+            self._index_entries = {k: e for k, e in self._index_entries.items() if k in snap.index}
             return snap
 
     def _build(self, data: library.LibraryData) -> Snapshot:
@@ -188,12 +202,49 @@ class LibraryCache:
             tenants=[r.tenant for r in rows],
         )
 
+    def part_index(self, store: ArtifactStore, view: Snapshot) -> PartIndex:
+        """The partial-matching index of a (tenant's) view: its clouds with a readable
+        feature set.  Built once per view (cached on it); a cloud's entry is made
+        on its first index and kept."""
+        key = ("part_index",)
+        got = view.derived.get(key)
+        if got is not None:
+            return got
+        with self._index_lock:
+            got = view.derived.get(key)
+            if got is not None:
+                return got
+            entries: dict[str, IndexEntry] = {}
+            for cid in view.ids:
+                e = self._index_entries.get(cid)
+                if e is None:
+                    try:
+                        e = model_entry(self.features(store, cid), cloud_points(store, cid))
+                    except FeaturesUnavailable:  # too large, or another version's
+                        continue
+                    self._index_entries[cid] = e
+                entries[cid] = e
+            tenant = view.tenants[0] if view.tenants and len(set(view.tenants)) == 1 else None
+            index = PartIndex(entries, previous=self._indexes.get(tenant))
+            self._indexes[tenant] = index
+            view.derived[key] = index
+            return index
+
     def features(self, store: ArtifactStore, cloud_id: str) -> FeatureSet:
         fs = self._features.get(cloud_id)
         if fs is None:
             fs = load_features(store, cloud_id)
             self._features[cloud_id] = fs
         return fs
+
+
+def cloud_points(store: ArtifactStore, cloud_id: str) -> np.ndarray | None:
+    """The analysed points of a cloud (its feature set's sample indexes them), or
+    None when they are gone."""
+    try:
+        return np.asarray(store.open_array(cloud_id, Artifact.POINTS), dtype=np.float64)
+    except ArtifactMissing:
+        return None
 
 
 def load_features(store: ArtifactStore, cloud_id: str) -> FeatureSet:

@@ -1,13 +1,16 @@
 """Similar clouds (``GET .../similar``) and the similarity of two (``POST /v1/similarity``).
 
-Global mode reads the cached library's descriptor matrix.  Partial mode computes:
-it registers the scan rigidly onto a shortlist of models
-(:func:`hks.partial.rank_partial`, :func:`hks.registration.register`, ~50-100 ms a
-pair), since no stored quantity says whether one cloud is a piece of another."""
+Global mode reads the cached library's descriptor matrix.  Partial mode votes
+with the scan's local shape descriptors in the cached library's index
+(:meth:`service.library_cache.LibraryCache.part_index`), poses the best-voted
+clouds coarsely and registers the best few rigidly (:func:`hks.partial.identify`),
+then refines the top hit's pose on the full-resolution clouds
+(:func:`hks.inspection.refine_pose`)."""
 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from typing import Annotated
 
 import numpy as np
@@ -24,15 +27,17 @@ from api_schemas.analysis import (
 from hks.correspondences import match_features
 from hks.descriptors import descriptor_distance
 from hks.feature_sets import FeatureSet
-from hks.partial import rank_partial_poses, sample_correspondences
+from hks.inspection import refine_pose
+from hks.partial import identify, sample_correspondences
 from hks.registration import Registration, register
 from jobs.artifacts import Artifact
+from jobs.errors import ArtifactMissing
 from jobs.records import CloudRecord
 from jobs.store import ArtifactStore
 
 from ..errors import responses
 from ..heavy import heavy
-from ..library_cache import FeaturesUnavailable, LibraryCache
+from ..library_cache import FeaturesUnavailable, LibraryCache, cloud_points
 from ..state import AppState, State
 from ..views import (
     cloud_offset,
@@ -56,8 +61,9 @@ def _features(lib: LibraryCache, store: ArtifactStore, cloud_id: str) -> Feature
         raise no_artifact(cloud_id, "feature set", reason) from None
 
 
-# models registered for a partial query (the rest are ranked by descriptor distance)
-PARTIAL_SHORTLIST = 16
+#: partial hits whose pose is refined on the full-resolution clouds (the rest keep
+#: the pose of the registration of the feature sets' samples)
+REFINED_HITS = 1
 
 
 @router.get("/{cloud_id}/similar", response_model=Similar, responses=responses(404, 409, 422, 503))
@@ -74,10 +80,13 @@ def get_similar(
     """The library ranked by distance to this cloud, nearest first (itself excluded).
 
     ``global``: the stored global descriptors (one matrix product over the cached
-    library).  ``partial``: the directed partial-matching distance from this
-    cloud's features: the library is shortlisted by the pose-free feature-descriptor
-    distance, and the ``PARTIAL_SHORTLIST`` nearest are registered rigidly (~50-100 ms
-    each); the distance is the registration residual.
+    library).  ``partial``: which clouds this one is a piece of
+    (:func:`hks.partial.identify`): its local shape descriptors vote in the cached
+    index of the caller's library, the best-voted clouds are posed coarsely and the
+    best three registered rigidly; the distance is how well all of the scan lies
+    on the model under that pose (:attr:`Registration.support_residual`), and the
+    top hit's pose is refined on the full-resolution clouds.  Clouds the vote left
+    out are not listed.
     """
     lib = state.library
     snap = library_view(state)
@@ -90,29 +99,27 @@ def get_similar(
         if cloud_id not in snap.index:
             ready_cloud(state, cloud_id)
         q = _features(lib, state.store, cloud_id)
-        cand: list[int] = []
-        feats: list[FeatureSet] = []
-        for j, cid in enumerate(snap.ids):
-            if cid == cloud_id:
+        index = lib.part_index(state.store, snap)
+        hits = identify(
+            q,
+            index,
+            lambda cid: lib.features(state.store, cid),
+            exclude=(cloud_id,),
+            points=cloud_points(state.store, cloud_id),
+        )[:limit]
+        ranked = [(snap.index[h.key], h.distance) for h in hits]
+        scan = ready_cloud(state, cloud_id)
+        for rank, h in enumerate(hits):
+            reg = h.registration
+            if reg is None or not math.isfinite(reg.residual):
                 continue
-            try:
-                feats.append(lib.features(state.store, cid))
-            except FeaturesUnavailable:  # too large, or another version's
-                continue
-            cand.append(j)
-        # registration costs ~50-100 ms a pair: only the PARTIAL_SHORTLIST models
-        # nearest by the pose-free descriptor distance are registered
-        order, dist, regs = rank_partial_poses(q, feats, shortlist=PARTIAL_SHORTLIST)
-        ranked = [(cand[int(o)], float(d)) for o, d in zip(order, dist, strict=True)][:limit]
-        scan_offset = cloud_offset(ready_cloud(state, cloud_id))
-        for (j, _), reg in zip(ranked, regs, strict=False):
-            if reg is not None and math.isfinite(reg.residual):
-                poses[j] = (
-                    _pose_in_input_frames(
-                        reg, scan_offset, cloud_offset(ready_cloud(state, snap.ids[j]))
-                    ),
-                    reg,
-                )
+            model = ready_cloud(state, h.key)
+            if rank < REFINED_HITS:
+                reg = _refined(state, scan, model, reg)
+            poses[snap.index[h.key]] = (
+                _pose_in_input_frames(reg, cloud_offset(scan), cloud_offset(model)),
+                reg,
+            )
     n_lib = len(snap.ids) - (1 if cloud_id in snap.index else 0)
     return Similar(
         query=cloud_id,
@@ -132,6 +139,26 @@ def get_similar(
             for j, d in ranked
         ],
     )
+
+
+def _refined(
+    state: AppState, scan: CloudRecord, model: CloudRecord, reg: Registration
+) -> Registration:
+    """The registration with its pose refined by trimmed point-to-plane ICP of the
+    scan's analysed points onto the model's (their stored normals): the samples
+    the registration used are 1,024 points, a few spacings apart, and leave the
+    rotation a degree or more off on a small view."""
+    from ..comparisons import GATE_SPACINGS, _spacing, reference_normals
+
+    try:
+        scan_pts = np.asarray(state.store.open_array(scan.cloud_id, Artifact.POINTS))
+        model_pts = np.asarray(state.store.open_array(model.cloud_id, Artifact.POINTS))
+        normals = reference_normals(state.store, model)
+    except ArtifactMissing:
+        return reg
+    gate = GATE_SPACINGS * max(_spacing(scan), _spacing(model))  # as compare's
+    R, t, _ = refine_pose(scan_pts, model_pts, normals, reg.rotation, reg.translation, gate=gate)
+    return replace(reg, rotation=R, translation=t)
 
 
 def _pose_in_input_frames(

@@ -129,7 +129,8 @@ def test_partial_similar_gives_the_pose_of_the_scan_on_the_part(
     r = client.get(f"/v1/clouds/{scan.cloud_id}/similar", params={"mode": "partial"})
     assert r.status_code == 200, r.text
     hit = next(h for h in r.json()["results"] if h["cloud_id"] == lib.cloud_id)
-    assert hit["pose"] is not None and hit["residual"] == pytest.approx(hit["distance"])
+    # distance: the RMS over all of the scan's points, residual: over the best 80 %
+    assert hit["pose"] is not None and 0 < hit["residual"] <= hit["distance"]
     assert 0.5 < hit["overlap"] <= 1.0
     T = np.asarray(hit["pose"])
     assert T.shape == (4, 4) and np.allclose(T[3], [0, 0, 0, 1])

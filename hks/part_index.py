@@ -1,0 +1,409 @@
+"""The fast global stage of partial matching: which few library parts can a scan be
+a piece of, among thousands, in milliseconds.
+
+:func:`hks.registration.register` decides whether a scan lies on a model, but
+costs 0.1-0.5 s a pair; a library of 1,000 clouds cannot be registered in full
+for every query.  This module shortlists (Rusu's FPFH; Lowe's voting over a
+shared index):
+
+1. **Local shape descriptors** (:func:`local_shapes`): FPFH at each of
+   INDEX_KEYPOINTS farthest-point keypoints of a cloud's stored sample, over the
+   neighbours within a radius ``r``.  Normalised histograms do not see the
+   density, and ``r`` is absolute (millimetres): a piece of a part has the
+   descriptors of that part at the same radius, and a part of another size
+   other ones.  Radii lie on a
+   grid of half octaves; each library cloud is described at the radii from
+   ``diagonal / 21`` to ``diagonal / 8`` (:data:`RADIUS_SPAN`), a scan at the
+   one nearest ``diagonal / 10``, so that a scan whose diagonal is 0.6-1 times
+   its part's meets its part at a radius both have.
+2. **Voting** (:meth:`PartIndex.shortlist`): every scan keypoint finds its
+   nearest descriptor in each library cloud described at its radius (one matrix
+   product over all of them: a KD-tree in 33 dimensions was 10-50x slower) and
+   votes most for the clouds where it is nearest; clouds smaller than the scan
+   (a piece is never larger than its part) get none.
+3. **Coarse poses** (:func:`coarse_poses`): for the best-voted clouds, RANSAC over
+   triplets of descriptor matches (rigid, Kabsch) scored by the fraction of scan
+   keypoints that land on the model's sample; the best few go on to the full
+   registration with this pose as one of its starts.
+
+Everything is deterministic: KD-tree ties break by index, RANSAC draws from a
+fixed seed, and ranks break ties by cloud key.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .feature_sets import FeatureSet
+
+#: keypoints described per library cloud: the first of its stored farthest-point
+#: sample
+INDEX_KEYPOINTS = 256
+#: keypoints of a scan that vote (the vote's cost is proportional to them; 128 lost
+#: the `bin` of bench/scans.py from the 4 best-voted on one of its 2 single views)
+QUERY_KEYPOINTS = 256
+#: radii are ``2 ** (k / 2)`` (analysed units, mm): half-octave steps
+RADIUS_STEPS_PER_OCTAVE = 2
+#: a library cloud is described at the radii between diagonal / 21 and diagonal / 8
+RADIUS_SPAN = (1.0 / 21.0, 1.0 / 8.0)
+#: a scan at the grid radius nearest diagonal / 10
+QUERY_RADIUS = 1.0 / 10.0
+#: FPFH: three angle histograms of 11 bins
+DESCRIPTOR_SIZE = 33
+#: FPFH is computed on a voxel grid this many times finer than its radius
+VOXELS_PER_RADIUS = 5.0
+#: a model can hold a scan whose diameter is at most this much larger than its own
+#: (noise, flying points the cleaning left)
+CONTAINMENT_SLACK = 1.08
+RANSAC_TRIALS = 3000
+RANSAC_SEED = 20240611
+
+
+def radius_of(step: int) -> float:
+    return float(2.0 ** (step / RADIUS_STEPS_PER_OCTAVE))
+
+
+def _step_of(radius: float) -> float:
+    return RADIUS_STEPS_PER_OCTAVE * math.log2(radius)
+
+
+def diameter(points: np.ndarray) -> float:
+    """The largest distance between two of the points (a piece of a part never has a
+    larger one than the part: unlike a bounding box, this does not depend on the
+    pose)."""
+    if points.shape[0] < 2:
+        return 0.0
+    P = np.asarray(points, dtype=np.float64)
+    far = P[np.argmax(np.linalg.norm(P - P.mean(axis=0), axis=1))]
+    # both ends a, b of the diameter D lie at least D - max_c from the centroid
+    # (|a - m| >= |a - b| - |b - m|), and D is at least the farthest distance from
+    # any point: only the points at least that far from the centroid can be ends
+    c = np.linalg.norm(P - P.mean(axis=0), axis=1)
+    cand = P[c >= float(np.max(np.linalg.norm(P - far, axis=1))) - float(c.max()) - 1e-12]
+    best = 0.0
+    for i in range(0, cand.shape[0], 512):
+        d = np.linalg.norm(cand[i : i + 512, None] - cand[None], axis=2)
+        best = max(best, float(d.max()))
+    return best
+
+
+def local_shapes(points: np.ndarray, keypoints: np.ndarray, radius: float) -> np.ndarray:
+    """FPFH descriptors (Rusu, Blodow & Beetz 2009, Open3D's) of a cloud at some of
+    its points.
+
+    Normals: PCA over the neighbours within two voxels, turned towards the cloud's centroid (inward
+    on a complete part, and on a single view too, whose centroid lies behind its
+    surface): a scan and its model then orient them alike, as FPFH needs.
+    Measured against a sign-blind histogram of normal angles, elevations and
+    distances (the first version of this index): the piece's own part was voted
+    first for 18 of 18 plane-cut pieces of 6 generated families, against 13.
+
+    Parameters
+    ----------
+    points : ndarray of shape (n, 3)
+        The cloud: the whole analysed cloud where there is one (a 1,024-point
+        sample is 2-3 spacings per radius on a part of 5,000 points: too few
+        neighbours for a stable histogram, and the other wall of a thin part
+        within reach).
+    keypoints : ndarray of shape (p,), int
+        Rows of ``points`` to describe.
+    radius : float
+        Support radius (same units as ``points``).
+
+    Returns
+    -------
+    ndarray of shape (p, 33), float32
+        Square roots of the histograms normalised to sum 1 (the Euclidean distance
+        between two is their Hellinger distance); zeros where a keypoint has no
+        neighbour within ``radius``.
+    """
+    import open3d as o3d  # here: the import costs ~0.5 s and only partial matching needs it
+
+    P = np.array(points, dtype=np.float64)  # a copy: Open3D cannot read a read-only map
+    kp = np.asarray(keypoints, dtype=np.int64)
+    if kp.shape[0] == 0 or P.shape[0] < 4:
+        return np.zeros((kp.shape[0], DESCRIPTOR_SIZE), dtype=np.float32)
+    # on a voxel grid of radius / VOXELS_PER_RADIUS (as Open3D's own registration
+    # pipeline): a scan and a model of any density are described on the same
+    # density, and the cost is bounded (~80 neighbours a radius on a face)
+    voxel = float(radius) / VOXELS_PER_RADIUS
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P)).voxel_down_sample(voxel)
+    V = np.asarray(pc.points)
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.0 * voxel, max_nn=30))
+    pc.orient_normals_towards_camera_location(P.mean(axis=0))
+    F = np.asarray(
+        o3d.pipelines.registration.compute_fpfh_feature(  # type: ignore[call-arg]
+            pc, o3d.geometry.KDTreeSearchParamHybrid(radius=float(radius), max_nn=100)
+        ).data
+    ).T
+    # each keypoint takes the descriptor of its voxel point
+    F = F[cKDTree(V).query(P[kp])[1]]
+    total = F.sum(axis=1, keepdims=True)
+    F = np.divide(F, total, out=np.zeros_like(F), where=total > 0)
+    return np.sqrt(F).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class IndexEntry:
+    """What the index knows of one cloud: keypoints and their descriptors per radius.
+
+    Attributes
+    ----------
+    keypoints : ndarray of shape (p, 3)
+        Analysed-cloud frame.
+    descriptors : dict step -> ndarray of shape (p, d)
+        At radius :func:`radius_of` ``(step)``.
+    diameter : float
+        :func:`diameter` of the sample.
+    sample : ndarray of shape (s, 3)
+        The stored sample (coarse poses are scored on it).
+    sample_spacing : float
+    """
+
+    keypoints: np.ndarray
+    descriptors: dict[int, np.ndarray]
+    diameter: float
+    sample: np.ndarray
+    sample_spacing: float
+    _tree: list[cKDTree] = field(default_factory=list, repr=False, compare=False)
+
+    def tree(self) -> cKDTree:
+        """KD-tree of the sample (built once)."""
+        if not self._tree:
+            self._tree.append(cKDTree(self.sample))
+        return self._tree[0]
+
+
+def _spacing(fs: FeatureSet) -> float:
+    sp = fs.sample_spacing
+    return float(sp) if math.isfinite(sp) and sp > 0 else 1.0
+
+
+def _keypoints(
+    fs: FeatureSet, points: np.ndarray | None, count: int = INDEX_KEYPOINTS
+) -> tuple[np.ndarray, np.ndarray]:
+    """The cloud the descriptors are computed over and the keypoints' rows in it."""
+    kp = min(int(count), fs.sample.shape[0])
+    if points is None or fs.sample_index.shape[0] < kp:
+        return fs.sample, np.arange(kp)
+    return np.asarray(points, dtype=np.float64), fs.sample_index[:kp]
+
+
+def model_entry(fs: FeatureSet, points: np.ndarray | None = None) -> IndexEntry:
+    """A library cloud's entry: described at every grid radius of RADIUS_SPAN.
+
+    ``points``: the analysed cloud the feature set was made from (its sample's
+    indices point into it); descriptors over the sample alone without it."""
+    diam = diameter(fs.sample)
+    steps: list[int] = []
+    if diam > 0:
+        lo = math.ceil(_step_of(diam * RADIUS_SPAN[0]))
+        hi = math.floor(_step_of(diam * RADIUS_SPAN[1]))
+        steps = list(range(lo, hi + 1))
+    P, kp = _keypoints(fs, points)
+    return IndexEntry(
+        keypoints=P[kp],
+        descriptors={k: local_shapes(P, kp, radius_of(k)) for k in steps},
+        diameter=diam,
+        sample=fs.sample,
+        sample_spacing=_spacing(fs),
+    )
+
+
+def query_entry(fs: FeatureSet, points: np.ndarray | None = None) -> IndexEntry:
+    """A scan's entry: described at the one grid radius nearest QUERY_RADIUS x its
+    diameter (``points`` as in :func:`model_entry`)."""
+    diam = diameter(fs.sample)
+    desc = {}
+    P, kp = _keypoints(fs, points, QUERY_KEYPOINTS)
+    if diam > 0:
+        k = round(_step_of(diam * QUERY_RADIUS))
+        desc[k] = local_shapes(P, kp, radius_of(k))
+    return IndexEntry(
+        keypoints=P[kp],
+        descriptors=desc,
+        diameter=diam,
+        sample=fs.sample,
+        sample_spacing=_spacing(fs),
+    )
+
+
+class PartIndex:
+    """The descriptors of many clouds, one matrix per radius, for voting.
+
+    Immutable once built: the library cache builds a new one (from the entries it
+    keeps per cloud) when clouds are added or deleted; ``keys`` are sorted, so
+    the same entries give the same index whatever the order they came in.
+    """
+
+    def __init__(
+        self, entries: Mapping[str, IndexEntry], *, previous: PartIndex | None = None
+    ) -> None:
+        """``previous``: an index of an earlier library; its stacked descriptors of a
+        radius are reused where the clouds described at that radius are the same
+        (adding one cloud restacks its 2-3 radii only)."""
+        self.keys = sorted(entries)
+        self.entries = [entries[k] for k in self.keys]
+        self._row = {k: i for i, k in enumerate(self.keys)}
+        self.diameters = np.array([e.diameter for e in self.entries], dtype=np.float64)
+        self._stacks: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._by_step: dict[int, list[int]] = {}
+        for i, e in enumerate(self.entries):
+            for k in e.descriptors:
+                self._by_step.setdefault(k, []).append(i)
+        if previous is not None:
+            for k, rows in self._by_step.items():
+                old = previous._by_step.get(k)
+                got = previous._stacks.get(k)
+                if (
+                    got is not None
+                    and old is not None
+                    and len(old) == len(rows)
+                    and all(
+                        previous.entries[a] is self.entries[b]
+                        for a, b in zip(old, rows, strict=True)
+                    )
+                ):
+                    self._stacks[k] = got
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def entry(self, key: str) -> IndexEntry:
+        return self.entries[self._row[key]]
+
+    def _stack(self, step: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """Every cloud's descriptors at a radius, one matrix, and where each cloud's
+        rows start."""
+        got = self._stacks.get(step)
+        if got is None:
+            rows = self._by_step.get(step, [])
+            if not rows:
+                return None
+            blocks = [self.entries[i].descriptors[step] for i in rows]
+            starts = np.cumsum([0] + [b.shape[0] for b in blocks[:-1]])
+            got = self._stacks[step] = (np.vstack(blocks), starts)
+        return got
+
+    def votes(self, query: IndexEntry, exclude: Iterable[str] = ()) -> np.ndarray:
+        """Votes of the scan's keypoints for every cloud (in ``keys`` order).
+
+        Each keypoint finds, in every cloud described at the scan's radius, its
+        nearest descriptor (exact: one matrix product against all of them, ~0.1 s
+        for 1,000 clouds); it votes 1 for the cloud where that is nearest, and
+        ``exp(-((d - d_1) / h)^2)`` for a cloud whose best is ``d`` (``d_1`` its
+        best anywhere, ``h`` the median ``d_1``): a flat face's keypoint is about
+        as near to every cloud and adds about the same to all.  Clouds smaller
+        than the scan and those in ``exclude`` get none."""
+        v = np.zeros(len(self.keys))
+        if not self.keys or not query.descriptors:
+            return v
+        step, Q = next(iter(query.descriptors.items()))
+        got = self._stack(step)
+        if got is None or Q.shape[0] == 0:
+            return v
+        D, starts = got
+        owners = np.asarray(self._by_step[step])
+        # the clouds that may hold the scan, before anything is relative to the best
+        # (the scan itself, in the library, would be every keypoint's exact match)
+        ex = set(exclude)
+        allowed = (self.diameters[owners] * CONTAINMENT_SLACK >= query.diameter) & np.array(
+            [self.keys[i] not in ex for i in owners.tolist()], dtype=bool
+        )
+        if not allowed.any():
+            return v
+        owners = owners[allowed]
+        keep = np.flatnonzero(allowed)
+        # unit rows (or zero ones): |q - d|^2 = |q|^2 + |d|^2 - 2 q.d, and the best
+        # match in a cloud is its largest q.d where both are unit
+        best = np.empty((Q.shape[0], owners.shape[0]), dtype=np.float32)
+        chunk = 256  # clouds a product (~16 MB of similarities)
+        ends = np.append(starts[1:], D.shape[0])
+        for c0 in range(0, keep.shape[0], chunk):
+            cols = keep[c0 : c0 + chunk]
+            rows = np.concatenate([np.arange(starts[c], ends[c]) for c in cols.tolist()])
+            S = Q @ D[rows].T
+            seg = np.cumsum(np.append(0, ends[cols[:-1]] - starts[cols[:-1]]))
+            best[:, c0 : c0 + cols.shape[0]] = np.maximum.reduceat(S, seg, axis=1)
+        qn = np.einsum("ij,ij->i", Q, Q)[:, None]
+        dist = np.sqrt(np.maximum(qn + 1.0 - 2.0 * best, 0.0))
+        d1 = dist.min(axis=1, keepdims=True)
+        h = max(float(np.median(d1)), 1e-6)
+        np.add.at(v, owners, np.exp(-(((dist - d1) / h) ** 2)).sum(axis=0))
+        return v
+
+    def shortlist(
+        self, query: IndexEntry, n: int, *, exclude: Iterable[str] = ()
+    ) -> list[tuple[str, float]]:
+        """The ``n`` best-voted clouds with votes, most first (ties by key); only
+        clouds with at least one vote."""
+        v = self.votes(query, exclude)
+        order = np.lexsort((np.arange(v.shape[0]), -v))[: max(int(n), 0)]
+        return [(self.keys[i], float(v[i])) for i in order.tolist() if v[i] > 0]
+
+
+@dataclass(frozen=True)
+class CoarsePose:
+    """``x_model = rotation @ x_scan + translation``; ``overlap``: fraction of the scan's
+    keypoints within two sample spacings of the model's sample under it."""
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    overlap: float
+
+
+def coarse_poses(query: IndexEntry, model: IndexEntry, n: int = 4) -> list[CoarsePose]:
+    """RANSAC over triplets of descriptor matches between a scan and one model.
+
+    Each scan keypoint is matched to its two nearest model keypoints in descriptor
+    space (at the scan's radius, which the model has when it was shortlisted);
+    RANSAC_TRIALS triplets (fixed seed) whose edge lengths agree within 10 % give
+    rigid poses; the 16 that confirm the most matches are scored by the fraction of
+    scan keypoints they land on the model's sample.
+
+    Returns
+    -------
+    list of CoarsePose
+        The ``n`` best by that fraction, best first (ties by hypothesis); empty
+        when the model has no descriptors at the scan's radius.
+    """
+    from .registration import _kabsch  # the batched Kabsch of the full registration
+
+    if not query.descriptors:
+        return []
+    step, Q = next(iter(query.descriptors.items()))
+    M = model.descriptors.get(step)
+    if M is None or Q.shape[0] < 3 or M.shape[0] < 3:
+        return []
+    _, nb = cKDTree(M).query(Q, k=2)
+    ci = np.repeat(np.arange(Q.shape[0]), 2)
+    cj = np.asarray(nb).ravel()
+    pa, pb = query.keypoints[ci], model.keypoints[cj]
+    rng = np.random.default_rng(RANSAC_SEED)
+    tri = rng.integers(0, ci.shape[0], size=(RANSAC_TRIALS, 3))
+    A, B = pa[tri], pb[tri]
+    la = np.linalg.norm(A - np.roll(A, 1, axis=1), axis=2)
+    lb = np.linalg.norm(B - np.roll(B, 1, axis=1), axis=2)
+    min_edge = 3.0 * query.sample_spacing
+    ok = np.all(np.abs(la - lb) <= 0.1 * np.maximum(la, lb), axis=1) & np.all(la > min_edge, axis=1)
+    if not ok.any():
+        return []
+    R, t = _kabsch(A[ok], B[ok])
+    gate = 2.0 * max(model.sample_spacing, query.sample_spacing)
+    # descriptor-match inliers rank the hypotheses cheaply; the best few are scored
+    # by how many scan keypoints land on the model's surface
+    X = np.einsum("hij,nj->hni", R, pa) + t[:, None]
+    inl = (np.linalg.norm(X - pb[None], axis=2) < gate).sum(axis=1)
+    best = np.argsort(-inl, kind="stable")[:16]
+    tree = model.tree()
+    scored = []
+    for h in best.tolist():
+        d, _ = tree.query(query.keypoints @ R[h].T + t[h])
+        scored.append((-float(np.mean(d < gate)), h))
+    scored.sort()
+    return [CoarsePose(R[h], t[h], -ov) for ov, h in scored[: max(int(n), 0)]]

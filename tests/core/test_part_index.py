@@ -1,0 +1,162 @@
+"""The fast global stage of partial matching (hks.part_index): descriptors, votes,
+coarse poses, determinism.  Pure core: feature sets made of a farthest-point
+sample only (what the index reads)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from hks.farthest_points import farthest_point_sample
+from hks.feature_sets import SAMPLE_POINTS, FeatureSet
+from hks.part_index import (
+    INDEX_KEYPOINTS,
+    IndexEntry,
+    PartIndex,
+    coarse_poses,
+    local_shapes,
+    model_entry,
+    query_entry,
+)
+from synthetic import csg
+from synthetic.scanner import random_pose
+from synthetic.scans import plane_cut
+
+FAMILIES = ("l_bracket", "flange", "stepped_shaft", "hex_nut", "slotted_plate", "gear")
+
+
+def _sampled(points: np.ndarray) -> FeatureSet:
+    """A feature set with no features, only its sample (all the index reads)."""
+    idx = farthest_point_sample(points, min(SAMPLE_POINTS, points.shape[0]))
+    hull = np.ptp(points, axis=0)
+    area = 2.0 * float(hull[0] * hull[1] + hull[1] * hull[2] + hull[0] * hull[2])
+    z = np.zeros(0)
+    return FeatureSet(
+        points=np.zeros(0, dtype=np.int64),
+        xyz=np.zeros((0, 3)),
+        persistence=z,
+        scale_range=np.zeros((0, 2)),
+        rows=np.zeros((0, 1)),
+        eigenvalues=np.ones(1),
+        area=area,
+        small_t_exponents=np.zeros(0, dtype=np.int64),
+        small_t=np.zeros((0, 0)),
+        near_boundary=np.zeros(0, dtype=bool),
+        sample=points[idx],
+        sample_index=idx,
+        sample_spacing=math.sqrt(area / idx.shape[0]),
+        spacing=math.sqrt(area / points.shape[0]),
+    )
+
+
+def _model(points: np.ndarray) -> IndexEntry:
+    return model_entry(_sampled(points), points)
+
+
+def _query(points: np.ndarray) -> IndexEntry:
+    return query_entry(_sampled(points), points)
+
+
+@pytest.fixture(scope="module")
+def models() -> dict[str, np.ndarray]:
+    return {f: csg.sample_part(csg.part(f, 0), 6000, seed=1, pose=False) for f in FAMILIES}
+
+
+def _moved(points: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    T = random_pose(np.random.default_rng(seed), 5.0)
+    return points @ T[:3, :3].T + T[:3, 3], T
+
+
+def test_local_shapes_barely_change_under_a_rigid_motion(models):
+    s = _sampled(models["flange"]).sample
+    moved, _ = _moved(s, 3)
+    kp = np.arange(INDEX_KEYPOINTS)
+    a = local_shapes(s, kp, 0.3)
+    b = local_shapes(moved, kp, 0.3)
+    assert a.shape == (INDEX_KEYPOINTS, 33)
+    # square roots of normalised histograms: unit rows where a keypoint has neighbours
+    assert np.allclose(np.linalg.norm(a, axis=1), 1.0, atol=1e-5)
+    # the voxel grid is the frame's, so a moved cloud is resampled a little
+    # differently: a keypoint's descriptor moves, but much less than the distance
+    # between two keypoints' descriptors
+    same = np.linalg.norm(a - b, axis=1)
+    other = np.linalg.norm(a - np.roll(b, 1, axis=0), axis=1)
+    print(f"median distance: same keypoint {np.median(same):.3f}, another {np.median(other):.3f}")
+    assert np.median(same) < 0.5 * np.median(other)
+
+
+def test_a_plane_cut_piece_votes_for_its_part_and_is_posed_on_it(models):
+    index = PartIndex({f: _model(p) for f, p in models.items()})
+    for k, fam in enumerate(FAMILIES):
+        scan = csg.sample_part(csg.part(fam, 0), 4000, seed=20 + k, pose=False)
+        piece, _ = _moved(plane_cut(scan, 0.3, seed=k), 40 + k)
+        q = _query(piece)
+        short = index.shortlist(q, 3)
+        assert fam in [key for key, _ in short], (fam, short)
+        poses = coarse_poses(q, index.entry(fam))
+        assert len(poses) == 4 and poses[0].overlap >= poses[-1].overlap
+        cp = poses[0]
+        assert cp.overlap > 0.6, (fam, cp.overlap)
+        # the coarse pose puts the piece on its part (up to the part's symmetries: an
+        # L-bracket lies on itself turned over): its points near the model's surface
+        moved = q.sample @ cp.rotation.T + cp.translation
+        d = cKDTree(models[fam]).query(moved)[0]
+        assert np.median(d) < 2.0 * q.sample_spacing, (fam, np.median(d))
+
+
+def test_a_model_smaller_than_the_scan_gets_no_vote(models):
+    big = models["flange"]
+    small = 0.5 * big  # the same shape at half the size: cannot hold the scan
+    index = PartIndex({"big": _model(big), "small": _model(small)})
+    q = _query(plane_cut(big, 0.2, seed=1))
+    v = dict(zip(index.keys, index.votes(q), strict=True))
+    assert v["small"] == 0.0 and v["big"] > 0.0
+
+
+def test_votes_are_deterministic_and_independent_of_insertion_order(models):
+    entries = {f: _model(p) for f, p in models.items()}
+    q = _query(plane_cut(models["gear"], 0.3, seed=5))
+    a = PartIndex(entries)
+    b = PartIndex(dict(reversed(list(entries.items()))))
+    assert a.keys == b.keys
+    np.testing.assert_array_equal(a.votes(q), b.votes(q))
+    again = _model(models["gear"])
+    for k, d in entries["gear"].descriptors.items():
+        np.testing.assert_array_equal(d, again.descriptors[k])
+    pa, pb = coarse_poses(q, a.entry("gear"))[0], coarse_poses(q, b.entry("gear"))[0]
+    assert pa.overlap == pb.overlap
+    np.testing.assert_array_equal(pa.rotation, pb.rotation)
+    np.testing.assert_array_equal(pa.translation, pb.translation)
+
+
+def test_an_index_built_on_a_previous_one_votes_as_a_fresh_one(models):
+    entries = {f: _model(p) for f, p in models.items()}
+    q = _query(plane_cut(models["hex_nut"], 0.3, seed=2))
+    first = PartIndex(entries)
+    first.votes(q)  # stacks the descriptors of the scan's radius
+    # one cloud deleted, one added: stacks reused where the radius' clouds are the same
+    changed = {k: e for k, e in entries.items() if k != "l_bracket"}
+    changed["other"] = _model(2.0 * models["stepped_shaft"])
+    incremental = PartIndex(changed, previous=first)
+    fresh = PartIndex(changed)
+    np.testing.assert_array_equal(incremental.votes(q), fresh.votes(q))
+    assert "l_bracket" not in incremental.keys
+    # nothing changed: every stack is reused and the votes are the same
+    same = PartIndex(entries, previous=first)
+    np.testing.assert_array_equal(same.votes(q), first.votes(q))
+
+
+def test_the_scan_itself_in_the_library_changes_no_other_vote(models):
+    """A service's scan is in its library too: excluded, it must not take part (it
+    is every keypoint's exact match, and a vote is relative to the best match)."""
+    piece = plane_cut(models["flange"], 0.3, seed=4)
+    entries = {f: _model(p) for f, p in models.items()}
+    q = _query(piece)
+    alone = PartIndex(entries).votes(q)
+    with_scan = PartIndex({**entries, "scan": _model(piece)})
+    v = with_scan.votes(q, exclude=["scan"])
+    assert v[with_scan.keys.index("scan")] == 0.0
+    np.testing.assert_allclose(np.delete(v, with_scan.keys.index("scan")), alone, rtol=1e-6)
