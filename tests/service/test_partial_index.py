@@ -1,0 +1,112 @@
+"""The partial-matching index of the API's library cache, over the real app, Redis
+and workers: clouds added and deleted reach it, a tenant's scan votes only among
+its tenant's clouds, and the same query gives the same answer."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from service_testkit import MAX_UPLOAD, Env, ply_bytes, wait_job
+
+from service.app import create_app
+from service.auth import hash_key
+from service.settings import Settings
+from synthetic import csg
+from synthetic.scanner import apply, random_pose
+from synthetic.scans import plane_cut
+
+PARAMS = {"n_eigenpairs": 40, "n_scales": 24}
+KEYS = {"north": "k-north-ix", "south": "k-south-ix"}
+ENTRIES = (
+    f"north-ix:{hash_key('k-north-ix')}:north-ix:station,"
+    f"south-ix:{hash_key('k-south-ix')}:south-ix:station"
+)
+
+
+@pytest.fixture(scope="module")
+def tc(env: Env, workers: object) -> Iterator[TestClient]:
+    s = Settings(
+        REDIS_URL=env.redis_url,
+        DATA_DIR=env.data_dir,
+        MAX_UPLOAD_BYTES=MAX_UPLOAD,
+        API_KEYS=ENTRIES,
+        REQUIRE_API_KEYS=True,
+        JOB_RETRIES=1,
+    )
+    with TestClient(create_app(s)) as c:
+        yield c
+
+
+def _analyse(c: TestClient, env: Env, who: str, pts: np.ndarray, name: str) -> str:
+    h = {"X-API-Key": KEYS[who]}
+    r = c.post(
+        "/v1/clouds",
+        files={"file": (f"{name}.ply", ply_bytes(pts))},
+        data={"params": json.dumps(PARAMS), "name": name},
+        headers=h,
+    )
+    assert r.status_code == 202, r.text
+    c.headers.update(h)
+    try:
+        job, _ = wait_job(c, r.json()["job_id"], timeout=300, poll=0.2, env=env)
+    finally:
+        c.headers.pop("X-API-Key", None)
+    assert job["status"] == "succeeded", f"{name}: {job}\n{env.worker_log()}"
+    return str(r.json()["cloud_id"])
+
+
+def _similar(c: TestClient, who: str, cloud_id: str) -> list[dict[str, Any]]:
+    r = c.get(
+        f"/v1/clouds/{cloud_id}/similar",
+        params={"mode": "partial"},
+        headers={"X-API-Key": KEYS[who]},
+    )
+    assert r.status_code == 200, r.text
+    results: list[dict[str, Any]] = r.json()["results"]
+    return results
+
+
+def _part(family: str, seed: int) -> np.ndarray:
+    canon = csg.sample_part(csg.part(family, 0), 3000, seed=seed, pose=False)
+    return apply(random_pose(np.random.default_rng(seed), 3.0), canon)
+
+
+@pytest.mark.slow
+def test_index_follows_adds_deletes_and_tenants(tc: TestClient, env: Env) -> None:
+    bracket = _analyse(tc, env, "north", _part("l_bracket", 1), "bracket")
+    flange = _analyse(tc, env, "north", _part("flange", 2), "flange")
+    # the same bracket in another tenant's library: never a hit for north
+    other = _analyse(tc, env, "south", _part("l_bracket", 1), "south-bracket")
+    scan_pts = plane_cut(_part("l_bracket", 3), 0.3, seed=4)
+    scan = _analyse(tc, env, "north", scan_pts, "scan")
+
+    first = _similar(tc, "north", scan)
+    ids = [h["cloud_id"] for h in first]
+    assert ids[0] == bracket and first[0]["pose"] is not None, first
+    assert other not in ids and scan not in ids
+    # the same query again (the index now cached): the same answer, bit for bit
+    assert _similar(tc, "north", scan) == first
+
+    # a cloud added after the index was built is found by the next query
+    again = _analyse(tc, env, "north", _part("l_bracket", 5), "bracket-2")
+    ids = [h["cloud_id"] for h in _similar(tc, "north", scan)]
+    assert again in ids[:2] and bracket in ids[:2] and other not in ids, ids
+
+    # deleted clouds leave it
+    for cid in (bracket, again):
+        r = tc.delete(f"/v1/clouds/{cid}", headers={"X-API-Key": KEYS["north"]})
+        assert r.status_code in (200, 202, 204), r.text
+    left = _similar(tc, "north", scan)
+    ids = [h["cloud_id"] for h in left]
+    assert bracket not in ids and again not in ids and other not in ids, ids
+    assert all(h["cloud_id"] == flange for h in left), left
+
+    # south's scan of the bracket finds south's bracket, never north's flange
+    south_scan = _analyse(tc, env, "south", scan_pts, "south-scan")
+    hits = _similar(tc, "south", south_scan)
+    assert [h["cloud_id"] for h in hits] == [other], hits
