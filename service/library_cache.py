@@ -202,11 +202,19 @@ class LibraryCache:
             tenants=[r.tenant for r in rows],
         )
 
-    def part_index(self, store: ArtifactStore, view: Snapshot) -> PartIndex:
+    def part_index(
+        self, store: ArtifactStore, view: Snapshot, exclude: str | None = None
+    ) -> PartIndex:
         """The partial-matching index of a (tenant's) view: its clouds with a readable
-        feature set.  Built once per view (cached on it); a cloud's entry is made
-        on its first index and kept."""
-        key = ("part_index",)
+        feature set, but ``exclude``.  Built once per view and exclusion (cached on
+        the view); a cloud's entry is made on its first index and kept.
+
+        ``exclude``: the scan of the query.  Uploaded, it joined the library (a new
+        view), but its own entry is not needed to rank it: without it the index
+        has the clouds of the view before the upload, whose stacked descriptors
+        the previous index has (reused), and the scan's entry (~1 s for three
+        radii under load) is made only when another query needs it."""
+        key = ("part_index", exclude if exclude in view.index else None)
         got = view.derived.get(key)
         if got is not None:
             return got
@@ -216,6 +224,8 @@ class LibraryCache:
                 return got
             entries: dict[str, IndexEntry] = {}
             for cid in view.ids:
+                if cid == exclude:
+                    continue
                 e = self._index_entries.get(cid)
                 if e is None:
                     try:

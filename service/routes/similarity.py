@@ -99,7 +99,7 @@ def get_similar(
         if cloud_id not in snap.index:
             ready_cloud(state, cloud_id)
         q = _features(lib, state.store, cloud_id)
-        index = lib.part_index(state.store, snap)
+        index = lib.part_index(state.store, snap, exclude=cloud_id)
         hits = identify(
             q,
             index,
