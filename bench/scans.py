@@ -2,6 +2,8 @@
 Open3D baseline on the same scans in the same run.
 
     python bench/scans.py [--quick] [--points 4000] [--views 2]
+    python bench/scans.py --library 1000 --state DIR --fill-only   # fill once
+    python bench/scans.py --library 1000 --state DIR --no-baseline # query it
 
 Starts the whole system (a private redis-server, one worker, uvicorn over real
 HTTP).  The library: one instance of every generated part family
@@ -16,6 +18,13 @@ pose:
 * ``two-view``: two such views merged;
 * ``table+1%``: a single view standing on a table plane, with 1 % uniform outliers;
 * ``metres``: a single view written in metres (uploaded with ``units=m``).
+
+``--library N`` adds distractors up to N clouds (the families with every
+dimension redrawn by up to 30 %, the meshes stretched by 0.7-1.4 along each
+axis: other parts, not copies), uploaded ``--distractor-points`` points each;
+``--state DIR`` keeps Redis and the data, so that a later run reuses the filled
+library (the fill's time is printed with it).  The first partial query, which
+makes the API's index entries of every cloud, is timed apart.
 
 Each query is uploaded (default analysis parameters, as a user would) and ranked
 with ``GET /v1/clouds/{id}/similar?mode=partial``; the pose of the top hit is
