@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .errors import HKSError
 from .feature_sets import FeatureSet
 
 #: keypoints described per library cloud: the first of its stored farthest-point
@@ -62,6 +63,10 @@ VOXELS_PER_RADIUS = 5.0
 CONTAINMENT_SLACK = 1.08
 RANSAC_TRIALS = 3000
 RANSAC_SEED = 20240611
+#: version of :meth:`IndexEntry.as_record`'s layout; a record also carries the
+#: constants its descriptors were made with (:func:`_entry_params`), so a change of
+#: either makes stored entries unreadable (the reader makes them again)
+INDEX_ENTRY_VERSION = 1
 
 
 def radius_of(step: int) -> float:
@@ -177,6 +182,82 @@ class IndexEntry:
         if not self._tree:
             self._tree.append(cKDTree(self.sample))
         return self._tree[0]
+
+    def as_record(self) -> np.ndarray:
+        """The entry as one structured row (shape (1,)), arrays only: what the worker
+        stores (a plain ``.npy``, the same bytes for the same entry).
+
+        The fields' shapes follow the entry (keypoints, radii, sample size), so
+        the dtype is the entry's own; :meth:`from_record` reads any of them."""
+        steps = sorted(self.descriptors)
+        p = self.keypoints.shape[0]
+        d = self.descriptors[steps[0]].shape[1] if steps else DESCRIPTOR_SIZE
+        rec = np.zeros(
+            1,
+            dtype=[
+                ("version", "<i8"),
+                ("params", "<f8", (len(_entry_params()),)),
+                ("diameter", "<f8"),
+                ("sample_spacing", "<f8"),
+                ("steps", "<i8", (len(steps),)),
+                ("keypoints", "<f8", (p, 3)),
+                ("descriptors", "<f4", (len(steps), p, d)),
+                ("sample", "<f8", (self.sample.shape[0], 3)),
+            ],
+        )
+        rec["version"] = INDEX_ENTRY_VERSION
+        rec["params"] = _entry_params()
+        rec["diameter"] = self.diameter
+        rec["sample_spacing"] = self.sample_spacing
+        rec["steps"] = steps
+        rec["keypoints"] = self.keypoints
+        if steps:
+            rec["descriptors"] = np.stack([self.descriptors[k] for k in steps])
+        rec["sample"] = self.sample
+        return rec
+
+    @classmethod
+    def from_record(cls, rec: np.ndarray) -> IndexEntry:
+        """Inverse of :meth:`as_record` (the same arrays, bit for bit).
+
+        Raises
+        ------
+        HKSError
+            A record of another layout version or made with other index constants.
+        """
+        names = rec.dtype.names or ()
+        version = int(rec["version"][0]) if "version" in names and rec.shape == (1,) else -1
+        if version != INDEX_ENTRY_VERSION:
+            raise HKSError(
+                f"index entry version {version}, this library reads {INDEX_ENTRY_VERSION}",
+                version=version,
+            )
+        if not np.array_equal(np.asarray(rec["params"][0]), _entry_params()):
+            raise HKSError("index entry made with other index constants", version=version)
+        r = rec[0]
+        steps = [int(k) for k in r["steps"]]
+        desc = np.array(r["descriptors"], dtype=np.float32)
+        return cls(
+            keypoints=np.array(r["keypoints"], dtype=np.float64),
+            descriptors={k: desc[i] for i, k in enumerate(steps)},
+            diameter=float(r["diameter"]),
+            sample=np.array(r["sample"], dtype=np.float64),
+            sample_spacing=float(r["sample_spacing"]),
+        )
+
+
+def _entry_params() -> np.ndarray:
+    """The constants a model entry's descriptors depend on."""
+    return np.array(
+        [
+            INDEX_KEYPOINTS,
+            RADIUS_STEPS_PER_OCTAVE,
+            *RADIUS_SPAN,
+            DESCRIPTOR_SIZE,
+            VOXELS_PER_RADIUS,
+        ],
+        dtype=np.float64,
+    )
 
 
 def _spacing(fs: FeatureSet) -> float:

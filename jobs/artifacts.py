@@ -15,7 +15,8 @@ The arrays
     :class:`Artifact` names every stored array (a ``.npy`` file of that stem);
     :data:`PERSISTENT_DTYPE` and :data:`SEGMENT_DTYPE` are the rows of the shape
     analysis; :func:`shape_analysis_arrays` turns the core's
-    :class:`~hks.shape_analysis.ShapeAnalysis` into them.
+    :class:`~hks.shape_analysis.ShapeAnalysis` into them;
+    :func:`decode_part_index` reads the stored part-index entry.
 The summary
     :class:`AnalysisSummary` is what the cloud's summary holds under
     ``extra.analysis`` (JSON in Redis): written by the worker, read by the service
@@ -36,6 +37,7 @@ from hks.errors import HKSError
 from hks.feature_sets import FeatureSet
 
 if TYPE_CHECKING:  # read by attribute only: the queue and the API need not import it
+    from hks.part_index import IndexEntry
     from hks.shape_analysis import MaximaAtScale, ShapeAnalysis
 
 #: dotted path of the analysis job function (``worker.tasks.run_analysis``), which RQ
@@ -80,6 +82,10 @@ class Artifact(StrEnum):
     # on its own, refined vertices): the exact reference surface of inspection
     # (service/comparisons.py); absent for point clouds
     MESH_FACES = "mesh_faces"
+    # hks.part_index.IndexEntry of the cloud (partial matching's index entry): one
+    # structured row, IndexEntry.as_record (versioned by the core); read by the API's
+    # library cache instead of making the entry on the first partial query
+    PART_INDEX = "part_index"
     # uint8 bytes of a JSON object: artefact name -> why that derived result could
     # not be computed (the job succeeded without it; the service answers 409 with it)
     UNAVAILABLE = "unavailable"
@@ -91,6 +97,7 @@ DERIVED_ARTIFACTS: dict[str, tuple[str, ...]] = {
     "diagrams": (Artifact.PERSISTENT_SCALES, Artifact.PERSISTENT_OFFSETS, Artifact.PERSISTENT),
     "segmentation": (Artifact.SEGMENT_FIELD, Artifact.SEGMENT_LABELS, Artifact.SEGMENTS),
     "feature_set": (Artifact.FEATURES,),
+    "part_index": (Artifact.PART_INDEX,),  # made by the worker from the feature set
     "descriptor": (),  # published to the library, not stored: its key is "descriptor"
 }
 
@@ -162,6 +169,18 @@ def decode_feature_set(blob: np.ndarray) -> FeatureSet | None:
         ) as z:
             return FeatureSet.from_arrays({k: z[k] for k in z.files})
     except (HKSError, KeyError, ValueError, OSError):
+        return None
+
+
+def decode_part_index(rec: np.ndarray) -> IndexEntry | None:
+    """The stored ``Artifact.PART_INDEX`` as an entry (:meth:`IndexEntry.as_record`
+    wrote it); ``None`` for one another version of the core wrote (or unreadable):
+    the reader makes the entry itself."""
+    from hks.part_index import IndexEntry  # here: the queue need not import scipy's trees
+
+    try:
+        return IndexEntry.from_record(np.asarray(rec))
+    except (HKSError, KeyError, ValueError, IndexError):
         return None
 
 

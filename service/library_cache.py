@@ -13,10 +13,12 @@ name or label of another tenant's cloud reaches it.
 Partial queries (``similar?mode=partial``) vote in a :class:`hks.part_index.PartIndex`
 of the view's clouds (:meth:`LibraryCache.part_index`): each cloud's index entry
 (its local shape descriptors at its feature set's sample points, over its
-analysed points: 20-50 ms) is
-made once and kept while the cloud is in the library; an index is built per
-snapshot and tenant from those entries, reusing the previous index's KD-trees of
-the radii that no added or deleted cloud touches.
+analysed points) is read from the store, where the worker's analysis put it
+(``Artifact.PART_INDEX``), or made here (20-70 ms) for a cloud analysed before
+that or by another version of the core.  It is kept while the cloud is in the
+library; an index is built per snapshot and tenant from those entries, reusing
+the previous index's KD-trees of the radii that no added or deleted cloud
+touches.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from hks.descriptors import DESCRIPTOR_VERSION, DescriptorParams, GlobalDescript
 from hks.feature_sets import FeatureSet
 from hks.part_index import IndexEntry, PartIndex, model_entry
 from jobs import library
-from jobs.artifacts import Artifact, decode_feature_set
+from jobs.artifacts import Artifact, decode_feature_set, decode_part_index, decode_unavailable
 from jobs.errors import ArtifactMissing
 from jobs.records import DEFAULT_TENANT
 from jobs.store import ArtifactStore
@@ -144,6 +146,10 @@ class LibraryCache:
         self._index_entries: dict[str, IndexEntry] = {}
         self._indexes: dict[str | None, PartIndex] = {}
         self._index_lock = threading.Lock()
+        # index entries read from the store / made here (stored by another version,
+        # or before the worker stored them): what an operator (and the tests) can see
+        self.entries_read = 0
+        self.entries_made = 0
 
     def snapshot(self, redis: Redis) -> Snapshot:
         v = library.version(redis)
@@ -229,7 +235,7 @@ class LibraryCache:
                 e = self._index_entries.get(cid)
                 if e is None:
                     try:
-                        e = model_entry(self.features(store, cid), cloud_points(store, cid))
+                        e = self._index_entry(store, cid)
                     except FeaturesUnavailable:  # too large, or another version's
                         continue
                     self._index_entries[cid] = e
@@ -239,6 +245,31 @@ class LibraryCache:
             self._indexes[tenant] = index
             view.derived[key] = index
             return index
+
+    def _index_entry(self, store: ArtifactStore, cloud_id: str) -> IndexEntry:
+        """The entry the worker stored (~1 ms to read); made here (20-70 ms) for a
+        cloud analysed before the worker stored entries, or by another version of
+        the core: the same entry either way (both are ``model_entry`` of the stored
+        feature set and points).
+
+        Raises
+        ------
+        FeaturesUnavailable
+            No feature set, or the worker stored why it has no entry."""
+        try:
+            stored = decode_part_index(store.open_array(cloud_id, Artifact.PART_INDEX))
+        except ArtifactMissing:
+            if Artifact.PART_INDEX in _unavailable(store, cloud_id):
+                # the worker could not make it (no feature set, or Open3D refused the
+                # cloud) and said why: making it again here would fail the same way
+                raise FeaturesUnavailable(cloud_id) from None
+            stored = None
+        if stored is not None:
+            self.entries_read += 1
+            return stored
+        e = model_entry(self.features(store, cloud_id), cloud_points(store, cloud_id))
+        self.entries_made += 1
+        return e
 
     def features(self, store: ArtifactStore, cloud_id: str) -> FeatureSet:
         fs = self._features.get(cloud_id)
@@ -255,6 +286,15 @@ def cloud_points(store: ArtifactStore, cloud_id: str) -> np.ndarray | None:
         return np.asarray(store.open_array(cloud_id, Artifact.POINTS), dtype=np.float64)
     except ArtifactMissing:
         return None
+
+
+def _unavailable(store: ArtifactStore, cloud_id: str) -> dict[str, str]:
+    """The derived results the worker could not compute, and why (what
+    ``service.views.unavailable_reason`` reads one of; that module imports this one)."""
+    try:
+        return decode_unavailable(store.open_array(cloud_id, Artifact.UNAVAILABLE))
+    except ArtifactMissing:
+        return {}
 
 
 def load_features(store: ArtifactStore, cloud_id: str) -> FeatureSet:

@@ -29,7 +29,7 @@ import json
 import logging
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -40,8 +40,9 @@ from api_schemas.jobs import FINAL_STAGE, JobStatus
 from api_schemas.params import AnalysisParams as WireParams
 from hks.errors import HKSError
 from hks.normals import oriented_normals
+from hks.part_index import model_entry
 from hks.pipeline import AnalysisResult, ScanParts, analyze_file, split_file
-from hks.shape_analysis import analyse_shape
+from hks.shape_analysis import ShapeAnalysis, analyse_shape
 from jobs import ids, telemetry
 from jobs.artifacts import ANALYSIS_TASK, AnalysisSummary, Artifact, shape_analysis_arrays
 from jobs.errors import CloudGone
@@ -149,8 +150,12 @@ def _run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str |
         arrays = _arrays(result, keep_eigenvectors=ctx.store_eigenvectors)
         # one-ring and persistent maxima, segments, feature set, descriptor
         analysis = analyse_shape(result, arrays[Artifact.SIGNATURE])
-        arrays.update(shape_analysis_arrays(analysis))
         t2 = time.perf_counter()
+        # partial matching's index entry, made here once rather than by every API
+        # process on its first partial query (20-70 ms a cloud, a minute for 1,000)
+        analysis = _part_index(analysis, arrays)
+        arrays.update(shape_analysis_arrays(analysis))
+        t3 = time.perf_counter()
         progress("storing", _STORING_AT)
         try:
             ctx.store.write_results(cloud_id, arrays)
@@ -162,7 +167,8 @@ def _run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str |
         timings = {
             "pipeline_s": t1 - t0,
             "features_s": t2 - t1,
-            "storing_s": time.perf_counter() - t2,
+            "part_index_s": t3 - t2,
+            "storing_s": time.perf_counter() - t3,
         }
         summary = _summary(result, arrays, timings)
         summary["extra"][AnalysisSummary.KEY] = AnalysisSummary.of_analysis(analysis).as_dict()
@@ -447,6 +453,26 @@ def _arrays(r: AnalysisResult, *, keep_eigenvectors: bool) -> dict[str, np.ndarr
     if r.faces is not None:  # a mesh upload: compare's exact reference surface
         arrays[Artifact.MESH_FACES] = np.asarray(r.faces, dtype=np.int64)
     return arrays
+
+
+def _part_index(analysis: ShapeAnalysis, arrays: dict[str, np.ndarray]) -> ShapeAnalysis:
+    """Store the cloud's part-index entry (``Artifact.PART_INDEX``) in ``arrays``; a
+    cloud without one (no feature set, or Open3D refused it) still succeeds: the
+    result is ``unavailable`` with its reason."""
+    reason: str | None = None
+    if analysis.feature_set is None:
+        reason = "no feature set: " + analysis.unavailable.get("feature_set", "not computed")
+    else:
+        try:
+            # over the points as stored: the entry the API would make from them
+            entry = model_entry(analysis.feature_set, arrays[Artifact.POINTS])
+            arrays[Artifact.PART_INDEX] = entry.as_record()
+        except (HKSError, ValueError, RuntimeError) as e:  # Open3D raises RuntimeError
+            reason = f"index entry failed: {getattr(e, 'detail', None) or e}"
+    if reason is None:
+        return analysis
+    log.warning("no part-index entry: %s", reason)
+    return replace(analysis, unavailable={**analysis.unavailable, "part_index": reason})
 
 
 def _normals(points: np.ndarray) -> dict[str, np.ndarray]:

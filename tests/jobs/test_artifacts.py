@@ -11,6 +11,7 @@ import pytest
 
 from hks import AnalysisParams, analyze_points
 from hks.feature_sets import FEATURE_SET_VERSION, features_of
+from hks.part_index import INDEX_ENTRY_VERSION, IndexEntry, model_entry
 from hks.shape_analysis import analyse_shape
 from jobs.artifacts import (
     ANALYSIS_TASK,
@@ -18,6 +19,7 @@ from jobs.artifacts import (
     AnalysisSummary,
     Artifact,
     decode_feature_set,
+    decode_part_index,
     encode_feature_set,
     shape_analysis_arrays,
 )
@@ -72,3 +74,40 @@ def test_the_task_path_names_the_worker_function() -> None:
 
     check_task_path()
     assert f"{run_analysis.__module__}.{run_analysis.__qualname__}" == ANALYSIS_TASK
+
+
+def _same_entry(a: IndexEntry, b: IndexEntry) -> None:
+    assert a.diameter == b.diameter and a.sample_spacing == b.sample_spacing
+    assert sorted(a.descriptors) == sorted(b.descriptors) and a.descriptors
+    for k, d in a.descriptors.items():
+        assert b.descriptors[k].dtype == d.dtype
+        np.testing.assert_array_equal(b.descriptors[k], d)
+    for name in ("keypoints", "sample"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype
+        np.testing.assert_array_equal(x, y)
+
+
+def test_part_index_entry_round_trips_bit_for_bit_through_a_stored_npy(analysed, tmp_path) -> None:
+    fs = features_of(analysed)
+    entry = model_entry(fs, analysed.cloud.points)
+    rec = entry.as_record()
+    # a plain .npy, no pickle: what the store writes and memory-maps back
+    np.save(tmp_path / "part_index.npy", rec, allow_pickle=False)
+    back = decode_part_index(np.load(tmp_path / "part_index.npy", mmap_mode="r"))
+    assert back is not None
+    _same_entry(entry, back)
+    # deterministic: the same cloud gives the same bytes
+    again = model_entry(fs, analysed.cloud.points).as_record()
+    assert again.dtype == rec.dtype and again.tobytes() == rec.tobytes()
+
+
+def test_a_part_index_entry_of_another_version_or_constants_reads_as_absent(analysed) -> None:
+    rec = model_entry(features_of(analysed), analysed.cloud.points).as_record()
+    other = rec.copy()
+    other["version"] = INDEX_ENTRY_VERSION + 1
+    assert decode_part_index(other) is None
+    other = rec.copy()
+    other["params"][0, 0] += 1  # made with another INDEX_KEYPOINTS
+    assert decode_part_index(other) is None
+    assert decode_part_index(np.zeros(3, dtype=np.uint8)) is None
