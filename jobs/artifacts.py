@@ -243,8 +243,8 @@ class AnalysisSummary:
     has_descriptor: bool
     feature_timings: dict[str, float] = field(default_factory=dict)
     feature_warnings: list[str] = field(default_factory=list)
-    #: derived result ("diagrams", "segmentation", "feature_set", "descriptor") ->
-    #: why it could not be computed
+    #: derived result ("diagrams", "segmentation", "feature_set", "descriptor", and
+    #: the worker's "part_index") -> why it could not be computed
     unavailable: dict[str, str] = field(default_factory=dict)
 
     #: where it lives in the cloud summary

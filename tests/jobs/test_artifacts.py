@@ -20,6 +20,7 @@ from jobs.artifacts import (
     Artifact,
     decode_feature_set,
     decode_part_index,
+    decode_unavailable,
     encode_feature_set,
     shape_analysis_arrays,
 )
@@ -111,3 +112,27 @@ def test_a_part_index_entry_of_another_version_or_constants_reads_as_absent(anal
     other["params"][0, 0] += 1  # made with another INDEX_KEYPOINTS
     assert decode_part_index(other) is None
     assert decode_part_index(np.zeros(3, dtype=np.uint8)) is None
+
+
+def test_the_worker_stores_the_entry_or_says_why_it_has_none(analysed) -> None:
+    from worker.tasks import _part_index
+
+    sa = analyse_shape(analysed)
+    points = np.ascontiguousarray(analysed.cloud.points, dtype=np.float64)
+    arrays: dict[str, np.ndarray] = {Artifact.POINTS: points}
+    assert _part_index(sa, arrays) is sa
+    back = decode_part_index(arrays[Artifact.PART_INDEX])
+    assert back is not None
+    _same_entry(model_entry(features_of(analysed), points), back)
+
+    # no feature set (a cloud too large for one): a derived result unavailable, with why
+    without = dataclasses.replace(sa, feature_set=None, unavailable={"feature_set": "too large"})
+    arrays = {Artifact.POINTS: points}
+    got = _part_index(without, arrays)
+    assert Artifact.PART_INDEX not in arrays
+    assert "too large" in got.unavailable["part_index"]
+    stored = shape_analysis_arrays(got)
+    assert Artifact.PART_INDEX not in stored
+    reasons = decode_unavailable(stored[Artifact.UNAVAILABLE])
+    assert reasons[Artifact.PART_INDEX] == got.unavailable["part_index"]
+    assert AnalysisSummary.of_analysis(got).unavailable["part_index"] == reasons["part_index"]

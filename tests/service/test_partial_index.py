@@ -1,6 +1,8 @@
 """The partial-matching index of the API's library cache, over the real app, Redis
 and workers: clouds added and deleted reach it, a tenant's scan votes only among
-its tenant's clouds, and the same query gives the same answer."""
+its tenant's clouds, and the same query gives the same answer; the index entries
+are the ones the worker stored, and an API process makes them itself (the same
+answer) for clouds stored without one."""
 
 from __future__ import annotations
 
@@ -13,24 +15,23 @@ import pytest
 from fastapi.testclient import TestClient
 from service_testkit import MAX_UPLOAD, Env, ply_bytes, wait_job
 
+from jobs.artifacts import Artifact
+from jobs.store import DirectoryStore
 from service.app import create_app
 from service.auth import hash_key
+from service.library_cache import LibraryCache
 from service.settings import Settings
 from synthetic import csg
 from synthetic.scanner import apply, random_pose
 from synthetic.scans import plane_cut
 
 PARAMS = {"n_eigenpairs": 40, "n_scales": 24}
-KEYS = {"north": "k-north-ix", "south": "k-south-ix"}
-ENTRIES = (
-    f"north-ix:{hash_key('k-north-ix')}:north-ix:station,"
-    f"south-ix:{hash_key('k-south-ix')}:south-ix:station"
-)
+KEYS = {"north": "k-north-ix", "south": "k-south-ix", "west": "k-west-ix"}
+ENTRIES = ",".join(f"{who}-ix:{hash_key(k)}:{who}-ix:station" for who, k in KEYS.items())
 
 
-@pytest.fixture(scope="module")
-def tc(env: Env, workers: object) -> Iterator[TestClient]:
-    s = Settings(
+def _settings(env: Env) -> Settings:
+    return Settings(
         REDIS_URL=env.redis_url,
         DATA_DIR=env.data_dir,
         MAX_UPLOAD_BYTES=MAX_UPLOAD,
@@ -38,8 +39,17 @@ def tc(env: Env, workers: object) -> Iterator[TestClient]:
         REQUIRE_API_KEYS=True,
         JOB_RETRIES=1,
     )
-    with TestClient(create_app(s)) as c:
+
+
+@pytest.fixture(scope="module")
+def tc(env: Env, workers: object) -> Iterator[TestClient]:
+    with TestClient(create_app(_settings(env))) as c:
         yield c
+
+
+def _library(c: TestClient) -> LibraryCache:
+    lib: LibraryCache = c.app.state.hks.library  # type: ignore[attr-defined]
+    return lib
 
 
 def _analyse(c: TestClient, env: Env, who: str, pts: np.ndarray, name: str) -> str:
@@ -110,3 +120,31 @@ def test_index_follows_adds_deletes_and_tenants(tc: TestClient, env: Env) -> Non
     south_scan = _analyse(tc, env, "south", scan_pts, "south-scan")
     hits = _similar(tc, "south", south_scan)
     assert [h["cloud_id"] for h in hits] == [other], hits
+
+
+@pytest.mark.slow
+def test_the_index_reads_the_entries_the_worker_stored_and_makes_missing_ones_alike(
+    tc: TestClient, env: Env
+) -> None:
+    # its own tenant: the other test's clouds are not in this library
+    bracket = _analyse(tc, env, "west", _part("l_bracket", 1), "w-bracket")
+    flange = _analyse(tc, env, "west", _part("flange", 2), "w-flange")
+    scan = _analyse(tc, env, "west", plane_cut(_part("l_bracket", 3), 0.3, seed=4), "w-scan")
+    store = DirectoryStore(env.data_dir)
+    stored = {cid: store.array_path(cid, Artifact.PART_INDEX) for cid in (bracket, flange)}
+    assert all(p.is_file() for p in stored.values()), stored
+
+    lib = _library(tc)
+    read, made = lib.entries_read, lib.entries_made
+    first = _similar(tc, "west", scan)
+    assert first[0]["cloud_id"] == bracket and first[0]["pose"] is not None, first
+    # both library clouds' entries came from the store; none was made by the API
+    assert (lib.entries_read - read, lib.entries_made - made) == (2, 0)
+
+    # clouds analysed before the worker stored entries: a new API process makes them,
+    # and answers the same, bit for bit
+    for p in stored.values():
+        p.unlink()
+    with TestClient(create_app(_settings(env))) as fresh:
+        assert _similar(fresh, "west", scan) == first
+        assert (_library(fresh).entries_read, _library(fresh).entries_made) == (0, 2)
