@@ -14,7 +14,7 @@ Partial queries (``similar?mode=partial``) vote in a :class:`hks.part_index.Part
 of the view's clouds (:meth:`LibraryCache.part_index`): each cloud's index entry
 (its local shape descriptors at its feature set's sample points, over its
 analysed points) is read from the store, where the worker's analysis put it
-(``Artifact.PART_INDEX``), or made here (20-70 ms) for a cloud analysed before
+(``Artifact.PART_INDEX``), or made here (0.02-0.27 s) for a cloud analysed before
 that or by another version of the core.  It is kept while the cloud is in the
 library; an index is built per snapshot and tenant from those entries, reusing
 the previous index's KD-trees of the radii that no added or deleted cloud
@@ -247,7 +247,7 @@ class LibraryCache:
             return index
 
     def _index_entry(self, store: ArtifactStore, cloud_id: str) -> IndexEntry:
-        """The entry the worker stored (~1 ms to read); made here (20-70 ms) for a
+        """The entry the worker stored (~0.5 ms to read); made here (0.02-0.27 s) for a
         cloud analysed before the worker stored entries, or by another version of
         the core: the same entry either way (both are ``model_entry`` of the stored
         feature set and points).

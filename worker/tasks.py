@@ -152,7 +152,7 @@ def _run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str |
         analysis = analyse_shape(result, arrays[Artifact.SIGNATURE])
         t2 = time.perf_counter()
         # partial matching's index entry, made here once rather than by every API
-        # process on its first partial query (20-70 ms a cloud, a minute for 1,000)
+        # process on its first partial query (0.02-0.27 s a cloud: 67-525 s for 1,000)
         analysis = _part_index(analysis, arrays)
         arrays.update(shape_analysis_arrays(analysis))
         t3 = time.perf_counter()
