@@ -240,9 +240,11 @@ def estimate_operator(
             t=tt,
             spacing=spacing,
         )
-    d2 = surface_graph.restrict_to_sheet(
-        radius_graph(pts, radius, tree=tree, k_guess=k_guess), sheets, pts
-    )
+    d2 = radius_graph(pts, radius, tree=tree, k_guess=k_guess)
+    # a wall thicker than the kNN patch but inside the kernel's reach (3.5-4
+    # spacings) is seen on the kernel's own pairs; it only restricts the kernel
+    sheets = surface_graph.walls_at_reach(pts, sheets, d2)
+    d2 = surface_graph.restrict_to_sheet(d2, sheets, pts)
     gauss = np.exp(-d2.data / (4.0 * tt)) / (4.0 * math.pi * tt * tt)
     rows = np.repeat(np.arange(n), np.diff(d2.indptr))
     mean_degree = float(d2.nnz / n)

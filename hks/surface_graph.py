@@ -36,6 +36,7 @@ Dijkstra's ties are broken by index.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numba
@@ -710,3 +711,108 @@ def wall_thickness(
     if frac < 0.01:
         return float("inf"), frac
     return float(np.quantile(local[seen], quantile)), frac
+
+
+# at the kernel's reach a pair is across a wall only when it runs mostly along
+# both normals: on a smooth sheet a pair at distance d is offset by d^2 / 2R
+# while the normals turn by d / R, so parallel normals (OPPOSITE_COS) come with
+# offsets under a sixth of d; across a wall the offset is the thickness, more
+# than half the kernel radius (2 sigma = 4 spacings) for walls the kNN misses
+REACH_COS = 0.5
+
+
+def walls_at_reach(points: np.ndarray, sheets: Sheets, d2: sparse.csr_matrix) -> Sheets:
+    """``sheets`` with the walls that only the kernel's neighbourhood ``d2`` reaches across.
+
+    A wall 3.5-4 spacings thick has no point of its other face among the 24
+    nearest, so :func:`find_walls` does not see it, but the Gaussian (radius
+    4 spacings) couples the two faces (ribbed plate, sheet bracket).  The same
+    two-sided test on the kernel's pairs: parallel normals, each end off the
+    other's plane by the gap and clear of its own noise, mostly along the
+    normals (``REACH_COS``), two such pairs per point and two of its partners
+    found alike.  The points found join
+    ``seen`` (the kernel restriction of :func:`restrict_to_sheet` then runs on
+    the rows that reach them) and get the surface graph; their frames and
+    areas are kept.  When nothing new is found ``sheets`` is returned as it is.
+    """
+    frames = sheets.frames
+    small = _small_frames(points, frames)
+    across = _across_at_reach_kernel(
+        points,
+        d2.indptr,
+        d2.indices,
+        frames.normals,
+        frames.planarity,
+        _noise_clearance(points, small, gap_threshold(frames.distances)),
+        OPPOSITE_COS,
+        FLAT_PLANARITY,
+        REACH_COS,
+    )
+    found = _row_count(across, d2.indptr) >= MIN_ACROSS
+    # and two of its partners see a wall as well: a wall is a sheet of such
+    # points, a noise tail a lone one (noisy cube of seed 1, 10k points, noise
+    # 0.4 spacings: one point with two pairs, none confirmed; ribbed plate
+    # 20k: 2593 of 3000 confirmed, sheet bracket 14344 of 14472)
+    found &= _row_count(across & found[d2.indices], d2.indptr) >= MIN_ACROSS
+    if not (found & ~sheets.seen).any():
+        return sheets
+    seen = sheets.seen | found
+    graph = sheets.graph
+    if graph is None:
+        n, k = frames.neighbors.shape
+        graph = sheet_graph(points, frames, np.zeros((n, k), dtype=np.bool_))
+    return Sheets(frames, sheets.valid, seen, sheets.walled | found, graph)
+
+
+def _row_count(flags: np.ndarray, indptr: np.ndarray) -> np.ndarray:
+    """Per CSR row, how many of its entries ``flags`` sets."""
+    c = np.concatenate([[0], np.cumsum(flags, dtype=np.int64)])
+    return c[indptr[1:]] - c[indptr[:-1]]
+
+
+def _noise_clearance(points: np.ndarray, small: LocalFrames, gap: np.ndarray) -> np.ndarray:
+    """Per point the offset it asks of the other face: the gap, or clear of its noise."""
+    nb = small.neighbors[:, :SMALL_PCA]
+    z = np.abs(np.einsum("nkj,nj->nk", points[nb] - points[:, None, :], small.normals))
+    return np.maximum(gap, NOISE_CLEARANCE * np.median(z, axis=1))
+
+
+@njit(cache=True, parallel=True)
+def _across_at_reach_kernel(
+    points: np.ndarray,
+    indptr: np.ndarray,
+    indices: np.ndarray,
+    normals: np.ndarray,
+    planarity: np.ndarray,
+    tau: np.ndarray,
+    parallel_cos: float,
+    flat_planarity: float,
+    reach_cos: float,
+) -> np.ndarray:
+    """See :func:`walls_at_reach`; one pass over the kernel's pairs."""
+    n = indptr.size - 1
+    out = np.zeros(indices.size, dtype=np.bool_)
+    for i in prange(n):
+        if not planarity[i] < flat_planarity:
+            continue
+        for e in range(indptr[i], indptr[i + 1]):
+            q = indices[e]
+            if not planarity[q] < flat_planarity:
+                continue
+            par = normals[q, 0] * normals[i, 0] + normals[q, 1] * normals[i, 1]
+            par += normals[q, 2] * normals[i, 2]
+            if abs(par) <= parallel_cos:
+                continue
+            d0 = points[q, 0] - points[i, 0]
+            d1 = points[q, 1] - points[i, 1]
+            d2 = points[q, 2] - points[i, 2]
+            dist = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            fwd = abs(d0 * normals[i, 0] + d1 * normals[i, 1] + d2 * normals[i, 2])
+            back = abs(d0 * normals[q, 0] + d1 * normals[q, 1] + d2 * normals[q, 2])
+            out[e] = (
+                fwd > tau[i]
+                and back > tau[q]
+                and fwd > reach_cos * dist
+                and back > reach_cos * dist
+            )
+    return out

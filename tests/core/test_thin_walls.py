@@ -25,11 +25,12 @@ pytest.importorskip("robust_laplacian")
 
 import hks
 from hks import surface_graph
-from hks.neighbors import local_frames
+from hks.laplacian import DEFAULT_KERNEL_RADIUS
+from hks.neighbors import local_frames, radius_graph
 from hks.sampling_criterion import MIN_WALL_SPACINGS
 from synthetic import cad_meshes as cm
 from synthetic.scans import random_rotation
-from synthetic.shapes import cube, sphere, torus
+from synthetic.shapes import cube, cylinder, sphere, torus
 
 N = 20_000
 N_EIG = 10
@@ -110,7 +111,7 @@ def test_a_thick_part_gets_no_thin_wall_diagnostic() -> None:
 
 @pytest.mark.parametrize(
     "name",
-    ["sphere", "torus", "cube", "noisy cube 0", "noisy cube 3"],
+    ["sphere", "torus", "cylinder", "cube", "noisy cube 0", "noisy cube 1", "noisy cube 3"],
 )
 def test_no_wall_is_found_on_smooth_creased_or_noisy_clouds(name: str) -> None:
     """Where there is no wall the surface tests do not run and change nothing.
@@ -124,10 +125,49 @@ def test_no_wall_is_found_on_smooth_creased_or_noisy_clouds(name: str) -> None:
         rng = np.random.default_rng(seed)
         pts = cube(10_000, edge=2.0, seed=seed) + rng.normal(0.0, 0.02, (10_000, 3))
     else:
-        clean = {"sphere": sphere(4000, seed=1), "torus": torus(3000, seed=0), "cube": cube(3000)}
-        pts = clean[name]
+        clean = {
+            "sphere": lambda: sphere(4000, seed=1),
+            "torus": lambda: torus(3000, seed=0),
+            "cylinder": lambda: cylinder(8000),
+            "cube": lambda: cube(3000),
+        }
+        pts = clean[name]()
     frames = local_frames(pts, 24)
     sheets = surface_graph.same_sheet(pts, frames)
     assert not sheets.seen.any() and not sheets.walled.any() and sheets.graph is None
     assert sheets.valid.all()
     assert sheets.frames is frames  # the plain kNN frames, untouched
+    # nor at the kernel's reach: the kernel keeps all its pairs (noisy cube of
+    # seed 1: one point with two pairs across before asking partners alike)
+    op = hks.estimate_operator(pts)
+    d2 = radius_graph(pts, DEFAULT_KERNEL_RADIUS["moment"] * math.sqrt(2.0 * op.t))
+    assert surface_graph.walls_at_reach(pts, sheets, d2) is sheets
+
+
+def test_a_wall_beyond_the_knn_patch_is_found_at_the_kernels_reach() -> None:
+    """Ribs 3.7 spacings thick: no other face among the 24 nearest, but inside the kernel.
+
+    Measured (20k points): the kNN test finds no point, the kernel's pairs
+    2593; the ribbed plate's mean error on 30 eigenvalues 27.1 % -> 15.4 %,
+    the sheet bracket's (3.6 spacings) 29.8 % -> 5.5 % (bench/accuracy.py).
+    """
+    mesh, _ = cm.scaled_to_unit_area(cm.ribbed_plate())
+    pts = _sample(mesh, N, seed=1)
+    frames = local_frames(pts, 24)
+    sheets = surface_graph.same_sheet(pts, frames)
+    assert not sheets.seen.any()
+    op = hks.estimate_operator(pts)
+    d2 = radius_graph(pts, DEFAULT_KERNEL_RADIUS["moment"] * math.sqrt(2.0 * op.t))
+    reach = surface_graph.walls_at_reach(pts, sheets, d2)
+    assert 0.05 * N < reach.seen.sum() < 0.3 * N
+    kept = surface_graph.restrict_to_sheet(d2, reach, pts)
+    # a few pairs go (measured 13684 of 1012718), and those that go run across
+    # a rib: mostly along the normal (a crease's pairs would run along a face)
+    assert 0 < d2.nnz - kept.nnz < 0.05 * d2.nnz
+    n = pts.shape[0]
+    rows = np.repeat(np.arange(n), np.diff(d2.indptr))
+    kept_rows = np.repeat(np.arange(n), np.diff(kept.indptr))
+    cut = ~np.isin(rows * n + d2.indices, kept_rows * n + kept.indices)
+    d = pts[d2.indices[cut]] - pts[rows[cut]]
+    along = np.abs(np.einsum("ij,ij->i", d, reach.frames.normals[rows[cut]]))
+    assert np.mean(along > 0.5 * np.linalg.norm(d, axis=1)) > 0.9  # measured 0.96
