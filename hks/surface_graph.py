@@ -736,14 +736,13 @@ def walls_at_reach(points: np.ndarray, sheets: Sheets, d2: sparse.csr_matrix) ->
     areas are kept.  When nothing new is found ``sheets`` is returned as it is.
     """
     frames = sheets.frames
-    small = _small_frames(points, frames)
     across = _across_at_reach_kernel(
         points,
         d2.indptr,
         d2.indices,
         frames.normals,
         frames.planarity,
-        _noise_clearance(points, small, gap_threshold(frames.distances)),
+        _noise_clearance(points, frames, gap_threshold(frames.distances)),
         OPPOSITE_COS,
         FLAT_PLANARITY,
         REACH_COS,
@@ -751,8 +750,9 @@ def walls_at_reach(points: np.ndarray, sheets: Sheets, d2: sparse.csr_matrix) ->
     found = _row_count(across, d2.indptr) >= MIN_ACROSS
     # and two of its partners see a wall as well: a wall is a sheet of such
     # points, a noise tail a lone one (noisy cube of seed 1, 10k points, noise
-    # 0.4 spacings: one point with two pairs, none confirmed; ribbed plate
-    # 20k: 2593 of 3000 confirmed, sheet bracket 14344 of 14472)
+    # 0.4 spacings, with the noise measured on 8-neighbour planes: one point
+    # with two pairs, none confirmed; ribbed plate 20k: 2593 of 3000
+    # confirmed, sheet bracket 14344 of 14472)
     found &= _row_count(across & found[d2.indices], d2.indptr) >= MIN_ACROSS
     if not (found & ~sheets.seen).any():
         return sheets
@@ -770,10 +770,16 @@ def _row_count(flags: np.ndarray, indptr: np.ndarray) -> np.ndarray:
     return c[indptr[1:]] - c[indptr[:-1]]
 
 
-def _noise_clearance(points: np.ndarray, small: LocalFrames, gap: np.ndarray) -> np.ndarray:
-    """Per point the offset it asks of the other face: the gap, or clear of its noise."""
-    nb = small.neighbors[:, :SMALL_PCA]
-    z = np.abs(np.einsum("nkj,nj->nk", points[nb] - points[:, None, :], small.normals))
+def _noise_clearance(points: np.ndarray, frames: LocalFrames, gap: np.ndarray) -> np.ndarray:
+    """Per point the offset it asks of the other face: the gap, or clear of its noise.
+
+    The noise is the median offset of the ``SMALL_PCA`` nearest from the
+    plane of ``frames`` (the 24-neighbour one where the kNN saw no wall: it
+    fits the noise less than the 8-neighbour plane of :func:`find_walls`, so
+    it asks a little more, and costs no second PCA).
+    """
+    nb = frames.neighbors[:, :SMALL_PCA]
+    z = np.abs(np.einsum("nkj,nj->nk", points[nb] - points[:, None, :], frames.normals))
     return np.maximum(gap, NOISE_CLEARANCE * np.median(z, axis=1))
 
 

@@ -138,7 +138,8 @@ def test_no_wall_is_found_on_smooth_creased_or_noisy_clouds(name: str) -> None:
     assert sheets.valid.all()
     assert sheets.frames is frames  # the plain kNN frames, untouched
     # nor at the kernel's reach: the kernel keeps all its pairs (noisy cube of
-    # seed 1: one point with two pairs across before asking partners alike)
+    # seed 1: one point with two pairs across when the noise was measured on
+    # 8-neighbour planes, before asking partners alike)
     op = hks.estimate_operator(pts)
     d2 = radius_graph(pts, DEFAULT_KERNEL_RADIUS["moment"] * math.sqrt(2.0 * op.t))
     assert surface_graph.walls_at_reach(pts, sheets, d2) is sheets
