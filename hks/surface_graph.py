@@ -27,8 +27,10 @@ All of this runs only near a wall.  A cheap test on every cloud
 (:func:`find_walls`: pairs that see each other off their planes, clear of
 the noise) finds the points that see the other face of a wall; the sheet
 split, the graph and the Dijkstra run on those and a few kNN rings around
-them (:func:`same_sheet`, :func:`restrict_to_sheet`).  On a cloud without a
-wall the operator is the plain kNN one, bit for bit.
+them (:func:`same_sheet`, :func:`restrict_to_sheet`); walls a little
+thicker than the kNN patch but inside the kernel's reach are found on the
+kernel's own pairs (:func:`walls_at_reach`).  On a cloud without a wall the
+operator is the plain kNN one, bit for bit.
 
 Everything is deterministic: the kNN lists are sorted by (distance, index) and
 Dijkstra's ties are broken by index.
