@@ -183,16 +183,7 @@ def _run_analysis(job_id: str, cloud_id: str, params: dict[str, Any], fmt: str |
         detail = memory_error_detail(ctx.memory_limit_mb or 0)
         return _fail(records, job_id, "memory_limit", detail)
 
-    if records.transition(
-        job_id,
-        JobStatus.SUCCEEDED,
-        allowed=(JobStatus.RUNNING,),
-        stage=FINAL_STAGE,
-        progress="1",
-        finished_at=now_iso(),
-        cloud_id=cloud_id,
-        cloud={"summary": _json(summary)},
-    ):
+    if _mark_succeeded(records, job_id, cloud_id, summary):
 
         def publish() -> None:  # all of it again if Redis was full part way
             rec = records.get_cloud(cloud_id)
@@ -251,16 +242,7 @@ def _split_scan(
         return _fail(records, job_id, "quota_exceeded", quota)
     parts = _make_parts(ctx, records, rq_job, rec, scan)
     summary = _split_summary(scan, parts)
-    if records.transition(
-        job_id,
-        JobStatus.SUCCEEDED,
-        allowed=(JobStatus.RUNNING,),
-        stage=FINAL_STAGE,
-        progress="1",
-        finished_at=now_iso(),
-        cloud_id=cloud_id,
-        cloud={"summary": _json(summary)},
-    ):
+    if _mark_succeeded(records, job_id, cloud_id, summary):
         telemetry.record_outcome(rq_job.connection, JobStatus.SUCCEEDED.value)
         return JobStatus.SUCCEEDED.value
     # canceled or deleted meanwhile: the parts made for it go with it
@@ -276,6 +258,21 @@ def _split_scan(
     if records.get_cloud(cloud_id) is None:
         ctx.store.delete(cloud_id)
     return "discarded"
+
+
+def _mark_succeeded(records: Records, job_id: str, cloud_id: str, summary: dict[str, Any]) -> bool:
+    """Move a running job to succeeded with its cloud's summary; False when it is no
+    longer running (canceled, or its cloud deleted, while the worker computed)."""
+    return records.transition(
+        job_id,
+        JobStatus.SUCCEEDED,
+        allowed=(JobStatus.RUNNING,),
+        stage=FINAL_STAGE,
+        progress="1",
+        finished_at=now_iso(),
+        cloud_id=cloud_id,
+        cloud={"summary": _json(summary)},
+    )
 
 
 def queue_of(rq_job: Any, records: Records) -> JobQueue:
