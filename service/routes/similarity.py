@@ -83,7 +83,7 @@ def get_similar(
     library).  ``partial``: which clouds this one is a piece of
     (:func:`hks.partial.identify`): its local shape descriptors vote in the cached
     index of the caller's library, the best-voted clouds are posed coarsely and the
-    best three registered rigidly; the distance is how well all of the scan lies
+    ``hks.partial.VERIFIED`` best registered rigidly; the distance is how well all of the scan lies
     on the model under that pose (:attr:`Registration.support_residual`), and the
     top hit's pose is refined on the full-resolution clouds.  Clouds the vote left
     out are not listed.
