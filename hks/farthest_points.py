@@ -1,5 +1,8 @@
 """Farthest-point sampling: the one implementation (reduced basis, feature sets).
 
+In straight-line distance, or along a surface graph (the reduced basis of a
+cloud with thin walls).
+
 Greedy: each point chosen is the one farthest from those chosen before, starting
 from the point farthest from the centroid.  Only distances enter, so the sample
 does not depend on the pose; ties go to the lowest index, so it is deterministic.
@@ -9,6 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
+from scipy import sparse
+
+from .surface_graph import _heap_pop, _heap_push
 
 
 @njit(cache=True)
@@ -64,3 +70,79 @@ def farthest_point_sample(
         c = P - P.mean(axis=0)
         start = int(np.argmax(np.einsum("ij,ij->i", c, c)))
     return np.asarray(_farthest_points(P, k, int(start)))
+
+
+@njit(cache=True)
+def _farthest_points_on_graph(
+    indptr: np.ndarray, indices: np.ndarray, weights: np.ndarray, m: int, start: int
+) -> np.ndarray:
+    """Greedy farthest points in graph distance: one Dijkstra per pick, pruned where
+    the distance to the picks so far does not drop."""
+    n = indptr.shape[0] - 1
+    dmin = np.full(n, np.inf)
+    out = np.empty(m, dtype=np.int64)
+    cap = 64
+    hd = np.empty(cap)
+    hn = np.empty(cap, dtype=np.int64)
+    cur = start
+    for i in range(m):
+        out[i] = cur
+        dmin[cur] = 0.0
+        size = _heap_push(hd, hn, 0, 0.0, cur)
+        while size > 0:
+            d, u, size = _heap_pop(hd, hn, size)
+            if d > dmin[u]:
+                continue
+            for e in range(indptr[u], indptr[u + 1]):
+                v = indices[e]
+                nd = d + weights[e]
+                if nd < dmin[v]:
+                    dmin[v] = nd
+                    if size >= cap:
+                        cap *= 2
+                        hd2 = np.empty(cap)
+                        hn2 = np.empty(cap, dtype=np.int64)
+                        hd2[:size] = hd[:size]
+                        hn2[:size] = hn[:size]
+                        hd = hd2
+                        hn = hn2
+                    size = _heap_push(hd, hn, size, nd, v)
+        # the farthest point; an unreached component (inf) first, ties to the lowest index
+        best = -1.0
+        bi = 0
+        for j in range(n):
+            if dmin[j] > best:
+                best = dmin[j]
+                bi = j
+        cur = bi
+    return out
+
+
+def farthest_point_sample_on_graph(
+    points: np.ndarray, graph: sparse.csr_matrix, count: int
+) -> np.ndarray:
+    """Farthest-point sample in distance along ``graph`` (edge lengths), in the order chosen.
+
+    On a thin wall the two faces are a wall thickness apart in a straight
+    line but far apart along the surface, so each face gets its own samples
+    (:mod:`hks.surface_graph` builds the graph).  Starts, like
+    :func:`farthest_point_sample`, at the point farthest from the centroid;
+    a part of the graph not yet reached counts as infinitely far.
+    """
+    P = np.ascontiguousarray(points, dtype=np.float64)
+    n = P.shape[0]
+    k = min(max(int(count), 0), n)
+    if k == 0:
+        return np.empty(0, dtype=np.int64)
+    c = P - P.mean(axis=0)
+    start = int(np.argmax(np.einsum("ij,ij->i", c, c)))
+    g = sparse.csr_matrix(graph)
+    return np.asarray(
+        _farthest_points_on_graph(
+            g.indptr.astype(np.int64),
+            g.indices.astype(np.int64),
+            g.data.astype(np.float64),
+            k,
+            start,
+        )
+    )

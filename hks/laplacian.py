@@ -90,6 +90,10 @@ class LaplacianOperator:
     points : ndarray of shape (n, 3), optional
         The points the operator was built on: :func:`hks.laplacian_spectrum`
         builds its reduced basis on them (the fast path for large clouds).
+    sheet_graph : csr_matrix of shape (n, n), optional
+        The surface graph of :mod:`hks.surface_graph` when a wall was found
+        (None otherwise): the reduced basis then takes its centres and
+        supports along it, so that its functions do not span both faces.
 
     An operator unpacks as ``L, M = op`` (the older tuple form of
     :func:`point_cloud_laplacian`).
@@ -107,6 +111,7 @@ class LaplacianOperator:
     wall_thickness: float = math.inf
     thin_wall_fraction: float = 0.0
     points: np.ndarray | None = None
+    sheet_graph: sparse.csr_matrix | None = None
 
     @property
     def total_area(self) -> float:
@@ -286,6 +291,7 @@ def estimate_operator(
         wall_thickness=wall,
         thin_wall_fraction=wall_frac,
         points=pts,
+        sheet_graph=sheets.graph,
     )
 
 

@@ -324,7 +324,9 @@ def _analyze(
     if n_centres is None:
         basis = None
     elif p.eigensolver == "reduced" and op.points is not None:  # forced: no fallback
-        basis = partition_of_unity_basis(op.points, op.areas, n_centres=n_centres)
+        basis = partition_of_unity_basis(
+            op.points, op.areas, n_centres=n_centres, graph=op.sheet_graph
+        )
     spec = laplacian_spectrum(
         op, n_eigenpairs=p.n_eigenpairs, seed=p.seed, basis=basis, n_centres=n_centres
     )

@@ -27,8 +27,9 @@ from scipy import sparse
 from scipy.spatial import cKDTree
 
 from .errors import HKSError
-from .farthest_points import farthest_point_sample
+from .farthest_points import farthest_point_sample, farthest_point_sample_on_graph
 from .neighbors import local_frames
+from .surface_graph import surface_balls
 
 # support radius in units of the centre spacing: ~7 centres per point.  On the
 # sphere at 100k points, 2000 centres (same run): 1.5 gives 0.09 % mean error on the first 24
@@ -38,7 +39,12 @@ DEFAULT_SUPPORT = 1.5
 
 
 def partition_of_unity_basis(
-    points: np.ndarray, areas: np.ndarray, *, n_centres: int, support: float = DEFAULT_SUPPORT
+    points: np.ndarray,
+    areas: np.ndarray,
+    *,
+    n_centres: int,
+    support: float = DEFAULT_SUPPORT,
+    graph: sparse.csr_matrix | None = None,
 ) -> sparse.csr_matrix:
     """Sparse basis ``U`` of shape (n, 3 m) for Rayleigh-Ritz.
 
@@ -52,6 +58,11 @@ def partition_of_unity_basis(
     support : float
         Support radius of each centre's weight, in units of the centre spacing
         ``sqrt(area / m)``.
+    graph : csr_matrix of shape (n, n), optional
+        The operator's surface graph (:mod:`hks.surface_graph`, present where
+        thin walls were found): centres and supports are then taken along
+        the surface (:func:`_basis_along_surface`).  Without it, in straight
+        lines.
 
     Returns
     -------
@@ -61,6 +72,8 @@ def partition_of_unity_basis(
     m = int(min(n_centres, n))
     if m < 4:
         raise HKSError("the reduced basis needs at least 4 centres")
+    if graph is not None:
+        return _basis_along_surface(points, areas, m, support, graph)
     centres = farthest_point_sample(points, m)
     cpts = points[centres]
     frames = local_frames(cpts, min(12, m - 1))
@@ -90,6 +103,82 @@ def partition_of_unity_basis(
     vals = np.stack([psi, psi * u, psi * v], axis=-1)
     mask = np.broadcast_to(ok[:, :, None], (n, k, 3))
     U = sparse.csr_matrix((vals[mask], (rows[mask], cols[mask])), shape=(n, 3 * m))
+    U.sort_indices()
+    return U
+
+
+# along the surface, candidate supports reach this many support radii, for the
+# points that fewer than 3 centres cover within one
+SURFACE_REACH = 2.0
+
+
+def _basis_along_surface(
+    points: np.ndarray, areas: np.ndarray, m: int, support: float, graph: sparse.csr_matrix
+) -> sparse.csr_matrix:
+    """The partition-of-unity basis with centres and supports along the surface graph.
+
+    On a wall thinner than the centre spacing (about 4.5 sample spacings at
+    1000 centres and 20k points) a ball in 3-D holds both faces: Euclidean
+    farthest points put one centre where the wall needs two, and each weight
+    spans both faces, so the basis cannot tell the faces apart and the modes
+    that differ between them come out high (tray 3 spacings thick, 20k
+    points: 15.4 % mean error on 30 eigenvalues in the basis against 6.5 %
+    exact, docs/accuracy.md).  Here the centres are farthest points in graph
+    distance, a point belongs to a centre's support when it lies within the
+    radius and is surface-connected to it (:func:`hks.surface_graph.surface_balls`:
+    the other face is reached only around the rim), the weights keep the
+    straight-line distance (smooth), and each centre's tangent frame is the
+    PCA of its support's points (the 12 nearest centres of the straight-line
+    basis mix the faces at a rim).
+    """
+    n = points.shape[0]
+    centres = farthest_point_sample_on_graph(points, graph, m)
+    cpts = points[centres]
+    rho = support * math.sqrt(float(areas.sum()) / m)
+    indptr, pt, dist = surface_balls(graph, points, centres, SURFACE_REACH * rho)
+    cc = np.repeat(np.arange(m), np.diff(indptr))
+    # a point no centre reaches along the graph (cut off by the sheet tests)
+    # takes its 3 nearest in a straight line
+    lone = np.flatnonzero(np.bincount(pt, minlength=n) == 0)
+    if lone.size:
+        d3, i3 = cKDTree(cpts).query(points[lone], k=min(3, m), workers=-1)
+        d3, i3 = d3.reshape(lone.size, -1), i3.reshape(lone.size, -1)
+        pt = np.concatenate([pt, np.repeat(lone, d3.shape[1])])
+        cc = np.concatenate([cc, i3.ravel()])
+        dist = np.concatenate([dist, d3.ravel()])
+    order = np.lexsort((cc, dist, pt))  # per point, nearest first (ties by centre)
+    pt, cc, dist = pt[order], cc[order], dist[order]
+    start = np.searchsorted(pt, np.arange(n))
+    count = np.diff(np.append(start, pt.size))
+    covered = np.bincount(pt, weights=(dist < rho).astype(np.float64), minlength=n)
+    # grow the support where a point is covered by fewer than 3 centres, as in
+    # the straight-line basis: linear reproduction needs 3
+    scale = np.ones(n)
+    low = covered < 3
+    third = start + np.minimum(count, 3) - 1  # a point's 3rd nearest centre (or last)
+    scale[low] = np.maximum(1.5 * dist[third[low]] / rho, 1.0)
+    ok = dist < rho * scale[pt]
+    pt, cc, dist = pt[ok], cc[ok], dist[ok]
+    r = dist / (rho * scale[pt])
+    w = (1.0 - r * r) ** 3
+    psi = w / np.bincount(pt, weights=w, minlength=n)[pt]
+    # tangent frame of each centre: PCA of its support's points (weighted)
+    wc = np.bincount(cc, weights=w, minlength=m)
+    moments = [np.bincount(cc, weights=w * points[pt, j], minlength=m) for j in range(3)]
+    mean = np.stack(moments, axis=1) / np.maximum(wc, 1e-300)[:, None]
+    dev = points[pt] - mean[cc]
+    cov = np.einsum("i,ij,ik->ijk", w, dev, dev)
+    cov_c = np.zeros((m, 3, 3))
+    np.add.at(cov_c, cc, cov)
+    _, vecs = np.linalg.eigh(cov_c)
+    e1, e2 = vecs[:, :, 2], vecs[:, :, 1]
+    diff = points[pt] - cpts[cc]
+    u = np.einsum("ij,ij->i", diff, e1[cc]) / rho
+    v = np.einsum("ij,ij->i", diff, e2[cc]) / rho
+    rows = np.repeat(pt, 3)
+    cols = np.stack([3 * cc, 3 * cc + 1, 3 * cc + 2], axis=-1).ravel()
+    vals = np.stack([psi, psi * u, psi * v], axis=-1).ravel()
+    U = sparse.csr_matrix((vals, (rows, cols)), shape=(n, 3 * m))
     U.sort_indices()
     return U
 

@@ -284,7 +284,7 @@ def _auto_basis(
     m = n_centres or reduced_basis_centres(op.points.shape[0], n_eigenpairs)
     if m is None:
         return None
-    return partition_of_unity_basis(op.points, op.areas, n_centres=m)
+    return partition_of_unity_basis(op.points, op.areas, n_centres=m, graph=op.sheet_graph)
 
 
 _SOLVER_ORDER = {

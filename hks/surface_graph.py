@@ -17,11 +17,10 @@ around the rim, far longer than the wall thickness.  The Euclidean distances
 themselves are kept for the kernel (exact on smooth parts); only membership
 changes.
 
-The graph: each point's ``GRAPH_NEIGHBORS`` nearest neighbours, minus the
-edges that run mostly along *both* end points' PCA normals (|d.n| > SHEET_COS
-|d| at each end): those jump straight across a wall; an edge over a crease is
-along at most one of the two faces' normals and is kept.  Symmetrised (union),
-weighted by length.
+The graph: each point's ``GRAPH_NEIGHBORS`` nearest neighbours and the nearest
+in each tangent sector, minus the edges that :func:`other_sheet` puts across a
+wall (an edge over a crease is kept: the faces of a crease are not parallel).
+Symmetrised (union), weighted by length.
 
 All of this runs only near a wall.  A cheap test on every cloud
 (:func:`find_walls`: pairs that see each other off their planes, clear of
@@ -824,3 +823,91 @@ def _across_at_reach_kernel(
                 and back > reach_cos * dist
             )
     return out
+
+
+def surface_balls(
+    graph: sparse.csr_matrix,
+    points: np.ndarray,
+    sources: np.ndarray,
+    radius: float,
+    *,
+    kappa: float = KAPPA,
+    slack: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per source, the points within ``radius`` (straight line) that are surface-connected.
+
+    The same test as :func:`connected_mask` (graph distance at most ``kappa``
+    times the straight one plus ``slack``), but from each source's bounded
+    Dijkstra outwards instead of on given candidates: the reduced basis takes
+    its supports this way on a cloud with thin walls (a ball in 3-D holds both
+    faces of a wall).  Returns CSR-like ``(indptr, indices, distances)``, row r
+    for ``sources[r]``, each row in the order Dijkstra reached its points
+    (deterministic: ties by index), the straight-line distances.
+    """
+    s = default_slack(graph) if slack is None else float(slack)
+    g = sparse.csr_matrix(graph)
+    args = (
+        g.indptr.astype(np.int64),
+        g.indices.astype(np.int64),
+        g.data.astype(np.float64),
+        np.ascontiguousarray(points, dtype=np.float64),
+        np.asarray(sources, dtype=np.int64),
+        float(radius),
+        float(kappa),
+        s,
+        4 * numba.get_num_threads(),
+    )
+    counts = _surface_balls(*args, np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+    indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    indices = np.empty(indptr[-1], dtype=np.int64)
+    dist = np.empty(indptr[-1])
+    _surface_balls(*args, indptr, indices, dist)
+    return indptr, indices, dist
+
+
+@njit(cache=True, parallel=True)
+def _surface_balls(
+    indptr: np.ndarray,
+    indices: np.ndarray,
+    weights: np.ndarray,
+    points: np.ndarray,
+    sources: np.ndarray,
+    radius: float,
+    kappa: float,
+    slack: float,
+    n_chunks: int,
+    out_indptr: np.ndarray,
+    out_indices: np.ndarray,
+    out_dist: np.ndarray,
+) -> np.ndarray:
+    """Counts per source (``out_indptr`` empty), or fills the rows (``out_indptr`` given)."""
+    n = indptr.shape[0] - 1
+    rows = sources.shape[0]
+    counts = np.zeros(rows, dtype=np.int64)
+    fill = out_indptr.shape[0] > 0
+    n_chunks = max(1, min(rows, n_chunks))
+    for c in prange(n_chunks):
+        dist = np.full(n, np.inf)
+        touched = np.empty(n, dtype=np.int64)
+        lo = c * rows // n_chunks
+        hi = (c + 1) * rows // n_chunks
+        for r in range(lo, hi):
+            src = sources[r]
+            count = bounded_dijkstra(
+                indptr, indices, weights, src, kappa * radius + slack, dist, touched
+            )
+            k = 0
+            for t in range(count):
+                v = touched[t]
+                d0 = points[v, 0] - points[src, 0]
+                d1 = points[v, 1] - points[src, 1]
+                d2 = points[v, 2] - points[src, 2]
+                e = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+                if e < radius and dist[v] <= kappa * e + slack:
+                    if fill:
+                        out_indices[out_indptr[r] + k] = v
+                        out_dist[out_indptr[r] + k] = e
+                    k += 1
+                dist[v] = np.inf
+            counts[r] = k
+    return counts
