@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 from scipy import sparse
+from scipy.sparse.csgraph import connected_components
 
 from .surface_graph import _heap_pop, _heap_push
 
@@ -74,12 +75,16 @@ def farthest_point_sample(
 
 @njit(cache=True)
 def _farthest_points_on_graph(
-    indptr: np.ndarray, indices: np.ndarray, weights: np.ndarray, m: int, start: int
+    indptr: np.ndarray,
+    indices: np.ndarray,
+    weights: np.ndarray,
+    dmin: np.ndarray,
+    m: int,
+    start: int,
 ) -> np.ndarray:
     """Greedy farthest points in graph distance: one Dijkstra per pick, pruned where
-    the distance to the picks so far does not drop."""
+    the distance to the picks so far does not drop (``dmin``: inf, 0 where never picked)."""
     n = indptr.shape[0] - 1
-    dmin = np.full(n, np.inf)
     out = np.empty(m, dtype=np.int64)
     cap = 64
     hd = np.empty(cap)
@@ -119,29 +124,36 @@ def _farthest_points_on_graph(
 
 
 def farthest_point_sample_on_graph(
-    points: np.ndarray, graph: sparse.csr_matrix, count: int
+    points: np.ndarray, graph: sparse.csr_matrix, count: int, *, min_component: int = 1
 ) -> np.ndarray:
     """Farthest-point sample in distance along ``graph`` (edge lengths), in the order chosen.
 
     On a thin wall the two faces are a wall thickness apart in a straight
     line but far apart along the surface, so each face gets its own samples
     (:mod:`hks.surface_graph` builds the graph).  Starts, like
-    :func:`farthest_point_sample`, at the point farthest from the centroid;
-    a part of the graph not yet reached counts as infinitely far.
+    :func:`farthest_point_sample`, at the point farthest from the centroid
+    (of those it may pick); a part of the graph not yet reached counts as
+    infinitely far, so every component gets a sample before any gets a
+    second, except components of fewer than ``min_component`` points, which
+    get none (points the sheet tests cut off alone: a sample there would
+    carry a basis function on a point or two).  At most as many samples as
+    there are points in the components sampled.
     """
     P = np.ascontiguousarray(points, dtype=np.float64)
-    n = P.shape[0]
-    k = min(max(int(count), 0), n)
+    g = sparse.csr_matrix(graph)
+    _, label = connected_components(g, directed=False)
+    eligible = np.bincount(label)[label] >= min_component
+    k = min(max(int(count), 0), int(eligible.sum()))
     if k == 0:
         return np.empty(0, dtype=np.int64)
     c = P - P.mean(axis=0)
-    start = int(np.argmax(np.einsum("ij,ij->i", c, c)))
-    g = sparse.csr_matrix(graph)
+    start = int(np.argmax(np.where(eligible, np.einsum("ij,ij->i", c, c), -1.0)))
     return np.asarray(
         _farthest_points_on_graph(
             g.indptr.astype(np.int64),
             g.indices.astype(np.int64),
             g.data.astype(np.float64),
+            np.where(eligible, np.inf, 0.0),
             k,
             start,
         )

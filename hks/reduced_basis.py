@@ -132,13 +132,20 @@ def _basis_along_surface(
     basis mix the faces at a rim).
     """
     n = points.shape[0]
-    centres = farthest_point_sample_on_graph(points, graph, m)
+    # no centre on a component smaller than a centre's share of the points:
+    # an isolated point as a centre gives zero columns (u = v = 0) and a
+    # singular reduced mass matrix (tray 8k points: CHOLMOD and SuperLU fail)
+    centres = farthest_point_sample_on_graph(points, graph, m, min_component=max(n // m, 1))
+    m = centres.size
+    if m < 4:
+        raise HKSError("the reduced basis needs at least 4 centres")
     cpts = points[centres]
     rho = support * math.sqrt(float(areas.sum()) / m)
     indptr, pt, dist = surface_balls(graph, points, centres, SURFACE_REACH * rho)
     cc = np.repeat(np.arange(m), np.diff(indptr))
-    # a point no centre reaches along the graph (cut off by the sheet tests)
-    # takes its 3 nearest in a straight line
+    # a point no centre reaches along the graph (cut off by the sheet tests,
+    # or on a component too small for a centre) takes its 3 nearest in a
+    # straight line
     lone = np.flatnonzero(np.bincount(pt, minlength=n) == 0)
     if lone.size:
         d3, i3 = cKDTree(cpts).query(points[lone], k=min(3, m), workers=-1)
