@@ -19,15 +19,20 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
+from scipy import sparse
+from scipy.spatial import cKDTree
 
 pytest.importorskip("manifold3d")
 pytest.importorskip("robust_laplacian")
 
 import hks
 from hks import surface_graph
+from hks.farthest_points import farthest_point_sample_on_graph
 from hks.laplacian import DEFAULT_KERNEL_RADIUS
 from hks.neighbors import local_frames, radius_graph
+from hks.reduced_basis import partition_of_unity_basis
 from hks.sampling_criterion import MIN_WALL_SPACINGS
+from hks.surface_graph import surface_balls
 from synthetic import cad_meshes as cm
 from synthetic.scans import random_rotation
 from synthetic.shapes import cube, cylinder, sphere, torus
@@ -143,6 +148,8 @@ def test_no_wall_is_found_on_smooth_creased_or_noisy_clouds(name: str) -> None:
     op = hks.estimate_operator(pts)
     d2 = radius_graph(pts, DEFAULT_KERNEL_RADIUS["moment"] * math.sqrt(2.0 * op.t))
     assert surface_graph.walls_at_reach(pts, sheets, d2) is sheets
+    # and the reduced basis keeps its straight-line centres and supports
+    assert op.sheet_graph is None
 
 
 def test_a_wall_beyond_the_knn_patch_is_found_at_the_kernels_reach() -> None:
@@ -172,3 +179,103 @@ def test_a_wall_beyond_the_knn_patch_is_found_at_the_kernels_reach() -> None:
     d = pts[d2.indices[cut]] - pts[rows[cut]]
     along = np.abs(np.einsum("ij,ij->i", d, reach.frames.normals[rows[cut]]))
     assert np.mean(along > 0.5 * np.linalg.norm(d, axis=1)) > 0.9  # measured 0.96
+
+
+def _two_sheets(gap: float) -> tuple[np.ndarray, np.ndarray, sparse.csr_matrix]:
+    """Two parallel 30 x 20 grids ``gap`` apart, joined along one short side only.
+
+    The graph is what :func:`hks.surface_graph.sheet_graph` gives a wall: edges
+    along each sheet (8 grid neighbours) and around the rim, none across.
+    """
+    u, v = np.meshgrid(np.arange(30.0), np.arange(20.0), indexing="ij")
+    grid = np.column_stack([u.ravel(), v.ravel()])
+    pts = np.vstack(
+        [np.column_stack([grid, np.zeros(600)]), np.column_stack([grid, np.full(600, gap)])]
+    )
+    sheet = np.repeat([0, 1], 600)
+    pairs = cKDTree(pts).query_pairs(1.5, output_type="ndarray")
+    same = sheet[pairs[:, 0]] == sheet[pairs[:, 1]]
+    rim = (pts[pairs[:, 0], 0] == 0) & (pts[pairs[:, 1], 0] == 0)
+    i, j = pairs[same | rim].T
+    w = np.linalg.norm(pts[i] - pts[j], axis=1)
+    g = sparse.csr_matrix((np.r_[w, w], (np.r_[i, j], np.r_[j, i])), shape=(1200, 1200))
+    return pts, sheet, g
+
+
+def test_farthest_points_along_the_surface_sample_each_face_of_a_wall() -> None:
+    """A wall thinner than the sample spacing: each face gets its share along the graph.
+
+    In straight lines the two faces (0.5 apart, samples about 7 apart) are one
+    sheet, and which face a sample lands on is chance: measured 15 / 9 samples
+    and a point 9.5 from the nearest sample on its own face, against 13 / 11
+    and 8.6 along the graph (the grid and both samplings are deterministic).
+    """
+    pts, sheet, g = _two_sheets(0.5)
+    picked = farthest_point_sample_on_graph(pts, g, 24)
+    assert len(set(picked.tolist())) == 24
+    per_face = np.bincount(sheet[picked], minlength=2)
+    assert per_face.min() >= 11, per_face
+    # every point has a sample on its own face within the sample spacing or so
+    same = sheet[:, None] == sheet[picked][None, :]
+    d = np.linalg.norm(pts[:, None, :] - pts[picked][None, :, :], axis=2)
+    assert np.where(same, d, np.inf).min(axis=1).max() < 9.0
+    # deterministic, and a component too small for a sample gets none
+    assert np.array_equal(picked, farthest_point_sample_on_graph(pts, g, 24))
+    g2 = g.tolil()
+    g2[:, 1199] = 0
+    g2[1199, :] = 0
+    lone = farthest_point_sample_on_graph(pts, g2.tocsr(), 24, min_component=2)
+    assert 1199 not in lone
+
+
+def test_surface_balls_keep_to_the_face_of_the_wall() -> None:
+    pts, sheet, g = _two_sheets(0.5)
+    centre = 15 * 20 + 10  # mid-sheet on face 0, far from the rim
+    indptr, idx, dist = surface_balls(g, pts, np.array([centre]), 4.0)
+    assert indptr[-1] == idx.size == dist.size
+    assert set(sheet[idx].tolist()) == {0}  # the other face, 0.5 away, is not in it
+    near = np.flatnonzero((np.linalg.norm(pts - pts[centre], axis=1) < 4.0) & (sheet == 0))
+    assert set(idx.tolist()) == set(near.tolist())  # the own face within the radius is
+    assert np.allclose(dist, np.linalg.norm(pts[idx] - pts[centre], axis=1))
+    # at the rim both faces are near along the surface too
+    rim = 10  # (0, 10) on face 0
+    _, idx_rim, _ = surface_balls(g, pts, np.array([rim]), 4.0)
+    assert set(sheet[idx_rim].tolist()) == {0, 1}
+
+
+@pytest.mark.slow
+def test_the_reduced_basis_follows_the_faces_of_a_wall() -> None:
+    """Tray 3 spacings thick, 8k points, 400 centres (4.5 sample spacings apart).
+
+    In straight-line supports each basis function spans both faces: measured
+    4.3 % mean / 23.7 % max from the exact solve of the same operator on the
+    first 20 eigenvalues (the third 56.2 against 45.4), with supports along
+    the surface graph 0.6 % / 1.3 % on the first 10.  At 20k points
+    (bench/accuracy.py) the tray's mean error on 30 eigenvalues went from
+    15.4 % to 6.8 % (the exact solve: 6.5 %).
+    """
+    n, k = 8000, 40
+    mesh = _part(cm.tray, 3.0, n)
+    op = hks.estimate_operator(_sample(mesh, n, seed=4))
+    assert op.sheet_graph is not None
+
+    def first(vals: np.ndarray) -> np.ndarray:
+        v = np.sort(vals)
+        return v[v > 1e-6 * v[-1]][:10]
+
+    exact = first(hks.laplacian_spectrum(op, basis=None, n_eigenpairs=k).eigenvalues)
+    auto = hks.laplacian_spectrum(op, n_eigenpairs=k)
+    assert (
+        auto.diagnostics.solver.startswith("reduced[") and "lobpcg" not in auto.diagnostics.solver
+    )
+    along = first(auto.eigenvalues)
+    straight = first(
+        hks.laplacian_spectrum(
+            op.L,
+            op.M,
+            basis=partition_of_unity_basis(op.points, op.areas, n_centres=10 * k),
+            n_eigenpairs=k,
+        ).eigenvalues
+    )
+    assert np.max(np.abs(along - exact) / exact) <= 0.03, np.round(along / exact - 1, 3)
+    assert np.max(np.abs(straight - exact) / exact) > 0.1  # what it fixes (measured 0.24)
