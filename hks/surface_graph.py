@@ -19,8 +19,9 @@ changes.
 
 The graph: each point's ``GRAPH_NEIGHBORS`` nearest neighbours and the nearest
 in each tangent sector, minus the edges that :func:`other_sheet` puts across a
-wall (an edge over a crease is kept: the faces of a crease are not parallel).
-Symmetrised (union), weighted by length.
+wall; a sector's nearest must not run along the normal of an end with a clear
+plane (it would jump straight across a wall; an edge along a face or over a
+crease does not).  Symmetrised (union), weighted by length.
 
 All of this runs only near a wall.  A cheap test on every cloud
 (:func:`find_walls`: pairs that see each other off their planes, clear of
@@ -54,6 +55,7 @@ FLAT_PLANARITY = 0.1  # smallest / middle PCA variance: a plane, not a crease
 PARALLEL_COS = 0.8  # the two faces of a wall have parallel normals; a crease's do not
 KAPPA = 1.5  # > sqrt(2): a 90 degree crease stays connected
 SECTORS = 6
+EDGE_ACROSS_COS = 0.8  # a graph edge this close to a clear plane's normal crosses a wall
 SMALL_PCA = 8  # neighbours of the first normal estimate
 SLACK = 1.0  # in units of the graph's median edge length
 # a point sees a wall when at least this many neighbours are across it from both
@@ -194,21 +196,29 @@ def sheet_graph(
     inside, the rest of the surface is reached only by a detour (measured on
     the sphere, 20k points, k=8: graph / straight distance up to 5.6); the
     sector neighbours close those gaps.  An edge that either end puts on the
-    other sheet (``other``, :func:`other_sheet`) is dropped.
+    other sheet (``other``, :func:`other_sheet`) is dropped.  A sector's
+    nearest must not run along the normal of an end with a clear plane
+    (:func:`_along_a_flat_normal`): it would jump straight across a wall
+    where the own face leaves the sector empty.
     """
     neighbors, e1, e2 = frames.neighbors, frames.e1, frames.e2
     n, kk = neighbors.shape
     k = min(k, kk)
     rows_all = np.repeat(np.arange(n), kk)
     cols_all = neighbors.ravel()
-    ok = ~other.ravel()
     d_all = points[cols_all] - points[rows_all]
+    ok = ~other.ravel()
+    # a sector's nearest may be the other face where the own face leaves the
+    # sector empty: it must not run along a clear plane's normal (the k
+    # nearest are judged by other_sheet alone)
+    tau = gap_threshold(frames.distances)
+    tangent = ok & ~_along_a_flat_normal(d_all, frames, rows_all, cols_all, tau)
     ang = np.arctan2(
         np.einsum("ij,ij->i", d_all, e2[rows_all]), np.einsum("ij,ij->i", d_all, e1[rows_all])
     )
     sector = np.minimum(((ang + np.pi) * (SECTORS / (2 * np.pi))).astype(np.int64), SECTORS - 1)
     # neighbours are sorted by distance, so the first of each (row, sector) is the nearest
-    cand = np.flatnonzero(ok)
+    cand = np.flatnonzero(tangent)
     _, first = np.unique(rows_all[cand] * SECTORS + sector[cand], return_index=True)
     rank = np.cumsum(ok.reshape(n, kk), axis=1) - 1  # rank among the same-sheet ones
     chosen = ok & (rank.ravel() < k)
@@ -231,6 +241,33 @@ def sheet_graph(
     )
     g.sort_indices()
     return g
+
+
+def _along_a_flat_normal(
+    d: np.ndarray, frames: LocalFrames, rows: np.ndarray, cols: np.ndarray, tau: np.ndarray
+) -> np.ndarray:
+    """Pairs whose offset ``d`` runs along the normal of an end that has a clear plane.
+
+    :func:`other_sheet` and :func:`across_wall` ask for parallel normals at
+    both ends, but at a crease of a thin-walled box the PCA normal of a point
+    on the edge leans to the other face (up to 80 degrees off), and an edge
+    straight across the wall gets through; the sector neighbours of
+    :func:`sheet_graph` take it where the own face leaves a sector empty
+    (hollow box 3 spacings thick, 20k points: 62 graph edges between its two
+    shells, all 3.0-3.2 spacings long, each within 22 degrees of the true
+    normal of one end).  Such an edge is within ~37 degrees
+    (``EDGE_ACROSS_COS``) of the normal of an end whose plane is clear
+    (planarity below FLAT_PLANARITY) and longer than its gap ``tau``; along
+    a face it is near-tangent, and an edge that leaves a face over a crease
+    that steeply starts within 3/4 of its drop from the crease, where the
+    24-neighbour plane is not clear.
+    """
+    length = np.linalg.norm(d, axis=1)
+    out = np.zeros(d.shape[0], dtype=np.bool_)
+    for end in (rows, cols):
+        along = np.abs(np.einsum("ij,ij->i", d, frames.normals[end])) > EDGE_ACROSS_COS * length
+        out |= along & (frames.planarity[end] < FLAT_PLANARITY) & (length > tau[end])
+    return out
 
 
 def default_slack(graph: sparse.csr_matrix) -> float:
