@@ -20,6 +20,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 from scipy import sparse
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 pytest.importorskip("manifold3d")
@@ -279,3 +280,37 @@ def test_the_reduced_basis_follows_the_faces_of_a_wall() -> None:
     )
     assert np.max(np.abs(along - exact) / exact) <= 0.03, np.round(along / exact - 1, 3)
     assert np.max(np.abs(straight - exact) / exact) > 0.1  # what it fixes (measured 0.24)
+
+
+@pytest.mark.slow
+def test_graph_edges_across_the_wall_of_a_hollow_box_are_few() -> None:
+    """A closed box 3 spacings thick: two shells that the operator must keep apart.
+
+    At the box's edges the PCA normal of one end of an edge straight across
+    the wall leans to the other face, the two-sided tests let it through, and
+    a sector neighbour took it.  Measured at 8k points: 10 graph edges and
+    587 pairs of L (0.20 % of its off-diagonal weight) between the shells
+    before sector neighbours had to keep off a clear plane's normal, 4 and
+    221 (0.084 %) after; at 20k points 62 -> 14 edges, and the remaining
+    coupling is the spurious eigenvalue of docs/accuracy.md.
+    """
+    n = 8000
+    mesh = _part(cm.hollow_box, 3.0, n)
+    rng = np.random.default_rng(5)  # the triangles sample_on_mesh draws
+    area = mesh.triangle_areas
+    tri = rng.choice(area.size, size=n, p=area / area.sum())
+    nf = mesh.faces.shape[0]
+    incidence = sparse.csr_matrix(
+        (np.ones(3 * nf), (np.repeat(np.arange(nf), 3), mesh.faces.ravel()))
+    )
+    n_shells, label = connected_components(incidence @ incidence.T, directed=False)
+    assert n_shells == 2
+    shell = label[tri]
+    op = hks.estimate_operator(_sample(mesh, n, seed=5))
+    assert op.sheet_graph is not None
+    g = sparse.coo_matrix(op.sheet_graph)
+    assert np.sum(shell[g.row] != shell[g.col]) // 2 <= 5
+    L = sparse.coo_matrix(op.L)
+    off = L.row != L.col
+    across = off & (shell[L.row] != shell[L.col])
+    assert np.abs(L.data[across]).sum() <= 1e-3 * np.abs(L.data[off]).sum()
