@@ -251,7 +251,7 @@ def test_the_reduced_basis_follows_the_faces_of_a_wall() -> None:
     In straight-line supports each basis function spans both faces: measured
     4.3 % mean / 23.7 % max from the exact solve of the same operator on the
     first 20 eigenvalues (the third 56.2 against 45.4), with supports along
-    the surface graph 0.6 % / 1.3 % on the first 10.  At 20k points
+    the surface graph 0.5 % / 1.3 % on the first 10.  At 20k points
     (bench/accuracy.py) the tray's mean error on 30 eigenvalues went from
     15.4 % to 6.8 % (the exact solve: 6.5 %).
     """
