@@ -17,11 +17,11 @@ around the rim, far longer than the wall thickness.  The Euclidean distances
 themselves are kept for the kernel (exact on smooth parts); only membership
 changes.
 
-The graph: each point's ``GRAPH_NEIGHBORS`` nearest neighbours, minus the
-edges that run mostly along *both* end points' PCA normals (|d.n| > SHEET_COS
-|d| at each end): those jump straight across a wall; an edge over a crease is
-along at most one of the two faces' normals and is kept.  Symmetrised (union),
-weighted by length.
+The graph: each point's ``GRAPH_NEIGHBORS`` nearest neighbours and the nearest
+in each tangent sector, minus the edges that :func:`other_sheet` puts across a
+wall; a sector's nearest must not run along the normal of an end with a clear
+plane (it would jump straight across a wall; an edge along a face or over a
+crease does not).  Symmetrised (union), weighted by length.
 
 All of this runs only near a wall.  A cheap test on every cloud
 (:func:`find_walls`: pairs that see each other off their planes, clear of
@@ -55,6 +55,7 @@ FLAT_PLANARITY = 0.1  # smallest / middle PCA variance: a plane, not a crease
 PARALLEL_COS = 0.8  # the two faces of a wall have parallel normals; a crease's do not
 KAPPA = 1.5  # > sqrt(2): a 90 degree crease stays connected
 SECTORS = 6
+EDGE_ACROSS_COS = 0.8  # a graph edge this close to a clear plane's normal crosses a wall
 SMALL_PCA = 8  # neighbours of the first normal estimate
 SLACK = 1.0  # in units of the graph's median edge length
 # a point sees a wall when at least this many neighbours are across it from both
@@ -195,21 +196,29 @@ def sheet_graph(
     inside, the rest of the surface is reached only by a detour (measured on
     the sphere, 20k points, k=8: graph / straight distance up to 5.6); the
     sector neighbours close those gaps.  An edge that either end puts on the
-    other sheet (``other``, :func:`other_sheet`) is dropped.
+    other sheet (``other``, :func:`other_sheet`) is dropped.  A sector's
+    nearest must not run along the normal of an end with a clear plane
+    (:func:`_along_a_flat_normal`): it would jump straight across a wall
+    where the own face leaves the sector empty.
     """
     neighbors, e1, e2 = frames.neighbors, frames.e1, frames.e2
     n, kk = neighbors.shape
     k = min(k, kk)
     rows_all = np.repeat(np.arange(n), kk)
     cols_all = neighbors.ravel()
-    ok = ~other.ravel()
     d_all = points[cols_all] - points[rows_all]
+    ok = ~other.ravel()
+    # a sector's nearest may be the other face where the own face leaves the
+    # sector empty: it must not run along a clear plane's normal (the k
+    # nearest are judged by other_sheet alone)
+    tau = gap_threshold(frames.distances)
+    tangent = ok & ~_along_a_flat_normal(d_all, frames, rows_all, cols_all, tau)
     ang = np.arctan2(
         np.einsum("ij,ij->i", d_all, e2[rows_all]), np.einsum("ij,ij->i", d_all, e1[rows_all])
     )
     sector = np.minimum(((ang + np.pi) * (SECTORS / (2 * np.pi))).astype(np.int64), SECTORS - 1)
     # neighbours are sorted by distance, so the first of each (row, sector) is the nearest
-    cand = np.flatnonzero(ok)
+    cand = np.flatnonzero(tangent)
     _, first = np.unique(rows_all[cand] * SECTORS + sector[cand], return_index=True)
     rank = np.cumsum(ok.reshape(n, kk), axis=1) - 1  # rank among the same-sheet ones
     chosen = ok & (rank.ravel() < k)
@@ -232,6 +241,33 @@ def sheet_graph(
     )
     g.sort_indices()
     return g
+
+
+def _along_a_flat_normal(
+    d: np.ndarray, frames: LocalFrames, rows: np.ndarray, cols: np.ndarray, tau: np.ndarray
+) -> np.ndarray:
+    """Pairs whose offset ``d`` runs along the normal of an end that has a clear plane.
+
+    :func:`other_sheet` and :func:`across_wall` ask for parallel normals at
+    both ends, but at a crease of a thin-walled box the PCA normal of a point
+    on the edge leans to the other face (up to 80 degrees off), and an edge
+    straight across the wall gets through; the sector neighbours of
+    :func:`sheet_graph` take it where the own face leaves a sector empty
+    (hollow box 3 spacings thick, 20k points: 62 graph edges between its two
+    shells, all 3.0-3.2 spacings long, each within 22 degrees of the true
+    normal of one end).  Such an edge is within ~37 degrees
+    (``EDGE_ACROSS_COS``) of the normal of an end whose plane is clear
+    (planarity below FLAT_PLANARITY) and longer than its gap ``tau``; along
+    a face it is near-tangent, and an edge that leaves a face over a crease
+    that steeply starts within 3/4 of its drop from the crease, where the
+    24-neighbour plane is not clear.
+    """
+    length = np.linalg.norm(d, axis=1)
+    out = np.zeros(d.shape[0], dtype=np.bool_)
+    for end in (rows, cols):
+        along = np.abs(np.einsum("ij,ij->i", d, frames.normals[end])) > EDGE_ACROSS_COS * length
+        out |= along & (frames.planarity[end] < FLAT_PLANARITY) & (length > tau[end])
+    return out
 
 
 def default_slack(graph: sparse.csr_matrix) -> float:
@@ -824,3 +860,91 @@ def _across_at_reach_kernel(
                 and back > reach_cos * dist
             )
     return out
+
+
+def surface_balls(
+    graph: sparse.csr_matrix,
+    points: np.ndarray,
+    sources: np.ndarray,
+    radius: float,
+    *,
+    kappa: float = KAPPA,
+    slack: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per source, the points within ``radius`` (straight line) that are surface-connected.
+
+    The same test as :func:`connected_mask` (graph distance at most ``kappa``
+    times the straight one plus ``slack``), but from each source's bounded
+    Dijkstra outwards instead of on given candidates: the reduced basis takes
+    its supports this way on a cloud with thin walls (a ball in 3-D holds both
+    faces of a wall).  Returns CSR-like ``(indptr, indices, distances)``, row r
+    for ``sources[r]``, each row in the order Dijkstra reached its points
+    (deterministic: ties by index), the straight-line distances.
+    """
+    s = default_slack(graph) if slack is None else float(slack)
+    g = sparse.csr_matrix(graph)
+    args = (
+        g.indptr.astype(np.int64),
+        g.indices.astype(np.int64),
+        g.data.astype(np.float64),
+        np.ascontiguousarray(points, dtype=np.float64),
+        np.asarray(sources, dtype=np.int64),
+        float(radius),
+        float(kappa),
+        s,
+        4 * numba.get_num_threads(),
+    )
+    counts = _surface_balls(*args, np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+    indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    indices = np.empty(indptr[-1], dtype=np.int64)
+    dist = np.empty(indptr[-1])
+    _surface_balls(*args, indptr, indices, dist)
+    return indptr, indices, dist
+
+
+@njit(cache=True, parallel=True)
+def _surface_balls(
+    indptr: np.ndarray,
+    indices: np.ndarray,
+    weights: np.ndarray,
+    points: np.ndarray,
+    sources: np.ndarray,
+    radius: float,
+    kappa: float,
+    slack: float,
+    n_chunks: int,
+    out_indptr: np.ndarray,
+    out_indices: np.ndarray,
+    out_dist: np.ndarray,
+) -> np.ndarray:
+    """Counts per source (``out_indptr`` empty), or fills the rows (``out_indptr`` given)."""
+    n = indptr.shape[0] - 1
+    rows = sources.shape[0]
+    counts = np.zeros(rows, dtype=np.int64)
+    fill = out_indptr.shape[0] > 0
+    n_chunks = max(1, min(rows, n_chunks))
+    for c in prange(n_chunks):
+        dist = np.full(n, np.inf)
+        touched = np.empty(n, dtype=np.int64)
+        lo = c * rows // n_chunks
+        hi = (c + 1) * rows // n_chunks
+        for r in range(lo, hi):
+            src = sources[r]
+            count = bounded_dijkstra(
+                indptr, indices, weights, src, kappa * radius + slack, dist, touched
+            )
+            k = 0
+            for t in range(count):
+                v = touched[t]
+                d0 = points[v, 0] - points[src, 0]
+                d1 = points[v, 1] - points[src, 1]
+                d2 = points[v, 2] - points[src, 2]
+                e = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+                if e < radius and dist[v] <= kappa * e + slack:
+                    if fill:
+                        out_indices[out_indptr[r] + k] = v
+                        out_dist[out_indptr[r] + k] = e
+                    k += 1
+                dist[v] = np.inf
+            counts[r] = k
+    return counts
