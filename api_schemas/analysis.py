@@ -71,6 +71,19 @@ class SimilarResult(BaseModel):
         description="mode=partial: fraction of the scan within two sample spacings of the "
         "library cloud under the pose.",
     )
+    support_residual: float | None = Field(
+        default=None,
+        description="mode=partial: RMS point-to-plane distance of all of the scan's sample "
+        "to the library cloud under the pose, a point off it counting two sample spacings, "
+        "in scan spacings (the first side of the distance).",
+    )
+    unseen: float | None = Field(
+        default=None,
+        description="mode=partial: fraction of the library cloud's surface visible from the "
+        "scan's view direction(s) under the pose that no scan point explains (the second "
+        "side of the distance: a larger variant of the scanned part shows surface the "
+        "scan lacks).",
+    )
 
 
 class Similar(BaseModel):

@@ -28,9 +28,15 @@ makes the API's index entries of every cloud, is timed apart.
 
 Each query is uploaded (default analysis parameters, as a user would) and ranked
 with ``GET /v1/clouds/{id}/similar?mode=partial``; the pose of the top hit is
-compared with the truth.  The baseline, Open3D FPFH + RANSAC + point-to-plane
-ICP, registers the same query file against every library cloud (voxel 1/40 of
-the diagonal; the best fitness, then the lowest inlier RMSE, wins).
+compared with the truth.  The row ``service, support only`` re-ranks the same
+response's registered hits by their ``support_residual`` alone (the ranking
+before the visible-surface side of the distance, :mod:`hks.visibility`): before
+and after on the same queries in the same run; its pose is the hit's returned
+pose (refined on the full clouds for the service's top hit only).  ``in reg``:
+the share of queries whose part was among the registered hits at all.  The
+baseline, Open3D FPFH + RANSAC + point-to-plane ICP, registers the same query
+file against every library cloud (voxel 1/40 of the diagonal; the best fitness,
+then the lowest inlier RMSE, wins).
 
 Printed per query kind and method: top-1, rotation error (median, p95, share
 <= 2 degrees) and translation error (median, % of the diagonal) of the correct
@@ -94,6 +100,8 @@ class Outcome:
     #: the pose puts the scan on the part as well as the truth does (ADD-S within
     #: 0.25 % of the diagonal of the true pose's): right, up to the part's symmetry
     pose_ok: bool = False
+    #: the right part was among the registered (posed) hits
+    registered: bool = False
 
 
 def _stl_surface(path: Path, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -303,7 +311,7 @@ def _baseline(
 
 def _table(outcomes: dict[str, list[Outcome]], library_size: int) -> str:
     lines = [
-        f"{'kind':<10} {'method':<22} {'n':>3} {'top-1':>6} {'fail':>4} "
+        f"{'kind':<10} {'method':<22} {'n':>3} {'top-1':>6} {'in reg':>6} {'fail':>4} "
         f"{'rot p50':>7} {'rot p95':>7} {'<=2deg':>6} {'pose ok':>7} {'tr% p50':>7} "
         f"{'q p50 s':>7} {'q p95 s':>7} {'@1000 p95 s':>11}"
     ]
@@ -321,7 +329,12 @@ def _table(outcomes: dict[str, list[Outcome]], library_size: int) -> str:
             at1000 = p95 * 1000 / library_size if method.startswith("open3d") else math.nan
             lines.append(
                 f"{kind:<10} {method:<22} {len(rs):>3} {len(ok) / len(rs):>6.2f} "
-                f"{sum(o.failed is not None for o in rs):>4} "
+                + (
+                    f"{np.mean([o.registered for o in rs]):>6.2f} "
+                    if method.startswith("service")
+                    else f"{'':>6} "
+                )
+                + f"{sum(o.failed is not None for o in rs):>4} "
                 f"{np.median(rot):>7.2f} {np.percentile(rot, 95):>7.2f} "
                 f"{np.mean(rot <= 2.0):>6.2f} "
                 f"{(np.mean([o.pose_ok for o in ok]) if ok else math.nan):>7.2f} "
@@ -397,7 +410,11 @@ def main() -> int:
     ]
     base = f"http://127.0.0.1:{port}"
     n_lib, fill_s = len(parts), math.nan
-    outcomes: dict[str, list[Outcome]] = {"service (partial)": [], "open3d fpfh+ransac+icp": []}
+    outcomes: dict[str, list[Outcome]] = {
+        "service (partial)": [],
+        "service, support only": [],
+        "open3d fpfh+ransac+icp": [],
+    }
     try:
         wait_ready(base, procs[1])
         with httpx.Client(base_url=base, timeout=600) as client:
@@ -477,31 +494,48 @@ def main() -> int:
                     centre = pts_mm.mean(axis=0)
                     truth_adds = _adds(T_true, pts_mm, lib_map[part.name], part.diag)
                     o = Outcome(kind, part.name)
+                    before = Outcome(kind, part.name)
                     try:
                         cid, o.upload_s = _upload(client, upload_pts, f"q-{part.name}", params)
                         t0 = time.perf_counter()
                         r = client.get(
-                            f"/v1/clouds/{cid}/similar", params={"mode": "partial", "limit": 3}
+                            f"/v1/clouds/{cid}/similar", params={"mode": "partial", "limit": 8}
                         )
                         o.query_s = time.perf_counter() - t0
+                        before.query_s, before.upload_s = o.query_s, o.upload_s
                         r.raise_for_status()
                         hits = r.json()["results"]  # the distractors compete too
-                        if hits:
-                            o.hit = lib_ids.get(hits[0]["cloud_id"], hits[0]["name"])
-                            if o.hit == part.name and hits[0]["pose"] is not None:
-                                T_est = np.asarray(hits[0]["pose"])
-                                o.rot_deg, o.trans_pct = _pose_error(
+                        posed = [h for h in hits if h["pose"] is not None]
+                        o.registered = before.registered = any(
+                            lib_ids.get(h["cloud_id"], h["name"]) == part.name for h in posed
+                        )
+                        by_support = sorted(
+                            posed,
+                            key=lambda h: (
+                                h["support_residual"]
+                                if h["support_residual"] is not None
+                                else math.inf
+                            ),
+                        )
+                        for out, top in ((o, hits[:1]), (before, by_support[:1])):
+                            if not top:
+                                continue
+                            out.hit = lib_ids.get(top[0]["cloud_id"], top[0]["name"])
+                            if out.hit == part.name and top[0]["pose"] is not None:
+                                T_est = np.asarray(top[0]["pose"])
+                                out.rot_deg, out.trans_pct = _pose_error(
                                     T_est, T_true, centre, part.diag
                                 )
-                                o.pose_ok = (
-                                    o.rot_deg <= 2.0
+                                out.pose_ok = (
+                                    out.rot_deg <= 2.0
                                     or _adds(T_est, pts_mm, lib_map[part.name], part.diag)
                                     <= truth_adds + 0.25
                                 )
                         client.delete(f"/v1/clouds/{cid}")  # queries do not join the library
                     except (RuntimeError, httpx.HTTPError) as e:
-                        o.failed = str(e)
+                        o.failed = before.failed = str(e)
                     outcomes["service (partial)"].append(o)
+                    outcomes["service, support only"].append(before)
                     if not args.no_baseline:
                         b = Outcome(kind, part.name)
                         name, T, b.query_s = _baseline(pts_mm, lib_pts, part.diag / 40.0)
@@ -516,6 +550,7 @@ def main() -> int:
                         outcomes["open3d fpfh+ransac+icp"].append(b)
                     print(
                         f"  {kind:<9} {part.name:<14} service -> {o.hit} "
+                        f"(support only -> {before.hit}) "
                         f"({o.rot_deg:.2f} deg, {o.query_s:.2f} s, upload {o.upload_s:.1f} s)"
                         + (f" FAILED {o.failed}" if o.failed else "")
                         + (

@@ -32,6 +32,7 @@ from .errors import HKSError
 from .feature_sets import FeatureSet
 from .part_index import PartIndex, coarse_poses, model_entry, query_entry
 from .registration import Registration, _no_correspondences, register
+from .visibility import Visibility, two_sided_distance, visible_surface
 
 if TYPE_CHECKING:
     pass
@@ -144,17 +145,53 @@ class Identification:
     """One ranked library cloud of :func:`identify`.
 
     ``registration`` is None for a cloud that was shortlisted but not registered
-    (it follows the registered ones, by votes).
+    (it follows the registered ones, by votes); so is ``visibility``.
     """
 
     key: str
     votes: float
     registration: Registration | None
+    visibility: Visibility | None = None
 
     @property
     def distance(self) -> float:
-        """:attr:`Registration.support_residual` (``inf`` when not registered)."""
-        return self.registration.support_residual if self.registration else math.inf
+        """:func:`match_distance`: the two-sided RMS of the registration and the
+        visible model surface (``inf`` when not registered)."""
+        if self.registration is None:
+            return math.inf
+        return two_sided_distance(self.registration.support_residual, self.visibility)
+
+
+def model_visibility(
+    partial: FeatureSet, full: FeatureSet, registration: Registration
+) -> Visibility | None:
+    """:func:`hks.visibility.visible_surface` of a model under a registration: the
+    scan's sample moved by the pose, the gate and unit of the support residual
+    (two of the coarser sample spacing; the scan's sample spacing).  None when no
+    pose was found."""
+    if not math.isfinite(registration.support_residual) or partial.sample.shape[0] == 0:
+        return None
+    sp_full = _positive(full.sample_spacing, 1.0)
+    unit = _positive(partial.sample_spacing, sp_full)
+    X = partial.sample @ registration.rotation.T + registration.translation
+    return visible_surface(X, full.sample, 2.0 * max(sp_full, unit), unit=unit)
+
+
+def match_distance(
+    partial: FeatureSet, full: FeatureSet, registration: Registration
+) -> tuple[float, Visibility | None]:
+    """What ranks a registered model for a scan, and the visibility it used:
+    :func:`hks.visibility.two_sided_distance` of the support residual (the scan on
+    the model) and the model surface visible from the scan's view direction(s)
+    that the scan explains.  A larger variant of the scanned part holds the scan
+    as well as the part does (the first side) but shows surface the scan lacks
+    (the second)."""
+    vis = model_visibility(partial, full, registration)
+    return two_sided_distance(registration.support_residual, vis), vis
+
+
+def _positive(x: float, fallback: float) -> float:
+    return float(x) if math.isfinite(x) and x > 0 else float(fallback)
 
 
 def identify(
@@ -174,8 +211,10 @@ def identify(
     2. The ``verified`` best-voted are posed coarsely
        (:func:`hks.part_index.coarse_poses`, a few ms) and registered
        (:func:`hks.registration.register`, the coarse poses among its starts),
-       then ranked by :attr:`Registration.support_residual`: how well *all* of
-       the scan lies on the model.
+       then ranked by :func:`match_distance`: how well *all* of the scan lies on
+       the model (:attr:`Registration.support_residual`) and how much of the
+       model surface visible from the scan's view direction the scan explains
+       (:mod:`hks.visibility`).
 
     Parameters
     ----------
@@ -199,11 +238,13 @@ def identify(
     q = query_entry(partial, points)
     out: list[Identification] = []
     for rank, (key, v) in enumerate(index.shortlist(q, voted, exclude=exclude)):
-        reg = None
+        reg = vis = None
         if rank < verified:
             starts = [(c.rotation, c.translation) for c in coarse_poses(q, index.entry(key))]
-            reg = register(partial, features(key), starts=starts)
-        out.append(Identification(key, v, reg))
+            model = features(key)
+            reg = register(partial, model, starts=starts)
+            vis = model_visibility(partial, model, reg)
+        out.append(Identification(key, v, reg, vis))
     head = sorted(out[:verified], key=lambda h: (h.distance, h.key))
     return head + out[verified:]
 
@@ -227,7 +268,7 @@ def rank_partial(
     order : ndarray of shape (m,), int64
         Library indices, nearest first (ties by index).
     distances : ndarray of shape (m,)
-        :attr:`Registration.support_residual` in that order.
+        :func:`match_distance` in that order.
     """
     order, dist, _ = rank_partial_poses(partial, library, shortlist=shortlist)
     return order, dist
@@ -260,11 +301,11 @@ def rank_partial_poses(
         ):
             if h.registration is not None:
                 regs[int(h.key)] = h.registration
+                d[int(h.key)] = h.distance
     else:
         for i in range(m):
             regs[i] = register(partial, library[i])
-    for i, r in regs.items():
-        d[i] = r.support_residual
+            d[i] = match_distance(partial, library[i], regs[i])[0]
     order = np.lexsort((np.arange(m), d)).astype(np.int64)
     return order, d[order], [regs.get(int(i)) for i in order]
 

@@ -83,14 +83,17 @@ def get_similar(
     library).  ``partial``: which clouds this one is a piece of
     (:func:`hks.partial.identify`): its local shape descriptors vote in the cached
     index of the caller's library, the best-voted clouds are posed coarsely and the
-    ``hks.partial.VERIFIED`` best registered rigidly; the distance is how well all of the scan lies
-    on the model under that pose (:attr:`Registration.support_residual`), and the
-    top hit's pose is refined on the full-resolution clouds.  Clouds the vote left
-    out are not listed.
+    ``hks.partial.VERIFIED`` best registered rigidly; the distance
+    (:func:`hks.partial.match_distance`) is two-sided: how well all of the scan lies
+    on the model under that pose (``support_residual``) and how much of the model
+    surface visible from the scan's view direction it explains (``unseen``: the
+    fraction it does not), and the top hit's pose is refined on the full-resolution
+    clouds.  Clouds the vote left out are not listed.
     """
     lib = state.library
     snap = library_view(state)
     poses: dict[int, tuple[np.ndarray, Registration]] = {}
+    unseen: dict[int, float] = {}
     if mode == MatchMode.GLOBAL:
         i = library_row(state, snap, cloud_id)
         order, dist = snap.nearest(scale_invariant, i, limit)
@@ -120,6 +123,8 @@ def get_similar(
                 _pose_in_input_frames(reg, cloud_offset(scan), cloud_offset(model)),
                 reg,
             )
+            if h.visibility is not None:
+                unseen[snap.index[h.key]] = h.visibility.unseen
     n_lib = len(snap.ids) - (1 if cloud_id in snap.index else 0)
     return Similar(
         query=cloud_id,
@@ -135,10 +140,18 @@ def get_similar(
                 pose=poses[j][0].tolist() if j in poses else None,
                 residual=float(poses[j][1].residual) if j in poses else None,
                 overlap=float(poses[j][1].overlap) if j in poses else None,
+                support_residual=_finite_or_none(poses[j][1].support_residual)
+                if j in poses
+                else None,
+                unseen=unseen.get(j),
             )
             for j, d in ranked
         ],
     )
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
 
 
 def _refined(

@@ -1,0 +1,146 @@
+"""The visible-surface side of partial matching (hks.visibility) and the two-sided
+ranking of hks.partial: an open box against a closed one, a part against a larger
+variant of it, complete and merged scans not penalised, the same answer twice."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hks import analyze_points
+from hks.farthest_points import farthest_point_sample
+from hks.feature_sets import FeatureSet, features_of
+from hks.partial import identify, match_distance, rank_partial_poses
+from hks.part_index import PartIndex, model_entry
+from hks.visibility import two_sided_distance, view_candidates, visible_surface
+from synthetic import csg
+from synthetic import scanner as sc
+from synthetic.csg import Box, Difference, Union
+
+
+def _box(half, at=(0.0, 0.0, 0.0)) -> Box:
+    return Box(t=np.asarray(at, dtype=np.float64), half=np.asarray(half, dtype=np.float64))
+
+
+def _bracket(base_length: float) -> Union:
+    """An L-bracket whose base runs ``base_length`` from its wall: a longer one holds
+    every view of a shorter one exactly (the shorter is a piece of it)."""
+    t, w, h = 0.25, 1.0, 1.4
+    base = _box((base_length / 2, w / 2, t / 2), at=(base_length / 2 - 1.0, 0, 0))
+    wall = _box((t / 2, w / 2, h / 2), at=(-1.0 + t / 2, 0, h / 2 - t / 2 + 0.01))
+    return Union([base, wall])
+
+
+SHAPES = {
+    "bracket": _bracket(2.0),
+    "longer bracket": _bracket(2.6),
+    "closed box": _box((1.0, 0.7, 0.5)),
+    # the same outside, a pocket 0.5 deep open at the top: walls 0.15 thick
+    "open box": Difference(_box((1.0, 0.7, 0.5)), _box((0.85, 0.55, 0.5), at=(0, 0, 0.3))),
+}
+
+
+@pytest.fixture(scope="module")
+def surfaces() -> dict[str, np.ndarray]:
+    return {k: csg.sample_part(v, 30_000, seed=1, pose=False) for k, v in SHAPES.items()}
+
+
+@pytest.fixture(scope="module")
+def library(surfaces) -> dict[str, FeatureSet]:
+    rng = np.random.default_rng(2)
+    return {
+        k: features_of(analyze_points(p[rng.permutation(p.shape[0])[:3000]]))
+        for k, p in surfaces.items()
+    }
+
+
+def _view(surface: np.ndarray, direction, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    d = np.asarray(direction, dtype=np.float64)
+    q = sc.single_view(surface, d / np.linalg.norm(d), rng)
+    return q[rng.permutation(q.shape[0])[:2000]]
+
+
+def _scan(surfaces, name: str, direction, seed: int = 5) -> FeatureSet:
+    return features_of(analyze_points(_view(surfaces[name], direction, seed)))
+
+
+def test_view_candidates_cover_the_sphere_evenly():
+    d = view_candidates()
+    assert np.allclose(np.linalg.norm(d, axis=1), 1.0)
+    # every direction of the sphere within ~40 degrees of a candidate
+    probe = np.random.default_rng(0).normal(size=(2000, 3))
+    probe /= np.linalg.norm(probe, axis=1, keepdims=True)
+    assert float((probe @ d.T).max(axis=1).min()) > math.cos(math.radians(40))
+
+
+def test_a_complete_scan_leaves_no_visible_surface_unexplained(surfaces):
+    model = surfaces["closed box"][farthest_point_sample(surfaces["closed box"], 1024)]
+    rng = np.random.default_rng(3)
+    scan = surfaces["closed box"][rng.permutation(30_000)[:3000]]
+    v = visible_surface(scan, model, gate=0.12)
+    assert v.unseen == 0.0 and v.visible > 0
+
+
+def test_a_single_view_is_seen_from_its_own_direction(surfaces):
+    s = surfaces["bracket"]
+    model = s[farthest_point_sample(s, 1024)]
+    d = np.array([0.6, -0.5, 0.6]) / np.linalg.norm([0.6, -0.5, 0.6])
+    v = visible_surface(_view(s, d, 1), model, gate=0.12)
+    assert v.directions.shape == (1, 3)
+    assert float(v.directions[0] @ d) > 0.8  # measured 0.9-0.99
+    assert v.coverage > 0.9 and v.unseen < 0.05
+
+
+def test_two_merged_views_are_seen_from_two_directions(surfaces):
+    s = surfaces["closed box"]
+    model = s[farthest_point_sample(s, 1024)]
+    a, b = np.array([0.3, 0.2, 1.0]), np.array([-0.3, -0.2, -1.0])
+    merged = np.vstack([_view(s, a, 1), _view(s, b, 2)])
+    v = visible_surface(merged, model, gate=0.12)
+    assert v.directions.shape == (2, 3)
+    assert v.coverage > 0.9 and v.unseen < 0.05
+
+
+@pytest.mark.parametrize("seed", [5, 6])
+def test_the_scan_of_a_shorter_bracket_leaves_the_longer_ones_end_unseen(
+    surfaces, library, seed
+):
+    """The longer bracket holds the view exactly: the support residuals are alike
+    (measured 0.159 / 0.163 and 0.163 / 0.155), and support alone ranked the longer
+    one first for seed 6; the base it shows beyond the scan ranks it second."""
+    f = _scan(surfaces, "bracket", (-0.2, -0.5, 0.8), seed)
+    lib = [library["bracket"], library["longer bracket"]]
+    order, dist, regs = rank_partial_poses(f, lib)
+    assert order.tolist() == [0, 1] and dist[0] < dist[1]
+    right = match_distance(f, lib[0], regs[0])[1]
+    longer = match_distance(f, lib[1], regs[1])[1]
+    assert right is not None and longer is not None
+    assert longer.unseen > right.unseen + 0.05  # measured 0.125-0.128 against 0.004-0.007
+    assert two_sided_distance(regs[1].support_residual, longer) == dist[1]
+
+
+@pytest.mark.parametrize(
+    ("name", "direction"),
+    [("open box", (0.3, 0.2, 1.0)), ("open box", (0.5, -0.6, 0.6)), ("closed box", (0.3, 0.2, 1.0))],
+)
+def test_an_open_box_and_a_closed_box_are_told_apart(surfaces, library, name, direction):
+    f = _scan(surfaces, name, direction)
+    keys = ["closed box", "open box", "bracket"]
+    order, dist, _ = rank_partial_poses(f, [library[k] for k in keys])
+    assert keys[order[0]] == name
+    assert np.all(np.diff(dist) >= 0)
+
+
+def test_the_same_query_twice_gives_the_same_answer(surfaces, library):
+    f = _scan(surfaces, "open box", (0.5, -0.6, 0.6))
+    keys = sorted(library)
+    index = PartIndex({k: model_entry(library[k]) for k in keys})
+    runs = [identify(f, index, library.__getitem__, verified=3) for _ in range(2)]
+    assert [h.key for h in runs[0]] == [h.key for h in runs[1]]
+    assert [h.distance for h in runs[0]] == [h.distance for h in runs[1]]
+    a, b = runs[0][0].visibility, runs[1][0].visibility
+    assert a is not None and b is not None
+    assert np.array_equal(a.directions, b.directions) and a.rms == b.rms
