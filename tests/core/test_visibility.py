@@ -12,8 +12,8 @@ import pytest
 from hks import analyze_points
 from hks.farthest_points import farthest_point_sample
 from hks.feature_sets import FeatureSet, features_of
-from hks.partial import identify, match_distance, rank_partial_poses
 from hks.part_index import PartIndex, model_entry
+from hks.partial import identify, match_distance, rank_partial_poses
 from hks.visibility import two_sided_distance, view_candidates, visible_surface
 from synthetic import csg
 from synthetic import scanner as sc
@@ -105,9 +105,7 @@ def test_two_merged_views_are_seen_from_two_directions(surfaces):
 
 
 @pytest.mark.parametrize("seed", [5, 6])
-def test_the_scan_of_a_shorter_bracket_leaves_the_longer_ones_end_unseen(
-    surfaces, library, seed
-):
+def test_the_scan_of_a_shorter_bracket_leaves_the_longer_ones_end_unseen(surfaces, library, seed):
     """The longer bracket holds the view exactly: the support residuals are alike
     (measured 0.159 / 0.163 and 0.163 / 0.155), and support alone ranked the longer
     one first for seed 6; the base it shows beyond the scan ranks it second."""
@@ -124,7 +122,11 @@ def test_the_scan_of_a_shorter_bracket_leaves_the_longer_ones_end_unseen(
 
 @pytest.mark.parametrize(
     ("name", "direction"),
-    [("open box", (0.3, 0.2, 1.0)), ("open box", (0.5, -0.6, 0.6)), ("closed box", (0.3, 0.2, 1.0))],
+    [
+        ("open box", (0.3, 0.2, 1.0)),  # into the pocket
+        ("open box", (0.5, -0.6, 0.6)),  # the pocket and two outer walls
+        ("closed box", (0.3, 0.2, 1.0)),  # its lid where the open box has none
+    ],
 )
 def test_an_open_box_and_a_closed_box_are_told_apart(surfaces, library, name, direction):
     f = _scan(surfaces, name, direction)
