@@ -377,6 +377,11 @@ def main() -> int:
     )
     ap.add_argument("--workers", type=int, default=1, help="analysis worker processes")
     ap.add_argument("--fill-only", action="store_true", help="fill the library and stop")
+    ap.add_argument(
+        "--show-hits",
+        action="store_true",
+        help="print each query's registered hits: name distance / support_residual / unseen",
+    )
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     parts = _parts(args.quick, rng)
@@ -531,6 +536,17 @@ def main() -> int:
                                     or _adds(T_est, pts_mm, lib_map[part.name], part.diag)
                                     <= truth_adds + 0.25
                                 )
+                        if args.show_hits:
+                            print(
+                                "    hits: "
+                                + ", ".join(
+                                    f"{lib_ids.get(h['cloud_id'], h['name'])} {h['distance']:.3f}"
+                                    f" / {h['support_residual']:.3f} / {h['unseen']:.3f}"
+                                    for h in posed
+                                    if h["support_residual"] is not None and h["unseen"] is not None
+                                ),
+                                flush=True,
+                            )
                         client.delete(f"/v1/clouds/{cid}")  # queries do not join the library
                     except (RuntimeError, httpx.HTTPError) as e:
                         o.failed = before.failed = str(e)
