@@ -26,12 +26,17 @@ that the scan does not have.
 
 :func:`two_sided_distance` combines the two sides as one RMS (see there).  The
 directions are fixed and HPR and KD-trees are deterministic: the same scan,
-model and pose give the same score bit for bit.
+model and pose give the same score bit for bit.  What a model shows from each
+direction does not depend on the scan or the pose and is kept for the last
+VISIBILITY_CACHE models (HPR is nearly all of the ~50 ms a model costs).
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -92,8 +97,33 @@ def view_candidates(n: int = VIEW_CANDIDATES) -> np.ndarray:
     return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
 
 
+#: models whose visibility from the candidate directions is kept (it depends on the
+#: model's sample alone, not on the scan or the pose: a model shortlisted again
+#: costs nothing; 512 x 32 booleans, ~16 kB each)
+VISIBILITY_CACHE = 1024
+_visibility_cache: OrderedDict[bytes, np.ndarray] = OrderedDict()
+_visibility_lock = threading.Lock()
+
+
 def _visible_from(model: np.ndarray, directions: np.ndarray) -> np.ndarray:
-    """Boolean (directions, points): which model points HPR sees from far along each."""
+    """Boolean (directions, points): which model points HPR sees from far along each
+    (read-only; kept for the VISIBILITY_CACHE last models, keyed by their bytes)."""
+    key = hashlib.blake2b(model.tobytes() + directions.tobytes(), digest_size=16).digest()
+    with _visibility_lock:
+        got = _visibility_cache.get(key)
+        if got is not None:
+            _visibility_cache.move_to_end(key)
+            return got
+    out = _hidden_point_removal(model, directions)
+    out.flags.writeable = False
+    with _visibility_lock:
+        _visibility_cache[key] = out
+        while len(_visibility_cache) > VISIBILITY_CACHE:
+            _visibility_cache.popitem(last=False)
+    return out
+
+
+def _hidden_point_removal(model: np.ndarray, directions: np.ndarray) -> np.ndarray:
     import open3d as o3d  # as hks.part_index: only partial matching needs it
 
     c = model.mean(axis=0)
@@ -126,7 +156,7 @@ def visible_surface(
         :attr:`Visibility.rms` is divided by it (the scan's sample spacing, as the
         support residual).
     """
-    M = np.asarray(model, dtype=np.float64)[:VISIBILITY_POINTS]
+    M = np.ascontiguousarray(np.asarray(model, dtype=np.float64)[:VISIBILITY_POINTS])
     S = np.asarray(scan, dtype=np.float64)
     if S.shape[0] < 4 or M.shape[0] < 4 or not gate > 0:
         return Visibility(np.zeros((0, 3)), 0, 0.0, 1.0, gate / unit)

@@ -14,7 +14,13 @@ from hks.farthest_points import farthest_point_sample
 from hks.feature_sets import FeatureSet, features_of
 from hks.part_index import PartIndex, model_entry
 from hks.partial import identify, match_distance, rank_partial_poses
-from hks.visibility import two_sided_distance, view_candidates, visible_surface
+from hks.visibility import (
+    _hidden_point_removal,
+    _visible_from,
+    two_sided_distance,
+    view_candidates,
+    visible_surface,
+)
 from synthetic import csg
 from synthetic import scanner as sc
 from synthetic.csg import Box, Difference, Union
@@ -74,6 +80,16 @@ def test_view_candidates_cover_the_sphere_evenly():
     probe = np.random.default_rng(0).normal(size=(2000, 3))
     probe /= np.linalg.norm(probe, axis=1, keepdims=True)
     assert float((probe @ d.T).max(axis=1).min()) > math.cos(math.radians(40))
+
+
+def test_what_a_model_shows_is_kept_and_the_same(surfaces):
+    model = surfaces["open box"][farthest_point_sample(surfaces["open box"], 512)]
+    dirs = view_candidates()
+    first = _visible_from(model, dirs)
+    assert _visible_from(model.copy(), dirs) is first  # the same bytes: kept
+    assert np.array_equal(first, _hidden_point_removal(model, dirs))
+    assert not first.flags.writeable
+    assert first.sum(axis=1).min() > 0 and first.sum(axis=1).max() < model.shape[0]
 
 
 def test_a_complete_scan_leaves_no_visible_surface_unexplained(surfaces):
