@@ -33,7 +33,8 @@ response's registered hits by their ``support_residual`` alone (the ranking
 before the visible-surface side of the distance, :mod:`hks.visibility`): before
 and after on the same queries in the same run; its pose is the hit's returned
 pose (refined on the full clouds for the service's top hit only).  ``in reg``:
-the share of queries whose part was among the registered hits at all.  The
+the share of queries whose part was among the registered hits at all; ``in vote``:
+among the clouds the vote shortlisted (``hks.partial.VOTED``, registered or not).  The
 baseline, Open3D FPFH + RANSAC + point-to-plane ICP, registers the same query
 file against every library cloud (voxel 1/40 of the diagonal; the best fitness,
 then the lowest inlier RMSE, wins).
@@ -100,8 +101,9 @@ class Outcome:
     #: the pose puts the scan on the part as well as the truth does (ADD-S within
     #: 0.25 % of the diagonal of the true pose's): right, up to the part's symmetry
     pose_ok: bool = False
-    #: the right part was among the registered (posed) hits
+    #: the right part was among the registered (posed) hits / among the voted ones
     registered: bool = False
+    voted: bool = False
 
 
 def _stl_surface(path: Path, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -311,7 +313,8 @@ def _baseline(
 
 def _table(outcomes: dict[str, list[Outcome]], library_size: int) -> str:
     lines = [
-        f"{'kind':<10} {'method':<22} {'n':>3} {'top-1':>6} {'in reg':>6} {'fail':>4} "
+        f"{'kind':<10} {'method':<22} {'n':>3} {'top-1':>6} {'in reg':>6} {'in vote':>7} "
+        f"{'fail':>4} "
         f"{'rot p50':>7} {'rot p95':>7} {'<=2deg':>6} {'pose ok':>7} {'tr% p50':>7} "
         f"{'q p50 s':>7} {'q p95 s':>7} {'@1000 p95 s':>11}"
     ]
@@ -331,8 +334,9 @@ def _table(outcomes: dict[str, list[Outcome]], library_size: int) -> str:
                 f"{kind:<10} {method:<22} {len(rs):>3} {len(ok) / len(rs):>6.2f} "
                 + (
                     f"{np.mean([o.registered for o in rs]):>6.2f} "
+                    f"{np.mean([o.voted for o in rs]):>7.2f} "
                     if method.startswith("service")
-                    else f"{'':>6} "
+                    else f"{'':>6} {'':>7} "
                 )
                 + f"{sum(o.failed is not None for o in rs):>4} "
                 f"{np.median(rot):>7.2f} {np.percentile(rot, 95):>7.2f} "
@@ -504,7 +508,7 @@ def main() -> int:
                         cid, o.upload_s = _upload(client, upload_pts, f"q-{part.name}", params)
                         t0 = time.perf_counter()
                         r = client.get(
-                            f"/v1/clouds/{cid}/similar", params={"mode": "partial", "limit": 8}
+                            f"/v1/clouds/{cid}/similar", params={"mode": "partial", "limit": 24}
                         )
                         o.query_s = time.perf_counter() - t0
                         before.query_s, before.upload_s = o.query_s, o.upload_s
@@ -513,6 +517,9 @@ def main() -> int:
                         posed = [h for h in hits if h["pose"] is not None]
                         o.registered = before.registered = any(
                             lib_ids.get(h["cloud_id"], h["name"]) == part.name for h in posed
+                        )
+                        o.voted = before.voted = any(
+                            lib_ids.get(h["cloud_id"], h["name"]) == part.name for h in hits
                         )
                         by_support = sorted(
                             posed,
