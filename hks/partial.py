@@ -136,7 +136,9 @@ VOTED = 24
 #: of those, registered (the best-voted): 0.1-0.5 s each.  The vote ranked the
 #: right part within the first 4 for 28 of 28 single views of the 14 parts of
 #: bench/scans.py; the coarse poses' overlap did worse (it ranked it 4th-6th for 4
-#: of them: a face of a wrong part holds a scan's face as well)
+#: of them: a face of a wrong part holds a scan's face as well).  At 1,000 clouds
+#: 8 did no better (the part among the registered for the same 18 of 28 queries;
+#: table scans 0.57 -> 0.43 top-1: more wrong variants registered) at twice the cost
 VERIFIED = 4
 
 
