@@ -112,7 +112,7 @@ def laplacian_spectrum(
     n_eigenpairs: int = 100,
     seed: int = 0,
     solver: str = "auto",
-    tol: float = 0.0,
+    tol: float | None = None,
     basis: sparse.spmatrix | Literal["auto"] | None = "auto",
     n_centres: int | None = None,
 ) -> Spectrum:
@@ -134,8 +134,9 @@ def laplacian_spectrum(
         Seeds the Lanczos start vector.
     solver : {"auto", "cholmod", "superlu", "lobpcg"}
         ``"auto"`` tries CHOLMOD, then SuperLU, then LOBPCG.
-    tol : float
-        ARPACK relative tolerance (0 = machine precision).
+    tol : float, optional
+        ARPACK relative tolerance (0 = machine precision).  Default: machine
+        precision for the exact solve, ``REDUCED_TOL`` for a reduced one (see there).
     basis : "auto", sparse matrix of shape (n, r), or None
         A matrix: solve in the span of its columns (Rayleigh-Ritz): eigenpairs of
         ``U^T L U y = lambda U^T M U y``, returned as ``phi = U y``.  See
@@ -170,7 +171,7 @@ def _auto_spectrum(
     n_eigenpairs: int,
     seed: int,
     solver: str,
-    tol: float,
+    tol: float | None,
     n_centres: int | None,
 ) -> Spectrum:
     """The pipeline's solve of ``op``: the reduced basis where the rule gives one,
@@ -220,7 +221,7 @@ def _spectrum(
     n_eigenpairs: int,
     seed: int,
     solver: str,
-    tol: float,
+    tol: float | None,
     basis: sparse.spmatrix | str | None,
 ) -> Spectrum:
     """Eigenpairs of the pencil (L, M), in the span of ``basis`` when it is a matrix."""
@@ -246,7 +247,7 @@ def _spectrum(
         S = sparse.diags(dinv) @ L @ sparse.diags(dinv)
         S = ((S + S.T) * 0.5).tocsc()
         k = _cap_k(n_eigenpairs, n)
-        vals, vecs, name, errors = _solve(S, None, k, seed, solver, tol)
+        vals, vecs, name, errors = _solve(S, None, k, seed, solver, 0.0 if tol is None else tol)
         phi = vecs * dinv[:, None]
     else:
         U = sparse.csr_matrix(basis, dtype=np.float64)
@@ -257,7 +258,15 @@ def _spectrum(
         Lr = ((Lr + Lr.T) * 0.5).tocsc()
         Mr = ((Mr + Mr.T) * 0.5).tocsc()
         k = _cap_k(n_eigenpairs, U.shape[1])
-        vals, y, name, errors = _solve(Lr, Mr, k, seed, solver, tol)
+        vals, y, name, errors = _solve(
+            Lr,
+            Mr,
+            k,
+            seed,
+            solver,
+            REDUCED_TOL if tol is None else tol,
+            ncv=_reduced_lanczos_vectors(k, U.shape[1]),
+        )
         name = f"reduced[{U.shape[1]}]+{name}"
         phi = U @ y
         reduced_res = _residuals(Lr, Mr, vals, y)
@@ -302,8 +311,34 @@ def _cap_k(k: int, size: int) -> int:
     return kk
 
 
+# The reduced solve's ARPACK tolerance and Lanczos vectors.  The reduced
+# eigenvalues are a Rayleigh-Ritz approximation of the operator's, 1e-4 to 1e-3
+# above them (0.08 % at 5k points, 100 eigenpairs): converging them to machine
+# precision buys nothing.  Machine precision with ARPACK's default 2k+1 vectors
+# (201) took 253 shift-invert solves at 5k points (1875 unknowns); 1e-10 with
+# k + 40 vectors 221, the eigenvalues the same to 4e-15, 0.35 s against 0.42-0.46 s
+# of eigsh (median of 8, one thread, loaded machine).  A smaller Krylov space
+# restarts more often, and a restart is where ARPACK tests convergence: with
+# 201 vectors it converged at its first restart whatever the tolerance (253
+# solves at 1e-10 too).  The residuals stay ~1e-11 (spectrum_is_sane wants
+# <= 1e-6).
+REDUCED_TOL = 1e-10
+REDUCED_EXTRA_LANCZOS = 40
+
+
+def _reduced_lanczos_vectors(k: int, size: int) -> int:
+    """ARPACK's ncv for a reduced solve: k + REDUCED_EXTRA_LANCZOS, at most its default."""
+    return int(min(size - 1, max(20, 2 * k + 1), k + REDUCED_EXTRA_LANCZOS))
+
+
 def _solve(
-    A: sparse.csc_matrix, B: sparse.csc_matrix | None, k: int, seed: int, solver: str, tol: float
+    A: sparse.csc_matrix,
+    B: sparse.csc_matrix | None,
+    k: int,
+    seed: int,
+    solver: str,
+    tol: float,
+    ncv: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray, str, list[str]]:
     """k smallest eigenpairs of A x = lambda B x (B = I if None), with fallbacks."""
     n = A.shape[0]
@@ -332,6 +367,7 @@ def _solve(
                     OPinv=opinv,
                     v0=v0,
                     tol=tol,
+                    ncv=ncv,
                     maxiter=max(1000, 20 * k),
                 )
             return vals, vecs, name, errors
