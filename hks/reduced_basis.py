@@ -85,11 +85,13 @@ def partition_of_unity_basis(
     diff = points[:, None, :] - cpts[ic]
     u = np.einsum("nkj,nkj->nk", diff, frames.e1[ic]) / rho
     v = np.einsum("nkj,nkj->nk", diff, frames.e2[ic]) / rho
-    rows = np.broadcast_to(np.arange(n)[:, None, None], (n, k, 3))
     cols = np.stack([3 * ic, 3 * ic + 1, 3 * ic + 2], axis=-1)
     vals = np.stack([psi, psi * u, psi * v], axis=-1)
     mask = np.broadcast_to(ok[:, :, None], (n, k, 3))
-    U = sparse.csr_matrix((vals[mask], (rows[mask], cols[mask])), shape=(n, 3 * m))
+    # row-major masking keeps each point's entries together: the CSR arrays
+    # directly (no duplicates to sum, as a COO build would look for)
+    indptr = np.concatenate([[0], np.cumsum(3 * ok.sum(axis=1))])
+    U = sparse.csr_matrix((vals[mask], cols[mask], indptr), shape=(n, 3 * m))
     U.sort_indices()
     return U
 

@@ -241,6 +241,7 @@ def _spectrum(
         raise HKSError("L contains NaN or Inf")
     if solver not in _SOLVER_ORDER:
         raise HKSError(f"unknown solver {solver!r}; use one of {', '.join(_SOLVER_ORDER)}")
+    Ut: sparse.csr_matrix | None = None  # the basis, transposed
     if basis is None:
         # symmetric standard form S = M^-1/2 L M^-1/2 (M is diagonal)
         dinv = 1.0 / np.sqrt(m)
@@ -253,10 +254,12 @@ def _spectrum(
         U = sparse.csr_matrix(basis, dtype=np.float64)
         if U.shape[0] != n:
             raise HKSError(f"basis has {U.shape[0]} rows, the operator {n}")
-        Lr = (U.T @ (L @ U)).tocsc()
-        Mr = (U.T @ (sparse.diags(m) @ U)).tocsc()
-        Lr = ((Lr + Lr.T) * 0.5).tocsc()
-        Mr = ((Mr + Mr.T) * 0.5).tocsc()
+        Ut = U.T.tocsr()
+        MU = sparse.csr_matrix(
+            (U.data * np.repeat(m, np.diff(U.indptr)), U.indices, U.indptr), U.shape
+        )
+        Lr = _symmetric_part(Ut @ (L @ U))
+        Mr = _symmetric_part(Ut @ MU)
         k = _cap_k(n_eigenpairs, U.shape[1])
         vals, y, name, errors = _solve(
             Lr,
@@ -269,7 +272,6 @@ def _spectrum(
         )
         name = f"reduced[{U.shape[1]}]+{name}"
         phi = U @ y
-        reduced_res = _residuals(Lr, Mr, vals, y)
     idx = np.argsort(vals, kind="stable")
     vals = vals[idx]
     phi = np.ascontiguousarray(phi[:, idx])
@@ -277,8 +279,12 @@ def _spectrum(
     norms = np.sqrt(np.einsum("ij,ij,i->j", phi, phi, m))
     phi /= norms
     _fix_signs(phi)
-    full_res = _residuals(L, sparse.diags(m), vals, phi)
-    res = full_res if basis is None else reduced_res[idx]
+    L_phi = L @ phi
+    M_phi = phi * m[:, None]
+    full_res = _residuals(L_phi, M_phi, vals)
+    # the reduced pencil's products, through the basis: U^T L phi = Lr y (L is
+    # symmetric), at a third of the cost of Lr @ y and Mr @ y
+    res = full_res if Ut is None else _residuals(Ut @ L_phi, Ut @ M_phi, vals)
     diag = _diagnostics(m, vals, phi, res, full_res, name, time.perf_counter() - t0, errors)
     vals = np.where(np.abs(vals) <= ZERO_TOL * max(abs(vals[-1]), 1e-300), 0.0, vals)
     return Spectrum(eigenvalues=vals, eigenvectors=phi, mass=m, diagnostics=diag)
@@ -441,13 +447,23 @@ def _fix_signs(phi: np.ndarray) -> None:
     phi *= signs
 
 
-def _residuals(
-    A: sparse.spmatrix, B: sparse.spmatrix, vals: np.ndarray, vecs: np.ndarray
-) -> np.ndarray:
-    """||A x - lambda B x|| / (max(lambda, 1) ||B x||) for every pair."""
-    R = A @ vecs - (B @ vecs) * vals[None, :]
-    bx = np.linalg.norm(B @ vecs, axis=0)
+def _residuals(Ax: np.ndarray, Bx: np.ndarray, vals: np.ndarray) -> np.ndarray:
+    """||A x - lambda B x|| / (max(lambda, 1) ||B x||) for every pair, from A x and B x."""
+    R = Ax - Bx * vals[None, :]
+    bx = np.linalg.norm(Bx, axis=0)
     return np.linalg.norm(R, axis=0) / (np.maximum(np.abs(vals), 1.0) * np.maximum(bx, 1e-300))
+
+
+def _symmetric_part(A: sparse.csr_matrix) -> sparse.csc_matrix:
+    """``(A + A^T) / 2`` in CSC, without a format conversion.
+
+    ``a_ij + a_ji`` is the same float both ways, so the CSR arrays of the sum
+    are those of its CSC form too.
+    """
+    S = sparse.csr_matrix(A + A.T)
+    S.data *= 0.5
+    S.sort_indices()
+    return sparse.csc_matrix((S.data, S.indices, S.indptr), shape=S.shape)
 
 
 def _diagnostics(
