@@ -116,6 +116,25 @@ POINTS_PER_SMALL_CENTRE = 8
 MIN_CENTRES_PER_EIGENPAIR = 6
 # below this many eigenpairs the exact solve of a small cloud is cheap anyway
 SMALL_CLOUD_MIN_EIGENPAIRS = 50
+# Support of a basis with fewer than CENTRES_PER_EIGENPAIR centres per eigenpair
+# (the small-cloud rule).  There the reduced solve is most of the cost of a
+# whole analysis (100 eigenpairs of 5k points: 1875 unknowns, ~221 shift-invert
+# solves with a factor that is 40 % dense), and the factor's fill grows with
+# the couplings, i.e. with the support.  Sphere, 5k points, 100 eigenpairs, 625
+# centres, same run, one thread (loaded machine): support 1.5 is 0.081 % mean /
+# 0.100 % max from the exact solve, 1.4 0.100 % / 0.131 % in 7-16 % less CPU
+# time for the whole build + solve + HKS, 1.3 0.133 % / 0.177 % in 18-22 % less;
+# against l(l+1) all three are 1.19-1.22 % mean (the operator's own error).  1.4
+# keeps the margins of tests/core/test_matching.py's partial-view matches (3,000
+# points, 60 eigenpairs: 8.38 and 11.01, as with 1.5); 1.3 cut one to 5.81.
+SMALL_CLOUD_SUPPORT = 1.4
+
+
+def reduced_basis_support(n_centres: int, n_eigenpairs: int) -> float:
+    """Support (in centre spacings) of the basis of ``n_centres`` centres for ``n_eigenpairs``."""
+    if n_centres < CENTRES_PER_EIGENPAIR * n_eigenpairs:
+        return SMALL_CLOUD_SUPPORT
+    return DEFAULT_SUPPORT
 
 
 def reduced_basis_centres(

@@ -28,7 +28,11 @@ from scipy.sparse import linalg as sla
 from .determinism import deterministic_blas
 from .errors import HKSError, SolverError
 from .laplacian import LaplacianOperator
-from .reduced_basis import partition_of_unity_basis, reduced_basis_centres
+from .reduced_basis import (
+    partition_of_unity_basis,
+    reduced_basis_centres,
+    reduced_basis_support,
+)
 
 try:  # CHOLMOD is optional at import time; the fallback is SuperLU
     from sksparse.cholmod import CholmodError, CholmodNotPositiveDefiniteError
@@ -299,7 +303,8 @@ def _auto_basis(
     m = n_centres or reduced_basis_centres(op.points.shape[0], n_eigenpairs)
     if m is None:
         return None
-    return partition_of_unity_basis(op.points, op.areas, n_centres=m)
+    support = reduced_basis_support(m, n_eigenpairs)
+    return partition_of_unity_basis(op.points, op.areas, n_centres=m, support=support)
 
 
 _SOLVER_ORDER = {
