@@ -110,8 +110,8 @@ REDUCED_MIN_POINTS_PER_CENTRE = 8
 # measured 0.14 % from the exact solve in ~0.6x its time, but it lost a corner
 # correspondence of a 3,500-point cube at 60 eigenpairs
 # (tests/core/test_matching.py); one per 8 points (625 at 5k) is 0.08 % from the
-# exact solve and keeps it, at about the exact solve's time (0.63 s vs 0.66 s,
-# loaded machine).
+# exact solve with supports of 1.5 (0.10 % with SMALL_CLOUD_SUPPORT) and keeps
+# it, at about the exact solve's time (0.63 s vs 0.66 s, loaded machine).
 POINTS_PER_SMALL_CENTRE = 8
 MIN_CENTRES_PER_EIGENPAIR = 6
 # below this many eigenpairs the exact solve of a small cloud is cheap anyway

@@ -324,7 +324,7 @@ def _cap_k(k: int, size: int) -> int:
 
 # The reduced solve's ARPACK tolerance and Lanczos vectors.  The reduced
 # eigenvalues are a Rayleigh-Ritz approximation of the operator's, 1e-4 to 1e-3
-# above them (0.08 % at 5k points, 100 eigenpairs): converging them to machine
+# above them (0.1 % at 5k points, 100 eigenpairs): converging them to machine
 # precision buys nothing.  Machine precision with ARPACK's default 2k+1 vectors
 # (201) took 253 shift-invert solves at 5k points (1875 unknowns); 1e-10 with
 # k + 40 vectors 221, the eigenvalues the same to 4e-15, 0.35 s against 0.42-0.46 s
@@ -333,6 +333,17 @@ def _cap_k(k: int, size: int) -> int:
 # 201 vectors it converged at its first restart whatever the tolerance (253
 # solves at 1e-10 too).  The residuals stay ~1e-11 (spectrum_is_sane wants
 # <= 1e-6).
+#
+# Measured at 5k points (1875 unknowns, 100 eigenpairs, one thread) and not
+# built: a dense generalized eigensolve (scipy.linalg.eigh of the reduced pair,
+# driver "gvx" with subset_by_index) took 1.8 s, "gvd" 3.2 s, a Cholesky of Mr
+# and "evr" 1.5 s, against ~0.4 s for ARPACK with the factor, so the crossover is
+# far below the problems the rule builds; a block shift-invert Krylov method
+# (blocks of 10-30 solved together, full reorthogonalisation, no restart)
+# needed 350-540 vectors to reach residuals of 1e-11 and took 1.0-1.1 s;
+# dropping the reduced matrix's small entries (28 % of them below 1e-4 of the
+# diagonal's scale) cut the factor by only 17 % and lost the zero eigenvalue and
+# positive definiteness.
 REDUCED_TOL = 1e-10
 REDUCED_EXTRA_LANCZOS = 40
 
