@@ -148,7 +148,8 @@ def laplacian_spectrum(
         of the reduced problem; ``full_residual`` measures the approximation.
         ``"auto"`` (default): for an operator that carries its points, the
         partition-of-unity basis the pipeline uses when the cloud is large enough
-        (:func:`hks.reduced_basis.reduced_basis_centres`), else the exact solve;
+        (:func:`hks.reduced_basis.reduced_basis_centres`, supports
+        :func:`hks.reduced_basis.reduced_basis_support`), else the exact solve;
         a reduced result that is not sane (:func:`spectrum_is_sane`) is replaced
         by the exact solve, with a warning.  This is exactly what
         :func:`hks.analyze_points` runs.  ``None``: always the exact solve.
