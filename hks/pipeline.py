@@ -44,6 +44,7 @@ from .reduced_basis import (
     CENTRES_PER_EIGENPAIR,
     partition_of_unity_basis,
     reduced_basis_centres,
+    reduced_basis_support,
 )
 from .sampling_criterion import WallReport, sampling_criterion
 from .scanprep import (
@@ -325,7 +326,11 @@ def _analyze(
         basis = None
     elif p.eigensolver == "reduced" and op.points is not None:  # forced: no fallback
         basis = partition_of_unity_basis(
-            op.points, op.areas, n_centres=n_centres, graph=op.sheet_graph
+            op.points,
+            op.areas,
+            n_centres=n_centres,
+            support=reduced_basis_support(n_centres, p.n_eigenpairs),
+            graph=op.sheet_graph,
         )
     spec = laplacian_spectrum(
         op, n_eigenpairs=p.n_eigenpairs, seed=p.seed, basis=basis, n_centres=n_centres

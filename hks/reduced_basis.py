@@ -98,11 +98,13 @@ def partition_of_unity_basis(
     diff = points[:, None, :] - cpts[ic]
     u = np.einsum("nkj,nkj->nk", diff, frames.e1[ic]) / rho
     v = np.einsum("nkj,nkj->nk", diff, frames.e2[ic]) / rho
-    rows = np.broadcast_to(np.arange(n)[:, None, None], (n, k, 3))
     cols = np.stack([3 * ic, 3 * ic + 1, 3 * ic + 2], axis=-1)
     vals = np.stack([psi, psi * u, psi * v], axis=-1)
     mask = np.broadcast_to(ok[:, :, None], (n, k, 3))
-    U = sparse.csr_matrix((vals[mask], (rows[mask], cols[mask])), shape=(n, 3 * m))
+    # row-major masking keeps each point's entries together: the CSR arrays
+    # directly (no duplicates to sum, as a COO build would look for)
+    indptr = np.concatenate([[0], np.cumsum(3 * ok.sum(axis=1))])
+    U = sparse.csr_matrix((vals[mask], cols[mask], indptr), shape=(n, 3 * m))
     U.sort_indices()
     return U
 
@@ -204,12 +206,31 @@ REDUCED_MIN_POINTS_PER_CENTRE = 8
 # measured 0.14 % from the exact solve in ~0.6x its time, but it lost a corner
 # correspondence of a 3,500-point cube at 60 eigenpairs
 # (tests/core/test_matching.py); one per 8 points (625 at 5k) is 0.08 % from the
-# exact solve and keeps it, at about the exact solve's time (0.63 s vs 0.66 s,
-# loaded machine).
+# exact solve with supports of 1.5 (0.10 % with SMALL_CLOUD_SUPPORT) and keeps
+# it, at about the exact solve's time (0.63 s vs 0.66 s, loaded machine).
 POINTS_PER_SMALL_CENTRE = 8
 MIN_CENTRES_PER_EIGENPAIR = 6
 # below this many eigenpairs the exact solve of a small cloud is cheap anyway
 SMALL_CLOUD_MIN_EIGENPAIRS = 50
+# Support of a basis with fewer than CENTRES_PER_EIGENPAIR centres per eigenpair
+# (the small-cloud rule).  There the reduced solve is most of the cost of a
+# whole analysis (100 eigenpairs of 5k points: 1875 unknowns, ~221 shift-invert
+# solves with a factor that is 40 % dense), and the factor's fill grows with
+# the couplings, i.e. with the support.  Sphere, 5k points, 100 eigenpairs, 625
+# centres, same run, one thread (loaded machine): support 1.5 is 0.081 % mean /
+# 0.100 % max from the exact solve, 1.4 0.100 % / 0.131 % in 7-16 % less CPU
+# time for the whole build + solve + HKS, 1.3 0.133 % / 0.177 % in 18-22 % less;
+# against l(l+1) all three are 1.19-1.22 % mean (the operator's own error).  1.4
+# keeps the margins of tests/core/test_matching.py's partial-view matches (3,000
+# points, 60 eigenpairs: 8.38 and 11.01, as with 1.5); 1.3 cut one to 5.81.
+SMALL_CLOUD_SUPPORT = 1.4
+
+
+def reduced_basis_support(n_centres: int, n_eigenpairs: int) -> float:
+    """Support (in centre spacings) of the basis of ``n_centres`` centres for ``n_eigenpairs``."""
+    if n_centres < CENTRES_PER_EIGENPAIR * n_eigenpairs:
+        return SMALL_CLOUD_SUPPORT
+    return DEFAULT_SUPPORT
 
 
 def reduced_basis_centres(

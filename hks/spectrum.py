@@ -28,7 +28,11 @@ from scipy.sparse import linalg as sla
 from .determinism import deterministic_blas
 from .errors import HKSError, SolverError
 from .laplacian import LaplacianOperator
-from .reduced_basis import partition_of_unity_basis, reduced_basis_centres
+from .reduced_basis import (
+    partition_of_unity_basis,
+    reduced_basis_centres,
+    reduced_basis_support,
+)
 
 try:  # CHOLMOD is optional at import time; the fallback is SuperLU
     from sksparse.cholmod import CholmodError, CholmodNotPositiveDefiniteError
@@ -112,7 +116,7 @@ def laplacian_spectrum(
     n_eigenpairs: int = 100,
     seed: int = 0,
     solver: str = "auto",
-    tol: float = 0.0,
+    tol: float | None = None,
     basis: sparse.spmatrix | Literal["auto"] | None = "auto",
     n_centres: int | None = None,
 ) -> Spectrum:
@@ -134,8 +138,9 @@ def laplacian_spectrum(
         Seeds the Lanczos start vector.
     solver : {"auto", "cholmod", "superlu", "lobpcg"}
         ``"auto"`` tries CHOLMOD, then SuperLU, then LOBPCG.
-    tol : float
-        ARPACK relative tolerance (0 = machine precision).
+    tol : float, optional
+        ARPACK relative tolerance (0 = machine precision).  Default: machine
+        precision for the exact solve, ``REDUCED_TOL`` for a reduced one (see there).
     basis : "auto", sparse matrix of shape (n, r), or None
         A matrix: solve in the span of its columns (Rayleigh-Ritz): eigenpairs of
         ``U^T L U y = lambda U^T M U y``, returned as ``phi = U y``.  See
@@ -143,7 +148,8 @@ def laplacian_spectrum(
         of the reduced problem; ``full_residual`` measures the approximation.
         ``"auto"`` (default): for an operator that carries its points, the
         partition-of-unity basis the pipeline uses when the cloud is large enough
-        (:func:`hks.reduced_basis.reduced_basis_centres`), else the exact solve;
+        (:func:`hks.reduced_basis.reduced_basis_centres`, supports
+        :func:`hks.reduced_basis.reduced_basis_support`), else the exact solve;
         a reduced result that is not sane (:func:`spectrum_is_sane`) is replaced
         by the exact solve, with a warning.  This is exactly what
         :func:`hks.analyze_points` runs.  ``None``: always the exact solve.
@@ -170,7 +176,7 @@ def _auto_spectrum(
     n_eigenpairs: int,
     seed: int,
     solver: str,
-    tol: float,
+    tol: float | None,
     n_centres: int | None,
 ) -> Spectrum:
     """The pipeline's solve of ``op``: the reduced basis where the rule gives one,
@@ -220,7 +226,7 @@ def _spectrum(
     n_eigenpairs: int,
     seed: int,
     solver: str,
-    tol: float,
+    tol: float | None,
     basis: sparse.spmatrix | str | None,
 ) -> Spectrum:
     """Eigenpairs of the pencil (L, M), in the span of ``basis`` when it is a matrix."""
@@ -240,27 +246,37 @@ def _spectrum(
         raise HKSError("L contains NaN or Inf")
     if solver not in _SOLVER_ORDER:
         raise HKSError(f"unknown solver {solver!r}; use one of {', '.join(_SOLVER_ORDER)}")
+    Ut: sparse.csr_matrix | None = None  # the basis, transposed
     if basis is None:
         # symmetric standard form S = M^-1/2 L M^-1/2 (M is diagonal)
         dinv = 1.0 / np.sqrt(m)
         S = sparse.diags(dinv) @ L @ sparse.diags(dinv)
         S = ((S + S.T) * 0.5).tocsc()
         k = _cap_k(n_eigenpairs, n)
-        vals, vecs, name, errors = _solve(S, None, k, seed, solver, tol)
+        vals, vecs, name, errors = _solve(S, None, k, seed, solver, 0.0 if tol is None else tol)
         phi = vecs * dinv[:, None]
     else:
         U = sparse.csr_matrix(basis, dtype=np.float64)
         if U.shape[0] != n:
             raise HKSError(f"basis has {U.shape[0]} rows, the operator {n}")
-        Lr = (U.T @ (L @ U)).tocsc()
-        Mr = (U.T @ (sparse.diags(m) @ U)).tocsc()
-        Lr = ((Lr + Lr.T) * 0.5).tocsc()
-        Mr = ((Mr + Mr.T) * 0.5).tocsc()
+        Ut = U.T.tocsr()
+        MU = sparse.csr_matrix(
+            (U.data * np.repeat(m, np.diff(U.indptr)), U.indices, U.indptr), U.shape
+        )
+        Lr = _symmetric_part(Ut @ (L @ U))
+        Mr = _symmetric_part(Ut @ MU)
         k = _cap_k(n_eigenpairs, U.shape[1])
-        vals, y, name, errors = _solve(Lr, Mr, k, seed, solver, tol)
+        vals, y, name, errors = _solve(
+            Lr,
+            Mr,
+            k,
+            seed,
+            solver,
+            REDUCED_TOL if tol is None else tol,
+            ncv=_reduced_lanczos_vectors(k, U.shape[1]),
+        )
         name = f"reduced[{U.shape[1]}]+{name}"
         phi = U @ y
-        reduced_res = _residuals(Lr, Mr, vals, y)
     idx = np.argsort(vals, kind="stable")
     vals = vals[idx]
     phi = np.ascontiguousarray(phi[:, idx])
@@ -268,8 +284,12 @@ def _spectrum(
     norms = np.sqrt(np.einsum("ij,ij,i->j", phi, phi, m))
     phi /= norms
     _fix_signs(phi)
-    full_res = _residuals(L, sparse.diags(m), vals, phi)
-    res = full_res if basis is None else reduced_res[idx]
+    L_phi = L @ phi
+    M_phi = phi * m[:, None]
+    full_res = _residuals(L_phi, M_phi, vals)
+    # the reduced pencil's products, through the basis: U^T L phi = Lr y (L is
+    # symmetric), at a third of the cost of Lr @ y and Mr @ y
+    res = full_res if Ut is None else _residuals(Ut @ L_phi, Ut @ M_phi, vals)
     diag = _diagnostics(m, vals, phi, res, full_res, name, time.perf_counter() - t0, errors)
     vals = np.where(np.abs(vals) <= ZERO_TOL * max(abs(vals[-1]), 1e-300), 0.0, vals)
     return Spectrum(eigenvalues=vals, eigenvectors=phi, mass=m, diagnostics=diag)
@@ -284,7 +304,10 @@ def _auto_basis(
     m = n_centres or reduced_basis_centres(op.points.shape[0], n_eigenpairs)
     if m is None:
         return None
-    return partition_of_unity_basis(op.points, op.areas, n_centres=m, graph=op.sheet_graph)
+    support = reduced_basis_support(m, n_eigenpairs)
+    return partition_of_unity_basis(
+        op.points, op.areas, n_centres=m, support=support, graph=op.sheet_graph
+    )
 
 
 _SOLVER_ORDER = {
@@ -302,8 +325,45 @@ def _cap_k(k: int, size: int) -> int:
     return kk
 
 
+# The reduced solve's ARPACK tolerance and Lanczos vectors.  The reduced
+# eigenvalues are a Rayleigh-Ritz approximation of the operator's, 1e-4 to 1e-3
+# above them (0.1 % at 5k points, 100 eigenpairs): converging them to machine
+# precision buys nothing.  Machine precision with ARPACK's default 2k+1 vectors
+# (201) took 253 shift-invert solves at 5k points (1875 unknowns); 1e-10 with
+# k + 40 vectors 221, the eigenvalues the same to 4e-15, 0.35 s against 0.42-0.46 s
+# of eigsh (median of 8, one thread, loaded machine).  A smaller Krylov space
+# restarts more often, and a restart is where ARPACK tests convergence: with
+# 201 vectors it converged at its first restart whatever the tolerance (253
+# solves at 1e-10 too).  The residuals stay ~1e-11 (spectrum_is_sane wants
+# <= 1e-6).
+#
+# Measured at 5k points (1875 unknowns, 100 eigenpairs, one thread) and not
+# built: a dense generalized eigensolve (scipy.linalg.eigh of the reduced pair,
+# driver "gvx" with subset_by_index) took 1.8 s, "gvd" 3.2 s, a Cholesky of Mr
+# and "evr" 1.5 s, against ~0.4 s for ARPACK with the factor, so the crossover is
+# far below the problems the rule builds; a block shift-invert Krylov method
+# (blocks of 10-30 solved together, full reorthogonalisation, no restart)
+# needed 350-540 vectors to reach residuals of 1e-11 and took 1.0-1.1 s;
+# dropping the reduced matrix's small entries (28 % of them below 1e-4 of the
+# diagonal's scale) cut the factor by only 17 % and lost the zero eigenvalue and
+# positive definiteness.
+REDUCED_TOL = 1e-10
+REDUCED_EXTRA_LANCZOS = 40
+
+
+def _reduced_lanczos_vectors(k: int, size: int) -> int:
+    """ARPACK's ncv for a reduced solve: k + REDUCED_EXTRA_LANCZOS, at most its default."""
+    return int(min(size - 1, max(20, 2 * k + 1), k + REDUCED_EXTRA_LANCZOS))
+
+
 def _solve(
-    A: sparse.csc_matrix, B: sparse.csc_matrix | None, k: int, seed: int, solver: str, tol: float
+    A: sparse.csc_matrix,
+    B: sparse.csc_matrix | None,
+    k: int,
+    seed: int,
+    solver: str,
+    tol: float,
+    ncv: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray, str, list[str]]:
     """k smallest eigenpairs of A x = lambda B x (B = I if None), with fallbacks."""
     n = A.shape[0]
@@ -332,6 +392,7 @@ def _solve(
                     OPinv=opinv,
                     v0=v0,
                     tol=tol,
+                    ncv=ncv,
                     maxiter=max(1000, 20 * k),
                 )
             return vals, vecs, name, errors
@@ -405,13 +466,23 @@ def _fix_signs(phi: np.ndarray) -> None:
     phi *= signs
 
 
-def _residuals(
-    A: sparse.spmatrix, B: sparse.spmatrix, vals: np.ndarray, vecs: np.ndarray
-) -> np.ndarray:
-    """||A x - lambda B x|| / (max(lambda, 1) ||B x||) for every pair."""
-    R = A @ vecs - (B @ vecs) * vals[None, :]
-    bx = np.linalg.norm(B @ vecs, axis=0)
+def _residuals(Ax: np.ndarray, Bx: np.ndarray, vals: np.ndarray) -> np.ndarray:
+    """||A x - lambda B x|| / (max(lambda, 1) ||B x||) for every pair, from A x and B x."""
+    R = Ax - Bx * vals[None, :]
+    bx = np.linalg.norm(Bx, axis=0)
     return np.linalg.norm(R, axis=0) / (np.maximum(np.abs(vals), 1.0) * np.maximum(bx, 1e-300))
+
+
+def _symmetric_part(A: sparse.csr_matrix) -> sparse.csc_matrix:
+    """``(A + A^T) / 2`` in CSC, without a format conversion.
+
+    ``a_ij + a_ji`` is the same float both ways, so the CSR arrays of the sum
+    are those of its CSC form too.
+    """
+    S = sparse.csr_matrix(A + A.T)
+    S.data *= 0.5
+    S.sort_indices()
+    return sparse.csc_matrix((S.data, S.indices, S.indptr), shape=S.shape)
 
 
 def _diagnostics(
