@@ -29,6 +29,7 @@ Methods
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -38,7 +39,7 @@ import numpy as np
 from scipy import sparse
 from scipy.spatial import cKDTree
 
-from . import _local_delaunay, surface_graph
+from . import _local_delaunay, creases, surface_graph
 from .errors import DegenerateGeometryError, HKSError, TooFewPointsError
 from .neighbors import LocalFrames, build_tree, local_frames, radius_graph
 from .sampling_criterion import WallReport
@@ -199,7 +200,15 @@ def estimate_operator(
     # tangent plane, the area star and the kernel; away from walls nothing changes
     knn = local_frames(pts, n_neighbors, tree)
     sheets = surface_graph.same_sheet(pts, knn)
-    areas, boundary = _vertex_areas(pts, sheets.frames, tree, sheets, sheets.walled)
+    # near a crease that stands clear of the noise (hks.creases) the frames
+    # are the 8-neighbour ones of the point's own face and the stars, the
+    # moment and the kernel are measured over the fold; on a cloud without
+    # one nothing is found and nothing changes
+    crease = creases.find_creases(pts, knn)
+    creased = crease.rows & ~sheets.walled
+    if creased.any():
+        sheets = dataclasses.replace(sheets, frames=crease.frames_on(sheets.frames, creased))
+    areas, boundary = _vertex_areas(pts, sheets.frames, tree, sheets, sheets.walled | creased)
     if not np.all(np.isfinite(areas)) or areas.sum() <= 0:
         raise DegenerateGeometryError("the points span no area: they are collinear or identical")
     spacing = float(math.sqrt(areas.mean()))
@@ -211,13 +220,15 @@ def estimate_operator(
         # detection sees few of its points (washer 0.9 spacings: 6 %), so the
         # sheet tests run on every point (area 0.56 -> 0.85 of the true one)
         sheets = surface_graph.same_sheet(pts, knn, everywhere=True)
-        areas, boundary = _vertex_areas(pts, sheets.frames, tree, sheets, sheets.walled)
+        areas, boundary = _vertex_areas(
+            pts, sheets.frames, tree, sheets, sheets.walled | creased
+        )
         spacing = float(math.sqrt(areas.mean()))
         wall, wall_frac = surface_graph.wall_thickness(pts, sheets.frames)
     frames = sheets.frames
-    # triangles and the moment in 3-D only near walls: on noisy scans a 3-D
-    # star inflates the area (docs/accuracy.md)
-    lift = sheets.walled
+    # triangles and the moment in 3-D only near walls and creases: on noisy
+    # scans a 3-D star inflates the area (docs/accuracy.md)
+    lift = sheets.walled | creased
     warnings: list[str] = []
     wall_warning = WallReport(wall, spacing, wall_frac, n).warning
     if wall_warning:
@@ -245,6 +256,8 @@ def estimate_operator(
     # spacings) is seen on the kernel's own pairs; it only restricts the kernel
     sheets = surface_graph.walls_at_reach(pts, sheets, d2)
     d2 = surface_graph.restrict_to_sheet(d2, sheets, pts)
+    if creased.any():
+        d2 = creases.unfolded_distances(pts, d2, frames.normals, crease.rows)
     gauss = np.exp(-d2.data / (4.0 * tt)) / (4.0 * math.pi * tt * tt)
     rows = np.repeat(np.arange(n), np.diff(d2.indptr))
     mean_degree = float(d2.nnz / n)
