@@ -279,3 +279,97 @@ def patch_areas(
             a, _, _ = star_area_2d(u, v, flat, j + 1, work, False)
             out[start + j] = a / 3.0
     return out
+
+
+@njit(cache=True, parallel=True)
+def unfolded_star_areas(
+    points: np.ndarray,
+    centers: np.ndarray,
+    neighbors: np.ndarray,
+    valid: np.ndarray,
+    e1: np.ndarray,
+    e2: np.ndarray,
+    normals: np.ndarray,
+    point_normals: np.ndarray,
+    point_planarity: np.ndarray,
+    flat_planarity: float,
+    crease_cos: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`star_areas` with the neighbours on another face unfolded into the centre's plane.
+
+    Near a crease (:mod:`hks.creases`) the other face is the plane of the
+    neighbour, among those with a clear plane of their own (planarity below
+    ``flat_planarity``), whose normal ``n_o`` turns most from the centre's,
+    by theta (more than ``arccos(crease_cos)``, else nothing is unfolded).  A
+    neighbour q that lies h = |(q - p).n_p| off the centre's plane is b = h /
+    sin(theta) from the edge, and its projection falls b (1 - cos(theta))
+    short of where the surface, developed flat across the edge, puts it: it
+    is moved out by that much along the in-plane part of ``n_o`` (away from
+    the centre).  Then the planar Delaunay and its areas are those of the
+    developed surface: intrinsic, and with no 3-D triangle to measure the
+    noise.  The turn is taken from the clear face, not from q's own normal:
+    right at the edge q has no plane and its normal leans half way.  On a
+    point right on the edge (normal half way between the faces) both faces
+    are unfolded alike.  Same returns as :func:`star_areas`.
+    """
+    n, k = neighbors.shape
+    areas = np.empty(n)
+    boundary = np.zeros(n, dtype=np.bool_)
+    certain = np.zeros(n, dtype=np.bool_)
+    for i in prange(n):
+        p = centers[i]
+        # the other face: the clear-plane neighbour whose normal turns most
+        best = crease_cos
+        ou = 0.0
+        ov = 0.0
+        for j in range(k):
+            q = neighbors[i, j]
+            if not valid[i, j] or not point_planarity[q] < flat_planarity:
+                continue
+            c = abs(
+                point_normals[q, 0] * normals[i, 0]
+                + point_normals[q, 1] * normals[i, 1]
+                + point_normals[q, 2] * normals[i, 2]
+            )
+            if c < best:
+                best = c
+                ou = point_normals[q, 0] * e1[i, 0] + point_normals[q, 1] * e1[i, 1]
+                ou += point_normals[q, 2] * e1[i, 2]
+                ov = point_normals[q, 0] * e2[i, 0] + point_normals[q, 1] * e2[i, 1]
+                ov += point_normals[q, 2] * e2[i, 2]
+        sin2 = ou * ou + ov * ov
+        # b (1 - cos) per unit of h, along (ou, ov) whose norm is sin
+        per_h = (
+            (1.0 - np.sqrt(max(0.0, 1.0 - sin2))) / sin2 / np.sqrt(sin2) if sin2 > 1e-12 else 0.0
+        )
+        u = np.empty(k + 1)
+        v = np.empty(k + 1)
+        w = np.zeros(k + 1)
+        u[0] = 0.0
+        v[0] = 0.0
+        m = 1
+        for j in range(k):
+            if not valid[i, j]:
+                continue
+            q = neighbors[i, j]
+            d0 = points[q, 0] - points[p, 0]
+            d1 = points[q, 1] - points[p, 1]
+            d2 = points[q, 2] - points[p, 2]
+            uu = d0 * e1[i, 0] + d1 * e1[i, 1] + d2 * e1[i, 2]
+            vv = d0 * e2[i, 0] + d1 * e2[i, 1] + d2 * e2[i, 2]
+            h = abs(d0 * normals[i, 0] + d1 * normals[i, 1] + d2 * normals[i, 2])
+            s = per_h * h if ou * uu + ov * vv >= 0.0 else -per_h * h
+            u[m] = uu + s * ou
+            v[m] = vv + s * ov
+            m += 1
+        work = np.empty((m + 1, 3))
+        a, b, reach = star_area_2d(u[:m], v[:m], w[:m], 0, work, False)
+        areas[i] = a / 3.0
+        boundary[i] = b
+        far = 0.0
+        for j in range(1, m):
+            r = np.sqrt(u[j] ** 2 + v[j] ** 2)
+            if r > far:
+                far = r
+        certain[i] = reach < 0.95 * far
+    return areas, boundary, certain

@@ -41,6 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 from scipy import sparse
+from scipy.sparse import csgraph
 
 from . import surface_graph
 from .neighbors import LocalFrames
@@ -54,7 +55,8 @@ MIN_ACROSS = surface_graph.MIN_ACROSS
 # that distance (median of z / r^2 over its 8 nearest, half the curvature on a
 # smooth sheet): a curved sheet's offsets grow as d^2, a crease's from a flat face
 CURVATURE_CLEARANCE = 3.0
-CREASE_RINGS = 4
+CREASE_RINGS = 2
+ZONE_PLANARITY = 0.02
 RING_NEIGHBORS = 8
 
 
@@ -103,11 +105,37 @@ def find_creases(points: np.ndarray, frames: LocalFrames) -> Creases:
     )
     found = across.sum(axis=1) >= MIN_ACROSS
     found &= (across & found[small.neighbors]).sum(axis=1) >= MIN_ACROSS
-    rows = found.copy()
+    rows = _along_the_edges(found, frames, RING_NEIGHBORS)
     ring = small.neighbors[:, :RING_NEIGHBORS]
     for _ in range(CREASE_RINGS):
         rows[ring[rows].ravel()] = True
     return Creases(rows, small)
+
+
+def _along_the_edges(found: np.ndarray, frames: LocalFrames, k: int) -> np.ndarray:
+    """``found`` grown along the band where the kNN plane leans over an edge.
+
+    The pair test fires only where both points are clear of the edge by
+    their 8-neighbour radius and within 24 neighbours of each other: 1-2
+    spacings from the edge, and sparsely (cube of 8k points: 174 points).
+    The points whose 24-neighbour PCA has no clean plane (planarity above
+    ``ZONE_PLANARITY``) form a band along every edge; the connected pieces of
+    that band (on the k-nearest graph) that hold a found point are taken
+    whole.  On a cloud where nothing is found, nothing grows.
+    """
+    n = found.size
+    if not found.any():
+        return found.copy()
+    zone = found | (frames.planarity > ZONE_PLANARITY)
+    nb = frames.neighbors[:, :k]
+    r = np.repeat(np.arange(n), k)
+    c = nb.ravel()
+    keep = zone[r] & zone[c]
+    g = sparse.csr_matrix((np.ones(int(keep.sum())), (r[keep], c[keep])), shape=(n, n))
+    _, label = csgraph.connected_components(g, directed=True, connection="weak")
+    hit = np.zeros(label.max() + 1, dtype=np.bool_)
+    hit[label[found]] = True
+    return zone & hit[label]
 
 
 @njit(cache=True, parallel=True)

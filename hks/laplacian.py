@@ -201,14 +201,15 @@ def estimate_operator(
     knn = local_frames(pts, n_neighbors, tree)
     sheets = surface_graph.same_sheet(pts, knn)
     # near a crease that stands clear of the noise (hks.creases) the frames
-    # are the 8-neighbour ones of the point's own face and the stars, the
-    # moment and the kernel are measured over the fold; on a cloud without
-    # one nothing is found and nothing changes
+    # are the 8-neighbour ones of the point's own face, the stars are those
+    # of the surface unfolded across the edge, and the kernel and its moment
+    # take distances over the fold; on a cloud without a crease nothing is
+    # found and nothing changes
     crease = creases.find_creases(pts, knn)
     creased = crease.rows & ~sheets.walled
     if creased.any():
         sheets = dataclasses.replace(sheets, frames=crease.frames_on(sheets.frames, creased))
-    areas, boundary = _vertex_areas(pts, sheets.frames, tree, sheets, sheets.walled | creased)
+    areas, boundary = _vertex_areas(pts, sheets.frames, tree, sheets, sheets.walled, creased)
     if not np.all(np.isfinite(areas)) or areas.sum() <= 0:
         raise DegenerateGeometryError("the points span no area: they are collinear or identical")
     spacing = float(math.sqrt(areas.mean()))
@@ -220,9 +221,8 @@ def estimate_operator(
         # detection sees few of its points (washer 0.9 spacings: 6 %), so the
         # sheet tests run on every point (area 0.56 -> 0.85 of the true one)
         sheets = surface_graph.same_sheet(pts, knn, everywhere=True)
-        areas, boundary = _vertex_areas(
-            pts, sheets.frames, tree, sheets, sheets.walled | creased
-        )
+        creased = np.zeros(n, dtype=np.bool_)  # every row is a wall row now
+        areas, boundary = _vertex_areas(pts, sheets.frames, tree, sheets, sheets.walled)
         spacing = float(math.sqrt(areas.mean()))
         wall, wall_frac = surface_graph.wall_thickness(pts, sheets.frames)
     frames = sheets.frames
@@ -327,15 +327,15 @@ def _moment_scale(
 
     In the plane, the integral of G_t(r) r^2 is 4 exactly; P_p projects onto
     p's tangent plane.  ``kernel_mass`` holds A_q G_pq for every stored edge.
-    On the rows of ``lift`` (near a wall) the moment is taken of the 3-D
-    distance the Gaussian uses instead: the tangential projection shrinks the
-    distances to the rim face and inflates s_p there.  Elsewhere the
-    tangential one is kept: on a smooth sheet the two differ by
+    On the rows of ``lift`` (near a wall or a crease) the moment is taken of
+    the distance the Gaussian uses instead (3-D, or unfolded over a crease,
+    :func:`hks.creases.unfolded_distances`): the tangential projection
+    shrinks the distances to the other face and inflates s_p there.
+    Elsewhere the tangential one is kept: on a smooth sheet the two differ by
     O(r^4 kappa^2) and the tangential is the more accurate (sphere, 20k
-    points: 0.39 % against 0.53 % mean error); at creases the 3-D moment helps
-    (block with holes: 7.1 % -> 3.2 % mean error) but it moves the heat
-    kernel signature near a cube's corners enough to break the corner tests
-    (docs/accuracy.md).
+    points: 0.39 % against 0.53 % mean error).  At creases alone the 3-D
+    moment broke the cube's corner tests; with the face frames, unfolded
+    stars and unfolded distances they hold (docs/accuracy.md).
     """
     diff = pts[d2.indices] - pts[rows]
     normal_part = np.einsum("ij,ij->i", diff, normals[rows])
@@ -352,6 +352,7 @@ def _vertex_areas(
     tree: cKDTree,
     sheets: surface_graph.Sheets,
     lift: np.ndarray,
+    unfold: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Star area / 3 of every point in its local Delaunay, grown until certain.
 
@@ -362,13 +363,15 @@ def _vertex_areas(
     a patch four times as large (same PCA frame), then eight times.  Near a
     wall only surface-connected neighbours (``sheets.valid``,
     :mod:`hks.surface_graph`) enter a star; on the rows of ``lift`` its
-    triangles are measured in 3-D.
+    triangles are measured in 3-D.  On the rows of ``unfold`` (near a crease,
+    :mod:`hks.creases`) the neighbours on the other face are first unfolded
+    into the point's plane (:func:`hks._local_delaunay.unfolded_star_areas`).
     """
     n, k = frames.neighbors.shape
     k0 = k
     centers = np.arange(n)
-    areas, boundary, certain = _local_delaunay.star_areas(
-        pts, centers, frames.neighbors, sheets.valid, frames.e1, frames.e2, frames.normals, lift
+    areas, boundary, certain = _stars(
+        pts, frames, centers, frames.neighbors, sheets.valid, lift, unfold
     )
     for grow in (4, 8):
         redo = np.flatnonzero(~certain)
@@ -390,9 +393,7 @@ def _vertex_areas(
             ok[near] &= ~surface_graph.other_sheet(
                 pts, frames, centers=redo[near], neighbors=idx[near], distances=dist[near, 1:]
             )
-        a2, b2, c2 = _local_delaunay.star_areas(
-            pts, redo, idx, ok, frames.e1[redo], frames.e2[redo], frames.normals[redo], lift[redo]
-        )
+        a2, b2, c2 = _stars(pts, frames, redo, idx, ok, lift, unfold)
         areas[redo], boundary[redo] = a2, b2
         certain[redo] = c2
         k = kk
@@ -412,6 +413,39 @@ def _vertex_areas(
         )
         areas[empty], boundary[empty] = a3, b3
     return areas, boundary
+
+
+def _stars(
+    pts: np.ndarray,
+    frames: LocalFrames,
+    centers: np.ndarray,
+    neighbors: np.ndarray,
+    valid: np.ndarray,
+    lift: np.ndarray,
+    unfold: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The stars of ``centers``: planar or lifted, unfolded on the rows of ``unfold``."""
+    e1, e2, nn = frames.e1[centers], frames.e2[centers], frames.normals[centers]
+    areas, boundary, certain = _local_delaunay.star_areas(
+        pts, centers, neighbors, valid, e1, e2, nn, lift[centers]
+    )
+    rows = np.flatnonzero(unfold[centers]) if unfold is not None else np.zeros(0, np.int64)
+    if rows.size:
+        a, b, c = _local_delaunay.unfolded_star_areas(
+            pts,
+            centers[rows],
+            np.ascontiguousarray(neighbors[rows]),
+            np.ascontiguousarray(valid[rows]),
+            e1[rows],
+            e2[rows],
+            nn[rows],
+            frames.normals,
+            frames.planarity,
+            creases.FLAT_PLANARITY,
+            math.cos(creases.CREASE_ANGLE),
+        )
+        areas[rows], boundary[rows], certain[rows] = a, b, c
+    return areas, boundary, certain
 
 
 def _laplacian_from_weights(W: sparse.csr_matrix) -> sparse.csr_matrix:
