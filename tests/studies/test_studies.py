@@ -92,7 +92,10 @@ def test_estimators_outputs_and_numbers(estimators: tuple[Path, dict]) -> None:
     assert sharp["eig_error"] < 0.15 and fillet["eig_error"] < 0.05
     # sharp edges cost accuracy: the same density does better on the filleted box
     assert fillet["eig_error"] < sharp["eig_error"]
-    assert sharp["area_bias_edges"] < -0.05 < sharp["area_bias_faces"]
+    # the stars within 2 eps of an edge were 14-18 % small (docs/sharp-features.md)
+    # until hks.creases measured them over the fold: --quick (3k points) +3.0 % at
+    # the edges and -0.7 % on the faces, against below -5 % at the edges before
+    assert abs(sharp["area_bias_edges"]) < 0.05 and abs(sharp["area_bias_faces"]) < 0.05
     # the literal cross-diagonal average is not a Laplacian: negative eigenvalues
     assert rows[("spcl_average", 0.0, min(r["n"] for r in res["rows"]))]["n_negative"] > 0
     assert rows[("pcl", 0.0, min(r["n"] for r in res["rows"]))]["max_imag"] > 0
