@@ -5,11 +5,15 @@ bend) the 24-neighbour PCA plane of a point near the edge leans between the
 two faces, and the local Delaunay star projected onto it loses the cosine of
 the lean: docs/sharp-features.md measured 14-18 % less area within 2 epsilon
 of an edge, and a part with many edges comes out 3-10 % short in total
-(block with holes 0.967, ribbed plate 0.905 of the true area).  Measured in
-3-D instead (:func:`hks._local_delaunay.star_area_2d` with ``lift``), the
-star keeps its area; but on a noisy scan 3-D triangles measure the noise
-(noisy cube, 0.4 spacings: 1.28 of the true area), so the 3-D measure may
-only be used where a crease stands clear of the noise.
+(block with holes 0.967, ribbed plate 0.905 of the true area); the Euclidean
+kernel also sees the other face closer than it is along the surface.  3-D
+stars would keep the area, but on a noisy scan 3-D triangles measure the
+noise (noisy cube, 0.4 spacings: 1.28 of the true area).  So the crease
+rows are found only where a crease stands clear of the noise, and there
+``hks.laplacian`` takes the 8-neighbour frame of the point's own face, the
+stars of the surface unfolded across the edge
+(:func:`hks._local_delaunay.unfolded_star_areas`) and kernel distances over
+the fold (:func:`unfolded_distances`); docs/accuracy.md, "Creases".
 
 The test is the two-sided one of the wall detector
 (:func:`hks.surface_graph.find_walls`), turned round: a pair of neighbours
@@ -17,20 +21,22 @@ lies across a crease when both have a clear plane (8-neighbour PCA,
 planarity below ``FLAT_PLANARITY``), their normals differ by more than
 ``CREASE_ANGLE``, and *each* lies off the other's plane by more than
 ``NOISE_CLEARANCE`` times the other's own spread along its normal (median
-offset of its 8 nearest from its plane).  On a smooth sheet the offset of a
-neighbour at distance d is d^2 / 2R against a spread of about (d_8)^2 / 2R,
-so within the 24 nearest (d < 3 d_8) it never clears 10 spreads; across a
+offset of its 8 nearest from its plane) and more than
+``CURVATURE_CLEARANCE`` times what the other's own bending predicts at that
+distance (largest z / r^2 of its 8 nearest, times d^2).  On a smooth sheet
+the offset grows as d^2 / 2R and never clears the bending term; across a
 90 degree crease the offset is the other point's distance to the edge,
-against a spread of zero on a clean face.  Noise of 0.4 spacings asks for
-offsets of about 2.5 spacings at both ends, which no pair in a 24-point
-patch has: noisy cubes stay as they were.  A point is on a crease when it
-has ``MIN_ACROSS`` such pairs and two of its partners do too (a lone noise
-tail has no partners); the crease rows are those points and
-``CREASE_RINGS`` rings of their nearest neighbours (the points right on the
-edge have no plane of their own and are reached from both sides).
+against a spread and a bending of zero on a clean face.  Noise of 0.4
+spacings asks for offsets of about 2.5 spacings at both ends, which no pair
+in a 24-point patch has: noisy cubes stay as they were.  A point is on a
+crease when it has ``MIN_ACROSS`` such pairs and two of its partners do too
+(a lone noise tail has no partners).  Those points are sparse (both ends of
+a pair must be clear of the edge by their 8-neighbour radius), so they are
+grown along the band where the 24-neighbour plane is not clean, then by
+``CREASE_RINGS`` rings of their nearest neighbours.
 
 Deterministic (fixed kNN order, no randomness); on a cloud without a crease
-it returns all False and the operator is the previous one bit for bit.
+no row is found and the operator is the previous one bit for bit.
 """
 
 from __future__ import annotations
@@ -52,11 +58,16 @@ NOISE_CLEARANCE = surface_graph.NOISE_CLEARANCE
 FLAT_PLANARITY = surface_graph.FLAT_PLANARITY
 MIN_ACROSS = surface_graph.MIN_ACROSS
 # ... and more than this many times the offset its own bending predicts at
-# that distance (median of z / r^2 over its 8 nearest, half the curvature on a
-# smooth sheet): a curved sheet's offsets grow as d^2, a crease's from a flat face
+# that distance (the largest z / r^2 of its 8 nearest, times d^2): a curved
+# sheet's offsets grow as d^2, a crease's from a flat face.  With the median
+# z / r^2 a torus of 3k points (tube radius 5 spacings) had 15 % of its points
+# on "creases", with no bending term 70 %; with the largest, none
 CURVATURE_CLEARANCE = 3.0
-CREASE_RINGS = 2
+# the found points grow along the band whose 24-neighbour planarity is above
+# this (cube of 8k points: every point within 2 spacings of an edge, 3 % of
+# those at 2-3 spacings), then by this many rings of 8 nearest neighbours
 ZONE_PLANARITY = 0.02
+CREASE_RINGS = 2
 RING_NEIGHBORS = 8
 
 
