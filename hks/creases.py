@@ -64,7 +64,7 @@ MIN_ACROSS = surface_graph.MIN_ACROSS
 # on "creases", with no bending term 70 %; with the largest, none
 CURVATURE_CLEARANCE = 3.0
 # the found points grow along the band whose 24-neighbour planarity is above
-# this (cube of 8k points: every point within 2 spacings of an edge, 3 % of
+# this (cube of 8k points: 95-100 % of the points within 2 spacings of an edge, 31 % of
 # those at 2-3 spacings), then by this many rings of 8 nearest neighbours
 ZONE_PLANARITY = 0.02
 CREASE_RINGS = 2
