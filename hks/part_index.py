@@ -314,6 +314,33 @@ def query_entry(fs: FeatureSet, points: np.ndarray | None = None) -> IndexEntry:
     )
 
 
+def query_entry_of(entry: IndexEntry) -> IndexEntry | None:
+    """The scan's query entry (:func:`query_entry`) cut from its own model entry
+    (:func:`model_entry` of the same feature set and points), or None when that
+    entry lacks the query's radius or keypoints.
+
+    A model entry is described at every grid radius from diameter / 21 to
+    diameter / 8, and the query radius (the grid radius nearest diameter / 10)
+    always lies among them; its keypoints are a farthest-point prefix of the same
+    sample, and a keypoint's FPFH does not depend on which others are described:
+    the rows are those :func:`query_entry` computes, bit for bit, without
+    computing them again (the worker stores every cloud's model entry)."""
+    if entry.diameter <= 0:
+        return None
+    step = round(_step_of(entry.diameter * QUERY_RADIUS))
+    desc = entry.descriptors.get(step)
+    kp = min(QUERY_KEYPOINTS, entry.sample.shape[0])
+    if desc is None or QUERY_KEYPOINTS > INDEX_KEYPOINTS or entry.keypoints.shape[0] < kp:
+        return None
+    return IndexEntry(
+        keypoints=entry.keypoints[:kp],
+        descriptors={step: desc[:kp]},
+        diameter=entry.diameter,
+        sample=entry.sample,
+        sample_spacing=entry.sample_spacing,
+    )
+
+
 class PartIndex:
     """The descriptors of many clouds, one matrix per radius, for voting.
 

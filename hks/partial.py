@@ -30,7 +30,7 @@ from .correspondences import (
 )
 from .errors import HKSError
 from .feature_sets import FeatureSet
-from .part_index import PartIndex, coarse_poses, model_entry, query_entry
+from .part_index import IndexEntry, PartIndex, coarse_poses, model_entry, query_entry
 from .registration import Registration, _no_correspondences, register
 
 if TYPE_CHECKING:
@@ -166,6 +166,7 @@ def identify(
     voted: int = VOTED,
     verified: int = VERIFIED,
     points: np.ndarray | None = None,
+    query: IndexEntry | None = None,
 ) -> list[Identification]:
     """Which library clouds is a (partial) scan a piece of, best first.
 
@@ -189,6 +190,10 @@ def identify(
         The scan's analysed cloud, for its descriptors (see
         :func:`hks.part_index.model_entry`); the index's entries should be made
         the same way.
+    query : IndexEntry, optional
+        The scan's query entry when the caller has it
+        (:func:`hks.part_index.query_entry_of` its stored model entry): the same
+        as ``query_entry(partial, points)``, which is computed without it.
 
     Returns
     -------
@@ -196,7 +201,7 @@ def identify(
         The registered clouds by ``distance`` (ties by key), then the other
         shortlisted ones; clouds without a vote are not listed.
     """
-    q = query_entry(partial, points)
+    q = query_entry(partial, points) if query is None else query
     out: list[Identification] = []
     for rank, (key, v) in enumerate(index.shortlist(q, voted, exclude=exclude)):
         reg = None

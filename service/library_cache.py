@@ -32,7 +32,7 @@ from redis import Redis
 
 from hks.descriptors import DESCRIPTOR_VERSION, DescriptorParams, GlobalDescriptor
 from hks.feature_sets import FeatureSet
-from hks.part_index import IndexEntry, PartIndex, model_entry
+from hks.part_index import IndexEntry, PartIndex, model_entry, query_entry, query_entry_of
 from jobs import library
 from jobs.artifacts import Artifact, decode_feature_set, decode_part_index, decode_unavailable
 from jobs.errors import ArtifactMissing
@@ -150,6 +150,9 @@ class LibraryCache:
         # or before the worker stored them): what an operator (and the tests) can see
         self.entries_read = 0
         self.entries_made = 0
+        # partial queries' scan entries cut from the scan's own entry / computed
+        self.queries_read = 0
+        self.queries_made = 0
 
     def snapshot(self, redis: Redis) -> Snapshot:
         v = library.version(redis)
@@ -245,6 +248,28 @@ class LibraryCache:
             self._indexes[tenant] = index
             view.derived[key] = index
             return index
+
+    def query_entry(self, store: ArtifactStore, cloud_id: str, fs: FeatureSet) -> IndexEntry:
+        """A partial query's entry for the scan ``cloud_id`` (feature set ``fs``): cut
+        from the scan's own part-index entry (:func:`hks.part_index.query_entry_of`:
+        the same numbers) when this cache or the store has it, else computed from
+        its analysed points (:func:`hks.part_index.query_entry`, 0.1-1 s of FPFH:
+        a cloud analysed before the worker stored entries)."""
+        own = self._index_entries.get(cloud_id)
+        if own is None:
+            try:
+                own = decode_part_index(store.open_array(cloud_id, Artifact.PART_INDEX))
+            except ArtifactMissing:
+                own = None
+            if own is not None:
+                with self._index_lock:  # an index of a later view reads it from here
+                    self._index_entries.setdefault(cloud_id, own)
+        q = query_entry_of(own) if own is not None else None
+        if q is not None:
+            self.queries_read += 1
+            return q
+        self.queries_made += 1
+        return query_entry(fs, cloud_points(store, cloud_id))
 
     def _index_entry(self, store: ArtifactStore, cloud_id: str) -> IndexEntry:
         """The entry the worker stored (~0.5 ms to read); made here (0.02-0.27 s) for a

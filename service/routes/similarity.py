@@ -37,7 +37,7 @@ from jobs.store import ArtifactStore
 
 from ..errors import responses
 from ..heavy import heavy
-from ..library_cache import FeaturesUnavailable, LibraryCache, cloud_points
+from ..library_cache import FeaturesUnavailable, LibraryCache
 from ..state import AppState, State
 from ..views import (
     cloud_offset,
@@ -105,7 +105,7 @@ def get_similar(
             index,
             lambda cid: lib.features(state.store, cid),
             exclude=(cloud_id,),
-            points=cloud_points(state.store, cloud_id),
+            query=lib.query_entry(state.store, cloud_id, q),
         )[:limit]
         ranked = [(snap.index[h.key], h.distance) for h in hits]
         scan = ready_cloud(state, cloud_id)

@@ -20,6 +20,7 @@ from hks.part_index import (
     local_shapes,
     model_entry,
     query_entry,
+    query_entry_of,
 )
 from synthetic import csg
 from synthetic.scanner import random_pose
@@ -160,3 +161,25 @@ def test_the_scan_itself_in_the_library_changes_no_other_vote(models):
     v = with_scan.votes(q, exclude=["scan"])
     assert v[with_scan.keys.index("scan")] == 0.0
     np.testing.assert_allclose(np.delete(v, with_scan.keys.index("scan")), alone, rtol=1e-6)
+
+
+@pytest.mark.parametrize("family", ["flange", "gear"])
+def test_a_scans_query_entry_cut_from_its_model_entry_is_the_computed_one(models, family):
+    """The service cuts a partial query's descriptors from the scan's stored model
+    entry instead of computing them again: the same arrays, bit for bit, at the
+    query's radius (which the model entry's radii always include)."""
+    piece = plane_cut(models[family], 0.3, seed=4)
+    computed = _query(piece)
+    cut = query_entry_of(_model(piece))
+    assert cut is not None
+    assert list(cut.descriptors) == list(computed.descriptors)
+    step = next(iter(computed.descriptors))
+    assert cut.descriptors[step].dtype == computed.descriptors[step].dtype
+    assert np.array_equal(cut.descriptors[step], computed.descriptors[step])
+    assert np.array_equal(cut.keypoints, computed.keypoints)
+    assert np.array_equal(cut.sample, computed.sample)
+    assert (cut.diameter, cut.sample_spacing) == (computed.diameter, computed.sample_spacing)
+    # an entry without the query's radius (made with other radii) gives none
+    own = _model(piece)
+    bare = IndexEntry(own.keypoints, {}, own.diameter, own.sample, own.sample_spacing)
+    assert query_entry_of(bare) is None

@@ -131,20 +131,25 @@ def test_the_index_reads_the_entries_the_worker_stored_and_makes_missing_ones_al
     flange = _analyse(tc, env, "west", _part("flange", 2), "w-flange")
     scan = _analyse(tc, env, "west", plane_cut(_part("l_bracket", 3), 0.3, seed=4), "w-scan")
     store = DirectoryStore(env.data_dir)
-    stored = {cid: store.array_path(cid, Artifact.PART_INDEX) for cid in (bracket, flange)}
+    stored = {cid: store.array_path(cid, Artifact.PART_INDEX) for cid in (bracket, flange, scan)}
     assert all(p.is_file() for p in stored.values()), stored
 
     lib = _library(tc)
     read, made = lib.entries_read, lib.entries_made
+    q_read, q_made = lib.queries_read, lib.queries_made
     first = _similar(tc, "west", scan)
     assert first[0]["cloud_id"] == bracket and first[0]["pose"] is not None, first
     # both library clouds' entries came from the store; none was made by the API
     assert (lib.entries_read - read, lib.entries_made - made) == (2, 0)
+    # and the scan's query descriptors were cut from its own stored entry
+    assert (lib.queries_read - q_read, lib.queries_made - q_made) == (1, 0)
 
-    # clouds analysed before the worker stored entries: a new API process makes them,
-    # and answers the same, bit for bit
+    # clouds analysed before the worker stored entries: a new API process makes them
+    # (the library's entries and the scan's query descriptors), and answers the
+    # same, bit for bit
     for p in stored.values():
         p.unlink()
     with TestClient(create_app(_settings(env))) as fresh:
         assert _similar(fresh, "west", scan) == first
         assert (_library(fresh).entries_read, _library(fresh).entries_made) == (0, 2)
+        assert (_library(fresh).queries_read, _library(fresh).queries_made) == (0, 1)
