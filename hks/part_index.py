@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
 
 from .errors import HKSError
 from .feature_sets import FeatureSet
@@ -61,7 +62,14 @@ VOXELS_PER_RADIUS = 5.0
 #: a model can hold a scan whose diameter is at most this much larger than its own
 #: (noise, flying points the cleaning left)
 CONTAINMENT_SLACK = 1.08
-RANSAC_TRIALS = 3000
+#: triplets drawn; a triplet's edges are checked by lookups in a table of the pairs
+#: of matches that agree, so drawing is cheap: a pair of matches agrees for only
+#: 8-28 % of pairs, and 3,000 draws left 1-12 agreeing triplets on 24 of the 28
+#: queries of bench/scans.py (30,000: 19-960)
+RANSAC_TRIALS = 30000
+#: agreeing triplets posed (the first drawn), which bounds the Kabsch and scoring
+#: work on a part whose faces agree everywhere (a plate: 28 % of the pairs)
+RANSAC_HYPOTHESES = 256
 RANSAC_SEED = 20240611
 #: version of :meth:`IndexEntry.as_record`'s layout; a record also carries the
 #: constants its descriptors were made with (:func:`_entry_params`), so a change of
@@ -470,8 +478,8 @@ def coarse_poses(query: IndexEntry, model: IndexEntry, n: int = 4) -> list[Coars
 
     Each scan keypoint is matched to its two nearest model keypoints in descriptor
     space (at the scan's radius, which the model has when it was shortlisted);
-    RANSAC_TRIALS triplets (fixed seed) whose edge lengths agree within 10 % give
-    rigid poses; the 16 that confirm the most matches are scored by the fraction of
+    Of RANSAC_TRIALS triplets (fixed seed), the first RANSAC_HYPOTHESES whose edge
+    lengths agree within 10 % give rigid poses; the 16 that confirm the most matches are scored by the fraction of
     scan keypoints they land on the model's sample.
 
     Returns
@@ -492,16 +500,21 @@ def coarse_poses(query: IndexEntry, model: IndexEntry, n: int = 4) -> list[Coars
     ci = np.repeat(np.arange(Q.shape[0]), 2)
     cj = np.asarray(nb).ravel()
     pa, pb = query.keypoints[ci], model.keypoints[cj]
+    # which pairs of matches keep their distance (an edge of a rigid triplet): once
+    # for all pairs, so that a drawn triplet costs three lookups and many can be
+    # drawn (3,000 left a two-view scan of an ABC part with 5 agreeing triplets,
+    # none near its pose: the registration ended 75 degrees off)
+    la, lb = cdist(pa, pa), cdist(pb, pb)
+    min_edge = 3.0 * query.sample_spacing
+    agree = (np.abs(la - lb) <= 0.1 * np.maximum(la, lb)) & (la > min_edge)
     rng = np.random.default_rng(RANSAC_SEED)
     tri = rng.integers(0, ci.shape[0], size=(RANSAC_TRIALS, 3))
-    A, B = pa[tri], pb[tri]
-    la = np.linalg.norm(A - np.roll(A, 1, axis=1), axis=2)
-    lb = np.linalg.norm(B - np.roll(B, 1, axis=1), axis=2)
-    min_edge = 3.0 * query.sample_spacing
-    ok = np.all(np.abs(la - lb) <= 0.1 * np.maximum(la, lb), axis=1) & np.all(la > min_edge, axis=1)
-    if not ok.any():
+    u, v, w = tri[:, 0], tri[:, 1], tri[:, 2]
+    ok = np.flatnonzero(agree[u, v] & agree[v, w] & agree[u, w])[:RANSAC_HYPOTHESES]
+    if ok.shape[0] == 0:
         return []
-    R, t = _kabsch(A[ok], B[ok])
+    A, B = pa[tri[ok]], pb[tri[ok]]
+    R, t = _kabsch(A, B)
     gate = 2.0 * max(model.sample_spacing, query.sample_spacing)
     # descriptor-match inliers rank the hypotheses cheaply; the best few are scored
     # by how many scan keypoints land on the model's surface
