@@ -473,14 +473,20 @@ class CoarsePose:
     overlap: float
 
 
-def coarse_poses(query: IndexEntry, model: IndexEntry, n: int = 4) -> list[CoarsePose]:
+def coarse_poses(query: IndexEntry, model: IndexEntry, n: int = 8) -> list[CoarsePose]:
     """RANSAC over triplets of descriptor matches between a scan and one model.
 
     Each scan keypoint is matched to its two nearest model keypoints in descriptor
-    space (at the scan's radius, which the model has when it was shortlisted);
-    Of RANSAC_TRIALS triplets (fixed seed), the first RANSAC_HYPOTHESES whose edge
-    lengths agree within 10 % give rigid poses; the 16 that confirm the most matches are scored by the fraction of
-    scan keypoints they land on the model's sample.
+    space (at the scan's radius, which the model has when it was shortlisted); of
+    RANSAC_TRIALS triplets (fixed seed), the first RANSAC_HYPOTHESES whose edge
+    lengths agree within 10 % give rigid poses; the 16 that confirm the most
+    matches are scored by the fraction of scan keypoints they land on the model's
+    sample.
+
+    ``n`` = 8: with 4, a single view of the L-bracket family (seed 11 of
+    tests/core/test_pose_accuracy.py) had no start within 40 degrees of its pose
+    and was registered 19 degrees off; the 5th-8th starts cost ~10 % more
+    registration time.
 
     Returns
     -------

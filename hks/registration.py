@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -316,18 +316,7 @@ def register(
     assert found is not None
     _, res, Rb, tb, err, n_in = found
     unit = _finite(partial.sample_spacing, spacing)
-    # correspondences: each scan feature with its nearest same-sign model feature
-    Xf = partial.xyz @ Rb.T + tb
-    dd = np.linalg.norm(Xf[:, None] - full.xyz[None], axis=2)
-    dd[partial.sign[:, None] != full.sign[None, :]] = np.inf
-    j = np.argmin(dd, axis=1)
-    d = dd[np.arange(len(partial)), j]
-    m = d < tol
-    sc = np.exp(-((d[m] / tol) ** 2))
-    o = np.lexsort((partial.points[m], -sc))
-    corr = Correspondences(
-        a_index=partial.points[m][o], b_index=full.points[j[m]][o], score=sc[o], distance=d[m][o]
-    )
+    corr = _feature_correspondences(partial, full, Rb, tb, tol)
     return Registration(
         rotation=Rb,
         translation=tb,
@@ -336,6 +325,86 @@ def register(
         inliers=n_in,
         correspondences=corr,
         support_residual=float(np.sqrt(np.mean(err**2))) / unit,
+    )
+
+
+#: shifts tried around a pose by :func:`search_around`, in scan sample spacings along
+#: each principal axis of the scan
+SHIFTS = (-6.0, -3.0, 3.0, 6.0)
+
+
+def search_around(
+    partial: FeatureSet, full: FeatureSet, reg: Registration, *, tolerance: float = 4.0
+) -> Registration:
+    """The registration, or a better one found next to it: the pose and its three
+    half-turns (:func:`_flips`), each also shifted by :data:`SHIFTS` sample spacings
+    along each principal axis of the scan, a few ICP steps each; the best (RMS over
+    all points, as :func:`register` ranks) converges, and replaces the pose when it
+    lies better.
+
+    Trimmed ICP has minima where a fifth of the scan hangs off the model: the
+    trimming forgives exactly the points that would pull it back, and the
+    point-to-plane terms of those on a face do not pull along it.  Measured on
+    single views of the L-bracket family (tests/core/test_pose_accuracy.py): 3 of
+    8 views stopped there, 4 sample spacings off the truth (support residual 1.0-1.1
+    against 0.2 at the true pose), two of them also turned over; this search
+    brought all three to within 0.4 degrees.  ~50 short ICP runs on a third of the
+    sample: the service runs it for the top hit only.  ``tolerance``: as
+    :func:`register`'s, for the correspondences of a new pose.
+    """
+    if not math.isfinite(reg.residual) or partial.sample.shape[0] < 6 or full.sample.shape[0] < 6:
+        return reg
+    src = partial.sample[:REGISTRATION_SOURCE]
+    dst = full.sample
+    tree = cKDTree(dst)
+    normals = _normals(dst, tree)
+    gate = 2.0 * max(full.sample_spacing, _finite(partial.sample_spacing, full.sample_spacing))
+    spacing = max(
+        _finite(partial.spacing, partial.sample_spacing), _finite(full.spacing, full.sample_spacing)
+    )
+    unit = _finite(partial.sample_spacing, spacing)
+    c = src.mean(axis=0)
+    axes = np.linalg.eigh((src - c).T @ (src - c))[1]
+    few = src[: REGISTRATION_SOURCE // 3]
+    best: tuple[float, np.ndarray, np.ndarray] | None = None
+    for R0, t0 in [(reg.rotation, reg.translation), *_flips(src, reg.rotation, reg.translation)]:
+        shifts = [np.zeros(3)] + [R0 @ axes[:, a] * (s * unit) for a in range(3) for s in SHIFTS]
+        for d in shifts:
+            Rh, th, err = _icp(few, dst, tree, normals, R0, t0 + d, gate, 7)
+            score = float(np.mean(err**2))
+            if best is None or score < best[0]:
+                best = (score, Rh, th)
+    assert best is not None
+    Rb, tb, err = _icp(src, dst, tree, normals, best[1], best[2], gate, 30)
+    _, _, now = _icp(src, dst, tree, normals, reg.rotation, reg.translation, gate, 0)
+    if float(np.mean(err**2)) >= float(np.mean(now**2)):
+        return reg
+    return replace(
+        reg,
+        rotation=Rb,
+        translation=tb,
+        residual=_trimmed_rms(err) / unit,
+        overlap=float(np.mean(err < gate)),
+        correspondences=_feature_correspondences(partial, full, Rb, tb, tolerance * spacing),
+        support_residual=float(np.sqrt(np.mean(err**2))) / unit,
+    )
+
+
+def _feature_correspondences(
+    partial: FeatureSet, full: FeatureSet, R: np.ndarray, t: np.ndarray, tol: float
+) -> Correspondences:
+    """Each scan feature with its nearest same-sign model feature under the pose,
+    within ``tol``, scored ``exp(-(d / tol)^2)``, best first."""
+    Xf = partial.xyz @ R.T + t
+    dd = np.linalg.norm(Xf[:, None] - full.xyz[None], axis=2)
+    dd[partial.sign[:, None] != full.sign[None, :]] = np.inf
+    j = np.argmin(dd, axis=1)
+    d = dd[np.arange(len(partial)), j]
+    m = d < tol
+    sc = np.exp(-((d[m] / tol) ** 2))
+    o = np.lexsort((partial.points[m], -sc))
+    return Correspondences(
+        a_index=partial.points[m][o], b_index=full.points[j[m]][o], score=sc[o], distance=d[m][o]
     )
 
 
