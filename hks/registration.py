@@ -331,12 +331,18 @@ def register(
 #: shifts tried around a pose by :func:`search_around`, in scan sample spacings along
 #: each principal axis of the scan
 SHIFTS = (-6.0, -3.0, 3.0, 6.0)
+#: :func:`search_around` searches only around a pose that leaves more of the scan
+#: off the model than this: the registrations of the right part stuck in such a
+#: minimum had overlaps 0.90-0.98; the other 35 correct hits of two runs of
+#: bench/scans.py (14 and 1,000 clouds) and the other L-bracket views had 0.995-1.0
+SEARCH_BELOW_OVERLAP = 0.99
 
 
 def search_around(
     partial: FeatureSet, full: FeatureSet, reg: Registration, *, tolerance: float = 4.0
 ) -> Registration:
-    """The registration, or a better one found next to it: the pose and its three
+    """The registration, or a better one found next to it when its overlap is below
+    :data:`SEARCH_BELOW_OVERLAP` (0.1-0.25 s on a busy 2-core machine): the pose and its three
     half-turns (:func:`_flips`), each also shifted by :data:`SHIFTS` sample spacings
     along each principal axis of the scan, a few ICP steps each; the best (RMS over
     all points, as :func:`register` ranks) converges, and replaces the pose when it
@@ -352,7 +358,12 @@ def search_around(
     sample: the service runs it for the top hit only.  ``tolerance``: as
     :func:`register`'s, for the correspondences of a new pose.
     """
-    if not math.isfinite(reg.residual) or partial.sample.shape[0] < 6 or full.sample.shape[0] < 6:
+    if (
+        not math.isfinite(reg.residual)
+        or reg.overlap >= SEARCH_BELOW_OVERLAP
+        or partial.sample.shape[0] < 6
+        or full.sample.shape[0] < 6
+    ):
         return reg
     src = partial.sample[:REGISTRATION_SOURCE]
     dst = full.sample
