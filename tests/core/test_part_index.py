@@ -98,7 +98,7 @@ def test_a_plane_cut_piece_votes_for_its_part_and_is_posed_on_it(models):
         short = index.shortlist(q, 3)
         assert fam in [key for key, _ in short], (fam, short)
         poses = coarse_poses(q, index.entry(fam))
-        assert len(poses) == 4 and poses[0].overlap >= poses[-1].overlap
+        assert len(poses) == 8 and poses[0].overlap >= poses[-1].overlap  # the default n
         cp = poses[0]
         assert cp.overlap > 0.6, (fam, cp.overlap)
         # the coarse pose puts the piece on its part (up to the part's symmetries: an
