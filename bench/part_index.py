@@ -13,6 +13,9 @@ the API's first partial query.
    side in this process: the entries read from the store, and made by the cache
    as before this change (the stored entries deleted).  Both indexes must hold the
    same entries, bit for bit.
+3. Per partial query: the scan's query descriptors computed in the request, as
+   before, and cut from the scan's stored entry (``LibraryCache.query_entry``),
+   each library cloud taken as the scan; the same arrays both ways.
 
 Run with ``nice`` on a shared machine; the load is printed with the tables.
 """
@@ -31,11 +34,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hks import analyze_points
-from hks.part_index import IndexEntry, PartIndex, model_entry
+from hks.part_index import IndexEntry, PartIndex, model_entry, query_entry
 from hks.shape_analysis import analyse_shape
 from jobs.artifacts import Artifact, encode_feature_set
 from jobs.store import DirectoryStore
-from service.library_cache import LibraryCache, Snapshot
+from service.library_cache import LibraryCache, Snapshot, cloud_points, load_features
 from synthetic import csg
 
 
@@ -122,6 +125,7 @@ def api_side(library: int, points: int) -> None:
             return time.perf_counter() - t0, cache, index
 
         stored_s, stored, stored_ix = first_query()
+        query_side(store, ids)
         for cid in ids:
             store.array_path(cid, Artifact.PART_INDEX).unlink()
         made_s, made, made_ix = first_query()
@@ -133,6 +137,35 @@ def api_side(library: int, points: int) -> None:
         print(f"| ratio | {made_s / stored_s:.0f}x | same entries: {same} |")
 
 
+def query_side(store: DirectoryStore, ids: list[str]) -> None:
+    """Per partial query: the scan's query descriptors computed in the request
+    (before) and cut from its stored entry (after), each library cloud taken as the
+    scan, median of 3; the same arrays both ways."""
+    made, cut, same = [], [], True
+    for cid in ids:
+        fs = load_features(store, cid)
+        pts = cloud_points(store, cid)
+        runs_made, runs_cut = [], []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            a = query_entry(fs, pts)
+            runs_made.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            b = LibraryCache().query_entry(store, cid, fs)  # a fresh cache: reads the store
+            runs_cut.append(time.perf_counter() - t0)
+            same = same and _same(a, b)
+        made.append(float(np.median(runs_made)))
+        cut.append(float(np.median(runs_cut)))
+    print(f"\n| a partial query's scan descriptors, {len(ids)} scans | median s | p95 s |")
+    print("|---|---|---|")
+    for what, t in (
+        ("computed in the request (before)", made),
+        ("cut from the stored entry (after)", cut),
+    ):
+        print(f"| {what} | {np.median(t):.4f} | {np.percentile(t, 95):.4f} |")
+    print(f"| same arrays | {same} | |")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--library", type=int, default=20)
@@ -140,7 +173,8 @@ def main() -> int:
     ap.add_argument("--sizes", type=int, nargs="*", default=[2500, 20000])
     args = ap.parse_args()
     print(f"load average {os.getloadavg()[0]:.1f}, {os.cpu_count()} cores\n")
-    worker_side(args.sizes)
+    if args.sizes:
+        worker_side(args.sizes)
     api_side(args.library, args.points)
     return 0
 
