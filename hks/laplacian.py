@@ -208,25 +208,27 @@ def estimate_operator(
     if not np.all(np.isfinite(areas)) or areas.sum() <= 0:
         raise DegenerateGeometryError("the points span no area: they are collinear or identical")
     spacing = float(math.sqrt(areas.mean()))
+    # a wall under 2 spacings has both faces among the 8 nearest: the
+    # detection sees few of its points (washer 0.9 spacings: 6 %), so the
+    # sheet tests run on every point (area 0.56 -> 0.85 of the true one).  The
+    # pairs across are counted on every point here, also where no wall was
+    # found: the crease pairs that fakes on abc4.stl (no wall) send it to the
+    # tests on every point too, 7.4 -> 2.6 % mean error (docs/accuracy.md);
+    # the report below counts only the walls found
     wall, wall_frac = (
-        surface_graph.wall_thickness(pts, sheets.frames) if sheets.any else (math.inf, 0.0)
+        surface_graph.wall_thickness(pts, sheets, among_seen=False)
+        if sheets.any
+        else (math.inf, 0.0)
     )
     if not WallReport(wall, spacing, wall_frac, n).resolved and not sheets.walled.all():
-        # a wall under 2 spacings has both faces among the 8 nearest: the
-        # detection sees few of its points (washer 0.9 spacings: 6 %), so the
-        # sheet tests run on every point (area 0.56 -> 0.85 of the true one)
         sheets = surface_graph.same_sheet(pts, knn, everywhere=True)
         areas, boundary = _vertex_areas(pts, sheets.frames, tree, sheets, sheets.walled)
         spacing = float(math.sqrt(areas.mean()))
-        wall, wall_frac = surface_graph.wall_thickness(pts, sheets.frames)
+    wall, wall_frac = surface_graph.wall_thickness(pts, sheets) if sheets.any else (math.inf, 0.0)
     frames = sheets.frames
     # triangles and the moment in 3-D only near walls: on noisy scans a 3-D
     # star inflates the area (docs/accuracy.md)
     lift = sheets.walled
-    warnings: list[str] = []
-    wall_warning = WallReport(wall, spacing, wall_frac, n).warning
-    if wall_warning:
-        warnings.append(wall_warning)
     if method == "robust":
         return _robust(pts, n_neighbors, areas, spacing, int(boundary.sum()))
     tt = resolve_time(spacing, t=t, t_factor=t_factor, t_rule=rule)
@@ -248,7 +250,14 @@ def estimate_operator(
     d2 = radius_graph(pts, radius, tree=tree, k_guess=k_guess)
     # a wall thicker than the kNN patch but inside the kernel's reach (3.5-4
     # spacings) is seen on the kernel's own pairs; it only restricts the kernel
-    sheets = surface_graph.walls_at_reach(pts, sheets, d2)
+    reached = surface_graph.walls_at_reach(pts, sheets, d2)
+    if reached is not sheets:  # the report covers every wall the kernel is kept off
+        sheets = reached
+        wall, wall_frac = surface_graph.wall_thickness(pts, sheets)
+    warnings: list[str] = []
+    wall_warning = WallReport(wall, spacing, wall_frac, n).warning
+    if wall_warning:
+        warnings.append(wall_warning)
     d2 = surface_graph.restrict_to_sheet(d2, sheets, pts)
     gauss = np.exp(-d2.data / (4.0 * tt)) / (4.0 * math.pi * tt * tt)
     rows = np.repeat(np.arange(n), np.diff(d2.indptr))

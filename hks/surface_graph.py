@@ -498,6 +498,10 @@ class Sheets:
         ``seen`` and their neighbours: the rows the surface tests ran on.
     graph : csr_matrix or None
         :func:`sheet_graph` (None when no wall was seen).
+    at_reach : ndarray of shape (n,) or None
+        Per point, the distance to its nearest partner across a wall found
+        at the kernel's reach (:func:`walls_at_reach`; inf where none), for
+        :func:`wall_thickness`; None before that test ran or found nothing.
     """
 
     frames: LocalFrames
@@ -505,10 +509,11 @@ class Sheets:
     seen: np.ndarray
     walled: np.ndarray
     graph: sparse.csr_matrix | None
+    at_reach: np.ndarray | None = None
 
     @property
     def any(self) -> bool:
-        return bool(self.seen.any())
+        return bool(self.walled.any())
 
 
 def _merge(frames: LocalFrames, new: LocalFrames, rows: np.ndarray) -> LocalFrames:
@@ -656,15 +661,18 @@ def same_sheet(points: np.ndarray, frames: LocalFrames, *, everywhere: bool = Fa
     split again with the better normals, the surface graph, the bounded
     Dijkstra, and a last PCA of the surface-connected neighbours.
     ``everywhere`` runs all that on every point (walls too thin to be found
-    reliably).
+    reliably); ``seen`` stays what the detection found.
     """
     n, k = frames.neighbors.shape
-    seen = np.ones(n, dtype=np.bool_) if everywhere else find_walls(points, frames)
-    if not seen.any():
+    seen = find_walls(points, frames)
+    if everywhere:
+        walled = np.ones(n, dtype=np.bool_)
+    elif not seen.any():
         return Sheets(frames, np.ones((n, k), dtype=np.bool_), seen, seen.copy(), None)
-    walled = np.array(seen, dtype=np.bool_)
-    for _ in range(WALL_RINGS):
-        walled[frames.neighbors[walled].ravel()] = True
+    else:
+        walled = seen.copy()
+        for _ in range(WALL_RINGS):
+            walled[frames.neighbors[walled].ravel()] = True
     rows = np.flatnonzero(walled)
     first = np.zeros((n, k), dtype=np.bool_)
     first[:, : min(SMALL_PCA, k)] = True
@@ -722,28 +730,34 @@ def restrict_to_sheet(
 
 
 def wall_thickness(
-    points: np.ndarray, frames: LocalFrames, quantile: float = 0.05
+    points: np.ndarray, sheets: Sheets, quantile: float = 0.05, *, among_seen: bool = True
 ) -> tuple[float, float]:
-    """Thinnest wall seen, and the fraction of points that see one.
+    """Thinnest wall the operator treats, and the fraction of points that see one.
 
     Per point, the distance to the nearest neighbour that :func:`across_wall`
-    puts on the opposite face (parallel plane, offset along the normal) is the
-    local wall thickness; the ``quantile`` over the points that have one is the
-    cloud's thinnest wall (robust to a few stray pairs).  Only walls thinner
-    than the neighbourhood (about 3 spacings for 24 neighbours) are seen: (inf,
-    fraction) when under 1 % of the points see one.
+    puts on the opposite face (parallel plane, offset along the normal), both
+    ends among the points where a wall was found (``sheets.seen``), or to the
+    nearest partner across a wall found at the kernel's reach
+    (``sheets.at_reach``), is the local wall thickness; the ``quantile`` over
+    the points that have one is the cloud's thinnest wall (robust to a few
+    stray pairs).  Pairs between points where no wall was found do not count
+    unless ``among_seen`` is False: next to a crease the 24-neighbour normals
+    of both ends tilt alike and fake an offset (abc4.stl, 20k points, no two
+    parallel faces closer than 0.1 of its size: 1.2 % of the points had such
+    a pair, their true offset 0.2 spacings at the median, and reported a wall
+    of 1.3 spacings).  (inf, fraction) when under 1 % of the points see one.
     """
+    frames = sheets.frames
     n, k = frames.neighbors.shape
     tau = gap_threshold(frames.distances)
-    cut = across_wall(
-        points,
-        frames.normals,
-        frames.planarity,
-        np.repeat(np.arange(n), k),
-        frames.neighbors.ravel(),
-        np.repeat(tau, k),
-    ).reshape(n, k)
-    local = np.where(cut, frames.distances, np.inf).min(axis=1)
+    rows = np.repeat(np.arange(n), k)
+    cols = frames.neighbors.ravel()
+    cut = across_wall(points, frames.normals, frames.planarity, rows, cols, np.repeat(tau, k))
+    if among_seen:
+        cut &= sheets.seen[rows] & sheets.seen[cols]
+    local = np.where(cut.reshape(n, k), frames.distances, np.inf).min(axis=1)
+    if sheets.at_reach is not None:
+        local = np.minimum(local, sheets.at_reach)
     seen = np.isfinite(local)
     frac = float(seen.mean())
     if frac < 0.01:
@@ -771,7 +785,9 @@ def walls_at_reach(points: np.ndarray, sheets: Sheets, d2: sparse.csr_matrix) ->
     found alike.  The points found join
     ``seen`` (the kernel restriction of :func:`restrict_to_sheet` then runs on
     the rows that reach them) and get the surface graph; their frames and
-    areas are kept.  When nothing new is found ``sheets`` is returned as it is.
+    areas are kept, and their distances across (``at_reach``) go into the
+    thickness :func:`wall_thickness` reports.  When nothing new is found
+    ``sheets`` is returned as it is.
     """
     frames = sheets.frames
     across = _across_at_reach_kernel(
@@ -794,12 +810,17 @@ def walls_at_reach(points: np.ndarray, sheets: Sheets, d2: sparse.csr_matrix) ->
     found &= _row_count(across & found[d2.indices], d2.indptr) >= MIN_ACROSS
     if not (found & ~sheets.seen).any():
         return sheets
+    n = points.shape[0]
+    rows = np.repeat(np.arange(n), np.diff(d2.indptr))
+    pair = across & found[rows] & found[d2.indices]
+    at_reach = np.full(n, np.inf)
+    np.minimum.at(at_reach, rows[pair], np.sqrt(d2.data[pair]))
     seen = sheets.seen | found
     graph = sheets.graph
     if graph is None:
-        n, k = frames.neighbors.shape
+        k = frames.neighbors.shape[1]
         graph = sheet_graph(points, frames, np.zeros((n, k), dtype=np.bool_))
-    return Sheets(frames, sheets.valid, seen, sheets.walled | found, graph)
+    return Sheets(frames, sheets.valid, seen, sheets.walled | found, graph, at_reach)
 
 
 def _row_count(flags: np.ndarray, indptr: np.ndarray) -> np.ndarray:

@@ -159,6 +159,7 @@ def test_a_wall_beyond_the_knn_patch_is_found_at_the_kernels_reach() -> None:
     Measured (20k points): the kNN test finds no point, the kernel's pairs
     2593; the ribbed plate's mean error on 30 eigenvalues 27.1 % -> 15.4 %,
     the sheet bracket's (3.6 spacings) 29.8 % -> 5.5 % (bench/accuracy.py).
+    The report gives that wall too (before it said none was found).
     """
     mesh, _ = cm.scaled_to_unit_area(cm.ribbed_plate())
     pts = _sample(mesh, N, seed=1)
@@ -166,6 +167,11 @@ def test_a_wall_beyond_the_knn_patch_is_found_at_the_kernels_reach() -> None:
     sheets = surface_graph.same_sheet(pts, frames)
     assert not sheets.seen.any()
     op = hks.estimate_operator(pts)
+    # the wall the kernel is kept off is reported, thickness and share of points
+    true_wall = cm.wall_thickness(mesh) / op.spacing
+    assert op.wall_thickness / op.spacing == pytest.approx(true_wall, rel=0.15)  # 3.90 / 3.71
+    assert 0.05 < op.thin_wall_fraction < 0.3  # measured 0.136
+    assert not any(w.startswith("thin walls") for w in op.warnings)  # 3.7 spacings: resolved
     d2 = radius_graph(pts, DEFAULT_KERNEL_RADIUS["moment"] * math.sqrt(2.0 * op.t))
     reach = surface_graph.walls_at_reach(pts, sheets, d2)
     assert 0.05 * N < reach.seen.sum() < 0.3 * N
@@ -180,6 +186,46 @@ def test_a_wall_beyond_the_knn_patch_is_found_at_the_kernels_reach() -> None:
     d = pts[d2.indices[cut]] - pts[rows[cut]]
     along = np.abs(np.einsum("ij,ij->i", d, reach.frames.normals[rows[cut]]))
     assert np.mean(along > 0.5 * np.linalg.norm(d, axis=1)) > 0.9  # measured 0.96
+
+
+def _corrugated_sheet_and_a_wall(n: int, seed: int) -> tuple[np.ndarray, float, int]:
+    """A sheet folded 16 times by 45 degrees, and apart from it a wall 2.5 spacings thick.
+
+    The wall: two parallel squares 0.5 x 0.5.  Returns the points (the
+    folded sheet's first), the sample spacing and the folded sheet's count.
+    """
+    rng = np.random.default_rng(seed)
+    slope = math.tan(math.radians(22.5))
+    folded, squares = math.hypot(1.0, slope), 2 * 0.25
+    eps = math.sqrt((folded + squares) / n)
+    n_folded = round(n * folded / (folded + squares))
+    n_square = (n - n_folded) // 2
+    uv = rng.random((n_folded, 2))
+    height = np.abs((8 * uv[:, 0]) % 2 - 1) / 8 * slope
+    parts = [np.column_stack([uv, height])]
+    for z in (0.0, 2.5 * eps):
+        parts.append(np.column_stack([2 + 0.5 * rng.random((n_square, 2)), np.full(n_square, z)]))
+    return np.vstack(parts), eps, n_folded
+
+
+def test_crease_pairs_where_no_wall_was_found_are_not_reported_as_a_wall() -> None:
+    """Creases fake pairs across; only the walls the detection found are reported.
+
+    Next to the folds the 24-neighbour normals of both ends tilt alike and
+    put a neighbour on the same face off the plane (abc4.stl, a plate with no
+    two parallel faces close together, 20k points: a "wall" of 1.3 spacings
+    seen by 1.2 % of the points).  Here (10k points, measured): counted on
+    every point the pairs give 1.87 spacings, under the 2 that warn; counted
+    where the detection found the wall, 2.49.
+    """
+    pts, eps, n_folded = _corrugated_sheet_and_a_wall(10_000, seed=0)
+    sheets = surface_graph.same_sheet(pts, local_frames(pts, 24))
+    assert not sheets.seen[:n_folded].any() and sheets.seen[n_folded:].any()
+    faked, _ = surface_graph.wall_thickness(pts, sheets, among_seen=False)
+    assert faked < MIN_WALL_SPACINGS * eps  # what the report said before
+    op = hks.estimate_operator(pts)
+    assert op.wall_thickness / op.spacing == pytest.approx(2.5, rel=0.1)
+    assert not any(w.startswith("thin walls") for w in op.warnings)
 
 
 def _two_sheets(gap: float) -> tuple[np.ndarray, np.ndarray, sparse.csr_matrix]:
