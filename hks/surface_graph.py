@@ -209,20 +209,27 @@ def sheet_graph(
     d_all = points[cols_all] - points[rows_all]
     ok = ~other.ravel()
     # a sector's nearest may be the other face where the own face leaves the
-    # sector empty: it must not run along a clear plane's normal (the k
-    # nearest are judged by other_sheet alone)
+    # sector empty: when it runs along a clear plane's normal the sector gets
+    # no edge (the k nearest are judged by other_sheet alone).  Not the next
+    # one instead: that is the other face again, a little more oblique (washer
+    # 2 spacings thick, 20k points: 400 graph edges between its two faces
+    # without the test, 515 when the sector took its next, cos 0.76-0.79 to
+    # the normal against the test's 0.8)
     tau = gap_threshold(frames.distances)
-    tangent = ok & ~_along_a_flat_normal(d_all, frames, rows_all, cols_all, tau)
     ang = np.arctan2(
         np.einsum("ij,ij->i", d_all, e2[rows_all]), np.einsum("ij,ij->i", d_all, e1[rows_all])
     )
     sector = np.minimum(((ang + np.pi) * (SECTORS / (2 * np.pi))).astype(np.int64), SECTORS - 1)
     # neighbours are sorted by distance, so the first of each (row, sector) is the nearest
-    cand = np.flatnonzero(tangent)
+    cand = np.flatnonzero(ok)
     _, first = np.unique(rows_all[cand] * SECTORS + sector[cand], return_index=True)
+    nearest = cand[first]
+    nearest = nearest[
+        ~_along_a_flat_normal(d_all[nearest], frames, rows_all[nearest], cols_all[nearest], tau)
+    ]
     rank = np.cumsum(ok.reshape(n, kk), axis=1) - 1  # rank among the same-sheet ones
     chosen = ok & (rank.ravel() < k)
-    chosen[cand[first]] = True
+    chosen[nearest] = True
     r, c = rows_all[chosen], cols_all[chosen]
     w = np.linalg.norm(d_all[chosen], axis=1)
     lo, hi = np.minimum(r, c), np.maximum(r, c)
