@@ -83,8 +83,8 @@ class LaplacianOperator:
     mean_degree : float
         Average neighbours per row.
     wall_thickness : float
-        Thinnest wall found (:func:`hks.surface_graph.wall_thickness`; inf when
-        no wall is thinner than the neighbourhood).
+        Thinnest wall found (:func:`hks.surface_graph.wall_thickness`: by the
+        kNN or at the kernel's reach; inf when none is within the kernel).
     thin_wall_fraction : float
         Fraction of points that see the opposite face of a wall.
     points : ndarray of shape (n, 3), optional

@@ -180,8 +180,9 @@ class WallReport:
     Attributes
     ----------
     thickness : float
-        Thinnest wall found (:func:`hks.surface_graph.wall_thickness`); inf
-        when none thinner than the neighbourhood (about 3 spacings) was seen.
+        Thinnest wall found (:func:`hks.surface_graph.wall_thickness`, by
+        the kNN or at the kernel's reach, about 4 spacings); inf when none was
+        seen.
     spacing : float
         The cloud's sampling size ``sqrt(mean A_p)``.
     fraction_of_points : float
