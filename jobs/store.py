@@ -10,7 +10,12 @@ Layout under ``DATA_DIR``::
 Results are written as a set: every file goes into a fresh staging directory,
 is fsynced, and the directory is renamed to ``results`` in one step, so a
 reader sees all of one run's arrays or none (a retried job that crashed while
-storing leaves only a staging directory, removed by the next attempt).  Reads
+storing leaves only a staging directory, removed by the next attempt).  One
+artefact made later from a stored set (the part-index entry the API makes for a
+cloud analysed before the worker stored them) is added to that set by
+:meth:`DirectoryStore.add_to_results`: a temporary file in the set, fsynced and
+renamed over the artefact's name, so a reader sees the old file or the new one,
+never part of one.  Reads
 are memory maps: a query touches only the pages it needs, and the OS page
 cache is shared by every service process.
 
@@ -26,7 +31,7 @@ import contextlib
 import os
 import shutil
 import uuid
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Protocol
 
@@ -40,6 +45,7 @@ class ArtifactStore(Protocol):
     def adopt_upload(self, cloud_id: str, part: Path, fmt: str) -> Path: ...
     def input_path(self, cloud_id: str) -> Path: ...
     def write_results(self, cloud_id: str, arrays: Mapping[str, np.ndarray]) -> None: ...
+    def add_to_results(self, cloud_id: str, name: str, make: Callable[[], np.ndarray]) -> bool: ...
     def open_array(self, cloud_id: str, name: str) -> np.ndarray: ...
     def array_path(self, cloud_id: str, name: str) -> Path: ...
     def delete(self, cloud_id: str) -> None: ...
@@ -52,6 +58,17 @@ def _fsync_dir(path: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def _same_dir(fd: int, path: Path) -> bool:
+    """Whether ``path`` is still the directory open as ``fd`` (held open, its inode
+    cannot be reused by another directory)."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return False
+    held = os.fstat(fd)
+    return (st.st_dev, st.st_ino) == (held.st_dev, held.st_ino)
 
 
 class DirectoryStore:
@@ -128,6 +145,70 @@ class DirectoryStore:
         else:
             os.replace(staging, final)
         _fsync_dir(d)
+
+    def add_to_results(self, cloud_id: str, name: str, make: Callable[[], np.ndarray]) -> bool:
+        """Add (or replace) one artefact of the cloud's current results set: the array
+        ``make()`` returns, made from that set.  True when it is in the cloud's
+        current set; False when a re-analysis replaced the set meanwhile.
+
+        The set is pinned (its directory held open) before ``make`` runs, so what
+        ``make`` reads is that set or a newer one, and the file goes into the pinned
+        set only: a re-analysis replacing the set keeps its own arrays (the added
+        file goes with the old set).  The file is written under a temporary name in
+        the set, fsynced and renamed over ``<name>.npy``: readers see the old file
+        or the new one.  What ``make`` raises propagates, nothing written.
+
+        Raises
+        ------
+        CloudGone
+            The cloud's directory is gone (deleted before or while adding); it is
+            never recreated, and nothing is left behind.
+        ArtifactMissing
+            The cloud has no results set (not analysed yet, or the instant a new
+            set replaces the old one).
+        """
+        d = self._dir(cloud_id)
+        try:
+            fd = os.open(d / "results", os.O_RDONLY | os.O_DIRECTORY)
+        except FileNotFoundError:
+            if not d.is_dir():
+                raise CloudGone(cloud_id) from None
+            raise ArtifactMissing(cloud_id, "results") from None
+        try:
+            array = make()
+            try:
+                added = self._add_file(fd, name, array)
+            except FileNotFoundError:  # the pinned set was removed while we made it
+                if not d.is_dir():
+                    raise CloudGone(cloud_id) from None
+                return False  # replaced by a re-analysis: its own arrays stand
+            if not d.is_dir():  # deleted while we wrote: leave nothing in its trash
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(added, dir_fd=fd)
+                raise CloudGone(cloud_id)
+            return _same_dir(fd, d / "results")
+        finally:
+            os.close(fd)
+
+    def _add_file(self, set_fd: int, name: str, array: np.ndarray) -> str:
+        """Write ``<name>.npy`` into the set open as ``set_fd`` by fsynced rename;
+        returns the file's name.  A set that was removed raises ``FileNotFoundError``
+        (a removed directory takes no new files)."""
+        final = f"{name}.npy"
+        tmp = f".{name}-{uuid.uuid4().hex}.tmp"
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666, dir_fd=set_fd)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.save(f, array, allow_pickle=False)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, final, src_dir_fd=set_fd, dst_dir_fd=set_fd)
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp, dir_fd=set_fd)
+            raise
+        os.fsync(set_fd)
+        return final
 
     def array_path(self, cloud_id: str, name: str) -> Path:
         p = self._dir(cloud_id) / "results" / f"{name}.npy"

@@ -15,7 +15,9 @@ of the view's clouds (:meth:`LibraryCache.part_index`): each cloud's index entry
 (its local shape descriptors at its feature set's sample points, over its
 analysed points) is read from the store, where the worker's analysis put it
 (``Artifact.PART_INDEX``), or made here (0.02-0.27 s) for a cloud analysed before
-that or by another version of the core.  It is kept while the cloud is in the
+that or by another version of the core, and then stored in the cloud's results
+(``ArtifactStore.add_to_results``): made once, read by every later process and
+replica.  It is kept while the cloud is in the
 library; an index is built per snapshot and tenant from those entries, reusing
 the previous index's KD-trees of the radii that no added or deleted cloud
 touches.
@@ -23,6 +25,7 @@ touches.
 
 from __future__ import annotations
 
+import logging
 import threading
 from dataclasses import dataclass, field
 from typing import Any
@@ -35,9 +38,11 @@ from hks.feature_sets import FeatureSet
 from hks.part_index import IndexEntry, PartIndex, model_entry, query_entry, query_entry_of
 from jobs import library
 from jobs.artifacts import Artifact, decode_feature_set, decode_part_index, decode_unavailable
-from jobs.errors import ArtifactMissing
+from jobs.errors import ArtifactMissing, CloudGone
 from jobs.records import DEFAULT_TENANT
 from jobs.store import ArtifactStore
+
+log = logging.getLogger(__name__)
 
 
 class FeaturesUnavailable(Exception):
@@ -147,9 +152,11 @@ class LibraryCache:
         self._indexes: dict[str | None, PartIndex] = {}
         self._index_lock = threading.Lock()
         # index entries read from the store / made here (stored by another version,
-        # or before the worker stored them): what an operator (and the tests) can see
+        # or before the worker stored them) / of those, stored for the next process:
+        # what an operator (and the tests) can see
         self.entries_read = 0
         self.entries_made = 0
+        self.entries_stored = 0
         # partial queries' scan entries cut from the scan's own entry / computed
         self.queries_read = 0
         self.queries_made = 0
@@ -275,7 +282,8 @@ class LibraryCache:
         """The entry the worker stored (~0.5 ms to read); made here (0.02-0.27 s) for a
         cloud analysed before the worker stored entries, or by another version of
         the core: the same entry either way (both are ``model_entry`` of the stored
-        feature set and points).
+        feature set and points), and stored in the cloud's results so that no
+        process makes it again (:meth:`_make_entry`).
 
         Raises
         ------
@@ -292,9 +300,31 @@ class LibraryCache:
         if stored is not None:
             self.entries_read += 1
             return stored
-        e = model_entry(self.features(store, cloud_id), cloud_points(store, cloud_id))
+        e = self._make_entry(store, cloud_id)
         self.entries_made += 1
         return e
+
+    def _make_entry(self, store: ArtifactStore, cloud_id: str) -> IndexEntry:
+        """Make the cloud's entry and store it write-through: the store pins the
+        cloud's results set, the entry is made from it and added to it.  Failing to
+        store it (a full or read-only volume, the cloud deleted or re-analysed
+        meanwhile) is logged and ignored: the entry made is used all the same."""
+        made: list[IndexEntry] = []
+
+        def make() -> np.ndarray:
+            # the feature set read from the pinned set, not this cache's copy (which
+            # may be an earlier analysis'): the stored entry is that set's own
+            made.append(model_entry(load_features(store, cloud_id), cloud_points(store, cloud_id)))
+            return made[0].as_record()
+
+        try:
+            if store.add_to_results(cloud_id, Artifact.PART_INDEX, make):
+                self.entries_stored += 1
+        except (OSError, CloudGone, ArtifactMissing) as err:
+            log.warning("part-index entry of %s not stored: %r", cloud_id, err)
+        if not made:  # the store had no results set to pin: made, not stored
+            made.append(model_entry(self.features(store, cloud_id), cloud_points(store, cloud_id)))
+        return made[0]
 
     def features(self, store: ArtifactStore, cloud_id: str) -> FeatureSet:
         fs = self._features.get(cloud_id)
