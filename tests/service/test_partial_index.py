@@ -146,10 +146,34 @@ def test_the_index_reads_the_entries_the_worker_stored_and_makes_missing_ones_al
 
     # clouds analysed before the worker stored entries: a new API process makes them
     # (the library's entries and the scan's query descriptors), and answers the
-    # same, bit for bit
+    # same, bit for bit; it stores the entries it made, the worker's own bytes
+    worker_made = {cid: p.read_bytes() for cid, p in stored.items()}
     for p in stored.values():
         p.unlink()
     with TestClient(create_app(_settings(env))) as fresh:
         assert _similar(fresh, "west", scan) == first
         assert (_library(fresh).entries_read, _library(fresh).entries_made) == (0, 2)
+        assert _library(fresh).entries_stored == 2
         assert (_library(fresh).queries_read, _library(fresh).queries_made) == (0, 1)
+    for cid in (bracket, flange):
+        assert stored[cid].read_bytes() == worker_made[cid], cid
+    assert not stored[scan].exists()  # the scan's own entry was not needed
+    assert not [p for p in store.clouds.rglob(".*") if p.name.endswith(".tmp")]
+
+    # the next process (or another replica) reads them: none made again
+    with TestClient(create_app(_settings(env))) as later:
+        assert _similar(later, "west", scan) == first
+        lib = _library(later)
+        assert (lib.entries_read, lib.entries_made, lib.entries_stored) == (2, 0, 0)
+
+        # a query with the view from before a delete makes no entry for the
+        # deleted cloud and never recreates its directory
+        state = later.app.state.hks  # type: ignore[attr-defined]
+        snap = lib.snapshot(state.redis)
+        view = snap.view(snap.tenants[snap.index[scan]])
+        stored[flange].unlink()
+        r = later.delete(f"/v1/clouds/{flange}", headers={"X-API-Key": KEYS["west"]})
+        assert r.status_code in (200, 202, 204), r.text
+        index = LibraryCache().part_index(state.store, view)
+        assert sorted(index.keys) == sorted([bracket, scan]), index.keys
+        assert not (store.clouds / flange).exists()
