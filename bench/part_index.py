@@ -27,6 +27,7 @@ import os
 import sys
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -129,12 +130,35 @@ def api_side(library: int, points: int) -> None:
         for cid in ids:
             store.array_path(cid, Artifact.PART_INDEX).unlink()
         made_s, made, made_ix = first_query()
-        same = all(_same(stored_ix.entry(c), made_ix.entry(c)) for c in ids)
+        again_s, again, again_ix = first_query()  # the next process, after the first stored
+        same = all(
+            _same(stored_ix.entry(c), made_ix.entry(c))
+            and _same(made_ix.entry(c), again_ix.entry(c))
+            for c in ids
+        )
         print(f"\n| first partial index, {library} clouds of {points:,} points | s | entries |")
         print("|---|---|---|")
-        print(f"| made by the API (before) | {made_s:.2f} | made {made.entries_made} |")
-        print(f"| read from the store (after) | {stored_s:.3f} | read {stored.entries_read} |")
-        print(f"| ratio | {made_s / stored_s:.0f}x | same entries: {same} |")
+        print(f"| worker-stored entries, read | {stored_s:.3f} | read {stored.entries_read} |")
+        print(
+            f"| older clouds, first process: made and stored | {made_s:.2f} "
+            f"| made {made.entries_made}, stored {made.entries_stored} |"
+        )
+        print(
+            f"| older clouds, next process: read what it stored | {again_s:.3f} "
+            f"| read {again.entries_read}, made {again.entries_made} |"
+        )
+        print(f"| ratio first / next process | {made_s / again_s:.0f}x | same entries: {same} |")
+        # the write-through's own cost: one stored record rewritten (fsynced rename)
+        writes = []
+        for c in ids:
+            rec = np.array(store.open_array(c, Artifact.PART_INDEX))
+            t0 = time.perf_counter()
+            store.add_to_results(c, Artifact.PART_INDEX, partial(np.asarray, rec))
+            writes.append(time.perf_counter() - t0)
+        print(
+            f"| of which storing an entry, median (p95) | {np.median(writes):.4f} "
+            f"({np.percentile(writes, 95):.4f}) a cloud | |"
+        )
 
 
 def query_side(store: DirectoryStore, ids: list[str]) -> None:
