@@ -61,6 +61,20 @@ VOXELS_PER_RADIUS = 5.0
 #: a model can hold a scan whose diameter is at most this much larger than its own
 #: (noise, flying points the cleaning left)
 CONTAINMENT_SLACK = 1.08
+#: the scan's width (:func:`width`) is trimmed to these quantiles of its extent along
+#: each direction: the farthest-point sample keeps the flying points cleaning left,
+#: and one of them off a plate's face would make the scan as wide as the plate is long
+WIDTH_TRIM = 0.02
+#: directions :func:`width` measures extents along (a Fibonacci sphere)
+WIDTH_DIRECTIONS = 256
+#: a keypoint's vote for a cloud falls off as ``exp(-((d - d_1) / h)^2)`` with
+#: ``h`` this fraction of the median best distance ``d_1``.  Measured on 21 single /
+#: two-view scans of 7 parts against the 1,000-cloud library of bench/scans.py
+#: (same-family variants as distractors): 1.0 put the right part in the 4
+#: best-voted for 12 and in the 24 for 15; 0.5: 13 / 18; 0.25: 14 / 19; 0.125: 14 /
+#: 19; 0.0625: 14 / 18 (near the nearest-only vote).  A broad kernel lets every
+#: variant whose descriptors are nearly as close collect nearly a full vote.
+VOTE_SHARPNESS = 0.25
 RANSAC_TRIALS = 3000
 RANSAC_SEED = 20240611
 #: version of :meth:`IndexEntry.as_record`'s layout; a record also carries the
@@ -95,6 +109,34 @@ def diameter(points: np.ndarray) -> float:
         d = np.linalg.norm(cand[i : i + 512, None] - cand[None], axis=2)
         best = max(best, float(d.max()))
     return best
+
+
+def _directions(n: int) -> np.ndarray:
+    """``n`` unit vectors spread over the sphere (Fibonacci), one a row."""
+    g = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * g / n
+    phi = math.pi * (1.0 + math.sqrt(5.0)) * g
+    r = np.sqrt(1.0 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+_WIDTH_DIRECTIONS = _directions(WIDTH_DIRECTIONS)
+
+
+def width(points: np.ndarray, trim: float = 0.0) -> float:
+    """The smallest extent of the points along any of WIDTH_DIRECTIONS directions (a
+    plate's thickness, a shaft's diameter): like :func:`diameter`, a piece of a part
+    is never wider than the part, whatever the pose, and unlike it a thin part is
+    told from a thick one that is as long.  ``trim``: the extent between the
+    ``trim`` and ``1 - trim`` quantiles (robust to a few outliers)."""
+    if points.shape[0] < 2:
+        return 0.0
+    X = np.asarray(points, dtype=np.float64) @ _WIDTH_DIRECTIONS.T
+    if trim > 0:
+        lo, hi = np.quantile(X, [trim, 1.0 - trim], axis=0)
+    else:
+        lo, hi = X.min(axis=0), X.max(axis=0)
+    return float(np.min(hi - lo))
 
 
 def local_shapes(points: np.ndarray, keypoints: np.ndarray, radius: float) -> np.ndarray:
@@ -176,12 +218,22 @@ class IndexEntry:
     sample: np.ndarray
     sample_spacing: float
     _tree: list[cKDTree] = field(default_factory=list, repr=False, compare=False)
+    _width: list[float] = field(default_factory=list, repr=False, compare=False)
 
     def tree(self) -> cKDTree:
         """KD-tree of the sample (built once)."""
         if not self._tree:
             self._tree.append(cKDTree(self.sample))
         return self._tree[0]
+
+    def width(self, trim: float = 0.0) -> float:
+        """:func:`width` of the sample (the untrimmed one computed once: a model's;
+        a scan's is trimmed, WIDTH_TRIM)."""
+        if trim > 0:
+            return width(self.sample, trim)
+        if not self._width:
+            self._width.append(width(self.sample))
+        return self._width[0]
 
     def as_record(self) -> np.ndarray:
         """The entry as one structured row (shape (1,)), arrays only: what the worker
@@ -332,6 +384,7 @@ class PartIndex:
         self.entries = [entries[k] for k in self.keys]
         self._row = {k: i for i, k in enumerate(self.keys)}
         self.diameters = np.array([e.diameter for e in self.entries], dtype=np.float64)
+        self.widths = np.array([e.width() for e in self.entries], dtype=np.float64)
         self._stacks: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._by_step: dict[int, list[int]] = {}
         for i, e in enumerate(self.entries):
@@ -378,9 +431,12 @@ class PartIndex:
         nearest descriptor (exact: one matrix product against all of them, ~0.1 s
         for 1,000 clouds); it votes 1 for the cloud where that is nearest, and
         ``exp(-((d - d_1) / h)^2)`` for a cloud whose best is ``d`` (``d_1`` its
-        best anywhere, ``h`` the median ``d_1``): a flat face's keypoint is about
-        as near to every cloud and adds about the same to all.  Clouds smaller
-        than the scan and those in ``exclude`` get none."""
+        best anywhere, ``h`` VOTE_SHARPNESS times the median ``d_1``): a flat
+        face's keypoint is about as near to every cloud and adds about the same to
+        all.  Clouds that cannot hold the scan get none: a smaller :func:`diameter`
+        or a smaller :func:`width` (the scan's trimmed, WIDTH_TRIM; both with
+        CONTAINMENT_SLACK, the width also with one scan sample spacing of noise);
+        nor do those in ``exclude``."""
         v = np.zeros(len(self.keys))
         if not self.keys or not query.descriptors:
             return v
@@ -393,8 +449,13 @@ class PartIndex:
         # the clouds that may hold the scan, before anything is relative to the best
         # (the scan itself, in the library, would be every keypoint's exact match)
         ex = set(exclude)
-        allowed = (self.diameters[owners] * CONTAINMENT_SLACK >= query.diameter) & np.array(
-            [self.keys[i] not in ex for i in owners.tolist()], dtype=bool
+        # the width's slack: the thinnest part of bench/scans.py (a slotted plate, 5
+        # sample spacings of its scan thick) measured 0.85 of its scans' noisy width
+        q_width = query.width(WIDTH_TRIM) - query.sample_spacing
+        allowed = (
+            (self.diameters[owners] * CONTAINMENT_SLACK >= query.diameter)
+            & (self.widths[owners] * CONTAINMENT_SLACK >= q_width)
+            & np.array([self.keys[i] not in ex for i in owners.tolist()], dtype=bool)
         )
         if not allowed.any():
             return v
@@ -414,7 +475,7 @@ class PartIndex:
         qn = np.einsum("ij,ij->i", Q, Q)[:, None]
         dist = np.sqrt(np.maximum(qn + 1.0 - 2.0 * best, 0.0))
         d1 = dist.min(axis=1, keepdims=True)
-        h = max(float(np.median(d1)), 1e-6)
+        h = max(VOTE_SHARPNESS * float(np.median(d1)), 1e-6)
         np.add.at(v, owners, np.exp(-(((dist - d1) / h) ** 2)).sum(axis=0))
         return v
 
