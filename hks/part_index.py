@@ -124,19 +124,39 @@ _WIDTH_DIRECTIONS = _directions(WIDTH_DIRECTIONS)
 
 
 def width(points: np.ndarray, trim: float = 0.0) -> float:
-    """The smallest extent of the points along any of WIDTH_DIRECTIONS directions (a
-    plate's thickness, a shaft's diameter): like :func:`diameter`, a piece of a part
-    is never wider than the part, whatever the pose, and unlike it a thin part is
-    told from a thick one that is as long.  ``trim``: the extent between the
+    """The smallest extent of the points along a direction (a plate's thickness, a
+    shaft's diameter): like :func:`diameter`, a piece of a part is never wider than
+    the part, whatever the pose, and unlike it a thin part is told from a thick one
+    as long.  The best of WIDTH_DIRECTIONS directions, refined on finer grids
+    around it (on 256 directions alone a plate 10 times longer than thick measured
+    up to 1.5 times its thickness, by the pose).  ``trim``: the extent between the
     ``trim`` and ``1 - trim`` quantiles (robust to a few outliers)."""
     if points.shape[0] < 2:
         return 0.0
-    X = np.asarray(points, dtype=np.float64) @ _WIDTH_DIRECTIONS.T
-    if trim > 0:
-        lo, hi = np.quantile(X, [trim, 1.0 - trim], axis=0)
-    else:
-        lo, hi = X.min(axis=0), X.max(axis=0)
-    return float(np.min(hi - lo))
+    P = np.asarray(points, dtype=np.float64)
+
+    def extents(D: np.ndarray) -> np.ndarray:
+        X = P @ D.T
+        if trim > 0:
+            lo, hi = np.quantile(X, [trim, 1.0 - trim], axis=0)
+            return np.asarray(hi - lo)
+        return np.asarray(X.max(axis=0) - X.min(axis=0))
+
+    e = extents(_WIDTH_DIRECTIONS)
+    d = _WIDTH_DIRECTIONS[int(np.argmin(e))]
+    best = float(e.min())
+    grid = np.linspace(-1.0, 1.0, 9)
+    a, b = (g.ravel() for g in np.meshgrid(grid, grid))
+    for r in (0.2, 0.05, 0.0125):  # radians: the coarse grid is ~0.22 apart
+        u = np.cross(d, [1.0, 0.0, 0.0] if abs(d[0]) < 0.9 else [0.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        v = np.cross(d, u)
+        D = d + r * (a[:, None] * u + b[:, None] * v)
+        D /= np.linalg.norm(D, axis=1, keepdims=True)
+        e = extents(D)
+        if float(e.min()) < best:
+            best, d = float(e.min()), D[int(np.argmin(e))]
+    return best
 
 
 def local_shapes(points: np.ndarray, keypoints: np.ndarray, radius: float) -> np.ndarray:
