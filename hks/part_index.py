@@ -19,8 +19,11 @@ shared index):
 2. **Voting** (:meth:`PartIndex.shortlist`): every scan keypoint finds its
    nearest descriptor in each library cloud described at its radius (one matrix
    product over all of them: a KD-tree in 33 dimensions was 10-50x slower) and
-   votes most for the clouds where it is nearest; clouds smaller than the scan
-   (a piece is never larger than its part) get none.
+   votes for the clouds where it is nearest, little for those only nearly as
+   near (:data:`VOTE_SHARPNESS`: a same-family variant is nearly as near to every
+   keypoint); clouds that cannot hold the scan get none: a piece is never longer
+   (:func:`diameter`) nor wider (:func:`width`, the thickness of a plate) than
+   its part.
 3. **Coarse poses** (:func:`coarse_poses`): for the best-voted clouds, RANSAC over
    triplets of descriptor matches (rigid, Kabsch) scored by the fraction of scan
    keypoints that land on the model's sample; the best few go on to the full

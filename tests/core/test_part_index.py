@@ -13,13 +13,17 @@ from scipy.spatial import cKDTree
 from hks.farthest_points import farthest_point_sample
 from hks.feature_sets import SAMPLE_POINTS, FeatureSet
 from hks.part_index import (
+    CONTAINMENT_SLACK,
+    DESCRIPTOR_SIZE,
     INDEX_KEYPOINTS,
     IndexEntry,
     PartIndex,
     coarse_poses,
+    diameter,
     local_shapes,
     model_entry,
     query_entry,
+    width,
 )
 from synthetic import csg
 from synthetic.scanner import random_pose
@@ -160,3 +164,80 @@ def test_the_scan_itself_in_the_library_changes_no_other_vote(models):
     v = with_scan.votes(q, exclude=["scan"])
     assert v[with_scan.keys.index("scan")] == 0.0
     np.testing.assert_allclose(np.delete(v, with_scan.keys.index("scan")), alone, rtol=1e-6)
+
+
+def _near(q: np.ndarray, distance: float, rng: np.random.Generator) -> np.ndarray:
+    """A unit descriptor at ``distance`` (Euclidean) from the unit descriptor ``q``."""
+    n = rng.standard_normal(q.shape[0])
+    n -= (n @ q) * q
+    n /= np.linalg.norm(n)
+    theta = 2.0 * math.asin(distance / 2.0)
+    return math.cos(theta) * q + math.sin(theta) * n
+
+
+def test_the_cloud_nearest_for_most_keypoints_outranks_one_nearly_as_near_to_all():
+    """A same-family variant is nearly as near to every keypoint of a scan as its
+    part is (bench/scans.py's 1,000-cloud library: the right part 10th-60th for a
+    third of the scans with a kernel as wide as the median best distance).  The part
+    is nearest for 24 of 40 keypoints, the variant for the other 16 and a little
+    farther (half the best distance more) for the 24: the part must win."""
+    rng = np.random.default_rng(7)
+    Q = rng.standard_normal((40, DESCRIPTOR_SIZE))
+    Q /= np.linalg.norm(Q, axis=1, keepdims=True)
+    best = 0.05  # every keypoint's best distance
+    part = np.stack([_near(q, best if i < 24 else 3 * best, rng) for i, q in enumerate(Q)])
+    variant = np.stack([_near(q, 1.5 * best if i < 24 else best, rng) for i, q in enumerate(Q)])
+    cloud = rng.standard_normal((200, 3))
+
+    def entry(desc: np.ndarray) -> IndexEntry:
+        return IndexEntry(
+            keypoints=cloud[:40],
+            descriptors={0: desc.astype(np.float32)},
+            diameter=diameter(cloud),
+            sample=cloud,
+            sample_spacing=0.1,
+        )
+
+    index = PartIndex({"part": entry(part), "variant": entry(variant)})
+    v = dict(zip(index.keys, index.votes(entry(Q)), strict=True))
+    assert v["part"] > v["variant"] > 0, v
+    assert [k for k, _ in index.shortlist(entry(Q), 2)] == ["part", "variant"]
+
+
+def test_width_is_a_plates_thickness_in_any_pose(models):
+    plate = models["slotted_plate"]
+    axes = np.linalg.eigh(np.cov(plate.T))[1]
+    thickness = float(np.ptp(plate @ axes[:, 0]))  # its thinnest principal axis
+    for seed in range(4):
+        moved, _ = _moved(plate, seed)
+        # a plate 10 times longer than thick: 0.2 rad off its normal adds twice the
+        # thickness, and a coarse grid of directions is that far apart
+        assert width(moved) == pytest.approx(thickness, rel=0.02), seed
+
+
+def test_a_model_thinner_than_the_scan_gets_no_vote(models):
+    """As long as the part, but half as thick: it cannot hold a piece of the part."""
+    flange = models["flange"]
+    axes = np.linalg.eigh(np.cov(flange.T))[1]
+    c = flange.mean(axis=0)
+    thin_axis = axes[:, 0]
+    thin = flange - 0.5 * np.outer((flange - c) @ thin_axis, thin_axis)
+    index = PartIndex({"flange": _model(flange), "thin": _model(thin)})
+    q = _query(_moved(plane_cut(flange, 0.2, seed=1), 2)[0])
+    # the diameter alone would let it vote
+    assert index.entry("thin").diameter * CONTAINMENT_SLACK >= q.diameter
+    v = dict(zip(index.keys, index.votes(q), strict=True))
+    assert v["thin"] == 0.0 and v["flange"] > 0.0, v
+
+
+def test_a_few_flying_points_do_not_make_a_scan_wider_than_its_part(models):
+    """The farthest-point sample keeps the outliers cleaning left: five points off
+    a plate's face make its untrimmed width several times its thickness."""
+    plate = models["slotted_plate"]
+    normal = np.linalg.eigh(np.cov(plate.T))[1][:, 0]
+    piece = plane_cut(plate, 0.2, seed=3)
+    flying = piece[:5] + 3.0 * width(plate) * normal
+    q = _query(np.vstack([piece, flying]))
+    assert q.width() > 2.0 * width(plate)
+    index = PartIndex({"plate": _model(plate)})
+    assert index.votes(q)[0] > 0.0
