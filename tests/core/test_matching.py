@@ -15,6 +15,7 @@ from hks.correspondences import match_features
 from hks.errors import HKSError
 from hks.farthest_points import farthest_point_sample
 from hks.feature_sets import FeatureSet, features_of
+from hks.part_index import PartIndex, model_entry, query_entry
 from hks.partial import partial_distance, rank_partial, sample_correspondences
 from hks.registration import register
 from hks.small_time import small_time_signature
@@ -103,8 +104,15 @@ def test_plane_cut_part_matches_its_model(library, seed):
     fulls = [full for _, full in library.values()]
     order, dist = rank_partial(f, fulls)
     assert list(library)[order[0]] == "L" and np.all(np.diff(dist) >= 0)
-    _, sd = rank_partial(f, fulls, shortlist=3)
-    assert np.count_nonzero(np.isfinite(sd)) == 3 and np.all(np.diff(sd[:3]) >= 0)
+    so, sd = rank_partial(f, fulls, shortlist=3)
+    # registered: the 3 best-voted of the clouds that can hold the piece; the torus
+    # (0.72 thick) cannot hold a piece of the L (1.0 thick, hks.part_index.width)
+    index = PartIndex({name: model_entry(full) for name, (_, full) in library.items()})
+    holders = [k for k, v in zip(index.keys, index.votes(query_entry(f)), strict=True) if v > 0]
+    assert "torus" not in holders and "L" in holders
+    assert np.count_nonzero(np.isfinite(sd)) == min(3, len(holders))
+    assert {list(library)[i] for i in so[np.isfinite(sd)]} <= set(holders)
+    assert np.all(np.diff(sd[np.isfinite(sd)]) >= 0)
 
 
 def test_partial_correspondences_on_a_cropped_copy(library):
