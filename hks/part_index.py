@@ -133,17 +133,19 @@ def width(points: np.ndarray, trim: float = 0.0) -> float:
     as long.  The best of WIDTH_DIRECTIONS directions, refined on finer grids
     around it (on 256 directions alone a plate 10 times longer than thick measured
     up to 1.5 times its thickness, by the pose).  ``trim``: the extent between the
-    ``trim`` and ``1 - trim`` quantiles (robust to a few outliers)."""
+    points of rank ``trim`` and ``1 - trim`` along each direction (robust to a few
+    outliers)."""
     if points.shape[0] < 2:
         return 0.0
     P = np.asarray(points, dtype=np.float64)
+    k = int(trim * (P.shape[0] - 1))
 
     def extents(D: np.ndarray) -> np.ndarray:
-        X = P @ D.T
-        if trim > 0:
-            lo, hi = np.quantile(X, [trim, 1.0 - trim], axis=0)
-            return np.asarray(hi - lo)
-        return np.asarray(X.max(axis=0) - X.min(axis=0))
+        X = D @ P.T  # a direction a row: partitioned along contiguous rows
+        if k > 0:  # order statistics (np.quantile was 10x slower)
+            X = np.partition(X, [k, X.shape[1] - 1 - k], axis=1)
+            return np.asarray(X[:, X.shape[1] - 1 - k] - X[:, k])
+        return np.asarray(X.max(axis=1) - X.min(axis=1))
 
     e = extents(_WIDTH_DIRECTIONS)
     d = _WIDTH_DIRECTIONS[int(np.argmin(e))]
