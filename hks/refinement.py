@@ -46,15 +46,38 @@ if TYPE_CHECKING:  # the pipeline does not import this module; avoid the cycle a
 #    they do not, and ``x_q`` is off the surface, near the centre of curvature or
 #    the virtual sharp corner).  Alone: 0.028 mean, 0.036 max on the cube.
 #
-# Sharp: the mean of ``c_h`` and ``x_q`` in the pinned directions, ``c_h`` along an
-# edge: worst corner 0.025 on average, 0.031 at most (10 seeds, all 80 corners
-# classified "corner").  Smooth: ``c_h`` moved along the normal onto a quadratic
-# fit of the surface (the peak fit does not resolve the normal direction): the
-# tips of an ellipsoid 2 x 1 x 1 to 0.01 (samples 0.015, the fit alone 0.05), the
+# The patch of the snap is taken twice: around ``c_h``, then around the point
+# where its planes meet (a patch centred 2-5 spacings off a corner holds one
+# face far more than the others and its planes fail the sharpness test).
+# Sharp corner: ``x_q`` alone; sharp edge: the mean of ``c_h`` and ``x_q`` across
+# the edge, ``c_h`` along it.  Measured on the 8 persistent maxima at the
+# large-t scale, distance to the nearest corner of the cube of edge 2 (the
+# noisy cubes of tests/core/test_persistence.py, the clean ones of the
+# service's test_persistent_maxima_at_cube_corners, n_eigenpairs=40):
+#
+# ============================  =====================  =====================
+# cloud (seeds)                  fused mean (before)    x_q alone, recentred
+# ============================  =====================  =====================
+# 1 % noise, 10k (0-9): all      0.015, max 0.031       0.018, max 0.037
+# clean, 2.5k (0-9, 11, 13)      0.129, max 0.233       0.002, max 0.008
+# ============================  =====================  =====================
+#
+# On the clean cube the crease rows (``hks.creases``) make the HKS peak fit
+# far worse (``c_h`` 0.26 on average, 0.50 at most, against 0.11 and 0.20 on
+# the operator before them, seeds 0-3 and 11): the field falls by 0.1 % over 0.3 from a corner
+# and its sampling noise there rose from 0.03 % to 0.05 % of the value, while
+# ``x_q`` stays within 0.05 (0.011 on average).  The noisy cubes find no crease,
+# and there the mean was slightly better (0.031 against 0.037 at worst); one
+# rule for both keeps the fusion free of a noise threshold.  All 96 clean
+# corners and all 80 noisy ones are classified "corner".  Smooth: ``c_h``
+# moved along the normal onto a quadratic fit of the surface (the peak fit does
+# not resolve the normal direction): the tips of an ellipsoid 2 x 1 x 1 to 0.01
+# (samples 0.015, the fit alone 0.05), the
 # rounded corners of a box with fillet radius 0.5 to 0.03 (samples 0.045).
 # Limitation: at 1 % noise a fillet of radius below ~5 spacings passes for a sharp
 # corner, and the position lies between the rounded tip and the virtual corner
-# (fillet 0.25 = 5 spacings: 0.08 from the tip, samples 0.04).  With too few
+# (fillet 0.25 = 5 spacings: 0.08 from the tip with the mean, samples 0.04;
+# not measured again with x_q alone, which lies nearer the virtual corner).  With too few
 # points to fit (a basin of a few points) the position is the sample.
 
 FIT_RADIUS = 6.0
@@ -67,6 +90,10 @@ SHARP_QUANTILE = 0.9
 ISOTROPY_RATIO = 0.5
 SURFACE_NEIGHBORS = 40
 MIN_FIT_POINTS = 10
+# the sharpness test's and the reweighting's floor, in spacings: on a clean
+# cube the planes' leaning normals near the edges miss the corner by 0.1-0.2
+# spacings (with 0.1, 27 of 96 clean corners failed the test, with 0.2 one)
+SHARP_FLOOR = 0.2
 
 SNAP_KINDS = ("sample", "fit", "surface", "edge", "corner")
 """``kind`` of a refined maximum by its snap rank (0 = HKS fit only, ...).
@@ -173,6 +200,34 @@ def _surface_point(points: np.ndarray, tree: cKDTree, x: np.ndarray, k: int) -> 
     return np.asarray(mu + frame @ np.array([xu, xv, float(at @ coef)]))
 
 
+def _tangent_planes(
+    points: np.ndarray, tree: cKDTree, patch: np.ndarray, c_h: np.ndarray, spacing: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, np.ndarray] | None:
+    """The flatter half's tangent planes of ``patch``, Cauchy reweighted, or None.
+
+    Returns their points, normals, weights, the noise level (median normal
+    spread) and the point where the planes meet in the directions they pin.
+    """
+    X = points[patch]
+    N, planarity, spread = _patch_normals(points, tree, patch, SNAP_NORMAL_NEIGHBORS)
+    flat = planarity <= np.median(planarity)
+    if np.count_nonzero(flat) < MIN_FIT_POINTS:
+        return None
+    Xf, Nf = X[flat], N[flat]
+    noise = float(np.median(spread[flat]))
+    w = np.ones(Xf.shape[0])
+    floor = SHARP_FLOOR * spacing
+    x = c_h
+    for _ in range(5):  # iteratively reweighted: planes that miss the point count less
+        ev, V, b = _quadric_directions(Xf, Nf, w, c_h)
+        keep = ev >= SNAP_RANK_RATIO * ev[0]
+        x = c_h + V[:, keep] @ ((V[:, keep].T @ b) / ev[keep])
+        r = np.abs(np.einsum("ij,ij->i", Nf, x - Xf))
+        s = max(1.4826 * float(np.median(r)), floor)
+        w = 1.0 / (1.0 + (r / (2.0 * s)) ** 2)
+    return Xf, Nf, w, noise, np.asarray(x)
+
+
 def _snap(
     points: np.ndarray,
     tree: cKDTree,
@@ -187,23 +242,24 @@ def _snap(
     3 or 2 where the patch's tangent planes meet in a point or a line (a sharp
     corner or edge), else 1 (``c_h`` moved onto the local surface).
     """
-    X = points[patch]
-    N, planarity, spread = _patch_normals(points, tree, patch, SNAP_NORMAL_NEIGHBORS)
-    flat = planarity <= np.median(planarity)
     surface = _surface_point(points, tree, c_h, SURFACE_NEIGHBORS)
-    if np.count_nonzero(flat) < MIN_FIT_POINTS:
+    planes = _tangent_planes(points, tree, patch, c_h, spacing)
+    if planes is None:
         return surface, 1
-    Xf, Nf = X[flat], N[flat]
-    noise = float(np.median(spread[flat]))
-    w = np.ones(Xf.shape[0])
-    floor = 0.1 * spacing
-    for _ in range(5):  # iteratively reweighted: planes that miss the point count less
-        ev, V, b = _quadric_directions(Xf, Nf, w, c_h)
-        keep = ev >= SNAP_RANK_RATIO * ev[0]
-        x = c_h + V[:, keep] @ ((V[:, keep].T @ b) / ev[keep])
-        r = np.abs(np.einsum("ij,ij->i", Nf, x - Xf))
-        s = max(1.4826 * float(np.median(r)), floor)
-        w = 1.0 / (1.0 + (r / (2.0 * s)) ** 2)
+    # take the patch around where the planes meet instead: c_h can be 2-5
+    # spacings off a corner (the comment above), and a patch centred there holds
+    # one face far more than the others; centred on the corner, the three alike.
+    # The basin is not asked again: on a flat field its edge runs anywhere and
+    # can cut most of a face off (clean cubes of 2.5k points, seeds 0-9, 11, 13:
+    # 69 of 96 corners classified "corner" without the second patch, 95 with it
+    # inside the basin, 96 with it whole)
+    x_c = planes[4]
+    if 0.0 < float(np.linalg.norm(x_c - c_h)) <= max_shift:
+        around = np.sort(np.asarray(tree.query_ball_point(x_c, SNAP_RADIUS * spacing)))
+        if around.size >= 2 * MIN_FIT_POINTS:
+            planes = _tangent_planes(points, tree, around, c_h, spacing) or planes
+    Xf, Nf, w, noise, _ = planes
+    floor = SHARP_FLOOR * spacing
     ev, V, b = _quadric_directions(Xf, Nf, w, c_h)
     for rank in (3, 2):
         if ev[rank - 1] < SNAP_RANK_RATIO * ev[0]:
@@ -218,7 +274,10 @@ def _snap(
             continue
         if float(np.linalg.norm(x_q - c_h)) > max_shift:
             continue
-        pos = c_h + 0.5 * (U @ (U.T @ (x_q - c_h)))
+        # a corner: x_q alone (the HKS apex is the worse estimate there, see the
+        # comment above); across an edge the mean of the two
+        weight = 1.0 if rank == 3 else 0.5
+        pos = c_h + weight * (U @ (U.T @ (x_q - c_h)))
         gap = float(np.mean(tree.query(x_q, k=8)[0]))
         if gap <= SNAP_MAX_GAP * spacing + 2.0 * noise:
             return np.asarray(pos), rank
@@ -250,9 +309,10 @@ def refine_maxima(
     maxima : ndarray of shape (m,), int
         Point indices of the maxima to refine.
     labels : ndarray of shape (n,), int, optional
-        Basin of every point (e.g. ``merge_sweep(...)[0]``); each maximum uses
-        only points of its own basin, so two close maxima do not pull on each
-        other.  Default: every point.
+        Basin of every point (e.g. ``merge_sweep(...)[0]``); each maximum's peak
+        fit and first snap patch use only points of its own basin, so two close
+        maxima do not pull on each other (the second snap patch, around the
+        sharp feature found, is whole).  Default: every point.
     spacing : float, optional
         Sampling size; default ``sqrt(mean(mass))``, or the median distance to
         the 6th nearest neighbour over 2 when no mass is given.
