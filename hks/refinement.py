@@ -60,6 +60,7 @@ if TYPE_CHECKING:  # the pipeline does not import this module; avoid the cycle a
 # ============================  =====================  =====================
 # 1 % noise, 10k (0-9): all      0.015, max 0.031       0.018, max 0.037
 # clean, 2.5k (0-9, 11, 13)      0.129, max 0.233       0.002, max 0.008
+# clean, 10k (0-9)              0.026, max 0.076       0.001, max 0.004
 # ============================  =====================  =====================
 #
 # On the clean cube the crease rows (``hks.creases``) make the HKS peak fit
@@ -68,8 +69,8 @@ if TYPE_CHECKING:  # the pipeline does not import this module; avoid the cycle a
 # and its sampling noise there rose from 0.03 % to 0.05 % of the value, while
 # ``x_q`` stays within 0.05 (0.011 on average).  The noisy cubes find no crease,
 # and there the mean was slightly better (0.031 against 0.037 at worst); one
-# rule for both keeps the fusion free of a noise threshold.  All 96 clean
-# corners and all 80 noisy ones are classified "corner".  Smooth: ``c_h``
+# rule for both keeps the fusion free of a noise threshold.  Every clean
+# corner (96 at 2.5k, 80 at 10k) and noisy one is classified "corner".  Smooth: ``c_h``
 # moved along the normal onto a quadratic fit of the surface (the peak fit does
 # not resolve the normal direction): the tips of an ellipsoid 2 x 1 x 1 to 0.01
 # (samples 0.015, the fit alone 0.05), the

@@ -156,7 +156,7 @@ def test_cube_corners_are_the_eight_persistent_maxima(seed):
     dist = np.linalg.norm(xyz[:, None, :] - CORNERS[None], axis=2)
     assert len(set(dist.argmin(axis=1).tolist())) == 8  # one per corner
     worst = float(dist.min(axis=1).max())
-    print(f"seed {seed}: worst corner {worst:.3f}")  # measured 0.020-0.028 on seeds 0-9
+    print(f"seed {seed}: worst corner {worst:.3f}")  # measured 0.020-0.037 on seeds 0-9
     assert worst <= 0.06  # 3 % of the edge
     assert mx.kinds[:8] == ["corner"] * 8
     p9 = mx.persistence[8] if len(mx) > 8 else 0.0
