@@ -58,28 +58,31 @@ if TYPE_CHECKING:  # the pipeline does not import this module; avoid the cycle a
 # ============================  =====================  =====================
 # cloud (seeds)                  fused mean (before)    x_q alone, recentred
 # ============================  =====================  =====================
-# 1 % noise, 10k (0-9): all      0.015, max 0.031       0.018, max 0.037
+# 1 % noise, 10k (0-9)           0.015, max 0.031       0.018, max 0.037
 # clean, 2.5k (0-9, 11, 13)      0.129, max 0.233       0.002, max 0.008
-# clean, 10k (0-9)              0.026, max 0.076       0.001, max 0.004
+# clean, 10k (0-9)               0.026, max 0.076       0.001, max 0.004
 # ============================  =====================  =====================
 #
 # On the clean cube the crease rows (``hks.creases``) make the HKS peak fit
-# far worse (``c_h`` 0.26 on average, 0.50 at most, against 0.11 and 0.20 on
-# the operator before them, seeds 0-3 and 11): the field falls by 0.1 % over 0.3 from a corner
-# and its sampling noise there rose from 0.03 % to 0.05 % of the value, while
-# ``x_q`` stays within 0.05 (0.011 on average).  The noisy cubes find no crease,
-# and there the mean was slightly better (0.031 against 0.037 at worst); one
-# rule for both keeps the fusion free of a noise threshold.  Every clean
-# corner (96 at 2.5k, 80 at 10k) and noisy one is classified "corner".  Smooth: ``c_h``
-# moved along the normal onto a quadratic fit of the surface (the peak fit does
-# not resolve the normal direction): the tips of an ellipsoid 2 x 1 x 1 to 0.01
-# (samples 0.015, the fit alone 0.05), the
-# rounded corners of a box with fillet radius 0.5 to 0.03 (samples 0.045).
-# Limitation: at 1 % noise a fillet of radius below ~5 spacings passes for a sharp
-# corner, and the position lies between the rounded tip and the virtual corner
-# (fillet 0.25 = 5 spacings: 0.08 from the tip with the mean, samples 0.04;
-# not measured again with x_q alone, which lies nearer the virtual corner).  With too few
-# points to fit (a basin of a few points) the position is the sample.
+# far worse (2.5k points: ``c_h`` 0.26 on average, 0.50 at most, against 0.11
+# and 0.20 on the operator before them, seeds 0-3 and 11): the field falls by
+# 0.1 % over 0.3 from a corner and its sampling noise there rose from 0.03 % to
+# 0.05 % of the value, while ``x_q`` stays within 0.05 (0.011 on average).
+# The noisy cubes find no crease, and there the mean was slightly better
+# (0.031 against 0.037 at worst); one rule for both keeps the fusion free of a
+# noise threshold.  Every clean corner (96 at 2.5k, 80 at 10k) and noisy one
+# is classified "corner".
+#
+# Smooth: ``c_h`` moved along the normal onto a quadratic fit of the surface
+# (the peak fit does not resolve the normal direction): the tips of an
+# ellipsoid 2 x 1 x 1 to 0.01 (samples 0.015, the fit alone 0.05), the rounded
+# corners of a box with fillet radius 0.5 to 0.03 (samples 0.045).
+# Limitation: at 1 % noise a fillet of radius below ~5 spacings passes for a
+# sharp corner, and the position lies between the rounded tip and the virtual
+# corner (fillet 0.25 = 5 spacings: 0.08 from the tip with the mean, samples
+# 0.04; not measured again with x_q alone, which lies nearer the virtual
+# corner).  With too few points to fit (a basin of a few points) the position
+# is the sample.
 
 FIT_RADIUS = 6.0
 SNAP_RADIUS = 10.0
