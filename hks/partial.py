@@ -31,7 +31,7 @@ from .correspondences import (
 from .errors import HKSError
 from .feature_sets import FeatureSet
 from .part_index import IndexEntry, PartIndex, coarse_poses, model_entry, query_entry
-from .registration import Registration, _no_correspondences, register
+from .registration import Registration, _no_correspondences, register, search_around
 from .visibility import Visibility, two_sided_distance, visible_surface
 
 if TYPE_CHECKING:
@@ -213,8 +213,9 @@ def identify(
        (:meth:`hks.part_index.PartIndex.shortlist`): the ``voted`` best clouds.
     2. The ``verified`` best-voted are posed coarsely
        (:func:`hks.part_index.coarse_poses`, a few ms) and registered
-       (:func:`hks.registration.register`, the coarse poses among its starts),
-       then ranked by :func:`match_distance`: how well *all* of the scan lies on
+       (:func:`hks.registration.register`, the coarse poses among its starts,
+       then :func:`hks.registration.search_around` next to that pose), then
+       ranked by :func:`match_distance`: how well *all* of the scan lies on
        the model (:attr:`Registration.support_residual`) and how much of the
        model surface visible from the scan's view direction the scan explains
        (:mod:`hks.visibility`).
@@ -249,7 +250,11 @@ def identify(
         if rank < verified:
             starts = [(c.rotation, c.translation) for c in coarse_poses(q, index.entry(key))]
             model = features(key)
-            reg = register(partial, model, starts=starts)
+            # before ranking: a right part left in a trimmed-ICP minimum with part
+            # of the scan off it loses to a wrong one (a single view of an
+            # L-bracket: support residual 0.97 at the minimum, 0.16 after the
+            # search, against 0.15 on a longer bracket; tests/core/test_visibility.py)
+            reg = search_around(partial, model, register(partial, model, starts=starts))
             vis = model_visibility(partial, model, reg)
         out.append(Identification(key, v, reg, vis))
     head = sorted(out[:verified], key=lambda h: (h.distance, h.key))
@@ -311,7 +316,7 @@ def rank_partial_poses(
                 d[int(h.key)] = h.distance
     else:
         for i in range(m):
-            regs[i] = register(partial, library[i])
+            regs[i] = search_around(partial, library[i], register(partial, library[i]))
             d[i] = match_distance(partial, library[i], regs[i])[0]
     order = np.lexsort((np.arange(m), d)).astype(np.int64)
     return order, d[order], [regs.get(int(i)) for i in order]

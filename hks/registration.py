@@ -355,7 +355,8 @@ def search_around(
     8 views stopped there, 4 sample spacings off the truth (support residual 1.0-1.1
     against 0.2 at the true pose), two of them also turned over; this search
     brought all three to within 0.4 degrees.  ~50 short ICP runs on a third of the
-    sample: the service runs it for the top hit only.  ``tolerance``: as
+    sample: :func:`hks.partial.identify` runs it for each registered cloud
+    before ranking.  ``tolerance``: as
     :func:`register`'s, for the correspondences of a new pose.
     """
     if (

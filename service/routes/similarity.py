@@ -3,9 +3,10 @@
 Global mode reads the cached library's descriptor matrix.  Partial mode votes
 with the scan's local shape descriptors in the cached library's index
 (:meth:`service.library_cache.LibraryCache.part_index`), poses the best-voted
-clouds coarsely and registers the best few rigidly (:func:`hks.partial.identify`),
-then searches next to the top hit's pose (:func:`hks.registration.search_around`)
-and refines it on the full-resolution clouds (:func:`hks.inspection.refine_pose`)."""
+clouds coarsely and registers the best few rigidly, searching next to each
+registered pose (:func:`hks.partial.identify`, :func:`hks.registration.search_around`),
+then refines the top hit's pose on the full-resolution clouds
+(:func:`hks.inspection.refine_pose`)."""
 
 from __future__ import annotations
 
@@ -29,7 +30,7 @@ from hks.descriptors import descriptor_distance
 from hks.feature_sets import FeatureSet
 from hks.inspection import refine_pose
 from hks.partial import identify, sample_correspondences
-from hks.registration import Registration, register, search_around
+from hks.registration import Registration, register
 from jobs.artifacts import Artifact
 from jobs.errors import ArtifactMissing
 from jobs.records import CloudRecord
@@ -118,9 +119,9 @@ def get_similar(
                 continue
             model = ready_cloud(state, h.key)
             if rank < REFINED_HITS:
-                # the poses next to the registration's first (a trimmed-ICP minimum
-                # with part of the scan off the model), then the full resolution
-                reg = search_around(q, lib.features(state.store, h.key), reg)
+                # identify searched next to each registration's pose already (a
+                # trimmed-ICP minimum with part of the scan off the model); the
+                # top hit's is refined at full resolution
                 reg = _refined(state, scan, model, reg)
             poses[snap.index[h.key]] = (
                 _pose_in_input_frames(reg, cloud_offset(scan), cloud_offset(model)),
