@@ -37,7 +37,7 @@ from synthetic import shapes
 pytestmark = pytest.mark.slow
 
 POLICY = (
-    "ret:keep_clouds=2;old:keep_days=0.00002;quota:max_clouds=2;bytes:max_bytes=60000;"
+    "ret:keep_clouds=2;old:keep_days=0.00012;quota:max_clouds=2;bytes:max_bytes=60000;"
     "parts:max_clouds=2"
 )
 KEYS = {t: f"key-{t}" for t in ("ret", "old", "quota", "bytes", "plain", "parts")}
@@ -130,7 +130,10 @@ def test_retention_keeps_the_newest_and_the_pinned(c: TestClient, own: tuple[Env
     # another tenant without a policy keeps everything
     r = _up(c, "plain", 399)
     assert _done(c, "plain", r.json()["job_id"], env)["status"] == "succeeded"
-    # keep_days (here ~2 s): an old enough cloud goes, the plain tenant's stays
+    # keep_days (here ~10 s): an old enough cloud goes, the plain tenant's stays.
+    # Its age runs from the upload, and the sweep takes it as soon as its job has
+    # ended: at ~2 s a job slowed by a loaded machine was swept before the poll
+    # below saw it succeed (404 on the job)
     o = _up(c, "old", 398)
     assert _done(c, "old", o.json()["job_id"], env)["status"] == "succeeded"
     _until(
@@ -140,7 +143,7 @@ def test_retention_keeps_the_newest_and_the_pinned(c: TestClient, own: tuple[Env
             ).status_code
             == 404
         ),
-        30,
+        60,
         "keep_days did not expire the cloud",
     )
     assert (
