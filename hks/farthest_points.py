@@ -15,7 +15,7 @@ from numba import njit
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
-from .surface_graph import _heap_pop, _heap_push
+from .surface_graph import _heap_pop, _heap_push, _heap_room
 
 
 @njit(cache=True)
@@ -103,14 +103,7 @@ def _farthest_points_on_graph(
                 nd = d + weights[e]
                 if nd < dmin[v]:
                     dmin[v] = nd
-                    if size >= cap:
-                        cap *= 2
-                        hd2 = np.empty(cap)
-                        hn2 = np.empty(cap, dtype=np.int64)
-                        hd2[:size] = hd[:size]
-                        hn2[:size] = hn[:size]
-                        hd = hd2
-                        hn = hn2
+                    hd, hn = _heap_room(hd, hn, size)
                     size = _heap_push(hd, hn, size, nd, v)
         # the farthest point; an unreached component (inf) first, ties to the lowest index
         best = -1.0

@@ -338,6 +338,18 @@ def _heap_push(hd: np.ndarray, hn: np.ndarray, size: int, d: float, node: int) -
 
 
 @njit(cache=True)
+def _heap_room(hd: np.ndarray, hn: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """The heap's arrays, doubled when ``size`` fills them (for one more push)."""
+    if size < hd.shape[0]:
+        return hd, hn
+    hd2 = np.empty(2 * hd.shape[0])
+    hn2 = np.empty(2 * hd.shape[0], dtype=np.int64)
+    hd2[:size] = hd[:size]
+    hn2[:size] = hn[:size]
+    return hd2, hn2
+
+
+@njit(cache=True)
 def _heap_pop(hd: np.ndarray, hn: np.ndarray, size: int) -> tuple[float, int, int]:
     d = hd[0]
     node = hn[0]
@@ -402,14 +414,7 @@ def bounded_dijkstra(
                     touched[count] = v
                     count += 1
                 dist[v] = nd
-                if size >= cap:
-                    cap *= 2
-                    hd2 = np.empty(cap)
-                    hn2 = np.empty(cap, dtype=np.int64)
-                    hd2[:size] = hd[:size]
-                    hn2[:size] = hn[:size]
-                    hd = hd2
-                    hn = hn2
+                hd, hn = _heap_room(hd, hn, size)
                 size = _heap_push(hd, hn, size, nd, v)
     return count
 
