@@ -37,7 +37,8 @@ if TYPE_CHECKING:
 
 REGISTRATION_KEEP = 0.8  # fraction of the scan's points scored (the rest: noise, the cut)
 REGISTRATION_SOURCE = 384  # scan points used by ICP (a farthest-point prefix)
-#: poses refined to convergence after the coarse ICP pass
+#: poses refined to convergence after the coarse ICP pass (and the best of each kind,
+#: feature triangles and given starts, when not among them)
 REFINED = 4
 MAX_TRIANGLES = 4000
 
@@ -277,13 +278,33 @@ def register(
         )
         coarse.append((_trimmed_rms(err), R.shape[0] + k, Rh, th))
     coarse.sort(key=lambda c: (c[0], c[1]))
+    # given starts compete with the feature triangles' poses, but a few coarse steps
+    # do not rank poses reliably: the two best poses, and the two best of each kind
+    # (feature triangles, given starts), are flipped, and the best of each kind is
+    # refined even when the other fills the first REFINED places.  The part index's
+    # 8 starts for a single view of an L-bracket (all 88-112 degrees off, lying well
+    # on its flat faces) took both places of the flips, and the flip of the second
+    # triangle pose, which converges to the truth, was never tried: registered 63
+    # degrees off (seed 15 of tests/core/test_pose_accuracy.py).  Without starts
+    # nothing changes (the two best are triangle poses).
+    n_tri = R.shape[0]
+
+    def best_of_each_kind(
+        poses: list[tuple[float, int, np.ndarray, np.ndarray]], n: int
+    ) -> set[int]:
+        """Places of the ``n`` best poses of each kind in ``poses`` (sorted)."""
+        tri = [i for i, c in enumerate(poses) if c[1] < n_tri]
+        given = [i for i, c in enumerate(poses) if c[1] >= n_tri]
+        return set(tri[:n] + given[:n])
+
+    leaders = sorted(best_of_each_kind(coarse, 2) | set(range(min(2, len(coarse)))))
     # a partial view of a plate-like part also lies well on its model turned over
     # (upside down about one of its principal axes), and the feature triangles of
-    # the flat faces cannot tell the two apart; the flips of the two best poses are
+    # the flat faces cannot tell the two apart; the flips of the leading poses are
     # tried too (measured on single views of an L-bracket and a flange: 4 of 8
     # poses were such flips, 170-180 degrees off, before)
     flipped = []
-    for _, h, Rh, th in coarse[:2]:
+    for _, h, Rh, th in [coarse[i] for i in leaders]:
         for Rf, tf in _flips(src, Rh, th):
             Rf, tf, err = _icp(
                 src[: REGISTRATION_SOURCE // 3],
@@ -297,11 +318,13 @@ def register(
             )
             flipped.append((_trimmed_rms(err), h, Rf, tf))
     coarse = sorted(coarse + flipped, key=lambda c: (c[0], c[1]))
+    chosen = sorted(best_of_each_kind(coarse, 1) | set(range(min(REFINED, len(coarse)))))
+    refined = [coarse[i] for i in chosen]
     # the refined poses compete on the RMS over all points (a point off the model
     # counting the gate): the trimmed one let a pose of an open box turned a quarter
     # (its inside off the model, 20 % of the points) beat the right one
     found: tuple[float, float, np.ndarray, np.ndarray, np.ndarray, int] | None = None
-    for _, h, Rh, th in coarse[:REFINED]:
+    for _, h, Rh, th in refined:
         Rh, th, err = _icp(src, dst, tree, normals, Rh, th, gate, iterations)
         sup = float(np.mean(err**2))
         if found is None or sup < found[0]:
@@ -336,17 +359,26 @@ SHIFTS = (-6.0, -3.0, 3.0, 6.0)
 #: minimum had overlaps 0.90-0.98; the other 35 correct hits of two runs of
 #: bench/scans.py (14 and 1,000 clouds) and the other L-bracket views had 0.995-1.0
 SEARCH_BELOW_OVERLAP = 0.99
+#: most rounds of :func:`search_around` (each from the pose the last one found)
+SEARCH_ROUNDS = 4
 
 
 def search_around(
     partial: FeatureSet, full: FeatureSet, reg: Registration, *, tolerance: float = 4.0
 ) -> Registration:
     """The registration, or a better one found next to it when its overlap is below
-    :data:`SEARCH_BELOW_OVERLAP` (0.1-0.25 s on a busy 2-core machine): the pose and its three
-    half-turns (:func:`_flips`), each also shifted by :data:`SHIFTS` sample spacings
-    along each principal axis of the scan, a few ICP steps each; the best (RMS over
-    all points, as :func:`register` ranks) converges, and replaces the pose when it
-    lies better.
+    :data:`SEARCH_BELOW_OVERLAP` (0.1-0.25 s a round on a busy 2-core machine): the pose
+    and its three half-turns (:func:`_flips`), each also shifted by :data:`SHIFTS`
+    sample spacings along each principal axis of the scan, a few ICP steps each; the
+    best (RMS over all points, as :func:`register` ranks) converges, and replaces the
+    pose when it lies better.  The search repeats around the new pose, at most
+    :data:`SEARCH_ROUNDS` rounds, while the pose improves and its overlap stays below
+    the threshold: a pose that is neither a half-turn nor a shift away from the truth
+    gets there in steps (seed 15 of tests/core/test_pose_accuracy.py, as
+    :func:`register` posed it before it flipped the best poses of each kind: 63
+    degrees off, a first round turned it 179.5 degrees off (support residual 1.29 ->
+    1.26), the second to the right half-turn, 0.8 degrees off (1.14), the third
+    shifted it onto the truth (0.19); one round had left it turned over).
 
     Trimmed ICP has minima where a fifth of the scan hangs off the model: the
     trimming forgives exactly the points that would pull it back, and the
@@ -358,13 +390,26 @@ def search_around(
     sample: the service runs it for the top hit only.  ``tolerance``: as
     :func:`register`'s, for the correspondences of a new pose.
     """
-    if (
-        not math.isfinite(reg.residual)
-        or reg.overlap >= SEARCH_BELOW_OVERLAP
-        or partial.sample.shape[0] < 6
-        or full.sample.shape[0] < 6
-    ):
-        return reg
+    for _ in range(SEARCH_ROUNDS):
+        if (
+            not math.isfinite(reg.residual)
+            or reg.overlap >= SEARCH_BELOW_OVERLAP
+            or partial.sample.shape[0] < 6
+            or full.sample.shape[0] < 6
+        ):
+            return reg
+        better = _search_once(partial, full, reg, tolerance)
+        if better is reg:
+            return reg
+        reg = better
+    return reg
+
+
+def _search_once(
+    partial: FeatureSet, full: FeatureSet, reg: Registration, tolerance: float
+) -> Registration:
+    """One round of :func:`search_around`: ``reg`` itself when nothing around it lies
+    better."""
     src = partial.sample[:REGISTRATION_SOURCE]
     dst = full.sample
     tree = cKDTree(dst)
