@@ -47,7 +47,9 @@ def _rotation_deg(R: np.ndarray, R_true: np.ndarray) -> float:
 
 @pytest.mark.slow
 # 11, 14, 15: registered 19, 179 and 0.8 degrees off (the last 4 sample spacings
-# along a face) before the search around the pose and 8 coarse poses a model
+# along a face) before the search around the pose and 8 coarse poses a model;
+# 15 again 179.9 degrees off with the crease operator until the best pose of each
+# kind of start was flipped and refined and the search repeated from a better pose
 @pytest.mark.parametrize("seed", [11, 12, 14, 15])
 def test_a_single_view_is_posed_within_two_degrees(bracket, seed):
     surface, T_lib, (lib_res, lib_fs) = bracket
