@@ -161,6 +161,19 @@ def star_area_2d(
     return area, boundary, reach
 
 
+@njit(cache=True)
+def _star_is_certain(u: np.ndarray, v: np.ndarray, m: int, reach: float) -> bool:
+    """Whether the star's reach lies well inside the patch: the farthest of the
+    ``m`` neighbours bounds the region the patch covers (3-D distance >= in-plane
+    distance, so this is conservative)."""
+    far = 0.0
+    for j in range(1, m):
+        r = np.sqrt(u[j] ** 2 + v[j] ** 2)
+        if r > far:
+            far = r
+    return reach < 0.95 * far
+
+
 @njit(cache=True, parallel=True)
 def star_areas(
     points: np.ndarray,
@@ -230,14 +243,7 @@ def star_areas(
         a, b, reach = star_area_2d(u[:m], v[:m], w[:m], 0, work, lift[i])
         areas[i] = a / 3.0
         boundary[i] = b
-        # the farthest neighbour bounds the region the patch covers (3-D distance
-        # >= in-plane distance, so this is conservative)
-        far = 0.0
-        for j in range(1, m):
-            r = np.sqrt(u[j] ** 2 + v[j] ** 2)
-            if r > far:
-                far = r
-        certain[i] = reach < 0.95 * far
+        certain[i] = _star_is_certain(u, v, m, reach)
     return areas, boundary, certain
 
 
@@ -366,10 +372,5 @@ def unfolded_star_areas(
         a, b, reach = star_area_2d(u[:m], v[:m], w[:m], 0, work, False)
         areas[i] = a / 3.0
         boundary[i] = b
-        far = 0.0
-        for j in range(1, m):
-            r = np.sqrt(u[j] ** 2 + v[j] ** 2)
-            if r > far:
-                far = r
-        certain[i] = reach < 0.95 * far
+        certain[i] = _star_is_certain(u, v, m, reach)
     return areas, boundary, certain
