@@ -388,6 +388,9 @@ def _vertex_areas(
     areas, boundary, certain = _stars(
         pts, frames, centers, frames.neighbors, sheets.valid, lift, unfold
     )
+    clearance = surface_graph._noise_clearance(
+        pts, frames, surface_graph.gap_threshold(frames.distances)
+    )
     for grow in (4, 8):
         redo = np.flatnonzero(~certain)
         kk = min(grow * k, n - 1)
@@ -395,19 +398,29 @@ def _vertex_areas(
             break
         dist, idx = tree.query(pts[redo], k=kk + 1, workers=-1)
         idx = np.ascontiguousarray(idx[:, 1:].astype(np.int64))
-        ok = np.ones(idx.shape, dtype=np.bool_)
+        # the grown patch (96 / 192 neighbours, 5.5 / 8 spacings across)
+        # reaches the other face of a wall too thick for the kNN patch, which
+        # the sheet tests did not see (sheet bracket, 3.6 spacings): projected
+        # into the plane its points cut the star (far from any edge: 0.92 of
+        # the true area).  That layer is dropped: beyond a gap, clear of the
+        # noise and a sheet of points, not a noise tail (bracket: 18 or more
+        # in 95 % of its rows; noisy sphere and cube: at most 6 and 10; with
+        # no clearance and no count the noisy sphere went 1.001 -> 1.012)
+        offset = np.abs(np.einsum("nkj,nj->nk", pts[idx] - pts[redo, None], frames.normals[redo]))
+        across = surface_graph.other_sheet(
+            pts, frames, centers=redo, neighbors=idx, distances=dist[:, 1:]
+        ) & (offset > clearance[redo, None])
+        across &= (across.sum(axis=1) >= k0 // 2)[:, None]
+        ok = ~across
         near = np.flatnonzero(sheets.walled[redo])
         if near.size and sheets.graph is not None:
-            ok[near] = surface_graph.connected_mask(
+            ok[near] &= surface_graph.connected_mask(
                 sheets.graph,
                 np.arange(0, near.size * kk + 1, kk),
                 idx[near].ravel(),
                 dist[near, 1:].ravel(),
                 sources=redo[near],
             ).reshape(near.size, kk)
-            ok[near] &= ~surface_graph.other_sheet(
-                pts, frames, centers=redo[near], neighbors=idx[near], distances=dist[near, 1:]
-            )
         a2, b2, c2 = _stars(pts, frames, redo, idx, ok, lift, unfold)
         areas[redo], boundary[redo] = a2, b2
         certain[redo] = c2

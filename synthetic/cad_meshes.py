@@ -107,18 +107,38 @@ def ribbed_plate(rib: float = 0.04) -> Mesh:
 
 
 def filleted_box(radius: float, size: tuple[float, float, float] = (1.0, 0.6, 0.4)) -> Mesh:
-    """A box whose 12 edges are rounded with ``radius`` (hull of 8 corner spheres)."""
+    """A box whose 12 edges are rounded with ``radius`` (hull of 8 corner spheres).
+
+    The hull is qhull's (scipy), not manifold3d's ``batch_hull``: on the
+    finely tessellated spheres of r = 0.18 (116 segments) that one folded the
+    surface over itself near an edge (5 inverted faces, and 2.1 % more area
+    than the convex surface it stands for), which the bench then counted as
+    a 2.2 % area defect of the operator (docs/accuracy.md, "Areas").
+    """
+    from scipy.spatial import ConvexHull
+
     mf = _manifold()
     hx, hy, hz = (0.5 * s - radius for s in size)
     seg = max(24, math.ceil(2 * math.pi * radius / 0.01 / 4) * 4)
-    ball = mf.Manifold.sphere(radius, seg)
-    corners = [
-        ball.translate((sx * hx, sy * hy, sz * hz))
-        for sx in (-1, 1)
-        for sy in (-1, 1)
-        for sz in (-1, 1)
-    ]
-    return _to_mesh(mf.Manifold.batch_hull(corners))
+    ball = _to_mesh(mf.Manifold.sphere(radius, seg)).vertices
+    corners = np.concatenate(
+        [
+            ball + np.array([sx * hx, sy * hy, sz * hz])
+            for sx in (-1, 1)
+            for sy in (-1, 1)
+            for sz in (-1, 1)
+        ]
+    )
+    hull = ConvexHull(corners)
+    used, faces = np.unique(hull.simplices, return_inverse=True)
+    faces = faces.reshape(-1, 3).astype(np.int64)
+    v = corners[used]
+    # qhull's simplices are not oriented: turn each outwards (the hull is convex)
+    t = v[faces]
+    normal = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    inward = np.einsum("ij,ij->i", normal, t.mean(axis=1) - v.mean(axis=0)) < 0
+    faces[inward] = faces[inward][:, ::-1]
+    return Mesh(np.ascontiguousarray(v), np.ascontiguousarray(faces))
 
 
 def tray(wall: float = 0.03) -> Mesh:
