@@ -314,7 +314,9 @@ def unfolded_star_areas(
     the centre).  Then the planar Delaunay and its areas are those of the
     developed surface: intrinsic, and with no 3-D triangle to measure the
     noise.  The turn is taken from the clear face, not from q's own normal:
-    right at the edge q has no plane and its normal leans half way.  On a
+    right at the edge q has no plane and its normal leans half way.  Where
+    both the centre and q have a clear plane and they turn by less than a
+    crease, q is on the centre's own (perhaps curved) face and is not moved.  On a
     point right on the edge (normal half way between the faces) both faces
     are unfolded alike.  Same returns as :func:`star_areas`.
     """
@@ -365,6 +367,20 @@ def unfolded_star_areas(
             vv = d0 * e2[i, 0] + d1 * e2[i, 1] + d2 * e2[i, 2]
             h = abs(d0 * normals[i, 0] + d1 * normals[i, 1] + d2 * normals[i, 2])
             s = per_h * h if ou * uu + ov * vv >= 0.0 else -per_h * h
+            if point_planarity[p] < flat_planarity and point_planarity[q] < flat_planarity:
+                # a neighbour whose clear plane turns from the centre's clear
+                # one by less than a crease is on the centre's own face and
+                # stays: on a curved face (a hole's wall, a fillet) it lies
+                # s^2 / 2R off the plane and was moved as if across the edge
+                # (abc4.stl, crease rows 2-3 spacings from an edge on curved
+                # faces: 1.046 of their true area, the part 1.014)
+                cp = abs(
+                    point_normals[q, 0] * normals[i, 0]
+                    + point_normals[q, 1] * normals[i, 1]
+                    + point_normals[q, 2] * normals[i, 2]
+                )
+                if cp > crease_cos:
+                    s = 0.0
             u[m] = uu + s * ou
             v[m] = vv + s * ov
             m += 1

@@ -214,7 +214,11 @@ def estimate_operator(
     creased = crease.rows & ~sheets.walled
     if creased.any():
         sheets = dataclasses.replace(sheets, frames=crease.frames_on(sheets.frames, creased))
-    areas, boundary = _vertex_areas(pts, sheets.frames, tree, sheets, sheets.walled, creased)
+    # the stars are unfolded on every crease row, walled or not: next to the
+    # rim of a plate 3 spacings thick a lifted 3-D star spans the rim face
+    # (the points 1-2 spacings from the rim: 1.10 of their true area; the
+    # plate 1.014, with unfolded stars 1.001)
+    areas, boundary = _vertex_areas(pts, sheets.frames, tree, sheets, sheets.walled, crease.rows)
     if not np.all(np.isfinite(areas)) or areas.sum() <= 0:
         raise DegenerateGeometryError("the points span no area: they are collinear or identical")
     spacing = float(math.sqrt(areas.mean()))
@@ -233,7 +237,9 @@ def estimate_operator(
     if not WallReport(wall, spacing, wall_frac, n).resolved and not sheets.walled.all():
         sheets = surface_graph.same_sheet(pts, knn, everywhere=True)
         creased = np.zeros(n, dtype=np.bool_)  # every row is a wall row now
-        areas, boundary = _vertex_areas(pts, sheets.frames, tree, sheets, sheets.walled)
+        areas, boundary = _vertex_areas(
+            pts, sheets.frames, tree, sheets, sheets.walled, crease.rows
+        )
         spacing = float(math.sqrt(areas.mean()))
     wall, wall_frac = surface_graph.wall_thickness(pts, sheets) if sheets.any else (math.inf, 0.0)
     frames = sheets.frames
