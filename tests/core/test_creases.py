@@ -26,7 +26,7 @@ from hks import creases
 from hks.neighbors import local_frames
 from synthetic import cad_meshes as cm
 from synthetic.scans import random_rotation
-from synthetic.shapes import cube, sphere, torus
+from synthetic.shapes import cube, cylinder, sphere, torus
 
 N = 20_000
 N_EIG = 10
@@ -60,6 +60,25 @@ def test_first_eigenvalues_across_sharp_edges(
     vals = res.eigenvalues[res.eigenvalues > 1e-6 * res.eigenvalues[-1]][:N_EIG]
     rel = np.abs(vals - ref) / ref
     assert rel.mean() <= 0.04, (name, np.round(rel, 3))
+
+
+def test_a_curved_face_next_to_a_crease_keeps_its_area() -> None:
+    """Closed cylinders: the side meets the caps at a 90 degree crease.
+
+    On the crease rows of the curved side a neighbour on the point's own
+    face lies s^2 / 2R off its plane and was unfolded as if across the edge:
+    the area came out high, +0.15 to +0.42 % (mean +0.27 %) over three seeds
+    of two cylinders; with those neighbours left in place -0.11 to +0.12 %
+    (mean +0.01 %); abc4.stl (bench/accuracy.py) 1.014 -> 1.004.
+    """
+    errors = []
+    for radius, height, n in ((0.5, 2.0, 8_000), (0.25, 1.0, 5_000)):
+        true = 2 * math.pi * radius * (height + radius)
+        for seed in (0, 1, 2):
+            pts = cylinder(n, radius=radius, height=height, seed=seed)
+            errors.append(hks.estimate_operator(pts).total_area / true - 1.0)
+    assert abs(np.mean(errors)) <= 0.001, np.round(errors, 4)
+    assert np.max(np.abs(errors)) <= 0.003, np.round(errors, 4)
 
 
 def _noisy(build: Callable[[], np.ndarray], sigma: float, seed: int) -> Callable[[], np.ndarray]:

@@ -188,6 +188,23 @@ def test_a_wall_beyond_the_knn_patch_is_found_at_the_kernels_reach() -> None:
     assert np.mean(along > 0.5 * np.linalg.norm(d, axis=1)) > 0.9  # measured 0.96
 
 
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_wall_beyond_the_knn_patch_keeps_its_area_in_the_grown_stars(seed: int) -> None:
+    """A plate 3.6 spacings thick (8k points): the grown stars keep off its other face.
+
+    About 1 in 10 local Delaunay stars reaches beyond the 24 nearest and is
+    redone on 96 or 192 neighbours (5.5 / 8 spacings across), which hold the
+    other face of a wall too thick for the kNN patch; projected into the
+    plane its points cut the star.  Measured: plate area 0.969 / 0.978
+    (seeds 1, 2) before dropping that layer, 0.996 / 1.000 after; the sheet
+    bracket of bench/accuracy.py (3.6 spacings, 20k points) 0.950 -> 1.000.
+    """
+    n = 8_000
+    mesh = _part(cm.plate_with_holes, 3.6, n)
+    op = hks.estimate_operator(_sample(mesh, n, seed=seed))
+    assert abs(op.total_area - 1.0) <= 0.01, op.total_area
+
+
 def _corrugated_sheet_and_a_wall(n: int, seed: int) -> tuple[np.ndarray, float, int]:
     """A sheet folded 16 times by 45 degrees, and apart from it a wall 2.5 spacings thick.
 
