@@ -381,8 +381,10 @@ def _vertex_areas(
     nearest neighbours (long thin triangles) and an incomplete star loses area
     (measured: -0.9 % total area on the sphere at k=24).  A star is certain once
     all its circumcircles lie inside the patch; the uncertain ones are redone with
-    a patch four times as large (same PCA frame), then eight times.  Near a
-    wall only surface-connected neighbours (``sheets.valid``,
+    a patch four times as large (same PCA frame), then eight times (sphere of
+    20k points: 7.6 % of the stars); a grown patch leaves out the other face
+    of a wall it reaches (a wall thicker than the kNN patch, which the sheet
+    tests did not see).  Near a wall only surface-connected neighbours (``sheets.valid``,
     :mod:`hks.surface_graph`) enter a star; on the rows of ``lift`` its
     triangles are measured in 3-D.  On the rows of ``unfold`` (near a crease,
     :mod:`hks.creases`) the neighbours on the other face are first unfolded
