@@ -214,7 +214,11 @@ def estimate_operator(
     creased = crease.rows & ~sheets.walled
     if creased.any():
         sheets = dataclasses.replace(sheets, frames=crease.frames_on(sheets.frames, creased))
-    areas, boundary = _vertex_areas(pts, sheets.frames, tree, sheets, sheets.walled, creased)
+    # the stars are unfolded on every crease row, walled or not: next to the
+    # rim of a plate 3 spacings thick a lifted 3-D star spans the rim face
+    # (the points 1-2 spacings from the rim: 1.10 of their true area; the
+    # plate 1.014, with unfolded stars 1.001)
+    areas, boundary = _vertex_areas(pts, sheets.frames, tree, sheets, sheets.walled, crease.rows)
     if not np.all(np.isfinite(areas)) or areas.sum() <= 0:
         raise DegenerateGeometryError("the points span no area: they are collinear or identical")
     spacing = float(math.sqrt(areas.mean()))
@@ -233,7 +237,9 @@ def estimate_operator(
     if not WallReport(wall, spacing, wall_frac, n).resolved and not sheets.walled.all():
         sheets = surface_graph.same_sheet(pts, knn, everywhere=True)
         creased = np.zeros(n, dtype=np.bool_)  # every row is a wall row now
-        areas, boundary = _vertex_areas(pts, sheets.frames, tree, sheets, sheets.walled)
+        areas, boundary = _vertex_areas(
+            pts, sheets.frames, tree, sheets, sheets.walled, crease.rows
+        )
         spacing = float(math.sqrt(areas.mean()))
     wall, wall_frac = surface_graph.wall_thickness(pts, sheets) if sheets.any else (math.inf, 0.0)
     frames = sheets.frames
@@ -375,8 +381,10 @@ def _vertex_areas(
     nearest neighbours (long thin triangles) and an incomplete star loses area
     (measured: -0.9 % total area on the sphere at k=24).  A star is certain once
     all its circumcircles lie inside the patch; the uncertain ones are redone with
-    a patch four times as large (same PCA frame), then eight times.  Near a
-    wall only surface-connected neighbours (``sheets.valid``,
+    a patch four times as large (same PCA frame), then eight times (sphere of
+    20k points: 7.6 % of the stars); a grown patch leaves out the other face
+    of a wall it reaches (a wall thicker than the kNN patch, which the sheet
+    tests did not see).  Near a wall only surface-connected neighbours (``sheets.valid``,
     :mod:`hks.surface_graph`) enter a star; on the rows of ``lift`` its
     triangles are measured in 3-D.  On the rows of ``unfold`` (near a crease,
     :mod:`hks.creases`) the neighbours on the other face are first unfolded
@@ -388,6 +396,9 @@ def _vertex_areas(
     areas, boundary, certain = _stars(
         pts, frames, centers, frames.neighbors, sheets.valid, lift, unfold
     )
+    clearance = surface_graph._noise_clearance(
+        pts, frames, surface_graph.gap_threshold(frames.distances)
+    )
     for grow in (4, 8):
         redo = np.flatnonzero(~certain)
         kk = min(grow * k, n - 1)
@@ -395,19 +406,29 @@ def _vertex_areas(
             break
         dist, idx = tree.query(pts[redo], k=kk + 1, workers=-1)
         idx = np.ascontiguousarray(idx[:, 1:].astype(np.int64))
-        ok = np.ones(idx.shape, dtype=np.bool_)
+        # the grown patch (96 / 192 neighbours, 5.5 / 8 spacings across)
+        # reaches the other face of a wall too thick for the kNN patch, which
+        # the sheet tests did not see (sheet bracket, 3.6 spacings): projected
+        # into the plane its points cut the star (far from any edge: 0.92 of
+        # the true area).  That layer is dropped: beyond a gap, clear of the
+        # noise and a sheet of points, not a noise tail (bracket: 18 or more
+        # in 95 % of its rows; noisy sphere and cube: at most 6 and 10; with
+        # no clearance and no count the noisy sphere went 1.001 -> 1.012)
+        offset = np.abs(np.einsum("nkj,nj->nk", pts[idx] - pts[redo, None], frames.normals[redo]))
+        across = surface_graph.other_sheet(
+            pts, frames, centers=redo, neighbors=idx, distances=dist[:, 1:]
+        ) & (offset > clearance[redo, None])
+        across &= (across.sum(axis=1) >= k0 // 2)[:, None]
+        ok = ~across
         near = np.flatnonzero(sheets.walled[redo])
         if near.size and sheets.graph is not None:
-            ok[near] = surface_graph.connected_mask(
+            ok[near] &= surface_graph.connected_mask(
                 sheets.graph,
                 np.arange(0, near.size * kk + 1, kk),
                 idx[near].ravel(),
                 dist[near, 1:].ravel(),
                 sources=redo[near],
             ).reshape(near.size, kk)
-            ok[near] &= ~surface_graph.other_sheet(
-                pts, frames, centers=redo[near], neighbors=idx[near], distances=dist[near, 1:]
-            )
         a2, b2, c2 = _stars(pts, frames, redo, idx, ok, lift, unfold)
         areas[redo], boundary[redo] = a2, b2
         certain[redo] = c2
