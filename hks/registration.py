@@ -3,7 +3,10 @@ correspondence triangles, then trimmed point-to-plane ICP)."""
 
 from __future__ import annotations
 
+import hashlib
 import math
+import threading
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
@@ -98,12 +101,44 @@ def _kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _rodrigues(w: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(w))
-    if th < 1e-15:
-        return np.eye(3)
-    k = w / th
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(th) * K + (1.0 - math.cos(th)) * (K @ K)
+    """Rotation matrices (h, 3, 3) of rotation vectors (h, 3)."""
+    th = np.sqrt(np.sum(w * w, axis=1))
+    small = th < 1e-15
+    k = w / np.where(small, 1.0, th)[:, None]
+    K = np.zeros((w.shape[0], 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.sin(th)[:, None, None], (1.0 - np.cos(th))[:, None, None]
+    R = np.eye(3) + s * K + c * (K @ K)
+    R[small] = np.eye(3)
+    return R
+
+
+#: model samples whose KD-tree and PCA normals are kept: the same model is posed
+#: by :func:`register` and every round of :func:`search_around` of a query, and
+#: shortlisted again by the next (the normals of a 1,024-point sample: ~9 ms)
+MODEL_CACHE = 256
+_model_cache: OrderedDict[bytes, tuple[cKDTree, np.ndarray]] = OrderedDict()
+_model_lock = threading.Lock()
+
+
+def _model_surface(dst: np.ndarray) -> tuple[cKDTree, np.ndarray]:
+    """KD-tree and :func:`_normals` of a model sample, kept for the MODEL_CACHE last
+    (keyed by the sample's bytes: the same sample, the same arrays)."""
+    key = hashlib.blake2b(np.ascontiguousarray(dst).tobytes(), digest_size=16).digest()
+    with _model_lock:
+        got = _model_cache.get(key)
+        if got is not None:
+            _model_cache.move_to_end(key)
+            return got
+    tree = cKDTree(dst)
+    normals = _normals(dst, tree)
+    normals.flags.writeable = False
+    with _model_lock:
+        _model_cache[key] = (tree, normals)
+        while len(_model_cache) > MODEL_CACHE:
+            _model_cache.popitem(last=False)
+    return tree, normals
 
 
 def _normals(points: np.ndarray, tree: cKDTree, k: int = 12) -> np.ndarray:
@@ -123,36 +158,76 @@ def _icp(
     gate: float,
     iterations: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Trimmed point-to-plane ICP; returns the pose and the final per-point errors.
+    """Trimmed point-to-plane ICP from one pose: :func:`_icp_batch` of one."""
+    Rb, tb, err = _icp_batch(src, dst, tree, normals, R[None], t[None], gate, iterations)
+    return Rb[0], tb[0], err[0]
+
+
+def _icp_batch(
+    src: np.ndarray,
+    dst: np.ndarray,
+    tree: cKDTree,
+    normals: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    gate: float,
+    iterations: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Trimmed point-to-plane ICP from each of ``h`` poses (R (h, 3, 3), t (h, 3));
+    returns the poses and the final per-point errors (h, n).
 
     Each step keeps the REGISTRATION_KEEP closest pairs, linearises the rotation
-    and solves the 6x6 normal equations; it stops when a step moves the points
-    by less than 1e-4 of ``gate``.  A point farther than ``gate`` from every
-    model point counts ``gate``.
+    and solves the 6x6 normal equations; a pose stops when its step moves the
+    points by less than 1e-4 of ``gate``.  A point farther than ``gate`` from
+    every model point counts ``gate``.  The poses are independent (each row's
+    numbers are those it gets alone); they are stepped together, one KD-tree
+    query and one batched solve a step, because ~15 NumPy calls on 128-384
+    points cost more in call overhead than in arithmetic: a search around a pose
+    runs 52 of them (~6x faster together).
     """
-    extent = float(np.linalg.norm(np.ptp(src, axis=0))) if src.shape[0] else 1.0
-    keep = max(6, int(REGISTRATION_KEEP * src.shape[0]))
+    R = np.array(R, dtype=np.float64).reshape(-1, 3, 3)
+    t = np.array(t, dtype=np.float64).reshape(-1, 3)
+    n = src.shape[0]
+    extent = float(np.linalg.norm(np.ptp(src, axis=0))) if n else 1.0
+    keep = max(6, int(REGISTRATION_KEEP * n))
+    active = np.arange(R.shape[0])
     for _ in range(iterations):
-        X = src @ R.T + t
-        d, j = tree.query(X)
+        if active.size == 0:
+            break
+        Ra, ta = R[active], t[active]
+        X = src @ np.swapaxes(Ra, 1, 2) + ta[:, None]
+        d, j = tree.query(X.reshape(-1, 3))
+        d, j = d.reshape(active.size, n), j.reshape(active.size, n)
         # the kept pairs as a set (their order does not change the normal equations
         # beyond rounding): a partition, not a sort
-        o = np.sort(np.argpartition(d, keep - 1)[:keep]) if keep < d.shape[0] else slice(None)
-        n, q, x = normals[j[o]], dst[j[o]], X[o]
-        J = np.empty((n.shape[0], 6))
-        J[:, 0] = x[:, 1] * n[:, 2] - x[:, 2] * n[:, 1]  # x cross n, unrolled (np.cross
-        J[:, 1] = x[:, 2] * n[:, 0] - x[:, 0] * n[:, 2]  # costs more than the rest of
-        J[:, 2] = x[:, 0] * n[:, 1] - x[:, 1] * n[:, 0]  # the step on 128-384 points)
-        J[:, 3:] = n
-        r = np.einsum("ij,ij->i", n, q - x)
-        step = np.linalg.solve(J.T @ J + 1e-12 * np.eye(6), J.T @ r)
-        dR = _rodrigues(step[:3])
-        R, t = dR @ R, dR @ t + step[3:]
-        if float(np.linalg.norm(step[:3])) * extent + float(np.linalg.norm(step[3:])) < 1e-4 * gate:
-            break
-    X = src @ R.T + t
-    d, j = tree.query(X)
-    err = np.where(d <= gate, np.abs(np.einsum("ij,ij->i", normals[j], X - dst[j])), gate)
+        if keep < n:
+            o = np.sort(np.argpartition(d, keep - 1, axis=1)[:, :keep], axis=1)
+            j = np.take_along_axis(j, o, axis=1)
+            x = np.take_along_axis(X, o[:, :, None], axis=1)
+        else:
+            x = X
+        nn, q = normals[j], dst[j]
+        J = np.empty((*x.shape[:2], 6))
+        J[..., 0] = x[..., 1] * nn[..., 2] - x[..., 2] * nn[..., 1]  # x cross n, unrolled
+        J[..., 1] = x[..., 2] * nn[..., 0] - x[..., 0] * nn[..., 2]  # (np.cross costs more
+        J[..., 2] = x[..., 0] * nn[..., 1] - x[..., 1] * nn[..., 0]  # than the rest)
+        J[..., 3:] = nn
+        r = np.sum(nn * (q - x), axis=2)
+        Jt = np.swapaxes(J, 1, 2)
+        A = Jt @ J + 1e-12 * np.eye(6)
+        step = np.linalg.solve(A, Jt @ r[:, :, None])[:, :, 0]
+        dR = _rodrigues(step[:, :3])
+        R[active] = dR @ Ra
+        t[active] = (dR @ ta[:, :, None])[:, :, 0] + step[:, 3:]
+        moved = np.sqrt(np.sum(step[:, :3] ** 2, axis=1)) * extent + np.sqrt(
+            np.sum(step[:, 3:] ** 2, axis=1)
+        )
+        active = active[moved >= 1e-4 * gate]
+    X = src @ np.swapaxes(R, 1, 2) + t[:, None]
+    d, j = tree.query(X.reshape(-1, 3))
+    d, j = d.reshape(X.shape[:2]), j.reshape(X.shape[:2])
+    plane = np.abs(np.sum(normals[j] * (X - dst[j]), axis=2))
+    err = np.where(d <= gate, plane, gate)
     return R, t, err
 
 
@@ -237,46 +312,35 @@ def register(
         R, t = _kabsch(pa[tri], pb[tri])
         X = np.einsum("hij,nj->hni", R, pa) + t[:, None]
         hit = np.linalg.norm(X - pb[None], axis=2) < tol
-        score = np.array([np.unique(ci[h]).size for h in hit])
+        # scan features each pose confirms: distinct rows of ci among its hits
+        owner = np.zeros((ci.shape[0], len(partial)))
+        owner[np.arange(ci.shape[0]), ci] = 1.0
+        score = np.count_nonzero(hit.astype(np.float64) @ owner, axis=1)
     else:  # too few or too coarse features (a sphere of 300 points): principal axes
         R, t = _principal_poses(partial.sample, full.sample)
         score = np.zeros(R.shape[0], dtype=np.int64)
     best = np.argsort(-score, kind="stable")[: max(int(hypotheses), 1)]
     src = partial.sample[:REGISTRATION_SOURCE]
+    few = src[: REGISTRATION_SOURCE // 3]
     dst = full.sample
-    tree = cKDTree(dst)
-    normals = _normals(dst, tree)
+    tree, normals = _model_surface(dst)
     # the gate scales with the coarser of the two samples: with the model's alone, a
     # scan registered onto a much smaller part (a 5 mm part in a library of 100 mm
     # ones) had every point capped at a tiny gate and a tiny residual: it ranked first
     gate = 2.0 * max(full.sample_spacing, _finite(partial.sample_spacing, full.sample_spacing))
+    steps = max(iterations // 4, 1)
     # coarse to fine: every pose a few steps on a third of the points, the two best
-    # to convergence on all of them (the same ranking at a quarter of the cost)
-    coarse = []
-    for h in best.tolist():
-        Rh, th, err = _icp(
-            src[: REGISTRATION_SOURCE // 3],
-            dst,
-            tree,
-            normals,
-            R[h],
-            t[h],
-            gate,
-            max(iterations // 4, 1),
-        )
-        coarse.append((_trimmed_rms(err), h, Rh, th))
-    for k, (Rs, ts) in enumerate(starts):  # after every triangle pose in ties
-        Rh, th, err = _icp(
-            src[: REGISTRATION_SOURCE // 3],
-            dst,
-            tree,
-            normals,
-            np.asarray(Rs, dtype=np.float64),
-            np.asarray(ts, dtype=np.float64),
-            gate,
-            max(iterations // 4, 1),
-        )
-        coarse.append((_trimmed_rms(err), R.shape[0] + k, Rh, th))
+    # to convergence on all of them (the same ranking at a quarter of the cost); the
+    # given starts come after every triangle pose in ties
+    R0 = np.concatenate(
+        [R[best], np.asarray([Rs for Rs, _ in starts], dtype=np.float64).reshape(-1, 3, 3)]
+    )
+    t0 = np.concatenate(
+        [t[best], np.asarray([ts for _, ts in starts], dtype=np.float64).reshape(-1, 3)]
+    )
+    ids = best.tolist() + [R.shape[0] + k for k in range(len(starts))]
+    Rc, tc, err = _icp_batch(few, dst, tree, normals, R0, t0, gate, steps)
+    coarse = [(_trimmed_rms(err[i]), h, Rc[i], tc[i]) for i, h in enumerate(ids)]
     coarse.sort(key=lambda c: (c[0], c[1]))
     # given starts compete with the feature triangles' poses, but a few coarse steps
     # do not rank poses reliably: the two best poses, and the two best of each kind
@@ -303,40 +367,45 @@ def register(
     # the flat faces cannot tell the two apart; the flips of the leading poses are
     # tried too (measured on single views of an L-bracket and a flange: 4 of 8
     # poses were such flips, 170-180 degrees off, before)
-    flipped = []
-    for _, h, Rh, th in [coarse[i] for i in leaders]:
-        for Rf, tf in _flips(src, Rh, th):
-            Rf, tf, err = _icp(
-                src[: REGISTRATION_SOURCE // 3],
-                dst,
-                tree,
-                normals,
-                Rf,
-                tf,
-                gate,
-                max(iterations // 4, 1),
-            )
-            flipped.append((_trimmed_rms(err), h, Rf, tf))
+    flips = [(h, fl) for _, h, Rh, th in [coarse[i] for i in leaders] for fl in _flips(src, Rh, th)]
+    Rf, tf, err = _icp_batch(
+        few,
+        dst,
+        tree,
+        normals,
+        np.array([fl[0] for _, fl in flips]),
+        np.array([fl[1] for _, fl in flips]),
+        gate,
+        steps,
+    )
+    flipped = [(_trimmed_rms(err[i]), h, Rf[i], tf[i]) for i, (h, _) in enumerate(flips)]
     coarse = sorted(coarse + flipped, key=lambda c: (c[0], c[1]))
     chosen = sorted(best_of_each_kind(coarse, 1) | set(range(min(REFINED, len(coarse)))))
     refined = [coarse[i] for i in chosen]
     # the refined poses compete on the RMS over all points (a point off the model
     # counting the gate): the trimmed one let a pose of an open box turned a quarter
     # (its inside off the model, 20 % of the points) beat the right one
-    found: tuple[float, float, np.ndarray, np.ndarray, np.ndarray, int] | None = None
-    for _, h, Rh, th in refined:
-        Rh, th, err = _icp(src, dst, tree, normals, Rh, th, gate, iterations)
-        sup = float(np.mean(err**2))
-        if found is None or sup < found[0]:
-            found = (
-                sup,
-                _trimmed_rms(err),
-                Rh,
-                th,
-                err,
-                int(score[h]) if h < score.shape[0] else 0,
-            )
-    assert found is not None
+    Rr, tr, err = _icp_batch(
+        src,
+        dst,
+        tree,
+        normals,
+        np.array([c[2] for c in refined]),
+        np.array([c[3] for c in refined]),
+        gate,
+        iterations,
+    )
+    sup = np.mean(err**2, axis=1)
+    w = int(np.argmin(sup))  # the first of equals, as the loop that refined them did
+    h = refined[w][1]
+    found = (
+        float(sup[w]),
+        _trimmed_rms(err[w]),
+        Rr[w],
+        tr[w],
+        err[w],
+        int(score[h]) if h < score.shape[0] else 0,
+    )
     _, res, Rb, tb, err, n_in = found
     unit = _finite(partial.sample_spacing, spacing)
     corr = _feature_correspondences(partial, full, Rb, tb, tol)
@@ -413,8 +482,7 @@ def _search_once(
     better."""
     src = partial.sample[:REGISTRATION_SOURCE]
     dst = full.sample
-    tree = cKDTree(dst)
-    normals = _normals(dst, tree)
+    tree, normals = _model_surface(dst)
     gate = 2.0 * max(full.sample_spacing, _finite(partial.sample_spacing, full.sample_spacing))
     spacing = max(
         _finite(partial.spacing, partial.sample_spacing), _finite(full.spacing, full.sample_spacing)
@@ -423,16 +491,14 @@ def _search_once(
     c = src.mean(axis=0)
     axes = np.linalg.eigh((src - c).T @ (src - c))[1]
     few = src[: REGISTRATION_SOURCE // 3]
-    best: tuple[float, np.ndarray, np.ndarray] | None = None
+    Rs, ts = [], []
     for R0, t0 in [(reg.rotation, reg.translation), *_flips(src, reg.rotation, reg.translation)]:
         shifts = [np.zeros(3)] + [R0 @ axes[:, a] * (s * unit) for a in range(3) for s in SHIFTS]
-        for d in shifts:
-            Rh, th, err = _icp(few, dst, tree, normals, R0, t0 + d, gate, 7)
-            score = float(np.mean(err**2))
-            if best is None or score < best[0]:
-                best = (score, Rh, th)
-    assert best is not None
-    Rb, tb, err = _icp(src, dst, tree, normals, best[1], best[2], gate, 30)
+        Rs += [R0] * len(shifts)
+        ts += [t0 + d for d in shifts]
+    Rh, th, err = _icp_batch(few, dst, tree, normals, np.array(Rs), np.array(ts), gate, 7)
+    b = int(np.argmin(np.mean(err**2, axis=1)))  # the first of equals
+    Rb, tb, err = _icp(src, dst, tree, normals, Rh[b], th[b], gate, 30)
     _, _, now = _icp(src, dst, tree, normals, reg.rotation, reg.translation, gate, 0)
     if float(np.mean(err**2)) >= float(np.mean(now**2)):
         return reg
