@@ -13,7 +13,9 @@ a third of the scans of bench/matching.py (see the comment above
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
@@ -140,6 +142,8 @@ VOTED = 24
 #: 8 did no better (the part among the registered for the same 18 of 28 queries;
 #: table scans 0.57 -> 0.43 top-1: more wrong variants registered) at twice the cost
 VERIFIED = 4
+#: threads registering the verified clouds of one query
+VERIFY_THREADS = min(VERIFIED, os.cpu_count() or 1)
 
 
 @dataclass(frozen=True)
@@ -244,19 +248,28 @@ def identify(
         shortlisted ones; clouds without a vote are not listed.
     """
     q = query_entry(partial, points) if query is None else query
-    out: list[Identification] = []
-    for rank, (key, v) in enumerate(index.shortlist(q, voted, exclude=exclude)):
-        reg = vis = None
-        if rank < verified:
-            starts = [(c.rotation, c.translation) for c in coarse_poses(q, index.entry(key))]
-            model = features(key)
-            # before ranking: a right part left in a trimmed-ICP minimum with part
-            # of the scan off it loses to a wrong one (a single view of an
-            # L-bracket: support residual 0.97 at the minimum, 0.16 after the
-            # search, against 0.15 on a longer bracket; tests/core/test_visibility.py)
-            reg = search_around(partial, model, register(partial, model, starts=starts))
-            vis = model_visibility(partial, model, reg)
-        out.append(Identification(key, v, reg, vis))
+    voted_keys = index.shortlist(q, voted, exclude=exclude)
+
+    def verify(key: str, v: float) -> Identification:
+        starts = [(c.rotation, c.translation) for c in coarse_poses(q, index.entry(key))]
+        model = features(key)
+        # before ranking: a right part left in a trimmed-ICP minimum with part
+        # of the scan off it loses to a wrong one (a single view of an
+        # L-bracket: support residual 0.97 at the minimum, 0.16 after the
+        # search, against 0.15 on a longer bracket; tests/core/test_visibility.py)
+        reg = search_around(partial, model, register(partial, model, starts=starts))
+        return Identification(key, v, reg, model_visibility(partial, model, reg))
+
+    posed = voted_keys[: max(int(verified), 0)]
+    threads = min(VERIFY_THREADS, len(posed))
+    if threads > 1:
+        # each registered cloud's numbers are its own (no shared state but the
+        # locked caches): the same hits and poses, bit for bit, in any order
+        with ThreadPoolExecutor(threads) as pool:
+            out = list(pool.map(lambda kv: verify(*kv), posed))
+    else:
+        out = [verify(k, v) for k, v in posed]
+    out += [Identification(k, v, None) for k, v in voted_keys[len(posed) :]]
     head = sorted(out[:verified], key=lambda h: (h.distance, h.key))
     return head + out[verified:]
 

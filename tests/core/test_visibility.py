@@ -162,3 +162,26 @@ def test_the_same_query_twice_gives_the_same_answer(surfaces, library):
     a, b = runs[0][0].visibility, runs[1][0].visibility
     assert a is not None and b is not None
     assert np.array_equal(a.directions, b.directions) and a.rms == b.rms
+
+
+def test_registering_in_threads_gives_the_same_answer_bit_for_bit(surfaces, library, monkeypatch):
+    """identify registers its verified clouds in VERIFY_THREADS threads: each cloud's
+    numbers are its own, so one thread or several give the same hits and poses."""
+    import hks.partial as partial
+
+    f = _scan(surfaces, "bracket", (0.6, -0.5, 0.6))
+    keys = sorted(library)
+    index = PartIndex({k: model_entry(library[k]) for k in keys})
+    runs = []
+    for threads in (1, 3):
+        monkeypatch.setattr(partial, "VERIFY_THREADS", threads)
+        runs.append(identify(f, index, library.__getitem__, verified=3))
+    assert [h.key for h in runs[0]] == [h.key for h in runs[1]]
+    assert [h.distance for h in runs[0]] == [h.distance for h in runs[1]]
+    for a, b in zip(runs[0], runs[1], strict=True):
+        ra, rb = a.registration, b.registration
+        assert (ra is None) == (rb is None)
+        if ra is not None and rb is not None:
+            assert np.array_equal(ra.rotation, rb.rotation)
+            assert np.array_equal(ra.translation, rb.translation)
+            assert ra.support_residual == rb.support_residual
