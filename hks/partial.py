@@ -135,14 +135,18 @@ def feature_distance(
 
 #: library clouds shortlisted by the index's vote for a partial query
 VOTED = 24
-#: of those, registered (the best-voted): 0.1-0.5 s each.  The vote ranked the
+#: of those, registered (the best-voted): ~0.1 s CPU each, 0.15 s with the search
+#: around its pose (0.22 s before the ICP stepped its poses together; 1,000 clouds,
+#: bench/scans.py's 28 queries, a busy 2-core machine).  The vote ranked the
 #: right part within the first 4 for 28 of 28 single views of the 14 parts of
 #: bench/scans.py; the coarse poses' overlap did worse (it ranked it 4th-6th for 4
 #: of them: a face of a wrong part holds a scan's face as well).  At 1,000 clouds
 #: 8 did no better (the part among the registered for the same 18 of 28 queries;
 #: table scans 0.57 -> 0.43 top-1: more wrong variants registered) at twice the cost
 VERIFIED = 4
-#: threads registering the verified clouds of one query
+#: threads registering the verified clouds of one query (each cloud's numbers are its
+#: own: the hits and poses do not depend on it; 28 queries at 1,000 clouds under load
+#: 11-16: wall p50 / p95 4.2 / 7.9 s in one thread, 3.4 / 5.9 s in two)
 VERIFY_THREADS = min(VERIFIED, os.cpu_count() or 1)
 
 
@@ -218,10 +222,11 @@ def identify(
     2. The ``verified`` best-voted are posed coarsely
        (:func:`hks.part_index.coarse_poses`, a few ms) and registered
        (:func:`hks.registration.register`, the coarse poses among its starts,
-       then :func:`hks.registration.search_around` next to that pose), then
-       ranked by :func:`match_distance`: how well *all* of the scan lies on
-       the model (:attr:`Registration.support_residual`) and how much of the
-       model surface visible from the scan's view direction the scan explains
+       then :func:`hks.registration.search_around` next to that pose; the clouds
+       in :data:`VERIFY_THREADS` threads), then ranked by :func:`match_distance`:
+       how well *all* of the scan lies on the model
+       (:attr:`Registration.support_residual`) and how much of the model surface
+       visible from the scan's view direction the scan explains
        (:mod:`hks.visibility`).
 
     Parameters
@@ -285,8 +290,8 @@ def rank_partial(
     library : sequence of FeatureSet
     shortlist : int, optional
         Register only against the ``shortlist`` models :func:`identify` shortlists
-        (the others follow with distance ``inf``); default all.  Registration costs
-        0.1-0.5 s a pair.
+        (the others follow with distance ``inf``); default all.  Registration and
+        the search around its pose cost ~0.15 s CPU a pair.
 
     Returns
     -------

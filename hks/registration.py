@@ -436,7 +436,8 @@ def search_around(
     partial: FeatureSet, full: FeatureSet, reg: Registration, *, tolerance: float = 4.0
 ) -> Registration:
     """The registration, or a better one found next to it when its overlap is below
-    :data:`SEARCH_BELOW_OVERLAP` (0.1-0.25 s a round on a busy 2-core machine): the pose
+    :data:`SEARCH_BELOW_OVERLAP` (a round: 52 short ICP runs stepped together, ~0.05 s
+    CPU, 0.1-0.25 s wall on a busy 2-core machine): the pose
     and its three half-turns (:func:`_flips`), each also shifted by :data:`SHIFTS`
     sample spacings along each principal axis of the scan, a few ICP steps each; the
     best (RMS over all points, as :func:`register` ranks) converges, and replaces the
@@ -455,9 +456,9 @@ def search_around(
     single views of the L-bracket family (tests/core/test_pose_accuracy.py): 3 of
     8 views stopped there, 4 sample spacings off the truth (support residual 1.0-1.1
     against 0.2 at the true pose), two of them also turned over; this search
-    brought all three to within 0.4 degrees.  ~50 short ICP runs on a third of the
-    sample: :func:`hks.partial.identify` runs it for each registered cloud
-    before ranking.  ``tolerance``: as
+    brought all three to within 0.4 degrees.  :func:`hks.partial.identify` runs it
+    for each registered cloud before ranking (at 1,000 clouds, 3.4 rounds a query
+    over its 4 clouds, half of them the last round that finds nothing better).  ``tolerance``: as
     :func:`register`'s, for the correspondences of a new pose.
     """
     for _ in range(SEARCH_ROUNDS):
