@@ -13,7 +13,9 @@ a third of the scans of bench/matching.py (see the comment above
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
@@ -133,13 +135,19 @@ def feature_distance(
 
 #: library clouds shortlisted by the index's vote for a partial query
 VOTED = 24
-#: of those, registered (the best-voted): 0.1-0.5 s each.  The vote ranked the
+#: of those, registered (the best-voted): ~0.1 s CPU each, 0.15 s with the search
+#: around its pose (0.22 s before the ICP stepped its poses together; 1,000 clouds,
+#: bench/scans.py's 28 queries, a busy 2-core machine).  The vote ranked the
 #: right part within the first 4 for 28 of 28 single views of the 14 parts of
 #: bench/scans.py; the coarse poses' overlap did worse (it ranked it 4th-6th for 4
 #: of them: a face of a wrong part holds a scan's face as well).  At 1,000 clouds
 #: 8 did no better (the part among the registered for the same 18 of 28 queries;
 #: table scans 0.57 -> 0.43 top-1: more wrong variants registered) at twice the cost
 VERIFIED = 4
+#: threads registering the verified clouds of one query (each cloud's numbers are its
+#: own: the hits and poses do not depend on it; 28 queries at 1,000 clouds under load
+#: 11-16: wall p50 / p95 4.2 / 7.9 s in one thread, 3.4 / 5.9 s in two)
+VERIFY_THREADS = min(VERIFIED, os.cpu_count() or 1)
 
 
 @dataclass(frozen=True)
@@ -214,10 +222,11 @@ def identify(
     2. The ``verified`` best-voted are posed coarsely
        (:func:`hks.part_index.coarse_poses`, a few ms) and registered
        (:func:`hks.registration.register`, the coarse poses among its starts,
-       then :func:`hks.registration.search_around` next to that pose), then
-       ranked by :func:`match_distance`: how well *all* of the scan lies on
-       the model (:attr:`Registration.support_residual`) and how much of the
-       model surface visible from the scan's view direction the scan explains
+       then :func:`hks.registration.search_around` next to that pose; the clouds
+       in :data:`VERIFY_THREADS` threads), then ranked by :func:`match_distance`:
+       how well *all* of the scan lies on the model
+       (:attr:`Registration.support_residual`) and how much of the model surface
+       visible from the scan's view direction the scan explains
        (:mod:`hks.visibility`).
 
     Parameters
@@ -244,19 +253,28 @@ def identify(
         shortlisted ones; clouds without a vote are not listed.
     """
     q = query_entry(partial, points) if query is None else query
-    out: list[Identification] = []
-    for rank, (key, v) in enumerate(index.shortlist(q, voted, exclude=exclude)):
-        reg = vis = None
-        if rank < verified:
-            starts = [(c.rotation, c.translation) for c in coarse_poses(q, index.entry(key))]
-            model = features(key)
-            # before ranking: a right part left in a trimmed-ICP minimum with part
-            # of the scan off it loses to a wrong one (a single view of an
-            # L-bracket: support residual 0.97 at the minimum, 0.16 after the
-            # search, against 0.15 on a longer bracket; tests/core/test_visibility.py)
-            reg = search_around(partial, model, register(partial, model, starts=starts))
-            vis = model_visibility(partial, model, reg)
-        out.append(Identification(key, v, reg, vis))
+    voted_keys = index.shortlist(q, voted, exclude=exclude)
+
+    def verify(key: str, v: float) -> Identification:
+        starts = [(c.rotation, c.translation) for c in coarse_poses(q, index.entry(key))]
+        model = features(key)
+        # before ranking: a right part left in a trimmed-ICP minimum with part
+        # of the scan off it loses to a wrong one (a single view of an
+        # L-bracket: support residual 0.97 at the minimum, 0.16 after the
+        # search, against 0.15 on a longer bracket; tests/core/test_visibility.py)
+        reg = search_around(partial, model, register(partial, model, starts=starts))
+        return Identification(key, v, reg, model_visibility(partial, model, reg))
+
+    posed = voted_keys[: max(int(verified), 0)]
+    threads = min(VERIFY_THREADS, len(posed))
+    if threads > 1:
+        # each registered cloud's numbers are its own (no shared state but the
+        # locked caches): the same hits and poses, bit for bit, in any order
+        with ThreadPoolExecutor(threads) as pool:
+            out = list(pool.map(lambda kv: verify(*kv), posed))
+    else:
+        out = [verify(k, v) for k, v in posed]
+    out += [Identification(k, v, None) for k, v in voted_keys[len(posed) :]]
     head = sorted(out[:verified], key=lambda h: (h.distance, h.key))
     return head + out[verified:]
 
@@ -272,8 +290,8 @@ def rank_partial(
     library : sequence of FeatureSet
     shortlist : int, optional
         Register only against the ``shortlist`` models :func:`identify` shortlists
-        (the others follow with distance ``inf``); default all.  Registration costs
-        0.1-0.5 s a pair.
+        (the others follow with distance ``inf``); default all.  Registration and
+        the search around its pose cost ~0.15 s CPU a pair.
 
     Returns
     -------
