@@ -30,7 +30,14 @@ from .correspondences import (
 )
 from .errors import HKSError
 from .feature_sets import FeatureSet
-from .part_index import IndexEntry, PartIndex, coarse_poses, model_entry, query_entry
+from .part_index import (
+    CoarsePose,
+    IndexEntry,
+    PartIndex,
+    coarse_poses,
+    model_entry,
+    query_entry,
+)
 from .registration import Registration, _no_correspondences, register, search_around
 from .visibility import Visibility, two_sided_distance, visible_surface
 
@@ -133,13 +140,54 @@ def feature_distance(
 
 #: library clouds shortlisted by the index's vote for a partial query
 VOTED = 24
-#: of those, registered (the best-voted): 0.1-0.5 s each.  The vote ranked the
-#: right part within the first 4 for 28 of 28 single views of the 14 parts of
-#: bench/scans.py; the coarse poses' overlap did worse (it ranked it 4th-6th for 4
-#: of them: a face of a wrong part holds a scan's face as well).  At 1,000 clouds
-#: 8 did no better (the part among the registered for the same 18 of 28 queries;
-#: table scans 0.57 -> 0.43 top-1: more wrong variants registered) at twice the cost
+#: of those, registered (the best by :func:`coarse_check`): 0.1-0.5 s each.  The
+#: vote ranked the right part within the first 4 for 28 of 28 single views of the
+#: 14 parts of bench/scans.py.  At 1,000 clouds 8 did no better (the part among the
+#: registered for the same 18 of 28 queries; table scans 0.57 -> 0.43 top-1: more
+#: wrong variants registered) at twice the cost
 VERIFIED = 4
+
+
+@dataclass(frozen=True)
+class CoarseCheck:
+    """A shortlisted cloud's cheap geometric check (:func:`coarse_check`).
+
+    ``poses``: the coarse poses (:func:`hks.part_index.coarse_poses`, best first;
+    the registration's starts); ``overlap``: the best one's; ``unseen``: the
+    visible model surface the scan leaves unexplained under it
+    (:attr:`hks.visibility.Visibility.unseen`; 1 without a pose); ``score``:
+    ``votes * overlap * (1 - unseen)``, what orders the shortlist."""
+
+    poses: list[CoarsePose]
+    overlap: float
+    unseen: float
+    score: float
+
+
+def coarse_check(query: IndexEntry, model: IndexEntry, votes: float) -> CoarseCheck:
+    """Re-rank a voted cloud before registering: its votes times both sides of the
+    match under its best coarse pose, the fraction of the scan's keypoints on the
+    model (``overlap``) and of the model surface visible from the scan's view
+    that the scan explains (``1 - unseen``, :func:`hks.visibility.visible_surface`
+    on the stored samples, the gate of :func:`model_visibility`).
+
+    The vote is local shape only: at 1,000 clouds a thin gear outvoted a slotted
+    plate's and a flange's own part for most of their keypoints, and an
+    l-bracket's hub variant a hex nut's; a scan of one part does not lie on
+    another family's surface, nor explain all of a larger variant's.  Measured on
+    16 single views of 7 parts against the 1,000-cloud library of bench/scans.py
+    (the right part among the 24 voted for 12): in the 4 registered by votes 5,
+    by this score 8 of those 12; by votes times ``overlap`` alone 6 (the overlap
+    alone ranked a variant that holds an l-bracket's view first)."""
+    poses = coarse_poses(query, model)
+    if not poses:
+        return CoarseCheck([], 0.0, 1.0, 0.0)
+    best = poses[0]
+    X = query.sample @ best.rotation.T + best.translation
+    unit = _positive(query.sample_spacing, 1.0)
+    gate = 2.0 * max(_positive(model.sample_spacing, unit), unit)
+    unseen = visible_surface(X, model.sample, gate, unit=unit).unseen
+    return CoarseCheck(poses, best.overlap, unseen, votes * best.overlap * (1.0 - unseen))
 
 
 @dataclass(frozen=True)
@@ -147,13 +195,15 @@ class Identification:
     """One ranked library cloud of :func:`identify`.
 
     ``registration`` is None for a cloud that was shortlisted but not registered
-    (it follows the registered ones, by votes); so is ``visibility``.
+    (it follows the registered ones, by ``coarse_score``); so is ``visibility``.
     """
 
     key: str
     votes: float
     registration: Registration | None
     visibility: Visibility | None = None
+    #: :attr:`CoarseCheck.score`, which ordered the shortlist
+    coarse_score: float = 0.0
 
     @property
     def distance(self) -> float:
@@ -211,8 +261,10 @@ def identify(
 
     1. The scan's local shape descriptors vote in the shared index
        (:meth:`hks.part_index.PartIndex.shortlist`): the ``voted`` best clouds.
-    2. The ``verified`` best-voted are posed coarsely
-       (:func:`hks.part_index.coarse_poses`, a few ms) and registered
+    2. Each of them is posed coarsely (:func:`hks.part_index.coarse_poses`, a
+       few ms) and checked under that pose (:func:`coarse_check`: votes times
+       the scan on the model and the visible model in the scan).
+    3. The ``verified`` best by that check are registered
        (:func:`hks.registration.register`, the coarse poses among its starts,
        then :func:`hks.registration.search_around` next to that pose), then
        ranked by :func:`match_distance`: how well *all* of the scan lies on
@@ -241,14 +293,20 @@ def identify(
     -------
     list of Identification
         The registered clouds by ``distance`` (ties by key), then the other
-        shortlisted ones; clouds without a vote are not listed.
+        shortlisted ones by ``coarse_score`` (ties by votes); clouds without a
+        vote are not listed.
     """
     q = query_entry(partial, points) if query is None else query
+    short = index.shortlist(q, voted, exclude=exclude)
+    checks = [coarse_check(q, index.entry(key), v) for key, v in short]
+    # the cheap check orders the shortlist (ties by votes, then key: the vote's order)
+    order = sorted(range(len(short)), key=lambda i: (-checks[i].score, i))
     out: list[Identification] = []
-    for rank, (key, v) in enumerate(index.shortlist(q, voted, exclude=exclude)):
+    for rank, i in enumerate(order):
+        key, v = short[i]
         reg = vis = None
         if rank < verified:
-            starts = [(c.rotation, c.translation) for c in coarse_poses(q, index.entry(key))]
+            starts = [(c.rotation, c.translation) for c in checks[i].poses]
             model = features(key)
             # before ranking: a right part left in a trimmed-ICP minimum with part
             # of the scan off it loses to a wrong one (a single view of an
@@ -256,7 +314,7 @@ def identify(
             # search, against 0.15 on a longer bracket; tests/core/test_visibility.py)
             reg = search_around(partial, model, register(partial, model, starts=starts))
             vis = model_visibility(partial, model, reg)
-        out.append(Identification(key, v, reg, vis))
+        out.append(Identification(key, v, reg, vis, checks[i].score))
     head = sorted(out[:verified], key=lambda h: (h.distance, h.key))
     return head + out[verified:]
 
