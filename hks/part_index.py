@@ -26,8 +26,9 @@ shared index):
    its part.
 3. **Coarse poses** (:func:`coarse_poses`): for the best-voted clouds, RANSAC over
    triplets of descriptor matches (rigid, Kabsch) scored by the fraction of scan
-   keypoints that land on the model's sample; the best few go on to the full
-   registration with this pose as one of its starts.
+   keypoints that land on the model's sample; :func:`hks.partial.coarse_check`
+   re-ranks the voted clouds under the best of them, and the best few go on to the
+   full registration with these poses among its starts.
 
 Everything is deterministic: KD-tree ties break by index, RANSAC draws from a
 fixed seed, and ranks break ties by cloud key.

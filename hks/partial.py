@@ -172,13 +172,18 @@ def coarse_check(query: IndexEntry, model: IndexEntry, votes: float) -> CoarseCh
     on the stored samples, the gate of :func:`model_visibility`).
 
     The vote is local shape only: at 1,000 clouds a thin gear outvoted a slotted
-    plate's and a flange's own part for most of their keypoints, and an
-    l-bracket's hub variant a hex nut's; a scan of one part does not lie on
-    another family's surface, nor explain all of a larger variant's.  Measured on
-    16 single views of 7 parts against the 1,000-cloud library of bench/scans.py
-    (the right part among the 24 voted for 12): in the 4 registered by votes 5,
-    by this score 8 of those 12; by votes times ``overlap`` alone 6 (the overlap
-    alone ranked a variant that holds an l-bracket's view first)."""
+    plate's and a flange's own part for most of their keypoints, and l-bracket
+    variants a hex nut's; a scan of one part does not lie on another family's
+    surface, nor explain all of a larger variant's.  Measured by
+    ``bench/vote_recall.py`` (42 single views of the 14 judged parts against the
+    1,000-cloud library of ``bench/scans.py``): the right part among the 4
+    registered for 19 by votes, 25 by this score (first 9 -> 13; among the 24
+    voted for 35 either way); at 14 clouds 42 of 42 both ways.  The l-bracket's
+    three views lose 1-2 places each to its variants (a coarse pose is a few
+    sample spacings off, and a longer variant explains a view nearly as well
+    under it).
+    The previous session's second rank by votes times ``overlap`` alone did no
+    better than the votes (README, "The vote since")."""
     poses = coarse_poses(query, model)
     if not poses:
         return CoarseCheck([], 0.0, 1.0, 0.0)

@@ -84,7 +84,8 @@ def get_similar(
     library).  ``partial``: which clouds this one is a piece of
     (:func:`hks.partial.identify`): its local shape descriptors vote in the cached
     index of the caller's library, the best-voted clouds are posed coarsely and the
-    ``hks.partial.VERIFIED`` best registered rigidly; the distance
+    ``hks.partial.VERIFIED`` best by :func:`hks.partial.coarse_check` registered
+    rigidly; the distance
     (:func:`hks.partial.match_distance`) is two-sided: how well all of the scan lies
     on the model under that pose (``support_residual``) and how much of the model
     surface visible from the scan's view direction it explains (``unseen``: the

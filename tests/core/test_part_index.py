@@ -27,7 +27,7 @@ from hks.part_index import (
     width,
 )
 from synthetic import csg
-from synthetic.scanner import random_pose
+from synthetic.scanner import random_direction, random_pose, single_view
 from synthetic.scans import plane_cut
 
 FAMILIES = ("l_bracket", "flange", "stepped_shaft", "hex_nut", "slotted_plate", "gear")
@@ -264,3 +264,37 @@ def test_a_few_flying_points_do_not_make_a_scan_wider_than_its_part(models):
     assert q.width() > 2.0 * width(plate)
     index = PartIndex({"plate": _model(plate)})
     assert index.votes(q)[0] > 0.0
+
+
+def test_the_coarse_check_registers_the_part_a_hub_outvoted():
+    """A single view of an L-bracket against six families, each complete (4,000
+    points) and as two sparse variants (1,000 points, every dimension redrawn by up
+    to 30 %): the complete flange collects more votes (its faces and edges are as
+    near to the bracket's keypoints), but the view does not lie on it under any
+    coarse pose, and the bracket explains all of its own visible surface.
+    identify registers the best by the check (verified=0 here: the order alone, no
+    registration), so the bracket is the one registered with verified=1."""
+    from hks.partial import coarse_check, identify
+
+    lib = {}
+    for f in FAMILIES:
+        lib[f] = csg.sample_part(csg.part(f, 0), 4000, seed=1, pose=False)
+        for k in (1, 2):
+            lib[f"{f}-v{k}"] = csg.sample_part(csg.part(f, k, jitter=0.3), 1000, seed=k, pose=False)
+    index = PartIndex({k: _model(p) for k, p in lib.items()})
+    surface = csg.sample_part(csg.part("l_bracket", 0), 30_000, seed=2, pose=False)
+    rng = np.random.default_rng(0)
+    view = single_view(surface, random_direction(rng), rng)
+    view = view[rng.permutation(view.shape[0])[:2000]]
+    scan = _sampled(view)
+    q = query_entry(scan, view)
+    short = index.shortlist(q, 6)
+    assert short[0][0] == "flange" and "l_bracket" in [k for k, _ in short]  # the premise
+    checks = {k: coarse_check(q, index.entry(k), v) for k, v in short}
+    assert checks["l_bracket"].score > checks["flange"].score
+    assert checks["flange"].overlap < checks["l_bracket"].overlap
+    hits = identify(scan, index, lambda k: pytest.fail(f"registered {k}"), points=view, verified=0)
+    assert hits[0].key == "l_bracket"
+    assert [h.coarse_score for h in hits] == sorted((h.coarse_score for h in hits), reverse=True)
+    again = identify(scan, index, lambda k: pytest.fail(f"registered {k}"), points=view, verified=0)
+    assert [(h.key, h.coarse_score) for h in hits] == [(h.key, h.coarse_score) for h in again]
