@@ -428,6 +428,14 @@ SHIFTS = (-6.0, -3.0, 3.0, 6.0)
 #: minimum had overlaps 0.90-0.98; the other 35 correct hits of two runs of
 #: bench/scans.py (14 and 1,000 clouds) and the other L-bracket views had 0.995-1.0
 SEARCH_BELOW_OVERLAP = 0.99
+#: ... or whose points lie farther from the model than this, in scan sample spacings
+#: (RMS over all points): a view of an open box into its pocket and two outer walls
+#: (tests/core/test_visibility.py) was registered onto the open box turned 180
+#: degrees about a tilted axis, every point within the gate (overlap 1.0) at 0.61
+#: spacings, where the half-turn the search tries lies at 0.26 (the box's own
+#: symmetry: the truth); right poses in the tests lie at 0.15-0.26 (a bracket 0.16,
+#: L-bracket views 0.16-0.2)
+SEARCH_ABOVE_RESIDUAL = 0.5
 #: most rounds of :func:`search_around` (each from the pose the last one found)
 SEARCH_ROUNDS = 4
 
@@ -436,14 +444,15 @@ def search_around(
     partial: FeatureSet, full: FeatureSet, reg: Registration, *, tolerance: float = 4.0
 ) -> Registration:
     """The registration, or a better one found next to it when its overlap is below
-    :data:`SEARCH_BELOW_OVERLAP` (a round: 52 short ICP runs stepped together, ~0.05 s
+    :data:`SEARCH_BELOW_OVERLAP` or its support residual above
+    :data:`SEARCH_ABOVE_RESIDUAL` (a round: 52 short ICP runs stepped together, ~0.05 s
     CPU, 0.1-0.25 s wall on a busy 2-core machine): the pose
     and its three half-turns (:func:`_flips`), each also shifted by :data:`SHIFTS`
     sample spacings along each principal axis of the scan, a few ICP steps each; the
     best (RMS over all points, as :func:`register` ranks) converges, and replaces the
     pose when it lies better.  The search repeats around the new pose, at most
-    :data:`SEARCH_ROUNDS` rounds, while the pose improves and its overlap stays below
-    the threshold: a pose that is neither a half-turn nor a shift away from the truth
+    :data:`SEARCH_ROUNDS` rounds, while the pose improves and still lies off by
+    either threshold: a pose that is neither a half-turn nor a shift away from the truth
     gets there in steps (seed 15 of tests/core/test_pose_accuracy.py, as
     :func:`register` posed it before it flipped the best poses of each kind: 63
     degrees off, a first round turned it 179.5 degrees off (support residual 1.29 ->
@@ -464,7 +473,10 @@ def search_around(
     for _ in range(SEARCH_ROUNDS):
         if (
             not math.isfinite(reg.residual)
-            or reg.overlap >= SEARCH_BELOW_OVERLAP
+            or (
+                reg.overlap >= SEARCH_BELOW_OVERLAP
+                and reg.support_residual <= SEARCH_ABOVE_RESIDUAL
+            )
             or partial.sample.shape[0] < 6
             or full.sample.shape[0] < 6
         ):
