@@ -242,12 +242,61 @@ def sheet_graph(
     key, lo, hi, w = key[keep], lo[keep], hi[keep], w[keep]
     _, first = np.unique(key, return_index=True)  # an edge chosen from both ends once
     lo, hi, w = lo[first], hi[first], w[first]
+    lo, hi, w = _without_bridges_across(lo, hi, w, frames, k)
     g = sparse.csr_matrix(
         (np.concatenate([w, w]), (np.concatenate([lo, hi]), np.concatenate([hi, lo]))),
         shape=(n, n),
     )
     g.sort_indices()
     return g
+
+
+def _without_bridges_across(
+    lo: np.ndarray, hi: np.ndarray, w: np.ndarray, frames: LocalFrames, k: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The edges (lo, hi, w) less the sector edges from a row without a plane that have no detour.
+
+    At a corner or an edge of a closed box whose wall is about as thick as
+    the patch, the 24-neighbour patch holds two faces of the crease and the
+    other shell, so the point has no plane (planarity above FLAT_PLANARITY):
+    :func:`other_sheet` finds no layers and :func:`_along_a_flat_normal` has
+    no normal to judge by, and a sector neighbour there may be straight
+    across the wall (hollow box 3 spacings thick, 20k points: 6 graph edges
+    between the two shells, each 3.0-3.1 spacings long, a sector neighbour
+    of rank 19-23, every one with an end without a plane; they carried all
+    902 pairs of L between the shells).  Such an edge is a bridge: along
+    the surface its ends are joined by other short paths, across a wall only
+    around the rim, or, for two shells, not at all.  So each sector edge
+    (longer than both ends' ``k``-th neighbour: no kNN edge) with an end
+    without a plane is kept only when the graph without all of those edges
+    joins its ends within the kernel's surface test (:func:`connected_mask`:
+    ``KAPPA`` times its length plus the slack).  Edges between rows with a
+    clear plane are not judged here.
+    """
+    reach_k = frames.distances[:, min(k, frames.distances.shape[1]) - 1]
+    flat = frames.planarity < FLAT_PLANARITY
+    judged = (w > reach_k[lo]) & (w > reach_k[hi]) & ~(flat[lo] & flat[hi])
+    if not judged.any():
+        return lo, hi, w
+    n = frames.neighbors.shape[0]
+    rest = ~judged
+    r, c, x = lo[rest], hi[rest], w[rest]
+    g_rest = sparse.csr_matrix(
+        (np.concatenate([x, x]), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(n, n)
+    )
+    g_rest.sort_indices()
+    j = np.flatnonzero(judged)
+    detour = connected_mask(
+        g_rest,
+        np.arange(j.size + 1),
+        hi[j],
+        w[j],
+        sources=lo[j],
+        slack=SLACK * float(np.median(w)),
+    )
+    keep = rest.copy()
+    keep[j[detour]] = True
+    return lo[keep], hi[keep], w[keep]
 
 
 def _along_a_flat_normal(
@@ -736,9 +785,26 @@ def restrict_to_sheet(
     for a, b in ((r, c), (c, r)):
         conn &= ~across_wall(points, frames.normals, frames.planarity, a, b, tau[a])
     keep[in_test] = conn
+    keep = _both_ways(keep, rows, d2.indices, n)
     out = sparse.csr_matrix((d2.data[keep], (rows[keep], d2.indices[keep])), shape=d2.shape)
     out.sort_indices()
     return out
+
+
+def _both_ways(keep: np.ndarray, rows: np.ndarray, cols: np.ndarray, n: int) -> np.ndarray:
+    """``keep`` less the pairs whose reverse (cols, rows) it drops.
+
+    A row that reaches no point near a wall is not tested and keeps all its
+    pairs, and the symmetrised weights would keep half of a pair its other
+    end dropped (hollow box 3 spacings thick, 20k points: one pair of L
+    between the shells, 3.9 spacings long at a corner, and a second
+    eigenvalue of 0.004 where the shells give 0).
+    """
+    key = rows * n + cols
+    dropped = key[~keep]
+    if dropped.size == 0:
+        return keep
+    return keep & ~np.isin(cols * n + rows, dropped)
 
 
 def wall_thickness(
