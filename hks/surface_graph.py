@@ -269,7 +269,7 @@ def _without_bridges_across(
     around the rim, or, for two shells, not at all.  So each sector edge
     (longer than both ends' ``k``-th neighbour: no kNN edge) with an end
     without a plane is kept only when the graph without all of those edges
-    joins its ends within the kernel's surface test (:func:`connected_mask`:
+    (with the edges kept so far, until none is added) joins its ends within the kernel's surface test (:func:`connected_mask`:
     ``KAPPA`` times its length plus the slack).  Edges between rows with a
     clear plane are not judged here.
     """
@@ -279,23 +279,24 @@ def _without_bridges_across(
     if not judged.any():
         return lo, hi, w
     n = frames.neighbors.shape[0]
-    rest = ~judged
-    r, c, x = lo[rest], hi[rest], w[rest]
-    g_rest = sparse.csr_matrix(
-        (np.concatenate([x, x]), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(n, n)
-    )
-    g_rest.sort_indices()
+    slack = SLACK * float(np.median(w))
+    keep = ~judged
     j = np.flatnonzero(judged)
-    detour = connected_mask(
-        g_rest,
-        np.arange(j.size + 1),
-        hi[j],
-        w[j],
-        sources=lo[j],
-        slack=SLACK * float(np.median(w)),
-    )
-    keep = rest.copy()
-    keep[j[detour]] = True
+    # the edges kept are detours for the others: a bridge across a wall
+    # never gets one (only another bridge could give it), an edge along the
+    # surface next to other judged ones often does only through them
+    while j.size:
+        r, c, x = lo[keep], hi[keep], w[keep]
+        g = sparse.csr_matrix(
+            (np.concatenate([x, x]), (np.concatenate([r, c]), np.concatenate([c, r]))),
+            shape=(n, n),
+        )
+        g.sort_indices()
+        detour = connected_mask(g, np.arange(j.size + 1), hi[j], w[j], sources=lo[j], slack=slack)
+        if not detour.any():
+            break
+        keep[j[detour]] = True
+        j = j[~detour]
     return lo[keep], hi[keep], w[keep]
 
 
