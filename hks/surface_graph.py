@@ -268,10 +268,16 @@ def _without_bridges_across(
     the surface its ends are joined by other short paths, across a wall only
     around the rim, or, for two shells, not at all.  So each sector edge
     (longer than both ends' ``k``-th neighbour: no kNN edge) with an end
-    without a plane is kept only when the graph without all of those edges
-    (with the edges kept so far, until none is added) joins its ends within the kernel's surface test (:func:`connected_mask`:
-    ``KAPPA`` times its length plus the slack).  Edges between rows with a
-    clear plane are not judged here.
+    without a plane is kept only when the other edges join its ends within
+    the kernel's surface test (:func:`connected_mask`: ``KAPPA`` times its
+    length plus the slack): first the edges not judged, then those plus the
+    judged ones kept so far, until no more are kept.  A bridge is never
+    kept (only another bridge could give it its detour); an edge along the
+    surface whose detour runs through other judged ones is (plate 3
+    spacings thick, 20k points: 118 of 3976 judged edges dropped with the
+    first pass alone, none with the rounds; hollow box: the 6 between the
+    shells and no other).  Edges between rows with a clear plane are not
+    judged here.
     """
     reach_k = frames.distances[:, min(k, frames.distances.shape[1]) - 1]
     flat = frames.planarity < FLAT_PLANARITY

@@ -329,16 +329,19 @@ def test_the_reduced_basis_follows_the_faces_of_a_wall() -> None:
 
 
 @pytest.mark.slow
-def test_graph_edges_across_the_wall_of_a_hollow_box_are_few() -> None:
-    """A closed box 3 spacings thick: two shells that the operator must keep apart.
+def test_the_two_shells_of_a_hollow_box_stay_apart() -> None:
+    """A closed box 3 spacings thick: two shells, two zero eigenvalues.
 
-    At the box's edges the PCA normal of one end of an edge straight across
-    the wall leans to the other face, the two-sided tests let it through, and
-    a sector neighbour took it.  Measured at 8k points: 10 graph edges and
-    587 pairs of L (0.20 % of its off-diagonal weight) between the shells
-    before sector neighbours had to keep off a clear plane's normal, 4 and
-    221 (0.084 %) after; at 20k points 62 -> 14 edges, and the remaining
-    coupling is the spurious eigenvalue of docs/accuracy.md.
+    At the box's edges and corners the 24-neighbour patch holds two faces of
+    the crease and the other shell: no plane, so the layer tests cannot
+    judge a sector neighbour straight across the wall, and the graph edge
+    carries the kernel's pairs between the shells.  Measured at 8k points
+    on main before the bridge test (surface_graph._without_bridges_across):
+    4 graph edges and 454 pairs of L (0.038 % of its off-diagonal weight)
+    between the shells, and a spurious second eigenvalue (4.67 reduced,
+    2.99 exact) where the mesh has its second zero; after: none, none, and
+    two zeros (at 20k points, bench/accuracy.py: 6 edges, 902 pairs, mean
+    error 8.47 % -> 0.94 %).
     """
     n = 8000
     mesh = _part(cm.hollow_box, 3.0, n)
@@ -355,8 +358,23 @@ def test_graph_edges_across_the_wall_of_a_hollow_box_are_few() -> None:
     op = hks.estimate_operator(_sample(mesh, n, seed=5))
     assert op.sheet_graph is not None
     g = sparse.coo_matrix(op.sheet_graph)
-    assert np.sum(shell[g.row] != shell[g.col]) // 2 <= 5
+    assert np.sum(shell[g.row] != shell[g.col]) == 0
     L = sparse.coo_matrix(op.L)
-    off = L.row != L.col
-    across = off & (shell[L.row] != shell[L.col])
-    assert np.abs(L.data[across]).sum() <= 1e-3 * np.abs(L.data[off]).sum()
+    across = (L.row != L.col) & (shell[L.row] != shell[L.col])
+    assert np.abs(L.data[across]).sum() == 0.0
+    # two components, two zero eigenvalues; then the mesh's first ones
+    vals = np.sort(hks.laplacian_spectrum(op, n_eigenpairs=20).eigenvalues)
+    assert np.all(np.abs(vals[:2]) <= 1e-6 * vals[-1]), vals[:3]
+    ref = cm.fem_eigenvalues(cm.refine_to_length(mesh, 0.02), 3)
+    rel = np.abs(vals[2:5] - ref) / ref
+    assert rel.mean() <= 0.04, np.round(rel, 3)  # measured 0.08 %, 1.0 %, 0.7 %
+
+
+def test_two_separate_parts_give_two_zero_eigenvalues() -> None:
+    """A user's cloud may hold two parts: nothing joins them, so 0 twice."""
+    a = sphere(3000, seed=1)
+    b = 0.7 * sphere(3000, seed=2) + np.array([4.0, 0.0, 0.0])
+    res = hks.analyze_points(np.vstack([a, b]))
+    vals = np.sort(res.eigenvalues)
+    assert np.all(np.abs(vals[:2]) <= 1e-6 * vals[-1]), vals[:3]
+    assert vals[2] > 1e-3 * vals[-1], vals[:3]
