@@ -42,6 +42,7 @@ from .mesh import DEFAULT_MESH_VERTICES, TriangleMesh, clean_mesh, refine_mesh, 
 from .neighbors import local_frames
 from .reduced_basis import (
     CENTRES_PER_EIGENPAIR,
+    operator_parts,
     partition_of_unity_basis,
     reduced_basis_centres,
     reduced_basis_support,
@@ -331,6 +332,7 @@ def _analyze(
             n_centres=n_centres,
             support=reduced_basis_support(n_centres, p.n_eigenpairs),
             graph=op.sheet_graph,
+            parts=operator_parts(op.L),
         )
     spec = laplacian_spectrum(
         op, n_eigenpairs=p.n_eigenpairs, seed=p.seed, basis=basis, n_centres=n_centres

@@ -24,6 +24,7 @@ import math
 
 import numpy as np
 from scipy import sparse
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .errors import HKSError
@@ -45,6 +46,7 @@ def partition_of_unity_basis(
     n_centres: int,
     support: float = DEFAULT_SUPPORT,
     graph: sparse.csr_matrix | None = None,
+    parts: np.ndarray | None = None,
 ) -> sparse.csr_matrix:
     """Sparse basis ``U`` of shape (n, 3 m) for Rayleigh-Ritz.
 
@@ -63,6 +65,10 @@ def partition_of_unity_basis(
         thin walls were found): centres and supports are then taken along
         the surface (:func:`_basis_along_surface`).  Without it, in straight
         lines.
+    parts : ndarray of shape (n,), optional
+        Per point, the separate part of the operator it is on
+        (:func:`operator_parts`): without a graph, each part gets its own
+        centres and supports (:func:`_basis_per_part`).
 
     Returns
     -------
@@ -74,6 +80,8 @@ def partition_of_unity_basis(
         raise HKSError("the reduced basis needs at least 4 centres")
     if graph is not None:
         return _basis_along_surface(points, areas, m, support, graph)
+    if parts is not None:
+        return _basis_per_part(points, areas, m, support, parts)
     centres = farthest_point_sample(points, m)
     cpts = points[centres]
     frames = local_frames(cpts, min(12, m - 1))
@@ -105,6 +113,70 @@ def partition_of_unity_basis(
     # directly (no duplicates to sum, as a COO build would look for)
     indptr = np.concatenate([[0], np.cumsum(3 * ok.sum(axis=1))])
     U = sparse.csr_matrix((vals[mask], cols[mask], indptr), shape=(n, 3 * m))
+    U.sort_indices()
+    return U
+
+
+def operator_parts(L: sparse.spmatrix) -> np.ndarray | None:
+    """Per point, the connected component of the operator's pattern; None for one.
+
+    Nothing couples two components (two parts in one cloud, or the two shells
+    of a closed hollow part), and the operator has a zero eigenvalue for
+    each; a basis function whose support spans two of them cannot hold
+    either zero mode.
+    """
+    count, label = connected_components(L, directed=False)
+    return label if count > 1 else None
+
+
+def _basis_per_part(
+    points: np.ndarray, areas: np.ndarray, m: int, support: float, parts: np.ndarray
+) -> sparse.csr_matrix:
+    """The straight-line basis of each separate part on its own, block by block.
+
+    Farthest points in straight lines put few centres on a part that lies
+    close to another (the inner shell of a hollow box whose wall is thinner
+    than the centre spacing looks covered by the outer shell's centres), and
+    a support that reaches both couples them: the hollow box 3 spacings
+    thick at 20k points, 100k points (6.7 spacings; no wall found, so no
+    surface graph), 1000 centres 4.5 spacings apart, had one zero
+    eigenvalue where the operator has two (exact: 0, 0, 31.2; the reduced
+    basis 0, 34.8, 54.8).  So each part gets centres in proportion to its
+    area and its own basis.  A part of fewer points than a centre's share
+    (as :func:`_basis_along_surface` gives none) goes with the part of its
+    nearest point in the others; with one part left, the basis of the
+    whole cloud, unchanged.
+    """
+    n = points.shape[0]
+    sizes = np.bincount(parts)
+    small = sizes[parts] < max(n // m, 4)
+    labels = parts.copy()
+    if small.any():
+        if small.all():
+            return partition_of_unity_basis(points, areas, n_centres=m, support=support)
+        big = np.flatnonzero(~small)
+        _, near = cKDTree(points[big]).query(points[small], workers=-1)
+        labels[small] = parts[big[near]]
+    kept = np.unique(labels)
+    if kept.size == 1:
+        return partition_of_unity_basis(points, areas, n_centres=m, support=support)
+    total = float(areas.sum())
+    rows, cols, vals = [], [], []
+    offset = 0
+    for part in kept:
+        idx = np.flatnonzero(labels == part)
+        share = round(m * float(areas[idx].sum()) / total)
+        m_part = min(max(share, 4), idx.size)
+        block = sparse.coo_matrix(
+            partition_of_unity_basis(points[idx], areas[idx], n_centres=m_part, support=support)
+        )
+        rows.append(idx[block.row])
+        cols.append(block.col + offset)
+        vals.append(block.data)
+        offset += block.shape[1]
+    U = sparse.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, offset)
+    )
     U.sort_indices()
     return U
 

@@ -29,6 +29,7 @@ from .determinism import deterministic_blas
 from .errors import HKSError, SolverError
 from .laplacian import LaplacianOperator
 from .reduced_basis import (
+    operator_parts,
     partition_of_unity_basis,
     reduced_basis_centres,
     reduced_basis_support,
@@ -306,7 +307,12 @@ def _auto_basis(
         return None
     support = reduced_basis_support(m, n_eigenpairs)
     return partition_of_unity_basis(
-        op.points, op.areas, n_centres=m, support=support, graph=op.sheet_graph
+        op.points,
+        op.areas,
+        n_centres=m,
+        support=support,
+        graph=op.sheet_graph,
+        parts=operator_parts(op.L),
     )
 
 
