@@ -31,7 +31,7 @@ from hks import surface_graph
 from hks.farthest_points import farthest_point_sample_on_graph
 from hks.laplacian import DEFAULT_KERNEL_RADIUS
 from hks.neighbors import local_frames, radius_graph
-from hks.reduced_basis import partition_of_unity_basis
+from hks.reduced_basis import operator_parts, partition_of_unity_basis
 from hks.sampling_criterion import MIN_WALL_SPACINGS
 from hks.surface_graph import surface_balls
 from synthetic import cad_meshes as cm
@@ -368,6 +368,30 @@ def test_the_two_shells_of_a_hollow_box_stay_apart() -> None:
     ref = cm.fem_eigenvalues(cm.refine_to_length(mesh, 0.02), 3)
     rel = np.abs(vals[2:5] - ref) / ref
     assert rel.mean() <= 0.04, np.round(rel, 3)  # measured 0.08 %, 1.0 %, 0.7 %
+
+
+@pytest.mark.slow
+def test_the_reduced_basis_keeps_the_shells_of_a_hollow_box_apart() -> None:
+    """A wall 5.5 spacings thick: beyond the kernel, so no wall and no surface graph.
+
+    The operator is two parts (nothing couples the shells), but straight-line
+    farthest points 6.3 spacings apart (200 centres at 8k points) put few
+    centres on the inner shell and supports over both: measured on main, a
+    second eigenvalue of 6.54 where the exact solve of the same operator
+    has 0 (the bench's hollow box at 100k points, 6.7 spacings: 23.6 % mean
+    error).  Each part now gets its own basis (reduced_basis.operator_parts).
+    """
+    n = 8000
+    mesh = _part(cm.hollow_box, 5.5, n)
+    op = hks.estimate_operator(_sample(mesh, n, seed=5))
+    assert op.sheet_graph is None
+    parts = operator_parts(op.L)
+    assert parts is not None and np.bincount(parts).size == 2
+    vals = np.sort(hks.laplacian_spectrum(op, n_eigenpairs=20, n_centres=200).eigenvalues)
+    assert np.all(np.abs(vals[:2]) <= 1e-6 * vals[-1]), vals[:3]
+    ref = cm.fem_eigenvalues(cm.refine_to_length(mesh, 0.02), 3)
+    rel = np.abs(vals[2:5] - ref) / ref
+    assert rel.mean() <= 0.04, np.round(rel, 3)  # measured 1.4 %, 2.2 %, 1.2 %
 
 
 def test_two_separate_parts_give_two_zero_eigenvalues() -> None:
