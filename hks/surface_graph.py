@@ -21,7 +21,10 @@ The graph: each point's ``GRAPH_NEIGHBORS`` nearest neighbours and the nearest
 in each tangent sector, minus the edges that :func:`other_sheet` puts across a
 wall; a sector's nearest must not run along the normal of an end with a clear
 plane (it would jump straight across a wall; an edge along a face or over a
-crease does not).  Symmetrised (union), weighted by length.
+crease does not).  Symmetrised (union), weighted by length.  A sector edge
+from a point without a plane (a box's corner, where the patch holds two
+faces and the other shell) stays only where the rest of the graph gives it
+a detour: a bridge across a wall has none (:func:`_without_bridges_across`).
 
 All of this runs only near a wall.  A cheap test on every cloud
 (:func:`find_walls`: pairs that see each other off their planes, clear of
