@@ -123,9 +123,12 @@ def operator_parts(L: sparse.spmatrix) -> np.ndarray | None:
     Nothing couples two components (two parts in one cloud, or the two shells
     of a closed hollow part), and the operator has a zero eigenvalue for
     each; a basis function whose support spans two of them cannot hold
-    either zero mode.
+    either zero mode.  The pattern is symmetric (the operators symmetrise
+    their weights, and the kernel's pairs are kept both ways), so its strong
+    components are its components: 0.03 s at 50k points, against 0.38 s
+    for the undirected search, which builds the transpose.
     """
-    count, label = connected_components(L, directed=False)
+    count, label = connected_components(L, directed=True, connection="strong")
     return label if count > 1 else None
 
 
