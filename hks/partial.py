@@ -13,7 +13,9 @@ a third of the scans of bench/matching.py (see the comment above
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
@@ -30,7 +32,14 @@ from .correspondences import (
 )
 from .errors import HKSError
 from .feature_sets import FeatureSet
-from .part_index import IndexEntry, PartIndex, coarse_poses, model_entry, query_entry
+from .part_index import (
+    CoarsePose,
+    IndexEntry,
+    PartIndex,
+    coarse_poses,
+    model_entry,
+    query_entry,
+)
 from .registration import Registration, _no_correspondences, register, search_around
 from .visibility import Visibility, two_sided_distance, visible_surface
 
@@ -133,13 +142,70 @@ def feature_distance(
 
 #: library clouds shortlisted by the index's vote for a partial query
 VOTED = 24
-#: of those, registered (the best-voted): 0.1-0.5 s each.  The vote ranked the
-#: right part within the first 4 for 28 of 28 single views of the 14 parts of
-#: bench/scans.py; the coarse poses' overlap did worse (it ranked it 4th-6th for 4
-#: of them: a face of a wrong part holds a scan's face as well).  At 1,000 clouds
-#: 8 did no better (the part among the registered for the same 18 of 28 queries;
-#: table scans 0.57 -> 0.43 top-1: more wrong variants registered) at twice the cost
+#: of those, registered (the best by :func:`coarse_check`): ~0.1 s CPU each,
+#: 0.15 s with the search around its pose (0.22 s before the ICP stepped its poses
+#: together; 1,000 clouds, bench/scans.py's 28 queries, a busy 2-core machine).
+#: The vote ranked the right part within the first 4 for 28 of 28 single views of
+#: the 14 parts of bench/scans.py.  At 1,000 clouds 8 did no better (the part
+#: among the registered for the same 18 of 28 queries; table scans 0.57 -> 0.43
+#: top-1: more wrong variants registered) at twice the cost
 VERIFIED = 4
+#: of the voted, checked coarsely before registering (:func:`coarse_check`, about
+#: 0.02 s each once a model's visibility is cached): bench/vote_recall.py, 42
+#: single views at 1,000 clouds: the right part among the 4 registered for 19 by
+#: votes, 24 checking the first 12, 25 checking all 24 (at twice the check's cost)
+CHECKED = 12
+#: threads registering the verified clouds of one query (each cloud's numbers are its
+#: own: the hits and poses do not depend on it; 28 queries at 1,000 clouds under load
+#: 11-16: wall p50 / p95 4.2 / 7.9 s in one thread, 3.4 / 5.9 s in two)
+VERIFY_THREADS = min(VERIFIED, os.cpu_count() or 1)
+
+
+@dataclass(frozen=True)
+class CoarseCheck:
+    """A shortlisted cloud's cheap geometric check (:func:`coarse_check`).
+
+    ``poses``: the coarse poses (:func:`hks.part_index.coarse_poses`, best first;
+    the registration's starts); ``overlap``: the best one's; ``unseen``: the
+    visible model surface the scan leaves unexplained under it
+    (:attr:`hks.visibility.Visibility.unseen`; 1 without a pose); ``score``:
+    ``votes * overlap * (1 - unseen)``, what orders the shortlist."""
+
+    poses: list[CoarsePose]
+    overlap: float
+    unseen: float
+    score: float
+
+
+def coarse_check(query: IndexEntry, model: IndexEntry, votes: float) -> CoarseCheck:
+    """Re-rank a voted cloud before registering: its votes times both sides of the
+    match under its best coarse pose, the fraction of the scan's keypoints on the
+    model (``overlap``) and of the model surface visible from the scan's view
+    that the scan explains (``1 - unseen``, :func:`hks.visibility.visible_surface`
+    on the stored samples, the gate of :func:`model_visibility`).
+
+    The vote is local shape only: at 1,000 clouds a thin gear outvoted a slotted
+    plate's and a flange's own part for most of their keypoints, and l-bracket
+    variants a hex nut's; a scan of one part does not lie on another family's
+    surface, nor explain all of a larger variant's.  Measured by
+    ``bench/vote_recall.py`` (42 single views of the 14 judged parts against the
+    1,000-cloud library of ``bench/scans.py``): the right part among the 4
+    registered for 19 by votes, 25 by this score (first 9 -> 13; among the 24
+    voted for 35 either way); at 14 clouds 42 of 42 both ways.  The l-bracket's
+    three views lose 1-2 places each to its variants (a coarse pose is a few
+    sample spacings off, and a longer variant explains a view nearly as well
+    under it).
+    The previous session's second rank by votes times ``overlap`` alone did no
+    better than the votes (README, "The vote since")."""
+    poses = coarse_poses(query, model)
+    if not poses:
+        return CoarseCheck([], 0.0, 1.0, 0.0)
+    best = poses[0]
+    X = query.sample @ best.rotation.T + best.translation
+    unit = _positive(query.sample_spacing, 1.0)
+    gate = 2.0 * max(_positive(model.sample_spacing, unit), unit)
+    unseen = visible_surface(X, model.sample, gate, unit=unit).unseen
+    return CoarseCheck(poses, best.overlap, unseen, votes * best.overlap * (1.0 - unseen))
 
 
 @dataclass(frozen=True)
@@ -147,13 +213,15 @@ class Identification:
     """One ranked library cloud of :func:`identify`.
 
     ``registration`` is None for a cloud that was shortlisted but not registered
-    (it follows the registered ones, by votes); so is ``visibility``.
+    (it follows the registered ones, by ``coarse_score``); so is ``visibility``.
     """
 
     key: str
     votes: float
     registration: Registration | None
     visibility: Visibility | None = None
+    #: :attr:`CoarseCheck.score`, which ordered the shortlist
+    coarse_score: float = 0.0
 
     @property
     def distance(self) -> float:
@@ -204,6 +272,7 @@ def identify(
     exclude: Iterable[str] = (),
     voted: int = VOTED,
     verified: int = VERIFIED,
+    checked: int = CHECKED,
     points: np.ndarray | None = None,
     query: IndexEntry | None = None,
 ) -> list[Identification]:
@@ -211,13 +280,18 @@ def identify(
 
     1. The scan's local shape descriptors vote in the shared index
        (:meth:`hks.part_index.PartIndex.shortlist`): the ``voted`` best clouds.
-    2. The ``verified`` best-voted are posed coarsely
-       (:func:`hks.part_index.coarse_poses`, a few ms) and registered
+    2. The ``checked`` best-voted are posed coarsely
+       (:func:`hks.part_index.coarse_poses`, a few ms) and checked under that
+       pose (:func:`coarse_check`: votes times the scan on the model and the
+       visible model in the scan); they go first in that order, the other voted
+       follow by votes.
+    3. The ``verified`` best by that check are registered
        (:func:`hks.registration.register`, the coarse poses among its starts,
-       then :func:`hks.registration.search_around` next to that pose), then
-       ranked by :func:`match_distance`: how well *all* of the scan lies on
-       the model (:attr:`Registration.support_residual`) and how much of the
-       model surface visible from the scan's view direction the scan explains
+       then :func:`hks.registration.search_around` next to that pose; the clouds
+       in :data:`VERIFY_THREADS` threads), then ranked by :func:`match_distance`:
+       how well *all* of the scan lies on the model
+       (:attr:`Registration.support_residual`) and how much of the model surface
+       visible from the scan's view direction the scan explains
        (:mod:`hks.visibility`).
 
     Parameters
@@ -227,7 +301,8 @@ def identify(
     features : callable
         The feature set of a library key (the clouds registered).
     exclude : keys left out (the scan itself when it is in the library)
-    voted, verified : int
+    voted, verified, checked : int
+        Shortlisted, registered, checked coarsely (at least ``verified``).
     points : ndarray of shape (n, 3), optional
         The scan's analysed cloud, for its descriptors (see
         :func:`hks.part_index.model_entry`); the index's entries should be made
@@ -241,22 +316,45 @@ def identify(
     -------
     list of Identification
         The registered clouds by ``distance`` (ties by key), then the other
-        shortlisted ones; clouds without a vote are not listed.
+        shortlisted ones by ``coarse_score`` (ties by votes; the unchecked, with
+        score 0, by votes); clouds without a vote are not listed.
     """
     q = query_entry(partial, points) if query is None else query
-    out: list[Identification] = []
-    for rank, (key, v) in enumerate(index.shortlist(q, voted, exclude=exclude)):
-        reg = vis = None
-        if rank < verified:
-            starts = [(c.rotation, c.translation) for c in coarse_poses(q, index.entry(key))]
-            model = features(key)
-            # before ranking: a right part left in a trimmed-ICP minimum with part
-            # of the scan off it loses to a wrong one (a single view of an
-            # L-bracket: support residual 0.97 at the minimum, 0.16 after the
-            # search, against 0.15 on a longer bracket; tests/core/test_visibility.py)
-            reg = search_around(partial, model, register(partial, model, starts=starts))
-            vis = model_visibility(partial, model, reg)
-        out.append(Identification(key, v, reg, vis))
+    short = index.shortlist(q, voted, exclude=exclude)
+    n_checked = min(max(int(checked), int(verified), 0), len(short))
+    checks = [coarse_check(q, index.entry(key), v) for key, v in short[:n_checked]]
+    # the cheap check orders the first n_checked of the shortlist (ties by the
+    # vote's order); the rest follow by votes
+    order = sorted(range(n_checked), key=lambda i: (-checks[i].score, i))
+    order += list(range(n_checked, len(short)))
+
+    def verify(i: int) -> Identification:
+        key, v = short[i]
+        starts = [(c.rotation, c.translation) for c in checks[i].poses]
+        model = features(key)
+        # before ranking: a right part left in a trimmed-ICP minimum with part
+        # of the scan off it loses to a wrong one (a single view of an
+        # L-bracket: support residual 0.97 at the minimum, 0.16 after the
+        # search, against 0.15 on a longer bracket; tests/core/test_visibility.py)
+        reg = search_around(partial, model, register(partial, model, starts=starts))
+        vis = model_visibility(partial, model, reg)
+        return Identification(key, v, reg, vis, checks[i].score)
+
+    posed = order[: max(int(verified), 0)]
+    threads = min(VERIFY_THREADS, len(posed))
+    if threads > 1:
+        # each registered cloud's numbers are its own (no shared state but the
+        # locked caches): the same hits and poses, bit for bit, in any order
+        with ThreadPoolExecutor(threads) as pool:
+            out = list(pool.map(verify, posed))
+    else:
+        out = [verify(i) for i in posed]
+    out += [
+        Identification(
+            short[i][0], short[i][1], None, None, checks[i].score if i < n_checked else 0.0
+        )
+        for i in order[len(posed) :]
+    ]
     head = sorted(out[:verified], key=lambda h: (h.distance, h.key))
     return head + out[verified:]
 
@@ -272,8 +370,8 @@ def rank_partial(
     library : sequence of FeatureSet
     shortlist : int, optional
         Register only against the ``shortlist`` models :func:`identify` shortlists
-        (the others follow with distance ``inf``); default all.  Registration costs
-        0.1-0.5 s a pair.
+        (the others follow with distance ``inf``); default all.  Registration and
+        the search around its pose cost ~0.15 s CPU a pair.
 
     Returns
     -------
