@@ -21,7 +21,10 @@ The graph: each point's ``GRAPH_NEIGHBORS`` nearest neighbours and the nearest
 in each tangent sector, minus the edges that :func:`other_sheet` puts across a
 wall; a sector's nearest must not run along the normal of an end with a clear
 plane (it would jump straight across a wall; an edge along a face or over a
-crease does not).  Symmetrised (union), weighted by length.
+crease does not).  Symmetrised (union), weighted by length.  A sector edge
+from a point without a plane (a box's corner, where the patch holds two
+faces and the other shell) stays only where the rest of the graph gives it
+a detour: a bridge across a wall has none (:func:`_without_bridges_across`).
 
 All of this runs only near a wall.  A cheap test on every cloud
 (:func:`find_walls`: pairs that see each other off their planes, clear of
@@ -242,12 +245,68 @@ def sheet_graph(
     key, lo, hi, w = key[keep], lo[keep], hi[keep], w[keep]
     _, first = np.unique(key, return_index=True)  # an edge chosen from both ends once
     lo, hi, w = lo[first], hi[first], w[first]
+    lo, hi, w = _without_bridges_across(lo, hi, w, frames, k)
     g = sparse.csr_matrix(
         (np.concatenate([w, w]), (np.concatenate([lo, hi]), np.concatenate([hi, lo]))),
         shape=(n, n),
     )
     g.sort_indices()
     return g
+
+
+def _without_bridges_across(
+    lo: np.ndarray, hi: np.ndarray, w: np.ndarray, frames: LocalFrames, k: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The edges (lo, hi, w) less the sector edges from a row without a plane that have no detour.
+
+    At a corner or an edge of a closed box whose wall is about as thick as
+    the patch, the 24-neighbour patch holds two faces of the crease and the
+    other shell, so the point has no plane (planarity above FLAT_PLANARITY):
+    :func:`other_sheet` finds no layers and :func:`_along_a_flat_normal` has
+    no normal to judge by, and a sector neighbour there may be straight
+    across the wall (hollow box 3 spacings thick, 20k points: 6 graph edges
+    between the two shells, each 3.0-3.1 spacings long, a sector neighbour
+    of rank 19-23, every one with an end without a plane; they carried all
+    902 pairs of L between the shells).  Such an edge is a bridge: along
+    the surface its ends are joined by other short paths, across a wall only
+    around the rim, or, for two shells, not at all.  So each sector edge
+    (longer than both ends' ``k``-th neighbour: no kNN edge) with an end
+    without a plane is kept only when the other edges join its ends within
+    the kernel's surface test (:func:`connected_mask`: ``KAPPA`` times its
+    length plus the slack): first the edges not judged, then those plus the
+    judged ones kept so far, until no more are kept.  A bridge is never
+    kept (only another bridge could give it its detour); an edge along the
+    surface whose detour runs through other judged ones is (plate 3
+    spacings thick, 20k points: 118 of 3976 judged edges dropped with the
+    first pass alone, none with the rounds; hollow box: the 6 between the
+    shells and no other).  Edges between rows with a clear plane are not
+    judged here.
+    """
+    reach_k = frames.distances[:, min(k, frames.distances.shape[1]) - 1]
+    flat = frames.planarity < FLAT_PLANARITY
+    judged = (w > reach_k[lo]) & (w > reach_k[hi]) & ~(flat[lo] & flat[hi])
+    if not judged.any():
+        return lo, hi, w
+    n = frames.neighbors.shape[0]
+    slack = SLACK * float(np.median(w))
+    keep = ~judged
+    j = np.flatnonzero(judged)
+    # the edges kept are detours for the others: a bridge across a wall
+    # never gets one (only another bridge could give it), an edge along the
+    # surface next to other judged ones often does only through them
+    while j.size:
+        r, c, x = lo[keep], hi[keep], w[keep]
+        g = sparse.csr_matrix(
+            (np.concatenate([x, x]), (np.concatenate([r, c]), np.concatenate([c, r]))),
+            shape=(n, n),
+        )
+        g.sort_indices()
+        detour = connected_mask(g, np.arange(j.size + 1), hi[j], w[j], sources=lo[j], slack=slack)
+        if not detour.any():
+            break
+        keep[j[detour]] = True
+        j = j[~detour]
+    return lo[keep], hi[keep], w[keep]
 
 
 def _along_a_flat_normal(
@@ -736,9 +795,26 @@ def restrict_to_sheet(
     for a, b in ((r, c), (c, r)):
         conn &= ~across_wall(points, frames.normals, frames.planarity, a, b, tau[a])
     keep[in_test] = conn
+    keep = _both_ways(keep, rows, d2.indices, n)
     out = sparse.csr_matrix((d2.data[keep], (rows[keep], d2.indices[keep])), shape=d2.shape)
     out.sort_indices()
     return out
+
+
+def _both_ways(keep: np.ndarray, rows: np.ndarray, cols: np.ndarray, n: int) -> np.ndarray:
+    """``keep`` less the pairs whose reverse (cols, rows) it drops.
+
+    A row that reaches no point near a wall is not tested and keeps all its
+    pairs, and the symmetrised weights would keep half of a pair its other
+    end dropped (hollow box 3 spacings thick, 20k points: one pair of L
+    between the shells, 3.9 spacings long at a corner, and a second
+    eigenvalue of 0.004 where the shells give 0).
+    """
+    key = rows * n + cols
+    dropped = key[~keep]
+    if dropped.size == 0:
+        return keep
+    return keep & ~np.isin(cols * n + rows, dropped)
 
 
 def wall_thickness(
