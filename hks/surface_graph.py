@@ -490,6 +490,43 @@ def _refit(points: np.ndarray, frames: LocalFrames, use_nb: np.ndarray) -> Local
     )
 
 
+def _layer_planes(points: np.ndarray, frames: LocalFrames, rows: np.ndarray) -> LocalFrames:
+    """On the ``rows`` (bool) without a clear plane, the plane of the layer that holds the point.
+
+    On a wall about two spacings thick the 24-neighbour patch is a slab of
+    two layers, and where the split of :func:`other_sheet` misses the PCA of
+    the neighbours kept mixes both: no clear plane (planarity above
+    ``FLAT_PLANARITY``), a normal tilted anywhere.  The own layer is the
+    plane through the point that holds most neighbours: each normal of the
+    point and of its neighbours is a candidate plane, the one with most
+    neighbours within the gap (``gap_threshold``) of it wins (ties: the
+    smaller sum of squared offsets, then the lower candidate), and its
+    inliers are refitted.  A row keeps the new frame only when that plane is
+    clear; elsewhere nothing changes.
+    """
+    todo = np.flatnonzero(rows & ~(frames.planarity < FLAT_PLANARITY))
+    if todo.size == 0:
+        return frames
+    nb = frames.neighbors[todo]
+    d = points[nb] - points[todo][:, None, :]  # (m, k, 3)
+    cand = np.concatenate([frames.normals[todo][:, None, :], frames.normals[nb]], axis=1)
+    z = np.abs(np.einsum("mkj,mcj->mck", d, cand))  # (m, candidate, neighbour)
+    tau = gap_threshold(frames.distances)[todo]
+    inl = z <= tau[:, None, None]
+    count = inl.sum(axis=2)
+    sq = np.where(inl, z * z, 0.0).sum(axis=2)
+    # most inliers, then the tighter plane; lexsort is stable: the lower candidate on ties
+    best = np.empty(todo.size, dtype=np.int64)
+    for i in range(todo.size):
+        best[i] = np.lexsort((sq[i], -count[i]))[0]
+    use = np.zeros(frames.neighbors.shape, dtype=np.bool_)
+    use[todo] = inl[np.arange(todo.size), best]
+    layered = _refit(points, frames, use)
+    take = np.zeros(points.shape[0], dtype=np.bool_)
+    take[todo] = layered.planarity[todo] < FLAT_PLANARITY
+    return _merge(frames, layered, take)
+
+
 @dataclass(frozen=True)
 class Sheets:
     """What :func:`same_sheet` found.
@@ -693,6 +730,10 @@ def same_sheet(points: np.ndarray, frames: LocalFrames, *, everywhere: bool = Fa
     # once more with the better normals: the split sharpens
     other = other_sheet(points, own) & walled[:, None]
     own = _merge(frames, _refit(points, frames, ~other), walled)
+    layered = _layer_planes(points, own, walled)
+    if layered is not own:
+        own = layered
+        other = other_sheet(points, own) & walled[:, None]
     graph = sheet_graph(points, own, other)
     m = rows.size
     valid = np.ones((n, k), dtype=np.bool_)
@@ -703,9 +744,10 @@ def same_sheet(points: np.ndarray, frames: LocalFrames, *, everywhere: bool = Fa
         frames.distances[rows].ravel(),
         sources=rows,
     ).reshape(m, k)
-    final = _merge(frames, _refit(points, frames, valid), walled)
+    final = _layer_planes(points, _merge(frames, _refit(points, frames, valid), walled), walled)
     valid[rows] &= ~other_sheet(points, final)[rows]
-    return Sheets(_merge(frames, _refit(points, frames, valid), walled), valid, seen, walled, graph)
+    final = _layer_planes(points, _merge(frames, _refit(points, frames, valid), walled), walled)
+    return Sheets(final, valid, seen, walled, graph)
 
 
 def restrict_to_sheet(
