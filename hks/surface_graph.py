@@ -76,6 +76,7 @@ NOISE_CLEARANCE = 10.0
 # with planar stars and moment, 12.8 % with two, 10.3 % with three, 10.2 % with
 # the tests on every point)
 WALL_RINGS = 3
+MIN_LAYER = 4  # points of the other face that make a layer in :func:`_second_layer`
 
 
 def gap_threshold(distances: np.ndarray) -> np.ndarray:
@@ -305,9 +306,30 @@ def connected_mask(
     -------
     ndarray of bool, aligned with ``cand_indices``.
     """
+    return connected_distances(
+        graph, cand_indptr, cand_indices, cand_dist, sources=sources, kappa=kappa, slack=slack
+    )[0]
+
+
+def connected_distances(
+    graph: sparse.csr_matrix,
+    cand_indptr: np.ndarray,
+    cand_indices: np.ndarray,
+    cand_dist: np.ndarray,
+    *,
+    sources: np.ndarray | None = None,
+    kappa: float = KAPPA,
+    slack: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`connected_mask`, and the graph distance of every candidate pair.
+
+    The distances are those of the bounded Dijkstra (inf where the candidate
+    lies beyond the row's bound ``kappa`` x its farthest candidate + ``slack``).
+    """
     s = default_slack(graph) if slack is None else float(slack)
     src = np.arange(cand_indptr.size - 1) if sources is None else np.asarray(sources, np.int64)
-    return _connected(
+    graph_dist = np.full(cand_indices.shape[0], np.inf)
+    mask = _connected(
         graph.indptr.astype(np.int64),
         graph.indices.astype(np.int64),
         graph.data.astype(np.float64),
@@ -318,7 +340,9 @@ def connected_mask(
         float(kappa),
         s,
         4 * numba.get_num_threads(),
+        graph_dist,
     )
+    return mask, graph_dist
 
 
 @njit(cache=True)
@@ -431,12 +455,14 @@ def _connected(
     kappa: float,
     slack: float,
     n_chunks: int,
+    graph_dist: np.ndarray,
 ) -> np.ndarray:
     """Row r: Dijkstra from sources[r] bounded by its farthest candidate; see connected_mask.
 
     Rows are processed in ``n_chunks`` chunks, each with its own dense distance
     array (reset after every row through the touched list); results do not
-    depend on the chunking.
+    depend on the chunking.  ``graph_dist`` (aligned with the candidates)
+    receives each candidate's graph distance.
     """
     n = indptr.shape[0] - 1
     rows = sources.shape[0]
@@ -460,7 +486,8 @@ def _connected(
                 indptr, indices, weights, sources[r], kappa * far + slack, dist, touched
             )
             for j in range(a, b):
-                out[j] = dist[cand_indices[j]] <= kappa * cand_dist[j] + slack
+                graph_dist[j] = dist[cand_indices[j]]
+                out[j] = graph_dist[j] <= kappa * cand_dist[j] + slack
             for t in range(count):
                 dist[touched[t]] = np.inf
     return out
@@ -519,12 +546,66 @@ def _layer_planes(points: np.ndarray, frames: LocalFrames, rows: np.ndarray) -> 
     best = np.empty(todo.size, dtype=np.int64)
     for i in range(todo.size):
         best[i] = np.lexsort((sq[i], -count[i]))[0]
+    pick = np.arange(todo.size)
     use = np.zeros(frames.neighbors.shape, dtype=np.bool_)
-    use[todo] = inl[np.arange(todo.size), best]
+    use[todo] = inl[pick, best]
     layered = _refit(points, frames, use)
     take = np.zeros(points.shape[0], dtype=np.bool_)
     take[todo] = layered.planarity[todo] < FLAT_PLANARITY
+    import os
+    if not os.environ.get("ANY_LAYER"):
+        take[todo] &= np.isfinite(_second_layer(np.einsum("mkj,mj->mk", d, cand[pick, best]), tau))
     return _merge(frames, layered, take)
+
+
+def _second_layer(z: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """Per row of signed offsets ``z`` from the own plane, the offset of the other face's layer.
+
+    The neighbours off the plane by more than the gap ``tau``, on the side
+    that holds most of them, must lie within ``tau`` of their median offset
+    (two thirds of them, at least ``MIN_LAYER``): the other face of a wall;
+    their median is returned.  Beside a rim or a crease the points off the
+    plane spread from the plane outwards, and the row gets nan.
+    """
+    above, below = z > tau[:, None], z < -tau[:, None]
+    side = np.where((above.sum(axis=1) >= below.sum(axis=1))[:, None], above, below)
+    cnt = side.sum(axis=1)
+    med = np.array([np.median(zi[si]) if si.any() else 0.0 for zi, si in zip(z, side)])
+    near = side & (np.abs(z - med[:, None]) <= tau[:, None])
+    return np.where((cnt >= MIN_LAYER) & (3 * near.sum(axis=1) >= 2 * cnt), med, np.nan)
+
+
+def layer_offsets(points: np.ndarray, frames: LocalFrames, rows: np.ndarray) -> np.ndarray:
+    """Per point of ``rows`` (bool) with a clear plane, the offset of a second layer, else nan.
+
+    Offsets along ``frames.normals`` (signed): on a wall about two spacings
+    thick the neighbours that are not on the point's plane form the other
+    face, a parallel layer (:func:`_second_layer`).  Then any point near that
+    layer is across the wall (:func:`in_layer`), whatever its own normal:
+    next to a rim the normals lean and the two-sided tests of
+    :func:`other_sheet` and :func:`across_wall` let such pairs through.
+    """
+    out = np.full(points.shape[0], np.nan)
+    todo = np.flatnonzero(rows & (frames.planarity < FLAT_PLANARITY))
+    if todo.size:
+        nb = frames.neighbors[todo]
+        z = np.einsum("mkj,mj->mk", points[nb] - points[todo][:, None, :], frames.normals[todo])
+        out[todo] = _second_layer(z, gap_threshold(frames.distances)[todo])
+    return out
+
+
+def in_layer(
+    points: np.ndarray,
+    frames: LocalFrames,
+    layer: np.ndarray,
+    rows: np.ndarray,
+    cols: np.ndarray,
+) -> np.ndarray:
+    """Pairs whose ``cols`` end lies in the second layer of the ``rows`` end (:func:`layer_offsets`)."""
+    z = np.einsum("ij,ij->i", points[cols] - points[rows], frames.normals[rows])
+    tau = gap_threshold(frames.distances)[rows]
+    with np.errstate(invalid="ignore"):
+        return np.abs(z - layer[rows]) <= tau
 
 
 @dataclass(frozen=True)
@@ -551,6 +632,10 @@ class Sheets:
         Per point, the distance to its nearest partner across a wall found
         at the kernel's reach (:func:`walls_at_reach`; inf where none), for
         :func:`wall_thickness`; None before that test ran or found nothing.
+    layer : ndarray of shape (n,) or None
+        Per point, the offset along its normal of the other face of a wall
+        where its patch holds that face as a second layer
+        (:func:`layer_offsets`; nan elsewhere), for :func:`in_layer`.
     """
 
     frames: LocalFrames
@@ -559,6 +644,7 @@ class Sheets:
     walled: np.ndarray
     graph: sparse.csr_matrix | None
     at_reach: np.ndarray | None = None
+    layer: np.ndarray | None = None
 
     @property
     def any(self) -> bool:
@@ -734,6 +820,9 @@ def same_sheet(points: np.ndarray, frames: LocalFrames, *, everywhere: bool = Fa
     if layered is not own:
         own = layered
         other = other_sheet(points, own) & walled[:, None]
+    import os
+    if not os.environ.get("NO_INLAYER"):
+        other |= _in_a_layer(points, own, layer_offsets(points, own, walled)) & walled[:, None]
     graph = sheet_graph(points, own, other)
     m = rows.size
     valid = np.ones((n, k), dtype=np.bool_)
@@ -747,7 +836,19 @@ def same_sheet(points: np.ndarray, frames: LocalFrames, *, everywhere: bool = Fa
     final = _layer_planes(points, _merge(frames, _refit(points, frames, valid), walled), walled)
     valid[rows] &= ~other_sheet(points, final)[rows]
     final = _layer_planes(points, _merge(frames, _refit(points, frames, valid), walled), walled)
-    return Sheets(final, valid, seen, walled, graph)
+    if os.environ.get("NO_INLAYER"):
+        return Sheets(final, valid, seen, walled, graph)
+    layer = layer_offsets(points, final, walled)
+    valid[rows] &= ~_in_a_layer(points, final, layer)[rows]
+    return Sheets(final, valid, seen, walled, graph, layer=layer)
+
+
+def _in_a_layer(points: np.ndarray, frames: LocalFrames, layer: np.ndarray) -> np.ndarray:
+    """kNN pairs (n, k) of which either end lies in the other's second layer (:func:`in_layer`)."""
+    n, k = frames.neighbors.shape
+    rows, cols = np.repeat(np.arange(n), k), frames.neighbors.ravel()
+    out = in_layer(points, frames, layer, rows, cols) | in_layer(points, frames, layer, cols, rows)
+    return out.reshape(n, k)
 
 
 def restrict_to_sheet(
@@ -769,7 +870,7 @@ def restrict_to_sheet(
     counts = np.diff(d2.indptr)[sel]
     sub_indptr = np.concatenate([[0], np.cumsum(counts)])
     keep = np.ones(d2.nnz, dtype=np.bool_)
-    conn = connected_mask(
+    conn, graph_dist = connected_distances(
         sheets.graph, sub_indptr, d2.indices[in_test], np.sqrt(d2.data[in_test]), sources=sel
     )
     frames = sheets.frames
@@ -777,10 +878,40 @@ def restrict_to_sheet(
     r, c = rows[in_test], d2.indices[in_test]
     for a, b in ((r, c), (c, r)):
         conn &= ~across_wall(points, frames.normals, frames.planarity, a, b, tau[a])
+        if sheets.layer is not None:
+            conn &= ~in_layer(points, frames, sheets.layer, a, b)
     keep[in_test] = conn
-    out = sparse.csr_matrix((d2.data[keep], (rows[keep], d2.indices[keep])), shape=d2.shape)
+    data = d2.data.copy()
+    data[in_test] = _around_a_detour(data[in_test], graph_dist)
+    out = sparse.csr_matrix((data[keep], (rows[keep], d2.indices[keep])), shape=d2.shape)
     out.sort_indices()
     return out
+
+
+# on one face of a random sampling the surface graph runs at most this much
+# longer than the straight line for 99 % of the kernel's pairs (washer 2
+# spacings thick, 20k points, pairs on one flat face: median 1.02, 90 % 1.11,
+# 99 % 1.28); a pair whose graph path is longer goes around a rim or a fold
+DETOUR = 1.3
+
+
+def _around_a_detour(d2: np.ndarray, graph_dist: np.ndarray) -> np.ndarray:
+    """Squared kernel distances, lengthened to ``graph_dist / DETOUR`` where that is longer.
+
+    The surface test keeps a pair whose graph path is up to ``KAPPA`` times
+    the straight line (a 90 degree crease), but the Gaussian takes the
+    straight line: two points on the two faces of a wall two spacings thick,
+    each a spacing from the rim, are 2 spacings apart in 3-D and 4 along the
+    surface.  The graph distance over the typical detour of a flat face is a
+    lower estimate of the surface distance there; on one face it is below the
+    straight line for 99 % of the pairs and changes nothing.
+    """
+    import os
+
+    if os.environ.get("NO_DETOUR"):
+        return d2
+    longer = np.square(graph_dist / DETOUR)
+    return np.where(np.isfinite(longer) & (longer > d2), longer, d2)
 
 
 def wall_thickness(
@@ -874,7 +1005,9 @@ def walls_at_reach(points: np.ndarray, sheets: Sheets, d2: sparse.csr_matrix) ->
     if graph is None:
         k = frames.neighbors.shape[1]
         graph = sheet_graph(points, frames, np.zeros((n, k), dtype=np.bool_))
-    return Sheets(frames, sheets.valid, seen, sheets.walled | found, graph, at_reach)
+    return Sheets(
+        frames, sheets.valid, seen, sheets.walled | found, graph, at_reach, layer=sheets.layer
+    )
 
 
 def _row_count(flags: np.ndarray, indptr: np.ndarray) -> np.ndarray:
