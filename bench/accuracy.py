@@ -58,6 +58,7 @@ def generated_parts() -> dict[str, Callable[[], cm.Mesh]]:
 
     return {
         "plate 3 eps@20k": thin(cm.plate_with_holes, 3.0, 20_000),
+        "plate 2 eps@20k": thin(cm.plate_with_holes, 2.0, 20_000),
         "plate 2 eps@100k": thin(cm.plate_with_holes, 2.0, 100_000),
         "washer 2 eps@20k": thin(cm.washer, 2.0, 20_000),
         "washer 2 eps@100k": thin(cm.washer, 2.0, 100_000),

@@ -66,7 +66,9 @@ def partition_of_unity_basis(
 
     Returns
     -------
-    U : scipy.sparse.csr_matrix of shape (n, 3 * m)
+    U : scipy.sparse.csr_matrix of shape (n, 3 * m), or wider along the surface
+        Along the surface a centre whose support wraps around a rim gets a
+        fourth function (:func:`_basis_along_surface`).
     """
     n = points.shape[0]
     m = int(min(n_centres, n))
@@ -131,7 +133,15 @@ def _basis_along_surface(
     the other face is reached only around the rim), the weights keep the
     straight-line distance (smooth), and each centre's tangent frame is the
     PCA of its support's points (the 12 nearest centres of the straight-line
-    basis mix the faces at a rim).
+    basis mix the faces at a rim).  A support that wraps around a rim (its
+    points spread along the centre's normal by more than ``FOLD_SPREAD``
+    sample spacings, RMS) holds both faces at once, where ``u`` and ``v``
+    are alike: a mode that differs between the faces is zero at the rim and
+    grows away from it with opposite signs, so such a centre also gets
+    ``psi h`` with ``h`` the offset along its normal (washer 2 spacings
+    thick, 20k points: 5.85 % -> 2.88 % mean error on 30 eigenvalues, the
+    exact solve of the same operator 2.31 %; with 3000 centres and no fourth
+    function 2.60 %).  On a flat support ``h`` is zero and no column is added.
     """
     n = points.shape[0]
     # no centre on a component smaller than a centre's share of the points:
@@ -187,9 +197,28 @@ def _basis_along_surface(
     rows = np.repeat(pt, 3)
     cols = np.stack([3 * cc, 3 * cc + 1, 3 * cc + 2], axis=-1).ravel()
     vals = np.stack([psi, psi * u, psi * v], axis=-1).ravel()
-    U = sparse.csr_matrix((vals, (rows, cols)), shape=(n, 3 * m))
+    width = 3 * m
+    # a support that wraps around a rim holds both faces of the wall
+    # (their offsets along the centre's normal are the wall's thickness
+    # apart): there a mode that differs between the faces needs a
+    # function of the offset, which u and v (the same on both faces) are not
+    h = np.einsum("ij,ij->i", diff, vecs[:, :, 0][cc])
+    spread = np.sqrt(np.bincount(cc, weights=w * h * h, minlength=m) / np.maximum(wc, 1e-300))
+    folded = spread > FOLD_SPREAD * math.sqrt(float(areas.mean()))
+    slot = np.cumsum(folded) - 1
+    f = folded[cc]
+    rows = np.concatenate([rows, pt[f]])
+    cols = np.concatenate([cols, width + slot[cc[f]]])
+    vals = np.concatenate([vals, psi[f] * h[f] / rho])
+    width += int(folded.sum())
+    U = sparse.csr_matrix((vals, (rows, cols)), shape=(n, width))
     U.sort_indices()
     return U
+
+
+# a centre whose support's points spread this much (RMS, in sample spacings)
+# along its normal wraps around a rim or a fold and gets a fourth function
+FOLD_SPREAD = 0.25
 
 
 # When the eigensolve uses the reduced basis, and with how many centres.

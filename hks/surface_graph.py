@@ -542,37 +542,49 @@ def _layer_planes(points: np.ndarray, frames: LocalFrames, rows: np.ndarray) -> 
     inl = z <= tau[:, None, None]
     count = inl.sum(axis=2)
     sq = np.where(inl, z * z, 0.0).sum(axis=2)
-    # most inliers, then the tighter plane; lexsort is stable: the lower candidate on ties
-    best = np.empty(todo.size, dtype=np.int64)
-    for i in range(todo.size):
-        best[i] = np.lexsort((sq[i], -count[i]))[0]
+    # most inliers, then the tighter plane (argmin: the lower candidate on ties)
+    best = np.argmin(np.where(count == count.max(axis=1, keepdims=True), sq, np.inf), axis=1)
     pick = np.arange(todo.size)
     use = np.zeros(frames.neighbors.shape, dtype=np.bool_)
     use[todo] = inl[pick, best]
     layered = _refit(points, frames, use)
     take = np.zeros(points.shape[0], dtype=np.bool_)
     take[todo] = layered.planarity[todo] < FLAT_PLANARITY
-    import os
-    if not os.environ.get("ANY_LAYER"):
-        take[todo] &= np.isfinite(_second_layer(np.einsum("mkj,mj->mk", d, cand[pick, best]), tau))
+    # and only where the patch holds the other face as a layer: beside a rim
+    # or a crease the plane with most inliers is one of its faces, but the
+    # point may lie on the other (plate 3 spacings thick, 20k points: area
+    # 1.014 -> 1.025 with the layered planes on every such row)
+    normal = cand[pick, best]
+    par = np.abs(np.einsum("mkj,mj->mk", frames.normals[nb], normal)) > PARALLEL_COS
+    take[todo] &= np.isfinite(_second_layer(np.einsum("mkj,mj->mk", d, normal), tau, par))
     return _merge(frames, layered, take)
 
 
-def _second_layer(z: np.ndarray, tau: np.ndarray) -> np.ndarray:
+def _second_layer(z: np.ndarray, tau: np.ndarray, parallel: np.ndarray) -> np.ndarray:
     """Per row of signed offsets ``z`` from the own plane, the offset of the other face's layer.
 
     The neighbours off the plane by more than the gap ``tau``, on the side
     that holds most of them, must lie within ``tau`` of their median offset
-    (two thirds of them, at least ``MIN_LAYER``): the other face of a wall;
-    their median is returned.  Beside a rim or a crease the points off the
-    plane spread from the plane outwards, and the row gets nan.
+    with normals ``parallel`` to the plane's (two thirds of them, at least
+    ``MIN_LAYER``): the other face of a wall; their median is returned.
+    Beside a rim or a crease the points off the plane spread from the plane
+    outwards and their normals turn, and the row gets nan.
     """
     above, below = z > tau[:, None], z < -tau[:, None]
     side = np.where((above.sum(axis=1) >= below.sum(axis=1))[:, None], above, below)
     cnt = side.sum(axis=1)
-    med = np.array([np.median(zi[si]) if si.any() else 0.0 for zi, si in zip(z, side)])
-    near = side & (np.abs(z - med[:, None]) <= tau[:, None])
+    med = _masked_median(z, side)
+    near = side & parallel & (np.abs(z - med[:, None]) <= tau[:, None])
     return np.where((cnt >= MIN_LAYER) & (3 * near.sum(axis=1) >= 2 * cnt), med, np.nan)
+
+
+def _masked_median(z: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Per row, the median of ``z`` where ``mask`` is set (0 where it is nowhere)."""
+    cnt = mask.sum(axis=1)
+    zs = np.sort(np.where(mask, z, np.inf), axis=1)
+    lo = zs[np.arange(z.shape[0]), np.maximum(cnt - 1, 0) // 2]
+    hi = zs[np.arange(z.shape[0]), np.maximum(cnt, 1) // 2]
+    return np.where(cnt > 0, 0.5 * (lo + hi), 0.0)
 
 
 def layer_offsets(points: np.ndarray, frames: LocalFrames, rows: np.ndarray) -> np.ndarray:
@@ -590,7 +602,8 @@ def layer_offsets(points: np.ndarray, frames: LocalFrames, rows: np.ndarray) -> 
     if todo.size:
         nb = frames.neighbors[todo]
         z = np.einsum("mkj,mj->mk", points[nb] - points[todo][:, None, :], frames.normals[todo])
-        out[todo] = _second_layer(z, gap_threshold(frames.distances)[todo])
+        par = np.abs(np.einsum("mkj,mj->mk", frames.normals[nb], frames.normals[todo]))
+        out[todo] = _second_layer(z, gap_threshold(frames.distances)[todo], par > PARALLEL_COS)
     return out
 
 
@@ -604,8 +617,13 @@ def in_layer(
     """Pairs whose ``cols`` end lies in the second layer of the ``rows`` end (:func:`layer_offsets`)."""
     z = np.einsum("ij,ij->i", points[cols] - points[rows], frames.normals[rows])
     tau = gap_threshold(frames.distances)[rows]
+    # a point with a clear plane across the row's normal is on a rim or a
+    # crease face, not on the other face of the wall
+    turned = (frames.planarity[cols] < FLAT_PLANARITY) & (
+        np.abs(np.einsum("ij,ij->i", frames.normals[cols], frames.normals[rows])) <= PARALLEL_COS
+    )
     with np.errstate(invalid="ignore"):
-        return np.abs(z - layer[rows]) <= tau
+        return (np.abs(z - layer[rows]) <= tau) & ~turned
 
 
 @dataclass(frozen=True)
@@ -820,9 +838,7 @@ def same_sheet(points: np.ndarray, frames: LocalFrames, *, everywhere: bool = Fa
     if layered is not own:
         own = layered
         other = other_sheet(points, own) & walled[:, None]
-    import os
-    if not os.environ.get("NO_INLAYER"):
-        other |= _in_a_layer(points, own, layer_offsets(points, own, walled)) & walled[:, None]
+    other |= _in_a_layer(points, own, layer_offsets(points, own, walled)) & walled[:, None]
     graph = sheet_graph(points, own, other)
     m = rows.size
     valid = np.ones((n, k), dtype=np.bool_)
@@ -836,11 +852,31 @@ def same_sheet(points: np.ndarray, frames: LocalFrames, *, everywhere: bool = Fa
     final = _layer_planes(points, _merge(frames, _refit(points, frames, valid), walled), walled)
     valid[rows] &= ~other_sheet(points, final)[rows]
     final = _layer_planes(points, _merge(frames, _refit(points, frames, valid), walled), walled)
-    if os.environ.get("NO_INLAYER"):
-        return Sheets(final, valid, seen, walled, graph)
     layer = layer_offsets(points, final, walled)
     valid[rows] &= ~_in_a_layer(points, final, layer)[rows]
+    graph = _without_edges_into_a_layer(points, final, layer, graph)
     return Sheets(final, valid, seen, walled, graph, layer=layer)
+
+
+def _without_edges_into_a_layer(
+    points: np.ndarray, frames: LocalFrames, layer: np.ndarray, graph: sparse.csr_matrix
+) -> sparse.csr_matrix:
+    """``graph`` without the edges of which either end lies in the other's second layer.
+
+    The graph was built on the frames before the last refit; the final
+    frames' layers (:func:`layer_offsets`) still find edges straight across
+    the wall next to a rim, and through them the basis supports
+    (:func:`surface_balls`) and the kernel's surface test reach the other face.
+    """
+    g = graph.tocoo()
+    cut = in_layer(points, frames, layer, g.row, g.col) | in_layer(
+        points, frames, layer, g.col, g.row
+    )
+    if not cut.any():
+        return graph
+    out = sparse.csr_matrix((g.data[~cut], (g.row[~cut], g.col[~cut])), shape=graph.shape)
+    out.sort_indices()
+    return out
 
 
 def _in_a_layer(points: np.ndarray, frames: LocalFrames, layer: np.ndarray) -> np.ndarray:
@@ -906,10 +942,6 @@ def _around_a_detour(d2: np.ndarray, graph_dist: np.ndarray) -> np.ndarray:
     lower estimate of the surface distance there; on one face it is below the
     straight line for 99 % of the pairs and changes nothing.
     """
-    import os
-
-    if os.environ.get("NO_DETOUR"):
-        return d2
     longer = np.square(graph_dist / DETOUR)
     return np.where(np.isfinite(longer) & (longer > d2), longer, d2)
 
