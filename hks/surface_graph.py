@@ -17,6 +17,13 @@ around the rim, far longer than the wall thickness.  The Euclidean distances
 themselves are kept for the kernel (exact on smooth parts); only membership
 changes.
 
+On a wall about two spacings thick the patch of a point is a slab of two
+layers: there the frame is the plane of the point's own layer
+(:func:`_layer_planes`), and every point of the other layer is across,
+whatever its own normal (:func:`layer_offsets`, :func:`in_layer`): for the
+graph, the stars and the kernel.  The kernel's distances are lengthened where
+the graph goes around a rim (:func:`_around_a_detour`).
+
 The graph: each point's ``GRAPH_NEIGHBORS`` nearest neighbours and the nearest
 in each tangent sector, minus the edges that :func:`other_sheet` puts across a
 wall; a sector's nearest must not run along the normal of an end with a clear
@@ -529,7 +536,10 @@ def _layer_planes(points: np.ndarray, frames: LocalFrames, rows: np.ndarray) -> 
     neighbours within the gap (``gap_threshold``) of it wins (ties: the
     smaller sum of squared offsets, then the lower candidate), and its
     inliers are refitted.  A row keeps the new frame only when that plane is
-    clear; elsewhere nothing changes.
+    clear and the rest of its patch is the other face, a parallel layer
+    (:func:`_second_layer`); elsewhere nothing changes.  Washer 2 spacings
+    thick, 20k points: 8.6 % of the points of its flat faces had a normal
+    more than 20 degrees off, 3-4 % after (the rest next to the rim).
     """
     todo = np.flatnonzero(rows & ~(frames.planarity < FLAT_PLANARITY))
     if todo.size == 0:
@@ -614,7 +624,7 @@ def in_layer(
     rows: np.ndarray,
     cols: np.ndarray,
 ) -> np.ndarray:
-    """Pairs whose ``cols`` end lies in the second layer of the ``rows`` end (:func:`layer_offsets`)."""
+    """Pairs whose ``cols`` end lies in the second layer (:func:`layer_offsets`) of ``rows``."""
     z = np.einsum("ij,ij->i", points[cols] - points[rows], frames.normals[rows])
     tau = gap_threshold(frames.distances)[rows]
     # a point with a clear plane across the row's normal is on a rim or a

@@ -360,3 +360,37 @@ def test_graph_edges_across_the_wall_of_a_hollow_box_are_few() -> None:
     off = L.row != L.col
     across = off & (shell[L.row] != shell[L.col])
     assert np.abs(L.data[across]).sum() <= 1e-3 * np.abs(L.data[off]).sum()
+
+
+@pytest.mark.slow
+def test_a_washer_two_spacings_thick_keeps_its_faces_apart() -> None:
+    """A washer 2 spacings thick: the 24-neighbour patch is a slab of both faces.
+
+    There the PCA normal has no plane to find, and next to the rim the
+    two-sided tests of ``surface_graph`` let pairs straight across the wall
+    through (one end's normal leans), so the Gaussian coupled the faces and
+    the modes that differ between them came out high.  Now a row that holds
+    the other face as a second layer of its patch takes the plane of its own
+    layer and cuts the other layer off (graph, stars, kernel), and the basis
+    has a function of the offset on supports that wrap around the rim
+    (docs/accuracy.md, "Walls of 2 spacings").  Measured at 8k points, seed
+    3 (seed 5): L weight between the two flat faces 7.3 % of the
+    off-diagonal before, 3.0 % (3.1 %) after; mean error on the first 30
+    eigenvalues 11.4 % before, 4.35 % (3.84 %) after; first 10: 4.36 %
+    before, 0.94 % (1.10 %) after.
+    """
+    n = 8000
+    mesh = _part(cm.washer, 2.0, n)
+    ref = cm.fem_eigenvalues(cm.refine_to_length(mesh, 0.012), 30)
+    pts, normals = cm.sample_on_mesh(mesh, n, seed=3)
+    face = np.where(normals[:, 2] > 0.9, 0, np.where(normals[:, 2] < -0.9, 1, 2))
+    res = hks.analyze_points(pts @ random_rotation(3).T)
+    vals = res.eigenvalues[res.eigenvalues > 1e-6 * res.eigenvalues[-1]][:30]
+    rel = np.abs(vals - ref) / ref
+    assert rel[:10].mean() <= 0.02, np.round(rel[:10], 3)
+    assert rel.mean() <= 0.06, np.round(rel, 3)
+    op = hks.estimate_operator(pts @ random_rotation(3).T)
+    L = sparse.coo_matrix(op.L)
+    off = L.row != L.col
+    across = off & (face[L.row] != face[L.col]) & (face[L.row] < 2) & (face[L.col] < 2)
+    assert np.abs(L.data[across]).sum() <= 0.045 * np.abs(L.data[off]).sum()
