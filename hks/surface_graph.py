@@ -21,7 +21,10 @@ On a wall about two spacings thick the patch of a point is a slab of two
 layers: there the frame is the plane of the point's own layer
 (:func:`_layer_planes`), and every point of the other layer is across,
 whatever its own normal (:func:`layer_offsets`, :func:`in_layer`): for the
-graph, the stars and the kernel.  The kernel's distances are lengthened where
+stars and the kernel.  Not for the graph: cut there too (before it is built,
+and on the final frames) it helped the washer of docs/accuracy.md (5.59 ->
+3.70 %) but cost ``abc3.stl`` (walls 2.9 spacings) 1.18 -> 4.24 %, area
+1.006 -> 1.017.  The kernel's distances are lengthened where
 the graph goes around a rim (:func:`_around_a_detour`).
 
 The graph: each point's ``GRAPH_NEIGHBORS`` nearest neighbours and the nearest
@@ -848,7 +851,6 @@ def same_sheet(points: np.ndarray, frames: LocalFrames, *, everywhere: bool = Fa
     if layered is not own:
         own = layered
         other = other_sheet(points, own) & walled[:, None]
-    other |= _in_a_layer(points, own, layer_offsets(points, own, walled)) & walled[:, None]
     graph = sheet_graph(points, own, other)
     m = rows.size
     valid = np.ones((n, k), dtype=np.bool_)
@@ -864,29 +866,7 @@ def same_sheet(points: np.ndarray, frames: LocalFrames, *, everywhere: bool = Fa
     final = _layer_planes(points, _merge(frames, _refit(points, frames, valid), walled), walled)
     layer = layer_offsets(points, final, walled)
     valid[rows] &= ~_in_a_layer(points, final, layer)[rows]
-    graph = _without_edges_into_a_layer(points, final, layer, graph)
     return Sheets(final, valid, seen, walled, graph, layer=layer)
-
-
-def _without_edges_into_a_layer(
-    points: np.ndarray, frames: LocalFrames, layer: np.ndarray, graph: sparse.csr_matrix
-) -> sparse.csr_matrix:
-    """``graph`` without the edges of which either end lies in the other's second layer.
-
-    The graph was built on the frames before the last refit; the final
-    frames' layers (:func:`layer_offsets`) still find edges straight across
-    the wall next to a rim, and through them the basis supports
-    (:func:`surface_balls`) and the kernel's surface test reach the other face.
-    """
-    g = graph.tocoo()
-    cut = in_layer(points, frames, layer, g.row, g.col) | in_layer(
-        points, frames, layer, g.col, g.row
-    )
-    if not cut.any():
-        return graph
-    out = sparse.csr_matrix((g.data[~cut], (g.row[~cut], g.col[~cut])), shape=graph.shape)
-    out.sort_indices()
-    return out
 
 
 def _in_a_layer(points: np.ndarray, frames: LocalFrames, layer: np.ndarray) -> np.ndarray:

@@ -371,13 +371,13 @@ def test_a_washer_two_spacings_thick_keeps_its_faces_apart() -> None:
     through (one end's normal leans), so the Gaussian coupled the faces and
     the modes that differ between them came out high.  Now a row that holds
     the other face as a second layer of its patch takes the plane of its own
-    layer and cuts the other layer off (graph, stars, kernel), and the basis
-    has a function of the offset on supports that wrap around the rim
+    layer and cuts the other layer off (stars, kernel), and the basis has a
+    function of the offset on supports that wrap around the rim
     (docs/accuracy.md, "Walls of 2 spacings").  Measured at 8k points, seed
     3 (seed 5): L weight between the two flat faces 7.3 % of the
-    off-diagonal before, 3.0 % (3.1 %) after; mean error on the first 30
-    eigenvalues 11.4 % before, 4.35 % (3.84 %) after; first 10: 4.36 %
-    before, 0.94 % (1.10 %) after.
+    off-diagonal before, 3.2 % (3.2 %) after; mean error on the first 30
+    eigenvalues 11.4 % before, 4.75 % (4.02 %) after; first 10: 4.36 %
+    before, 1.51 % (1.34 %) after.
     """
     n = 8000
     mesh = _part(cm.washer, 2.0, n)
