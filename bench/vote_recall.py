@@ -32,9 +32,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench import scans as bench_scans
 from hks import analyze_file
+from hks.feature_sets import FeatureSet
 from hks.io import write_ply
 from hks.part_index import query_entry
-from hks.partial import VERIFIED, VOTED, coarse_check
+from hks.partial import CHECKED, VERIFIED, VOTED, identify
 from hks.shape_analysis import analyse_shape
 from jobs.artifacts import decode_feature_set, encode_feature_set
 from jobs.store import DirectoryStore
@@ -101,36 +102,38 @@ def main() -> int:
         f"index of {len(index)} clouds: {time.perf_counter() - t0:.1f} s "
         f"(entries read {cache.entries_read}, made and stored {cache.entries_stored})"
     )
-    half = VOTED // 2
     places: dict[str, list[int]] = {
         "vote": [],
-        f"coarse check of the first {half}": [],
+        f"coarse check of the first {CHECKED} (the service's)": [],
         f"coarse check of the {VOTED}": [],
     }
     missing = VOTED  # the place printed for a part the vote left out
+
+    def unregistered(key: str) -> FeatureSet:
+        raise AssertionError(f"verified=0 registers nothing ({key})")
+
     for name, path in _scans(args.state, args.views, args.seed):
         z = np.load(path)
         fs = decode_feature_set(z["features"])
         assert fs is not None
         q = query_entry(fs, z["points"])
-        t1 = time.perf_counter()
-        short = index.shortlist(q, VOTED)
-        checks = [coarse_check(q, index.entry(k), v) for k, v in short]
-        dt = time.perf_counter() - t1
-        keys = [k for k, _ in short]
         right = part_id[name]
-        voted = keys.index(right) if right in keys else missing
-        got = [voted]
-        for m in (half, len(short)):
-            # the first m by the check, the others after them by votes
-            order = sorted(range(len(short)), key=lambda i: (i >= m, -checks[i].score * (i < m), i))
-            got.append([keys[i] for i in order].index(right) if right in keys else missing)
+        keys = [k for k, _ in index.shortlist(q, VOTED)]
+        got = [keys.index(right) if right in keys else missing]
+        t1 = time.perf_counter()
+        for checked in (CHECKED, VOTED):
+            # identify's own order without registering (verified=0): the first
+            # `checked` by the coarse check, the others after them by votes
+            hits = identify(fs, index, unregistered, verified=0, checked=checked, query=q)
+            order = [h.key for h in hits]
+            got.append(order.index(right) if right in order else missing)
+        dt = time.perf_counter() - t1
         for what, place in zip(places, got, strict=True):
             places[what].append(place)
         print(
-            f"  {path.stem:<28} place in the vote {voted + 1:>3}, after the check of the "
-            f"first {half} {got[1] + 1:>3}, of the {len(short)} {got[2] + 1:>3} "
-            f"(check of {len(short)}: {dt:.2f} s)"
+            f"  {path.stem:<28} place in the vote {got[0] + 1:>3}, after the check of the "
+            f"first {CHECKED} {got[1] + 1:>3}, of the {len(keys)} {got[2] + 1:>3} "
+            f"(both checks: {dt:.2f} s)"
             + ("" if right in keys else f"  (not among the {VOTED} voted)"),
             flush=True,
         )
