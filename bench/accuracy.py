@@ -70,6 +70,13 @@ def generated_parts() -> dict[str, Callable[[], cm.Mesh]]:
         "tray 3 eps@20k": thin(cm.tray, 3.0, 20_000),
         "hollow box 3 eps@20k": thin(cm.hollow_box, 3.0, 20_000),
         "sheet bracket": cm.sheet_bracket,
+        # not tuned on (docs/accuracy.md, "Parts not tuned on"): judged as they came
+        "new pipe 5 eps@20k": thin(cm.pipe, 5.0, 20_000),
+        "new slot plate 4.5 eps@20k": thin(cm.slotted_plate, 4.5, 20_000),
+        "new channel 4 eps@20k": thin(cm.channel, 4.0, 20_000),
+        "new stepped shaft": cm.stepped_shaft,
+        "new flange": cm.flange,
+        "new gear": cm.gear,
     }
 
 
@@ -151,7 +158,7 @@ def main() -> None:
         parts = {k: v for k, v in parts.items() if k.startswith(pre)}
     hks.analyze_points(sphere(3000, seed=9))  # compile numba kernels first
     head = (
-        f"{'part':<22} {'N':>6} {'wall/eps':>8} {'ref d mean/max':>15} "
+        f"{'part':<26} {'N':>6} {'wall/eps':>8} {'ref d mean/max':>15} "
         f"{'pipeline mean/max':>18} {'area':>6} {'s':>6} "
         f"{'robust mean/max':>16} {'area':>6} {'s':>6}  verdict"
     )
@@ -182,14 +189,14 @@ def main() -> None:
                 ok = pm <= target and abs(area - 1) <= 0.01 and not (pm > rm)
                 verdict = "meets" if ok else "MISSES"
             print(
-                f"{name:<22} {n:>6} {walls:>8.1f} {100 * dmean:>6.2f}%/{100 * dmax:>5.2f}% "
+                f"{name:<26} {n:>6} {walls:>8.1f} {100 * dmean:>6.2f}%/{100 * dmax:>5.2f}% "
                 f"{100 * pm:>8.2f}%/{100 * px:>7.2f}% {area:>6.3f} {secs:>6.1f} "
                 f"{100 * rm:>7.2f}%/{100 * rx:>6.2f}% {ra:>6.3f} {rs:>6.1f}  {verdict}",
                 flush=True,
             )
             walls_found = diag.get("walls")
             if isinstance(walls_found, dict) and walls_found.get("warning"):
-                print(f"{'':<22} diagnostics: {walls_found['warning']}", flush=True)
+                print(f"{'':<26} diagnostics: {walls_found['warning']}", flush=True)
 
 
 if __name__ == "__main__":

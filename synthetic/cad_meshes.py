@@ -10,7 +10,17 @@ engineering parts have and what the point-cloud operator finds hard:
 * blocks with through-holes and a pocket, a ribbed plate,
 * boxes whose edges are rounded with fillets of several radii,
 * thin shells: an open-top tray and a closed hollow box,
-* a sheet-metal bracket (bent sheet with holes).
+* a sheet-metal bracket (bent sheet with holes),
+
+and families kept out of the operator's tuning, to judge it on parts it has
+not seen (docs/accuracy.md, "Parts not tuned on"):
+
+* a pipe (walls of a few spacings, both faces curved),
+* a thick plate with a through slot and an edge notch,
+* a U channel of sheet with bends of two radii and holes,
+* a stepped shaft (revolved) with chamfers and a groove,
+* a flange: disk, hub, bore and countersunk bolt holes,
+* a spur-gear-like disk (teeth) with a keyed bore.
 
 Sizes are in arbitrary units; :func:`scaled_to_unit_area` makes the area 1,
 and :func:`wall_for_spacings` picks a wall thickness that is a given number
@@ -185,6 +195,127 @@ def sheet_bracket(sheet: float = 0.03, bend_radius: float = 0.05) -> Mesh:
     )
     solid = solid - hole
     return _to_mesh(solid)
+
+
+def pipe(wall: float = 0.03, outer: float = 0.15, length: float = 1.0) -> Mesh:
+    """A straight tube: outer radius ``outer``, wall ``wall``, open ends (annuli)."""
+    s = _cyl(outer, length, seg=96) - _cyl(outer - wall, length + 0.1, seg=96)
+    return _to_mesh(s)
+
+
+def slotted_plate(thickness: float = 0.03) -> Mesh:
+    """A 1 x 0.6 plate with a rounded through slot, a round hole and a notch in one edge."""
+    mf = _manifold()
+    s = _box(1.0, 0.6, thickness)
+    slot = mf.Manifold.hull(
+        _cyl(0.06, 2 * thickness + 0.1, (-0.3, 0.05, 0.0))
+        + _cyl(0.06, 2 * thickness + 0.1, (0.1, 0.05, 0.0))
+    )
+    s = s - slot
+    s = s - _cyl(0.07, 2 * thickness + 0.1, (0.32, -0.1, 0.0))
+    s = s - _box(0.16, 0.2, 2 * thickness + 0.1, (-0.05, -0.3, 0.0))  # notch from the -y edge
+    return _to_mesh(s)
+
+
+def _bend(centre: tuple[float, float], r: float, a0: float, a1: float, n: int = 16) -> list:
+    """Points of an arc in the profile plane, from angle ``a0`` to ``a1`` (degrees), ends excluded."""
+    cx, cz = centre
+    ang = np.radians(np.linspace(a0, a1, n))[1:-1]
+    return [(cx + r * math.cos(a), cz + r * math.sin(a)) for a in ang]
+
+
+def channel(sheet: float = 0.03, radii: tuple[float, float] = (0.03, 0.09)) -> Mesh:
+    """A U channel bent from a sheet: web, two flanges, bends of two inner radii, holes.
+
+    Profile in the x-z plane (web at the bottom, flanges up), extruded 0.6
+    along y; two holes through the web and one through each flange.
+    """
+    mf = _manifold()
+    a, height, width = 0.35, 0.3, 0.6
+    (r1, r2), t = radii, sheet
+    o1, o2 = r1 + t, r2 + t  # outer radii
+    c1, c2 = (-a + o1, o1), (a - o2, o2)  # bend centres
+    profile = [
+        (-a, height),
+        (-a, o1),
+        *_bend(c1, o1, 180, 270),
+        (-a + o1, 0.0),
+        (a - o2, 0.0),
+        *_bend(c2, o2, 270, 360),
+        (a, o2),
+        (a, height),
+        (a - t, height),
+        (a - t, o2),
+        *_bend(c2, r2, 360, 270),
+        (a - o2, t),
+        (-a + o1, t),
+        *_bend(c1, r1, 270, 180),
+        (-a + t, o1),
+        (-a + t, height),
+    ]
+    solid = mf.CrossSection([profile]).extrude(width).translate((0, 0, -width / 2))
+    solid = solid.rotate((90, 0, 0))  # profile (x, z), extruded along y
+    for y in (-0.15, 0.15):
+        solid = solid - _cyl(0.05, 0.2, (0.0, y, 0.0))
+    for x in (-a + t / 2, a - t / 2):
+        solid = solid - _cyl(0.04, 0.2, (0.0, 0.0, 0.0)).rotate((0, 90, 0)).translate(
+            (x, 0.1, 0.19)
+        )
+    return _to_mesh(solid)
+
+
+def stepped_shaft(seg: int = 96) -> Mesh:
+    """A revolved shaft of three diameters, chamfered ends and a groove in the middle step."""
+    mf = _manifold()
+    # (radius, axial position), counter-clockwise in the half plane radius >= 0
+    profile = [
+        (0.0, 0.0),
+        (0.10, 0.0),
+        (0.12, 0.02),  # chamfer
+        (0.12, 0.30),
+        (0.09, 0.30),  # shoulder
+        (0.09, 0.50),
+        (0.072, 0.50),  # groove
+        (0.072, 0.53),
+        (0.09, 0.53),
+        (0.09, 0.70),
+        (0.06, 0.70),  # shoulder
+        (0.06, 0.985),
+        (0.045, 1.0),  # chamfer
+        (0.0, 1.0),
+    ]
+    return _to_mesh(mf.CrossSection([profile]).revolve(seg))
+
+
+def flange(plate: float = 0.06) -> Mesh:
+    """A round flange: disk of thickness ``plate``, a hub, a bore and six countersunk bolt holes."""
+    mf = _manifold()
+    s = _cyl(0.5, plate, seg=128) + _cyl(0.18, 0.2, (0.0, 0.0, plate / 2 + 0.1 - 0.01), seg=96)
+    s = s - _cyl(0.1, 1.0, seg=96)
+    sink = 0.025  # countersink depth; 45 degrees from the hole's radius 0.035
+    for k in range(6):
+        ang = 2 * math.pi * k / 6
+        at = (0.36 * math.cos(ang), 0.36 * math.sin(ang), 0.0)
+        s = s - _cyl(0.035, plate + 0.1, at, seg=48)
+        cone = mf.Manifold.cylinder(sink + 0.01, 0.035, 0.035 + sink + 0.01, 48)
+        s = s - cone.translate((at[0], at[1], plate / 2 - sink))
+    return _to_mesh(s)
+
+
+def gear(teeth: int = 24, thickness: float = 0.1) -> Mesh:
+    """A spur-gear-like disk: trapezoidal teeth on a root circle, a bore with a keyway."""
+    mf = _manifold()
+    root, tip = 0.4, 0.47
+    outline = []
+    for k in range(teeth):
+        a = 2 * math.pi * k / teeth
+        pitch = 2 * math.pi / teeth
+        # root arc, flank up, tip land, flank down (angles as fractions of the pitch)
+        for frac, r in ((0.0, root), (0.2, root), (0.35, tip), (0.65, tip), (0.8, root)):
+            outline.append((r * math.cos(a + frac * pitch), r * math.sin(a + frac * pitch)))
+    disk = mf.CrossSection([outline]).extrude(thickness).translate((0, 0, -thickness / 2))
+    bore = _cyl(0.1, thickness + 0.1, seg=64) + _box(0.05, 0.06, thickness + 0.1, (0.0, 0.11, 0.0))
+    return _to_mesh(disk - bore)
 
 
 def scaled_to_unit_area(mesh: Mesh) -> tuple[Mesh, float]:
