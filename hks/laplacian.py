@@ -414,12 +414,7 @@ def _vertex_areas(
         # noise and a sheet of points, not a noise tail (bracket: 18 or more
         # in 95 % of its rows; noisy sphere and cube: at most 6 and 10; with
         # no clearance and no count the noisy sphere went 1.001 -> 1.012)
-        offset = np.abs(np.einsum("nkj,nj->nk", pts[idx] - pts[redo, None], frames.normals[redo]))
-        across = surface_graph.other_sheet(
-            pts, frames, centers=redo, neighbors=idx, distances=dist[:, 1:]
-        ) & (offset > clearance[redo, None])
-        across &= (across.sum(axis=1) >= k0 // 2)[:, None]
-        ok = ~across
+        ok = ~_across_in_grown_patch(pts, frames, redo, idx, dist[:, 1:], clearance, k0)
         near = np.flatnonzero(sheets.walled[redo])
         if near.size and sheets.graph is not None:
             ok[near] &= surface_graph.connected_mask(
@@ -449,6 +444,38 @@ def _vertex_areas(
         )
         areas[empty], boundary[empty] = a3, b3
     return areas, boundary
+
+
+def _across_in_grown_patch(
+    pts: np.ndarray,
+    frames: LocalFrames,
+    centers: np.ndarray,
+    idx: np.ndarray,
+    dist: np.ndarray,
+    clearance: np.ndarray,
+    k0: int,
+) -> np.ndarray:
+    """Which points of a grown patch lie on the other face of a wall, shape of ``idx``.
+
+    Beyond a gap along the normal (:func:`hks.surface_graph.other_sheet`) and
+    clear of the centre's noise, a layer goes when it is a sheet of points
+    (half a kNN patch or more; a noise tail beyond a gap has a few) or, point
+    by point, when it lies steeper than 45 degrees below or above the centre
+    (offset > tangential distance).  The steep points are those that project
+    into the star itself; a wall of 5 spacings has only a cap of its other
+    face inside the 96-neighbour patch, often under half a kNN patch, and
+    those points sat right under the centre: a pipe 5 spacings thick lost
+    6 % of its area there, stars at 0.37 of their area on 5 % of the rows.
+    On a smooth sheet the own face lies s^2 / 2R off the plane, steep only
+    beyond s = 2R.
+    """
+    offset = np.abs(np.einsum("nkj,nj->nk", pts[idx] - pts[centers, None], frames.normals[centers]))
+    across = surface_graph.other_sheet(
+        pts, frames, centers=centers, neighbors=idx, distances=dist
+    ) & (offset > clearance[centers, None])
+    sheet_of_points = (across.sum(axis=1) >= k0 // 2)[:, None]
+    steep = 2.0 * offset * offset > dist * dist
+    return across & (sheet_of_points | steep)
 
 
 def _stars(

@@ -265,7 +265,7 @@ def channel(sheet: float = 0.03, radii: tuple[float, float] = (0.03, 0.09)) -> M
 
 
 def stepped_shaft(seg: int = 96) -> Mesh:
-    """A revolved shaft of three diameters, chamfered ends and a groove in the middle step."""
+    """A shaft of three diameters revolved about z, chamfered ends, a groove in the middle step."""
     mf = _manifold()
     # (radius, axial position), counter-clockwise in the half plane radius >= 0
     profile = [

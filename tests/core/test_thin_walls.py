@@ -205,6 +205,28 @@ def test_a_wall_beyond_the_knn_patch_keeps_its_area_in_the_grown_stars(seed: int
     assert abs(op.total_area - 1.0) <= 0.01, op.total_area
 
 
+@pytest.mark.parametrize("seed", [1, 2])
+@pytest.mark.parametrize(
+    ("build", "spacings"), [(cm.pipe, 5.0), (cm.plate_with_holes, 4.5)], ids=["pipe", "plate"]
+)
+def test_a_wall_a_grown_patch_barely_reaches_keeps_its_area(
+    build: Callable[[float], cm.Mesh], spacings: float, seed: int
+) -> None:
+    """Walls 4.5-5 spacings thick (8k points): a cap of the other face in a grown star.
+
+    The grown patch (96 neighbours, 5.5 spacings across) holds only the
+    part of the other face right under the centre, often fewer points
+    than half a kNN patch, which the layer test asked of a sheet; those
+    points projected into the star and cut it.  Measured (seeds 1, 2):
+    pipe 5 spacings 0.945 / 0.942 before, 0.998 / 0.997 after; plate with
+    holes 4.5 spacings 0.977 / 0.974 before, 0.992 / 0.993 after.
+    """
+    n = 8_000
+    mesh = _part(build, spacings, n)
+    op = hks.estimate_operator(_sample(mesh, n, seed=seed))
+    assert abs(op.total_area - 1.0) <= 0.01, op.total_area
+
+
 def _corrugated_sheet_and_a_wall(n: int, seed: int) -> tuple[np.ndarray, float, int]:
     """A sheet folded 16 times by 45 degrees, and apart from it a wall 2.5 spacings thick.
 
