@@ -217,8 +217,10 @@ def slotted_plate(thickness: float = 0.03) -> Mesh:
     return _to_mesh(s)
 
 
-def _bend(centre: tuple[float, float], r: float, a0: float, a1: float, n: int = 16) -> list:
-    """Points of an arc in the profile plane, from angle ``a0`` to ``a1`` (degrees), ends excluded."""
+def _bend(
+    centre: tuple[float, float], r: float, a0: float, a1: float, n: int = 16
+) -> list[tuple[float, float]]:
+    """An arc in the profile plane from angle ``a0`` to ``a1`` (degrees), ends excluded."""
     cx, cz = centre
     ang = np.radians(np.linspace(a0, a1, n))[1:-1]
     return [(cx + r * math.cos(a), cz + r * math.sin(a)) for a in ang]

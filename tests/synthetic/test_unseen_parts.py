@@ -8,6 +8,7 @@ the area its dimensions give, with the holes (genus) and walls it has.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 
@@ -103,7 +104,7 @@ def test_stepped_shaft_area_is_the_revolved_profiles() -> None:
     ]
     exact = sum(
         math.pi * (r1 + r2) * math.hypot(r2 - r1, z2 - z1)
-        for (r1, z1), (r2, z2) in zip(profile[:-1], profile[1:], strict=True)
+        for (r1, z1), (r2, z2) in itertools.pairwise(profile)
     )
     assert mesh.area == pytest.approx(exact, rel=2e-3)  # 96 facets around
     assert np.ptp(mesh.vertices[:, 2]) == pytest.approx(1.0)  # revolved about z
