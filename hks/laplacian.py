@@ -413,7 +413,9 @@ def _vertex_areas(
         # the true area).  That layer is dropped: beyond a gap, clear of the
         # noise and a sheet of points, not a noise tail (bracket: 18 or more
         # in 95 % of its rows; noisy sphere and cube: at most 6 and 10; with
-        # no clearance and no count the noisy sphere went 1.001 -> 1.012)
+        # no clearance and no count the noisy sphere went 1.001 -> 1.012), or
+        # point by point where it lies steeply under the centre (a wall of
+        # 4.5-5 spacings: only a cap of the other face in the patch)
         ok = ~_across_in_grown_patch(pts, frames, redo, idx, dist[:, 1:], clearance, k0)
         near = np.flatnonzero(sheets.walled[redo])
         if near.size and sheets.graph is not None:
