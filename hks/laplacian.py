@@ -41,7 +41,7 @@ from scipy.spatial import cKDTree
 
 from . import _local_delaunay, creases, surface_graph
 from .errors import DegenerateGeometryError, HKSError, TooFewPointsError
-from .neighbors import LocalFrames, build_tree, local_frames, radius_graph
+from .neighbors import LocalFrames, build_tree, local_frames, query_workers, radius_graph
 from .sampling_criterion import WallReport
 
 Method = Literal["pcl", "spcl", "spcl_average", "robust"]
@@ -404,7 +404,7 @@ def _vertex_areas(
         kk = min(grow * k, n - 1)
         if redo.size == 0 or kk <= k:
             break
-        dist, idx = tree.query(pts[redo], k=kk + 1, workers=-1)
+        dist, idx = tree.query(pts[redo], k=kk + 1, workers=query_workers())
         idx = np.ascontiguousarray(idx[:, 1:].astype(np.int64))
         # the grown patch (96 / 192 neighbours, 5.5 / 8 spacings across)
         # reaches the other face of a wall too thick for the kNN patch, which

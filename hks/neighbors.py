@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy import sparse
 from scipy.spatial import cKDTree
@@ -39,6 +40,18 @@ class LocalFrames:
     planarity: np.ndarray
 
 
+def query_workers() -> int:
+    """Threads of a KD-tree query: numba's thread count, the core's one thread budget.
+
+    ``workers=-1`` started a thread per core whatever the caller's setting (the
+    worker's ``cores // W``, the bench's ``--threads``); at a few thousand points
+    the thread starts and joins cost more than they save, and on a loaded
+    machine each start waits for a free core.  The neighbours do not depend on
+    the thread count.
+    """
+    return int(numba.get_num_threads())
+
+
 def build_tree(points: np.ndarray) -> cKDTree:
     # balanced_tree/compact_nodes are the defaults; copy_data keeps the tree valid
     # even if the caller mutates its array later.
@@ -55,7 +68,7 @@ def local_frames(points: np.ndarray, k: int, tree: cKDTree | None = None) -> Loc
             required=k + 1,
         )
     tree = tree or build_tree(points)
-    dist, idx = tree.query(points, k=k + 1, workers=-1)
+    dist, idx = tree.query(points, k=k + 1, workers=query_workers())
     # column 0 is the point itself (distance 0, duplicates were removed upstream)
     dist, idx = dist[:, 1:], idx[:, 1:].astype(np.int64)
     w, vecs = neighborhood_pca(points, idx, relative_to=points)
@@ -131,7 +144,9 @@ def radius_graph(
     chunks_rows, chunks_cols, chunks_d = [], [], []
     while rows_left.size:
         kk = min(k + 1, n)
-        d, j = tree.query(points[rows_left], k=kk, distance_upper_bound=radius, workers=-1)
+        d, j = tree.query(
+            points[rows_left], k=kk, distance_upper_bound=radius, workers=query_workers()
+        )
         full = np.isfinite(d[:, -1]) & (kk < n)
         done = ~full
         dd, jj = d[done], j[done]

@@ -29,7 +29,7 @@ from scipy.spatial import cKDTree
 
 from .errors import HKSError
 from .farthest_points import farthest_point_sample, farthest_point_sample_on_graph
-from .neighbors import local_frames
+from .neighbors import local_frames, query_workers
 from .surface_graph import surface_balls
 
 # support radius in units of the centre spacing: ~7 centres per point.  On the
@@ -92,14 +92,14 @@ def partition_of_unity_basis(
     tree = cKDTree(cpts)
     # grow the support where a point is covered by fewer than 3 centres (thin
     # parts, sparse regions): linear reproduction needs 3
-    dist, idx = tree.query(points, k=k, distance_upper_bound=rho, workers=-1)
+    dist, idx = tree.query(points, k=k, distance_upper_bound=rho, workers=query_workers())
     covered = np.isfinite(dist).sum(axis=1)
     scale = np.ones(n)
     low = covered < 3
     if low.any():
-        d3, _ = tree.query(points[low], k=min(3, m), workers=-1)
+        d3, _ = tree.query(points[low], k=min(3, m), workers=query_workers())
         scale[low] = 1.5 * d3[:, -1] / rho
-        dist[low], idx[low] = tree.query(points[low], k=k, workers=-1)
+        dist[low], idx[low] = tree.query(points[low], k=k, workers=query_workers())
     ok = np.isfinite(dist) & (dist < rho * scale[:, None])
     r = np.where(ok, dist, 0.0) / (rho * scale[:, None])
     w = np.where(ok, (1.0 - r * r) ** 3, 0.0)
@@ -160,7 +160,7 @@ def _basis_per_part(
         if small.all():
             return partition_of_unity_basis(points, areas, n_centres=m, support=support)
         big = np.flatnonzero(~small)
-        _, near = cKDTree(points[big]).query(points[small], workers=-1)
+        _, near = cKDTree(points[big]).query(points[small], workers=query_workers())
         labels[small] = parts[big[near]]
     kept = np.unique(labels)
     if kept.size == 1:
@@ -235,7 +235,7 @@ def _basis_along_surface(
     # straight line
     lone = np.flatnonzero(np.bincount(pt, minlength=n) == 0)
     if lone.size:
-        d3, i3 = cKDTree(cpts).query(points[lone], k=min(3, m), workers=-1)
+        d3, i3 = cKDTree(cpts).query(points[lone], k=min(3, m), workers=query_workers())
         d3, i3 = d3.reshape(lone.size, -1), i3.reshape(lone.size, -1)
         pt = np.concatenate([pt, np.repeat(lone, d3.shape[1])])
         cc = np.concatenate([cc, i3.ravel()])

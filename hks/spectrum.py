@@ -392,7 +392,7 @@ def _solve(
                 vals, vecs = sla.eigsh(
                     A,
                     k=k,
-                    M=B,
+                    M=None if B is None else _bare_product(B),
                     sigma=sigma,
                     which="LM",
                     OPinv=opinv,
@@ -445,9 +445,40 @@ def _shift_invert_operator(A: sparse.csc_matrix, name: str, *, reduced: bool) ->
         solve = _cholmod_cholesky(A)
     else:
         solve = sla.splu(A, permc_spec="COLAMD").solve
-    return sla.LinearOperator(
-        (n, n), matvec=lambda x: solve(np.asarray(x, dtype=np.float64)), dtype=np.float64
-    )
+    return _BareOperator(n, lambda x: solve(np.asarray(x, dtype=np.float64)))
+
+
+class _BareOperator(sla.LinearOperator):
+    """A LinearOperator whose ``matvec`` is ``f`` itself, for ARPACK's loop.
+
+    ARPACK's reverse communication calls ``matvec`` once a Lanczos step for the
+    solve and ~3 times for the B-products (665 calls at 5k points, 100
+    eigenpairs); the generic ``LinearOperator.matvec`` -> ``matmat`` ->
+    ``spmatrix.dot`` chain cost ~60 us a call on top of a 95 us product.  ARPACK
+    hands over 1-D float64 slices of its work array, so the checks it skips
+    had nothing to do.
+    """
+
+    def __init__(self, n: int, f: Any) -> None:
+        super().__init__(np.dtype(np.float64), (n, n))
+        self._f = f
+
+    def matvec(self, x: np.ndarray) -> np.ndarray:
+        return self._f(x)  # type: ignore[no-any-return]
+
+    def _matvec(self, x: np.ndarray) -> np.ndarray:
+        return self._f(x)  # type: ignore[no-any-return]
+
+
+def _bare_product(B: sparse.csc_matrix) -> _BareOperator:
+    """``x -> B x`` for a symmetric ``B`` as a bare operator (:class:`_BareOperator`).
+
+    The CSC arrays of a symmetric matrix are its CSR arrays; the CSR product
+    adds each row's terms in the same (column) order as the CSC one, so the
+    bits are the same (checked in tests/core/test_spectrum.py).
+    """
+    Bcsr = sparse.csr_matrix((B.data, B.indices, B.indptr), shape=B.shape)
+    return _BareOperator(B.shape[0], Bcsr.__matmul__)
 
 
 def _lobpcg(

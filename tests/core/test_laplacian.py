@@ -121,3 +121,26 @@ def test_degenerate_input_gives_typed_error(points, error):
 def test_unknown_method():
     with pytest.raises(HKSError, match="unknown method"):
         estimate_operator(shapes.sphere(100), method="cotan")  # type: ignore[arg-type]
+
+
+def test_operator_does_not_depend_on_the_query_threads():
+    # KD-tree queries take numba's thread count (hks.neighbors.query_workers)
+    # instead of one thread a core: the neighbours, hence the operator, are the
+    # same with one thread and with two
+    import numba
+
+    from hks.neighbors import query_workers
+
+    pts = shapes.sphere(3000, seed=21)
+    before = numba.get_num_threads()
+    ops = []
+    try:
+        for threads in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+            numba.set_num_threads(threads)
+            assert query_workers() == threads
+            ops.append(estimate_operator(pts))
+    finally:
+        numba.set_num_threads(before)
+    np.testing.assert_array_equal(ops[0].L.data, ops[1].L.data)
+    np.testing.assert_array_equal(ops[0].L.indices, ops[1].L.indices)
+    np.testing.assert_array_equal(ops[0].areas, ops[1].areas)

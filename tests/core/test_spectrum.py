@@ -136,3 +136,29 @@ def test_an_unsound_reduced_basis_falls_back_to_the_exact_solve():
     assert any("reduced-basis eigensolve" in w for w in spec.diagnostics.warnings)
     np.testing.assert_array_equal(spec.eigenvalues, exact.eigenvalues)
     assert spec.diagnostics.max_residual < 1e-8
+
+
+def test_bare_b_product_gives_arpack_the_same_bits():
+    # the reduced solve hands ARPACK x -> B x as a bare operator
+    # (hks.spectrum._bare_product, CSR arrays of the symmetric B) instead of B:
+    # the product and the eigenpairs must not change by a bit
+    import scipy.sparse.linalg as sla
+
+    from hks.spectrum import _bare_product, _shift_invert_operator, _symmetric_part
+
+    rng = np.random.default_rng(5)
+    R = sparse.random(300, 300, density=0.03, random_state=rng, format="csr")
+    B = _symmetric_part(sparse.csr_matrix(R @ R.T + sparse.identity(300)))
+    A = _symmetric_part(sparse.csr_matrix(sparse.diags(rng.random(300) + 1.0) + R + R.T))
+    A = _symmetric_part(sparse.csr_matrix(A @ A.T))
+    x = rng.standard_normal(300)
+    np.testing.assert_array_equal(_bare_product(B).matvec(x), B @ x)
+    sigma = -1e-3
+    opinv = _shift_invert_operator((A - sigma * B).tocsc(), "superlu", reduced=True)
+    v0 = rng.standard_normal(300)
+    runs = [
+        sla.eigsh(A, k=10, M=M, sigma=sigma, OPinv=opinv, v0=v0, tol=1e-10)
+        for M in (B, _bare_product(B))
+    ]
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
