@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from numba import njit, prange
 from scipy import sparse
 from scipy.spatial import cKDTree
 
@@ -284,7 +285,7 @@ def estimate_operator(
     if method == "spcl":
         w = areas[rows] * areas[d2.indices] * gauss
         if norm == "moment":
-            w *= _moment_scale(pts, frames.normals, rows, d2, w / areas[rows], lift)
+            w *= _moment_scale(pts, frames.normals, d2, w / areas[rows], lift)
         W = sparse.csr_matrix((w, d2.indices, d2.indptr), shape=(n, n))
         # the pattern is symmetric and so are the weights, up to rounding of the
         # product order; symmetrise exactly so that L == L.T bit for bit
@@ -339,7 +340,6 @@ def point_cloud_laplacian(
 def _moment_scale(
     pts: np.ndarray,
     normals: np.ndarray,
-    rows: np.ndarray,
     d2: sparse.csr_matrix,
     kernel_mass: np.ndarray,
     lift: np.ndarray,
@@ -358,13 +358,60 @@ def _moment_scale(
     moment broke the cube's corner tests; with the face frames, unfolded
     stars and unfolded distances they hold (docs/accuracy.md).
     """
-    diff = pts[d2.indices] - pts[rows]
-    normal_part = np.einsum("ij,ij->i", diff, normals[rows])
-    tangential2 = np.where(lift[rows], d2.data, d2.data - normal_part**2)
-    m2 = np.bincount(rows, weights=kernel_mass * tangential2, minlength=pts.shape[0])
+    m2 = _second_moments(
+        pts, normals, d2.indptr, d2.indices, d2.data, kernel_mass, np.ascontiguousarray(lift)
+    )
     s = 4.0 / np.where(m2 > 0, m2, np.inf)
     s[~np.isfinite(s) | (s == 0)] = 1.0  # isolated points keep the analytic factor
-    return 0.5 * (s[rows] + s[d2.indices])
+    return _edge_means(s, d2.indptr, d2.indices)
+
+
+# _moment_scale's loops, compiled: the NumPy form (gathers of (nnz, 3) point
+# differences, an einsum, a bincount) took 1.4 s at 100k points, ~5 M pairs.
+# Each row's sum runs over its pairs in stored order, as np.bincount adds them,
+# and the normal offset adds its three products as the einsum did here,
+# (x + z) + y (NumPy 2.4's einsum on this machine; a fixed order now), so
+# the bits are the same (tests/core/test_laplacian.py)
+
+
+@njit(cache=True, parallel=True)
+def _second_moments(
+    pts: np.ndarray,
+    normals: np.ndarray,
+    indptr: np.ndarray,
+    indices: np.ndarray,
+    d2: np.ndarray,
+    kernel_mass: np.ndarray,
+    lift: np.ndarray,
+) -> np.ndarray:
+    """Per row, sum of ``kernel_mass * |P_p(q - p)|^2`` (3-D squared distance on ``lift``)."""
+    n = indptr.size - 1
+    m2 = np.zeros(n)
+    for i in prange(n):
+        acc = 0.0
+        for e in range(indptr[i], indptr[i + 1]):
+            if lift[i]:
+                t2 = d2[e]
+            else:
+                j = indices[e]
+                # the terms grouped as NumPy's einsum adds them (x + z) + y
+                nrm = (pts[j, 0] - pts[i, 0]) * normals[i, 0]
+                nrm += (pts[j, 2] - pts[i, 2]) * normals[i, 2]
+                nrm += (pts[j, 1] - pts[i, 1]) * normals[i, 1]
+                t2 = d2[e] - nrm * nrm
+            acc += kernel_mass[e] * t2
+        m2[i] = acc
+    return m2
+
+
+@njit(cache=True, parallel=True)
+def _edge_means(s: np.ndarray, indptr: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """``(s_p + s_q) / 2`` for every stored pair (p, q)."""
+    out = np.empty(indices.size)
+    for i in prange(indptr.size - 1):
+        for e in range(indptr[i], indptr[i + 1]):
+            out[e] = 0.5 * (s[i] + s[indices[e]])
+    return out
 
 
 def _vertex_areas(

@@ -108,13 +108,17 @@ def partition_of_unity_basis(
     diff = points[:, None, :] - cpts[ic]
     u = np.einsum("nkj,nkj->nk", diff, frames.e1[ic]) / rho
     v = np.einsum("nkj,nkj->nk", diff, frames.e2[ic]) / rho
-    cols = np.stack([3 * ic, 3 * ic + 1, 3 * ic + 2], axis=-1)
-    vals = np.stack([psi, psi * u, psi * v], axis=-1)
-    mask = np.broadcast_to(ok[:, :, None], (n, k, 3))
     # row-major masking keeps each point's entries together: the CSR arrays
-    # directly (no duplicates to sum, as a COO build would look for)
+    # directly (no duplicates to sum, as a COO build would look for), the
+    # three functions of a centre side by side; masked before they are
+    # interleaved (stacking the (n, k, 3) arrays first took 0.5 s at 100k points)
+    live, psi_live = ic[ok], psi[ok]
+    cols = np.empty((live.size, 3), dtype=live.dtype)
+    vals = np.empty((live.size, 3))
+    cols[:, 0], cols[:, 1], cols[:, 2] = 3 * live, 3 * live + 1, 3 * live + 2
+    vals[:, 0], vals[:, 1], vals[:, 2] = psi_live, psi_live * u[ok], psi_live * v[ok]
     indptr = np.concatenate([[0], np.cumsum(3 * ok.sum(axis=1))])
-    U = sparse.csr_matrix((vals[mask], cols[mask], indptr), shape=(n, 3 * m))
+    U = sparse.csr_matrix((vals.ravel(), cols.ravel(), indptr), shape=(n, 3 * m))
     U.sort_indices()
     return U
 

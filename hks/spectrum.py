@@ -464,10 +464,10 @@ class _BareOperator(sla.LinearOperator):
         self._f = f
 
     def matvec(self, x: np.ndarray) -> np.ndarray:
-        return self._f(x)  # type: ignore[no-any-return]
+        return self._f(x)
 
     def _matvec(self, x: np.ndarray) -> np.ndarray:
-        return self._f(x)  # type: ignore[no-any-return]
+        return self._f(x)
 
 
 def _bare_product(B: sparse.csc_matrix) -> _BareOperator:

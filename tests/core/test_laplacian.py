@@ -144,3 +144,73 @@ def test_operator_does_not_depend_on_the_query_threads():
     np.testing.assert_array_equal(ops[0].L.data, ops[1].L.data)
     np.testing.assert_array_equal(ops[0].L.indices, ops[1].L.indices)
     np.testing.assert_array_equal(ops[0].areas, ops[1].areas)
+
+
+def _radius_graph_by_coo(points, radius, tree, k_guess):
+    # the former build of hks.neighbors.radius_graph (COO of every pass, summed)
+    n = points.shape[0]
+    rows_left, k = np.arange(n), max(int(k_guess), 8)
+    rows, cols, d2 = [], [], []
+    while rows_left.size:
+        kk = min(k + 1, n)
+        d, j = tree.query(points[rows_left], k=kk, distance_upper_bound=radius)
+        full = np.isfinite(d[:, -1]) & (kk < n)
+        dd, jj = d[~full], j[~full]
+        rr = np.repeat(rows_left[~full], kk)
+        keep = np.isfinite(dd.ravel())
+        rr, cc, dv = rr[keep], jj.ravel()[keep], dd.ravel()[keep]
+        rows.append(rr[rr != cc])
+        cols.append(cc[rr != cc])
+        d2.append(dv[rr != cc] ** 2)
+        rows_left, k = rows_left[full], 2 * k
+    g = sparse.csr_matrix(
+        (np.concatenate(d2), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)
+    )
+    g.sort_indices()
+    return g
+
+
+@pytest.mark.parametrize("k_guess", [8, 64], ids=["several passes", "one pass"])
+def test_radius_graph_is_the_coo_build_bit_for_bit(k_guess):
+    from hks.neighbors import build_tree, radius_graph
+
+    pts = shapes.sphere(2000, seed=2)
+    pts[1] = pts[0]  # a duplicate: its zero distance stays an explicit entry
+    tree = build_tree(pts)
+    new, old = (
+        radius_graph(pts, 0.15, tree=tree, k_guess=k_guess),
+        _radius_graph_by_coo(pts, 0.15, tree, k_guess),
+    )
+    assert new.has_sorted_indices
+    assert new.indices.dtype == old.indices.dtype
+    np.testing.assert_array_equal(new.indptr, old.indptr)
+    np.testing.assert_array_equal(new.indices, old.indices)
+    np.testing.assert_array_equal(new.data, old.data)
+    assert (new.data == 0).sum() == 2
+
+
+def test_moment_scale_is_the_numpy_formula_bit_for_bit():
+    # hks.laplacian._moment_scale's compiled loops against the NumPy form
+    # they replaced, with rows of both kinds (lifted: 3-D distances)
+    from hks.laplacian import _moment_scale
+    from hks.neighbors import local_frames, radius_graph
+
+    rng = np.random.default_rng(0)
+    pts = shapes.sphere(3000, seed=3) * 7.3 + 1.1
+    normals = local_frames(pts, 24).normals
+    d2 = radius_graph(pts, 0.85, k_guess=64)
+    rows = np.repeat(np.arange(pts.shape[0]), np.diff(d2.indptr))
+    mass = rng.random(d2.nnz) * 1e3
+    lift = rng.random(pts.shape[0]) < 0.2
+    # the former np.einsum("ij,ij->i", diff, normals[rows]), in the order NumPy
+    # 2.4 adds the three products (equal bit for bit here; spelled out so that
+    # the test does not depend on einsum's loop)
+    diff, nr = pts[d2.indices] - pts[rows], normals[rows]
+    offset = (diff[:, 0] * nr[:, 0] + diff[:, 2] * nr[:, 2]) + diff[:, 1] * nr[:, 1]
+    tangential2 = np.where(lift[rows], d2.data, d2.data - offset**2)
+    m2 = np.bincount(rows, weights=mass * tangential2, minlength=pts.shape[0])
+    s = 4.0 / np.where(m2 > 0, m2, np.inf)
+    s[~np.isfinite(s) | (s == 0)] = 1.0
+    np.testing.assert_array_equal(
+        _moment_scale(pts, normals, d2, mass, lift), 0.5 * (s[rows] + s[d2.indices])
+    )
