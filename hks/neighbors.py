@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
+from numba import njit, prange
 from scipy import sparse
 from scipy.spatial import cKDTree
 
@@ -114,6 +115,11 @@ def neighborhood_pca(
         Column ``[:, :, 0]`` is the normal (least variance), ``[:, :, 2]`` the
         direction of most variance.
     """
+    if weights is None and points.dtype == np.float64:
+        origin = np.zeros((1, 3)) if relative_to is None else relative_to
+        cov = _covariances(points, neighborhoods, origin.astype(np.float64, copy=False))
+        w, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
+        return w, vecs
     nb = points[neighborhoods]
     if relative_to is not None:
         nb = nb - relative_to[:, None, :]
@@ -127,6 +133,43 @@ def neighborhood_pca(
         cov = np.einsum("nk,nki,nkj->nij", weights, centred, centred) / total[:, None, None]
     w, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
     return w, vecs
+
+
+@njit(cache=True, parallel=True)
+def _covariances(points: np.ndarray, neighborhoods: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """The unweighted covariances of :func:`neighborhood_pca`, compiled.
+
+    The NumPy form (a gather of the (m, k, 3) neighbourhoods, their mean, an
+    einsum) took 0.8 s of the 1.05 s of :func:`local_frames` at 100k points.
+    The same operations in the same order: each neighbour less its origin
+    (``origin`` of one row: the same for all), the mean summed over k in
+    order and divided by k, the products summed over k in order from zero and
+    divided by k, so the covariances are those of the NumPy form bit for bit
+    (tests/core/test_normals.py).
+    """
+    m, k = neighborhoods.shape
+    out = np.empty((m, 3, 3))
+    step = 1 if origin.shape[0] > 1 else 0  # one origin a row, or one for all
+    for p in prange(m):
+        o = p * step
+        nb = np.empty((k, 3))
+        for a in range(k):
+            for c in range(3):
+                nb[a, c] = points[neighborhoods[p, a], c] - origin[o, c]
+        for c in range(3):
+            mean = 0.0
+            for a in range(k):
+                mean += nb[a, c]
+            mean /= k
+            for a in range(k):
+                nb[a, c] -= mean
+        for i in range(3):
+            for j in range(3):
+                acc = 0.0
+                for a in range(k):
+                    acc += nb[a, i] * nb[a, j]
+                out[p, i, j] = acc / k
+    return out
 
 
 def radius_graph(
