@@ -8,7 +8,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
+from numba import njit, prange
 from scipy import sparse
 from scipy.spatial import cKDTree
 
@@ -39,6 +41,18 @@ class LocalFrames:
     planarity: np.ndarray
 
 
+def query_workers() -> int:
+    """Threads of a KD-tree query: numba's thread count, the core's one thread budget.
+
+    ``workers=-1`` started a thread per core whatever the caller's setting (the
+    worker's ``cores // W``, the bench's ``--threads``); at a few thousand points
+    the thread starts and joins cost more than they save, and on a loaded
+    machine each start waits for a free core.  The neighbours do not depend on
+    the thread count.
+    """
+    return int(numba.get_num_threads())
+
+
 def build_tree(points: np.ndarray) -> cKDTree:
     # balanced_tree/compact_nodes are the defaults; copy_data keeps the tree valid
     # even if the caller mutates its array later.
@@ -55,7 +69,7 @@ def local_frames(points: np.ndarray, k: int, tree: cKDTree | None = None) -> Loc
             required=k + 1,
         )
     tree = tree or build_tree(points)
-    dist, idx = tree.query(points, k=k + 1, workers=-1)
+    dist, idx = tree.query(points, k=k + 1, workers=query_workers())
     # column 0 is the point itself (distance 0, duplicates were removed upstream)
     dist, idx = dist[:, 1:], idx[:, 1:].astype(np.int64)
     w, vecs = neighborhood_pca(points, idx, relative_to=points)
@@ -101,6 +115,11 @@ def neighborhood_pca(
         Column ``[:, :, 0]`` is the normal (least variance), ``[:, :, 2]`` the
         direction of most variance.
     """
+    if weights is None and points.dtype == np.float64:
+        origin = np.zeros((1, 3)) if relative_to is None else relative_to
+        cov = _covariances(points, neighborhoods, origin.astype(np.float64, copy=False))
+        w, vecs = np.linalg.eigh(cov)  # ascending eigenvalues
+        return w, vecs
     nb = points[neighborhoods]
     if relative_to is not None:
         nb = nb - relative_to[:, None, :]
@@ -116,6 +135,43 @@ def neighborhood_pca(
     return w, vecs
 
 
+@njit(cache=True, parallel=True)
+def _covariances(points: np.ndarray, neighborhoods: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """The unweighted covariances of :func:`neighborhood_pca`, compiled.
+
+    The NumPy form (a gather of the (m, k, 3) neighbourhoods, their mean, an
+    einsum) took 0.8 s of the 1.05 s of :func:`local_frames` at 100k points.
+    The same operations in the same order: each neighbour less its origin
+    (``origin`` of one row: the same for all), the mean summed over k in
+    order and divided by k, the products summed over k in order from zero and
+    divided by k, so the covariances are those of the NumPy form bit for bit
+    (tests/core/test_normals.py).
+    """
+    m, k = neighborhoods.shape
+    out = np.empty((m, 3, 3))
+    step = 1 if origin.shape[0] > 1 else 0  # one origin a row, or one for all
+    for p in prange(m):
+        o = p * step
+        nb = np.empty((k, 3))
+        for a in range(k):
+            for c in range(3):
+                nb[a, c] = points[neighborhoods[p, a], c] - origin[o, c]
+        for c in range(3):
+            mean = 0.0
+            for a in range(k):
+                mean += nb[a, c]
+            mean /= k
+            for a in range(k):
+                nb[a, c] -= mean
+        for i in range(3):
+            for j in range(3):
+                acc = 0.0
+                for a in range(k):
+                    acc += nb[a, i] * nb[a, j]
+                out[p, i, j] = acc / k
+    return out
+
+
 def radius_graph(
     points: np.ndarray, radius: float, *, tree: cKDTree | None = None, k_guess: int = 64
 ) -> sparse.csr_matrix:
@@ -128,25 +184,35 @@ def radius_graph(
     n = points.shape[0]
     rows_left = np.arange(n)
     k = max(int(k_guess), 8)
-    chunks_rows, chunks_cols, chunks_d = [], [], []
+    # each pass's rows as CSR rows, those that overflowed left empty (row-major
+    # masking keeps a row's entries together; no COO round trip, no copy of
+    # the query's arrays): at 100k points the COO build, its duplicate search
+    # and the per-entry row ids cost 2.3 s against 0.9 s for the query itself
+    passes, counts, cols, d2 = [], [], [], []
     while rows_left.size:
         kk = min(k + 1, n)
-        d, j = tree.query(points[rows_left], k=kk, distance_upper_bound=radius, workers=-1)
+        d, j = tree.query(
+            points[rows_left], k=kk, distance_upper_bound=radius, workers=query_workers()
+        )
         full = np.isfinite(d[:, -1]) & (kk < n)
-        done = ~full
-        dd, jj = d[done], j[done]
-        rr = np.repeat(rows_left[done], kk)
-        keep = np.isfinite(dd.ravel())
-        rr, cc, dv = rr[keep], jj.ravel()[keep], dd.ravel()[keep]
-        off = rr != cc
-        chunks_rows.append(rr[off])
-        chunks_cols.append(cc[off])
-        chunks_d.append(dv[off] ** 2)
+        keep = np.isfinite(d) & (j != rows_left[:, None])
+        keep[full] = False
+        passes.append(rows_left)
+        counts.append(keep.sum(axis=1))
+        cols.append(j[keep])
+        d2.append(d[keep] ** 2)
         rows_left = rows_left[full]
         k *= 2
-    rows = np.concatenate(chunks_rows)
-    cols = np.concatenate(chunks_cols)
-    d2 = np.concatenate(chunks_d)
-    g = sparse.csr_matrix((d2, (rows, cols)), shape=(n, n))
+    slots = np.concatenate(counts)
+    indptr = np.zeros(slots.size + 1, dtype=np.int64)
+    np.cumsum(slots, out=indptr[1:])
+    g = sparse.csr_matrix((np.concatenate(d2), np.concatenate(cols), indptr), shape=(slots.size, n))
+    if len(passes) > 1:  # every row from its last pass
+        final = np.empty(n, dtype=np.int64)
+        offset = 0
+        for rows in passes:
+            final[rows] = offset + np.arange(rows.size)
+            offset += rows.size
+        g = g[final]
     g.sort_indices()
     return g

@@ -29,7 +29,7 @@ from scipy.spatial import cKDTree
 
 from .errors import HKSError
 from .farthest_points import farthest_point_sample, farthest_point_sample_on_graph
-from .neighbors import local_frames
+from .neighbors import local_frames, query_workers
 from .surface_graph import surface_balls
 
 # support radius in units of the centre spacing: ~7 centres per point.  On the
@@ -92,14 +92,14 @@ def partition_of_unity_basis(
     tree = cKDTree(cpts)
     # grow the support where a point is covered by fewer than 3 centres (thin
     # parts, sparse regions): linear reproduction needs 3
-    dist, idx = tree.query(points, k=k, distance_upper_bound=rho, workers=-1)
+    dist, idx = tree.query(points, k=k, distance_upper_bound=rho, workers=query_workers())
     covered = np.isfinite(dist).sum(axis=1)
     scale = np.ones(n)
     low = covered < 3
     if low.any():
-        d3, _ = tree.query(points[low], k=min(3, m), workers=-1)
+        d3, _ = tree.query(points[low], k=min(3, m), workers=query_workers())
         scale[low] = 1.5 * d3[:, -1] / rho
-        dist[low], idx[low] = tree.query(points[low], k=k, workers=-1)
+        dist[low], idx[low] = tree.query(points[low], k=k, workers=query_workers())
     ok = np.isfinite(dist) & (dist < rho * scale[:, None])
     r = np.where(ok, dist, 0.0) / (rho * scale[:, None])
     w = np.where(ok, (1.0 - r * r) ** 3, 0.0)
@@ -108,13 +108,17 @@ def partition_of_unity_basis(
     diff = points[:, None, :] - cpts[ic]
     u = np.einsum("nkj,nkj->nk", diff, frames.e1[ic]) / rho
     v = np.einsum("nkj,nkj->nk", diff, frames.e2[ic]) / rho
-    cols = np.stack([3 * ic, 3 * ic + 1, 3 * ic + 2], axis=-1)
-    vals = np.stack([psi, psi * u, psi * v], axis=-1)
-    mask = np.broadcast_to(ok[:, :, None], (n, k, 3))
     # row-major masking keeps each point's entries together: the CSR arrays
-    # directly (no duplicates to sum, as a COO build would look for)
+    # directly (no duplicates to sum, as a COO build would look for), the
+    # three functions of a centre side by side; masked before they are
+    # interleaved (stacking the (n, k, 3) arrays first took 0.5 s at 100k points)
+    live, psi_live = ic[ok], psi[ok]
+    cols = np.empty((live.size, 3), dtype=live.dtype)
+    vals = np.empty((live.size, 3))
+    cols[:, 0], cols[:, 1], cols[:, 2] = 3 * live, 3 * live + 1, 3 * live + 2
+    vals[:, 0], vals[:, 1], vals[:, 2] = psi_live, psi_live * u[ok], psi_live * v[ok]
     indptr = np.concatenate([[0], np.cumsum(3 * ok.sum(axis=1))])
-    U = sparse.csr_matrix((vals[mask], cols[mask], indptr), shape=(n, 3 * m))
+    U = sparse.csr_matrix((vals.ravel(), cols.ravel(), indptr), shape=(n, 3 * m))
     U.sort_indices()
     return U
 
@@ -160,7 +164,7 @@ def _basis_per_part(
         if small.all():
             return partition_of_unity_basis(points, areas, n_centres=m, support=support)
         big = np.flatnonzero(~small)
-        _, near = cKDTree(points[big]).query(points[small], workers=-1)
+        _, near = cKDTree(points[big]).query(points[small], workers=query_workers())
         labels[small] = parts[big[near]]
     kept = np.unique(labels)
     if kept.size == 1:
@@ -235,7 +239,7 @@ def _basis_along_surface(
     # straight line
     lone = np.flatnonzero(np.bincount(pt, minlength=n) == 0)
     if lone.size:
-        d3, i3 = cKDTree(cpts).query(points[lone], k=min(3, m), workers=-1)
+        d3, i3 = cKDTree(cpts).query(points[lone], k=min(3, m), workers=query_workers())
         d3, i3 = d3.reshape(lone.size, -1), i3.reshape(lone.size, -1)
         pt = np.concatenate([pt, np.repeat(lone, d3.shape[1])])
         cc = np.concatenate([cc, i3.ravel()])
