@@ -96,6 +96,9 @@ class Outcome:
     rot_deg: float = math.nan
     trans_pct: float = math.nan
     query_s: float = math.nan
+    #: CPU seconds the API process spent while the query ran (all its threads; the
+    #: machine is shared, so wall time alone says little about the code)
+    query_cpu_s: float = math.nan
     upload_s: float = math.nan
     failed: str | None = None
     #: the pose puts the scan on the part as well as the truth does (ADD-S within
@@ -104,6 +107,15 @@ class Outcome:
     #: the right part was among the registered (posed) hits / among the voted ones
     registered: bool = False
     voted: bool = False
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a process so far (Linux ``/proc``; nan elsewhere)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return math.nan
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _stl_surface(path: Path, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -316,7 +328,7 @@ def _table(outcomes: dict[str, list[Outcome]], library_size: int) -> str:
         f"{'kind':<10} {'method':<22} {'n':>3} {'top-1':>6} {'in reg':>6} {'in vote':>7} "
         f"{'fail':>4} "
         f"{'rot p50':>7} {'rot p95':>7} {'<=2deg':>6} {'pose ok':>7} {'tr% p50':>7} "
-        f"{'q p50 s':>7} {'q p95 s':>7} {'@1000 p95 s':>11}"
+        f"{'q p50 s':>7} {'q p95 s':>7} {'cpu p50':>7} {'cpu p95':>7} {'@1000 p95 s':>11}"
     ]
     lines.append("-" * len(lines[0]))
     for kind in KINDS:
@@ -329,6 +341,7 @@ def _table(outcomes: dict[str, list[Outcome]], library_size: int) -> str:
             tr = np.array([o.trans_pct for o in ok]) if ok else np.array([np.nan])
             q = np.array([o.query_s for o in rs if math.isfinite(o.query_s)] or [np.nan])
             p95 = float(np.percentile(q, 95))
+            cpu = np.array([o.query_cpu_s for o in rs if math.isfinite(o.query_cpu_s)] or [np.nan])
             at1000 = p95 * 1000 / library_size if method.startswith("open3d") else math.nan
             lines.append(
                 f"{kind:<10} {method:<22} {len(rs):>3} {len(ok) / len(rs):>6.2f} "
@@ -344,6 +357,7 @@ def _table(outcomes: dict[str, list[Outcome]], library_size: int) -> str:
                 f"{(np.mean([o.pose_ok for o in ok]) if ok else math.nan):>7.2f} "
                 f"{np.median(tr):>7.2f} "
                 f"{np.median(q):>7.3f} {p95:>7.3f} "
+                f"{np.median(cpu):>7.3f} {np.percentile(cpu, 95):>7.3f} "
                 + (f"{at1000:>11.1f}" if math.isfinite(at1000) else f"{'':>11}")
             )
     return "\n".join(lines)
@@ -382,6 +396,12 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=1, help="analysis worker processes")
     ap.add_argument("--fill-only", action="store_true", help="fill the library and stop")
     ap.add_argument(
+        "--dump",
+        type=Path,
+        help="write every query's partial results (JSON lines, without the query's own "
+        "id): two runs of the same seed and state compare bit for bit",
+    )
+    ap.add_argument(
         "--show-hits",
         action="store_true",
         help="print each query's registered hits: name distance / support_residual / unseen",
@@ -418,6 +438,7 @@ def main() -> int:
         ),
     ]
     base = f"http://127.0.0.1:{port}"
+    dump = open(args.dump, "w") if args.dump else None  # noqa: SIM115
     n_lib, fill_s = len(parts), math.nan
     outcomes: dict[str, list[Outcome]] = {
         "service (partial)": [],
@@ -506,14 +527,19 @@ def main() -> int:
                     before = Outcome(kind, part.name)
                     try:
                         cid, o.upload_s = _upload(client, upload_pts, f"q-{part.name}", params)
-                        t0 = time.perf_counter()
+                        t0, c0 = time.perf_counter(), _cpu_seconds(procs[1].pid)
                         r = client.get(
                             f"/v1/clouds/{cid}/similar", params={"mode": "partial", "limit": 24}
                         )
                         o.query_s = time.perf_counter() - t0
+                        o.query_cpu_s = _cpu_seconds(procs[1].pid) - c0
                         before.query_s, before.upload_s = o.query_s, o.upload_s
+                        before.query_cpu_s = o.query_cpu_s
                         r.raise_for_status()
                         hits = r.json()["results"]  # the distractors compete too
+                        if dump is not None:
+                            dump.write(json.dumps({"kind": kind, "part": part.name, "hits": hits}))
+                            dump.write("\n")
                         posed = [h for h in hits if h["pose"] is not None]
                         o.registered = before.registered = any(
                             lib_ids.get(h["cloud_id"], h["name"]) == part.name for h in posed
@@ -574,7 +600,8 @@ def main() -> int:
                     print(
                         f"  {kind:<9} {part.name:<14} service -> {o.hit} "
                         f"(support only -> {before.hit}) "
-                        f"({o.rot_deg:.2f} deg, {o.query_s:.2f} s, upload {o.upload_s:.1f} s)"
+                        f"({o.rot_deg:.2f} deg, {o.query_s:.2f} s, cpu {o.query_cpu_s:.2f} s, "
+                        f"upload {o.upload_s:.1f} s)"
                         + (f" FAILED {o.failed}" if o.failed else "")
                         + (
                             ""
@@ -590,6 +617,8 @@ def main() -> int:
             p.wait(60)
         redis_proc.terminate()
         redis_proc.wait(10)
+        if dump is not None:
+            dump.close()
     up = np.array([o.upload_s for o in outcomes["service (partial)"] if math.isfinite(o.upload_s)])
     print()
     print(

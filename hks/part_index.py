@@ -253,12 +253,24 @@ class IndexEntry:
     sample_spacing: float
     _tree: list[cKDTree] = field(default_factory=list, repr=False, compare=False)
     _width: list[float] = field(default_factory=list, repr=False, compare=False)
+    # step -> KD-tree of the descriptors (a model's, matched by every query that
+    # shortlists it) / the query side of :func:`coarse_poses` (a scan's, the same
+    # for every model it is posed on)
+    _descriptor_trees: dict[int, cKDTree] = field(default_factory=dict, repr=False, compare=False)
+    _draws: dict[int, _Draws] = field(default_factory=dict, repr=False, compare=False)
 
     def tree(self) -> cKDTree:
         """KD-tree of the sample (built once)."""
         if not self._tree:
             self._tree.append(cKDTree(self.sample))
         return self._tree[0]
+
+    def descriptor_tree(self, step: int) -> cKDTree:
+        """KD-tree of the descriptors at a radius (built once; KeyError without them)."""
+        got = self._descriptor_trees.get(step)
+        if got is None:
+            got = self._descriptor_trees.setdefault(step, cKDTree(self.descriptors[step]))
+        return got
 
     def width(self, trim: float = 0.0) -> float:
         """:func:`width` of the sample (the untrimmed one computed once: a model's;
@@ -560,6 +572,36 @@ class CoarsePose:
     overlap: float
 
 
+@dataclass(frozen=True)
+class _Draws:
+    """The scan's side of :func:`coarse_poses`, the same for every model it is posed
+    on: its keypoints twice (each with its two descriptor matches), and the drawn
+    triplets whose three scan edges are longer than the minimum, in draw order,
+    with those edges' lengths (``la[:, e]``: edge ``(u, v)``, ``(v, w)``, ``(u, w)``
+    for ``e`` = 0, 1, 2)."""
+
+    pa: np.ndarray
+    tri: np.ndarray
+    la: np.ndarray
+
+
+def _draws(query: IndexEntry, step: int) -> _Draws:
+    got = query._draws.get(step)
+    if got is not None:
+        return got
+    n = query.descriptors[step].shape[0]
+    pa = query.keypoints[np.repeat(np.arange(n), 2)]
+    rng = np.random.default_rng(RANSAC_SEED)
+    tri = rng.integers(0, 2 * n, size=(RANSAC_TRIALS, 3))
+    # match m's scan point is keypoint m // 2: the distances of the keypoints once
+    # (cdist's value of a pair of points does not depend on the other rows)
+    D = cdist(query.keypoints[:n], query.keypoints[:n])
+    h = tri // 2
+    la = np.stack([D[h[:, 0], h[:, 1]], D[h[:, 1], h[:, 2]], D[h[:, 0], h[:, 2]]], axis=1)
+    long = np.flatnonzero((la > 3.0 * query.sample_spacing).all(axis=1))
+    return query._draws.setdefault(step, _Draws(pa, tri[long], la[long]))
+
+
 def coarse_poses(query: IndexEntry, model: IndexEntry, n: int = 8) -> list[CoarsePose]:
     """RANSAC over triplets of descriptor matches between a scan and one model.
 
@@ -575,6 +617,10 @@ def coarse_poses(query: IndexEntry, model: IndexEntry, n: int = 8) -> list[Coars
     and was registered 19 degrees off; the 5th-8th starts cost ~10 % more
     registration time.
 
+    The scan's side (its draws and edge lengths) is computed once per query entry
+    and the model's descriptor KD-tree once per model entry: a query poses 12
+    models (:data:`hks.partial.CHECKED`), 15.6 -> 7 ms CPU each, the same poses.
+
     Returns
     -------
     list of CoarsePose
@@ -589,35 +635,33 @@ def coarse_poses(query: IndexEntry, model: IndexEntry, n: int = 8) -> list[Coars
     M = model.descriptors.get(step)
     if M is None or Q.shape[0] < 3 or M.shape[0] < 3:
         return []
-    _, nb = cKDTree(M).query(Q, k=2)
-    ci = np.repeat(np.arange(Q.shape[0]), 2)
+    _, nb = model.descriptor_tree(step).query(Q, k=2)
     cj = np.asarray(nb).ravel()
-    pa, pb = query.keypoints[ci], model.keypoints[cj]
-    # which pairs of matches keep their distance (an edge of a rigid triplet): once
-    # for all pairs, so that a drawn triplet costs three lookups and many can be
-    # drawn (3,000 left a two-view scan of an ABC part with 5 agreeing triplets,
-    # none near its pose: the registration ended 75 degrees off)
-    la, lb = cdist(pa, pa), cdist(pb, pb)
-    min_edge = 3.0 * query.sample_spacing
-    agree = (np.abs(la - lb) <= 0.1 * np.maximum(la, lb)) & (la > min_edge)
-    rng = np.random.default_rng(RANSAC_SEED)
-    tri = rng.integers(0, ci.shape[0], size=(RANSAC_TRIALS, 3))
-    u, v, w = tri[:, 0], tri[:, 1], tri[:, 2]
-    ok = np.flatnonzero(agree[u, v] & agree[v, w] & agree[u, w])[:RANSAC_HYPOTHESES]
-    if ok.shape[0] == 0:
+    draws = _draws(query, step)
+    pa, pb = draws.pa, model.keypoints[cj]
+    # which drawn triplets keep their edges' lengths (a rigid triplet), edge by edge
+    # on the ones still standing (3,000 draws left a two-view scan of an ABC part
+    # with 5 agreeing triplets, none near its pose: the registration ended 75
+    # degrees off); the scan edges' minimum length was checked by _draws
+    Dm = cdist(model.keypoints, model.keypoints)
+    live = np.arange(draws.tri.shape[0])
+    for e, (a, b) in enumerate(((0, 1), (1, 2), (0, 2))):
+        la = draws.la[live, e]
+        lb = Dm[cj[draws.tri[live, a]], cj[draws.tri[live, b]]]
+        live = live[np.abs(la - lb) <= 0.1 * np.maximum(la, lb)]
+    tri = draws.tri[live[:RANSAC_HYPOTHESES]]
+    if tri.shape[0] == 0:
         return []
-    A, B = pa[tri[ok]], pb[tri[ok]]
+    A, B = pa[tri], pb[tri]
     R, t = _kabsch(A, B)
     gate = 2.0 * max(model.sample_spacing, query.sample_spacing)
     # descriptor-match inliers rank the hypotheses cheaply; the best few are scored
-    # by how many scan keypoints land on the model's surface
+    # by how many scan keypoints land on the model's surface (one KD-tree query)
     X = np.einsum("hij,nj->hni", R, pa) + t[:, None]
     inl = (np.linalg.norm(X - pb[None], axis=2) < gate).sum(axis=1)
-    best = np.argsort(-inl, kind="stable")[:16]
-    tree = model.tree()
-    scored = []
-    for h in best.tolist():
-        d, _ = tree.query(query.keypoints @ R[h].T + t[h])
-        scored.append((-float(np.mean(d < gate)), h))
-    scored.sort()
+    best = np.argsort(-inl, kind="stable")[:16].tolist()
+    kp = query.keypoints
+    d, _ = model.tree().query(np.concatenate([kp @ R[h].T + t[h] for h in best]))
+    on = np.mean(d.reshape(len(best), kp.shape[0]) < gate, axis=1)
+    scored = sorted((-float(on[i]), h) for i, h in enumerate(best))
     return [CoarsePose(R[h], t[h], -ov) for ov, h in scored[: max(int(n), 0)]]

@@ -204,7 +204,7 @@ def coarse_check(query: IndexEntry, model: IndexEntry, votes: float) -> CoarseCh
     X = query.sample @ best.rotation.T + best.translation
     unit = _positive(query.sample_spacing, 1.0)
     gate = 2.0 * max(_positive(model.sample_spacing, unit), unit)
-    unseen = visible_surface(X, model.sample, gate, unit=unit).unseen
+    unseen = visible_surface(X, model.sample, gate, unit=unit, rms=False).unseen
     return CoarseCheck(poses, best.overlap, unseen, votes * best.overlap * (1.0 - unseen))
 
 

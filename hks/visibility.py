@@ -138,7 +138,7 @@ def _hidden_point_removal(model: np.ndarray, directions: np.ndarray) -> np.ndarr
 
 
 def visible_surface(
-    scan: np.ndarray, model: np.ndarray, gate: float, *, unit: float = 1.0
+    scan: np.ndarray, model: np.ndarray, gate: float, *, unit: float = 1.0, rms: bool = True
 ) -> Visibility:
     """The model surface visible from the scan's view direction(s), and how much of
     it the scan explains.
@@ -155,11 +155,16 @@ def visible_surface(
     unit : float
         :attr:`Visibility.rms` is divided by it (the scan's sample spacing, as the
         support residual).
+    rms : bool
+        False: :attr:`Visibility.rms` is not computed (nan; the scan's normals cost
+        half of a call whose model visibility is cached): the coarse check
+        (:func:`hks.partial.coarse_check`) reads ``unseen`` only, the same with or
+        without it.
     """
     M = np.ascontiguousarray(np.asarray(model, dtype=np.float64)[:VISIBILITY_POINTS])
     S = np.asarray(scan, dtype=np.float64)
     if S.shape[0] < 4 or M.shape[0] < 4 or not gate > 0:
-        return Visibility(np.zeros((0, 3)), 0, 0.0, 1.0, gate / unit)
+        return Visibility(np.zeros((0, 3)), 0, 0.0, 1.0, gate / unit if rms else math.nan)
     stree = cKDTree(S)
     dm, jm = stree.query(M)  # each model point's nearest scan point
     explained = dm <= gate
@@ -171,33 +176,42 @@ def visible_surface(
     # a scan point is seen from a direction when the model point it lies on is
     seen = V[:, js] & on[None]
 
-    def score(vis: np.ndarray, sees: np.ndarray) -> tuple[float, float, float]:
-        cov = float(sees.sum()) / n_on
-        nv = int(vis.sum())
-        miss = float((vis & ~explained).sum()) / nv if nv else 1.0
+    def scores(vis: np.ndarray, sees: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Score, coverage and miss of each row (a direction, or a union of them):
+        the fraction of the scan it sees minus the fraction of what it sees that
+        the scan misses."""
+        cov = sees.sum(axis=1) / n_on
+        nv = vis.sum(axis=1)
+        missed = (vis & ~explained[None]).sum(axis=1)
+        miss = np.divide(missed, nv, out=np.ones(nv.shape[0]), where=nv > 0)
         return cov - miss, cov, miss
 
-    scores = [score(V[i], seen[i]) for i in range(dirs.shape[0])]
-    first = max(range(dirs.shape[0]), key=lambda i: (scores[i][0], -i))
+    # the first of the best (np.argmax: the lowest index among equals)
+    sc, cov, miss = scores(V, seen)
+    first = int(np.argmax(sc))
     chosen = [first]
-    best = scores[first]
+    best = (float(sc[first]), float(cov[first]), float(miss[first]))
     vis, sees = V[first], seen[first]
     while len(chosen) < MAX_VIEWS:
-        cand = [
-            (score(vis | V[i], sees | seen[i]), i) for i in range(dirs.shape[0]) if i not in chosen
-        ]
-        (s2, i2) = max(cand, key=lambda c: (c[0][0], -c[1]))
-        if s2[0] < best[0] + SECOND_VIEW_GAIN:
+        sc, cov, miss = scores(vis[None] | V, sees[None] | seen)
+        sc[chosen] = -np.inf
+        i2 = int(np.argmax(sc))
+        if sc[i2] < best[0] + SECOND_VIEW_GAIN:
             break
         chosen.append(i2)
-        best, vis, sees = s2, vis | V[i2], sees | seen[i2]
+        best = (float(sc[i2]), float(cov[i2]), float(miss[i2]))
+        vis, sees = vis | V[i2], sees | seen[i2]
+    idx = np.flatnonzero(vis)
+    if not rms:
+        return Visibility(
+            dirs[chosen], int(idx.size), best[1], best[2] if idx.size else 1.0, math.nan
+        )
+    if idx.size == 0:
+        return Visibility(dirs[chosen], 0, best[1], 1.0, gate / unit)
     # point-to-plane distance of the visible model points to the scan
     k = min(12, S.shape[0] - 1)
     _, nb = stree.query(S, k=k + 1)
     normals = neighborhood_pca(S, nb)[1][:, :, 0]
-    idx = np.flatnonzero(vis)
-    if idx.size == 0:
-        return Visibility(dirs[chosen], 0, best[1], 1.0, gate / unit)
     j = jm[idx]
     plane = np.abs(np.einsum("ij,ij->i", normals[j], M[idx] - S[j]))
     err = np.where(explained[idx], plane, gate)
