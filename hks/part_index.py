@@ -46,6 +46,7 @@ from scipy.spatial.distance import cdist
 
 from .errors import HKSError
 from .feature_sets import FeatureSet
+from .visibility import VIEW_PARAMS, model_views
 
 #: keypoints described per library cloud: the first of its stored farthest-point
 #: sample
@@ -258,6 +259,7 @@ class IndexEntry:
     # for every model it is posed on)
     _descriptor_trees: dict[int, cKDTree] = field(default_factory=dict, repr=False, compare=False)
     _draws: dict[int, _Draws] = field(default_factory=dict, repr=False, compare=False)
+    _views: list[np.ndarray] = field(default_factory=list, repr=False, compare=False)
 
     def tree(self) -> cKDTree:
         """KD-tree of the sample (built once)."""
@@ -271,6 +273,19 @@ class IndexEntry:
         if got is None:
             got = self._descriptor_trees.setdefault(step, cKDTree(self.descriptors[step]))
         return got
+
+    def views(self) -> np.ndarray:
+        """:func:`hks.visibility.model_views` of the sample (computed once, or read
+        with the stored record): what the coarse check and the ranking of a
+        registered model (:mod:`hks.visibility`) need of the model."""
+        if not self._views:
+            self._views.append(model_views(self.sample))
+        return self._views[0]
+
+    @property
+    def has_views(self) -> bool:
+        """Whether :meth:`views` is at hand (computed, or read with the record)."""
+        return bool(self._views)
 
     def width(self, trim: float = 0.0) -> float:
         """:func:`width` of the sample (the untrimmed one computed once: a model's;
@@ -286,10 +301,13 @@ class IndexEntry:
         stores (a plain ``.npy``, the same bytes for the same entry).
 
         The fields' shapes follow the entry (keypoints, radii, sample size), so
-        the dtype is the entry's own; :meth:`from_record` reads any of them."""
+        the dtype is the entry's own; :meth:`from_record` reads any of them.  The
+        model's :meth:`views` go with it (computed here when not at hand: ~35 ms),
+        bit-packed, with the visibility constants they were made with."""
         steps = sorted(self.descriptors)
         p = self.keypoints.shape[0]
         d = self.descriptors[steps[0]].shape[1] if steps else DESCRIPTOR_SIZE
+        views = np.packbits(self.views(), axis=1)
         rec = np.zeros(
             1,
             dtype=[
@@ -301,6 +319,9 @@ class IndexEntry:
                 ("keypoints", "<f8", (p, 3)),
                 ("descriptors", "<f4", (len(steps), p, d)),
                 ("sample", "<f8", (self.sample.shape[0], 3)),
+                ("view_params", "<f8", (len(VIEW_PARAMS),)),
+                ("view_points", "<i8"),
+                ("views", "u1", views.shape),
             ],
         )
         rec["version"] = INDEX_ENTRY_VERSION
@@ -312,6 +333,9 @@ class IndexEntry:
         if steps:
             rec["descriptors"] = np.stack([self.descriptors[k] for k in steps])
         rec["sample"] = self.sample
+        rec["view_params"] = VIEW_PARAMS
+        rec["view_points"] = self.views().shape[1]
+        rec["views"] = views
         return rec
 
     @classmethod
@@ -335,13 +359,21 @@ class IndexEntry:
         r = rec[0]
         steps = [int(k) for k in r["steps"]]
         desc = np.array(r["descriptors"], dtype=np.float32)
-        return cls(
+        entry = cls(
             keypoints=np.array(r["keypoints"], dtype=np.float64),
             descriptors={k: desc[i] for i, k in enumerate(steps)},
             diameter=float(r["diameter"]),
             sample=np.array(r["sample"], dtype=np.float64),
             sample_spacing=float(r["sample_spacing"]),
         )
+        # the views: absent from a record written before they were stored, and
+        # ignored when made with other visibility constants (made again on use)
+        if "views" in names and np.array_equal(np.asarray(r["view_params"]), VIEW_PARAMS):
+            n = int(r["view_points"])
+            views = np.unpackbits(np.asarray(r["views"]), axis=1, count=n).astype(bool)
+            views.flags.writeable = False
+            entry._views.append(views)
+        return entry
 
 
 def _entry_params() -> np.ndarray:

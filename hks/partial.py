@@ -204,7 +204,9 @@ def coarse_check(query: IndexEntry, model: IndexEntry, votes: float) -> CoarseCh
     X = query.sample @ best.rotation.T + best.translation
     unit = _positive(query.sample_spacing, 1.0)
     gate = 2.0 * max(_positive(model.sample_spacing, unit), unit)
-    unseen = visible_surface(X, model.sample, gate, unit=unit, rms=False).unseen
+    unseen = visible_surface(
+        X, model.sample, gate, unit=unit, rms=False, views=model.views()
+    ).unseen
     return CoarseCheck(poses, best.overlap, unseen, votes * best.overlap * (1.0 - unseen))
 
 
@@ -233,18 +235,22 @@ class Identification:
 
 
 def model_visibility(
-    partial: FeatureSet, full: FeatureSet, registration: Registration
+    partial: FeatureSet,
+    full: FeatureSet,
+    registration: Registration,
+    views: np.ndarray | None = None,
 ) -> Visibility | None:
     """:func:`hks.visibility.visible_surface` of a model under a registration: the
     scan's sample moved by the pose, the gate and unit of the support residual
     (two of the coarser sample spacing; the scan's sample spacing).  None when no
-    pose was found."""
+    pose was found.  ``views``: the model's :func:`hks.visibility.model_views`
+    when the caller has them (its index entry)."""
     if not math.isfinite(registration.support_residual) or partial.sample.shape[0] == 0:
         return None
     sp_full = _positive(full.sample_spacing, 1.0)
     unit = _positive(partial.sample_spacing, sp_full)
     X = partial.sample @ registration.rotation.T + registration.translation
-    return visible_surface(X, full.sample, 2.0 * max(sp_full, unit), unit=unit)
+    return visible_surface(X, full.sample, 2.0 * max(sp_full, unit), unit=unit, views=views)
 
 
 def match_distance(
@@ -337,7 +343,13 @@ def identify(
         # L-bracket: support residual 0.97 at the minimum, 0.16 after the
         # search, against 0.15 on a longer bracket; tests/core/test_visibility.py)
         reg = search_around(partial, model, register(partial, model, starts=starts))
-        vis = model_visibility(partial, model, reg)
+        # the entry's views, which the coarse check read, when the entry was made
+        # from this feature set (its sample: always, for the worker's entries)
+        entry = index.entry(key)
+        same = entry.sample.shape == model.sample.shape and np.array_equal(
+            entry.sample, model.sample
+        )
+        vis = model_visibility(partial, model, reg, entry.views() if same else None)
         return Identification(key, v, reg, vis, checks[i].score)
 
     posed = order[: max(int(verified), 0)]

@@ -202,8 +202,8 @@ def _icp_batch(
         # beyond rounding): a partition, not a sort
         if keep < n:
             o = np.sort(np.argpartition(d, keep - 1, axis=1)[:, :keep], axis=1)
-            j = np.take_along_axis(j, o, axis=1)
-            x = np.take_along_axis(X, o[:, :, None], axis=1)
+            rows = np.arange(active.size)[:, None]  # (take_along_axis costs twice as much)
+            j, x = j[rows, o], X[rows, o]
         else:
             x = X
         nn, q = normals[j], dst[j]
@@ -612,7 +612,8 @@ def _triangles(cons: np.ndarray, pts: np.ndarray, min_area2: float) -> np.ndarra
         tri = np.column_stack([np.full(vi.size, u), nb[vi], nb[wi]])
         e1 = pts[tri[:, 1]] - pts[tri[:, 0]]
         e2 = pts[tri[:, 2]] - pts[tri[:, 0]]
-        area2 = np.einsum("ij,ij->i", np.cross(e1, e2), np.cross(e1, e2))
+        c = np.cross(e1, e2)
+        area2 = np.einsum("ij,ij->i", c, c)
         tri = tri[area2 > min_area2**2]
         out.append(tri)
         total += tri.shape[0]

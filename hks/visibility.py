@@ -105,6 +105,27 @@ _visibility_cache: OrderedDict[bytes, np.ndarray] = OrderedDict()
 _visibility_lock = threading.Lock()
 
 
+#: the constants :func:`model_views` depends on (stored with a model's views:
+#: :meth:`hks.part_index.IndexEntry.as_record`)
+VIEW_PARAMS = (VIEW_CANDIDATES, VISIBILITY_POINTS, HPR_RADIUS, CAMERA_DISTANCE)
+
+
+def model_views(model: np.ndarray) -> np.ndarray:
+    """What a model shows from each candidate direction: boolean (VIEW_CANDIDATES,
+    points), which of the first VISIBILITY_POINTS points of its sample HPR sees
+    from far along each (read-only).  It depends on the sample alone: the worker
+    stores it with the model's part-index entry, and :func:`visible_surface` takes
+    it (``views``) instead of computing it (~35 ms CPU a model, nearly all of
+    the call)."""
+    M = np.ascontiguousarray(np.asarray(model, dtype=np.float64)[:VISIBILITY_POINTS])
+    dirs = view_candidates()
+    if M.shape[0] < 4:  # visible_surface does not look (too few points for HPR's hull)
+        out = np.zeros((dirs.shape[0], M.shape[0]), dtype=bool)
+        out.flags.writeable = False
+        return out
+    return _visible_from(M, dirs)
+
+
 def _visible_from(model: np.ndarray, directions: np.ndarray) -> np.ndarray:
     """Boolean (directions, points): which model points HPR sees from far along each
     (read-only; kept for the VISIBILITY_CACHE last models, keyed by their bytes)."""
@@ -138,7 +159,13 @@ def _hidden_point_removal(model: np.ndarray, directions: np.ndarray) -> np.ndarr
 
 
 def visible_surface(
-    scan: np.ndarray, model: np.ndarray, gate: float, *, unit: float = 1.0, rms: bool = True
+    scan: np.ndarray,
+    model: np.ndarray,
+    gate: float,
+    *,
+    unit: float = 1.0,
+    rms: bool = True,
+    views: np.ndarray | None = None,
 ) -> Visibility:
     """The model surface visible from the scan's view direction(s), and how much of
     it the scan explains.
@@ -160,6 +187,9 @@ def visible_surface(
         half of a call whose model visibility is cached): the coarse check
         (:func:`hks.partial.coarse_check`) reads ``unseen`` only, the same with or
         without it.
+    views : ndarray, optional
+        :func:`model_views` of ``model`` when the caller has it (stored with the
+        model's index entry): the same as computing it.
     """
     M = np.ascontiguousarray(np.asarray(model, dtype=np.float64)[:VISIBILITY_POINTS])
     S = np.asarray(scan, dtype=np.float64)
@@ -172,7 +202,12 @@ def visible_surface(
     on = ds <= gate
     n_on = max(int(on.sum()), 1)
     dirs = view_candidates()
-    V = _visible_from(M, dirs)
+    if views is None:
+        V = _visible_from(M, dirs)
+    elif views.shape != (dirs.shape[0], M.shape[0]):
+        raise ValueError(f"views of shape {views.shape}, the model shows {M.shape[0]} points")
+    else:
+        V = views
     # a scan point is seen from a direction when the model point it lies on is
     seen = V[:, js] & on[None]
 

@@ -53,6 +53,10 @@ class FeaturesUnavailable(Exception):
         self.cloud_id = cloud_id
 
 
+class _Replaced(Exception):
+    """The cloud's results set holds another part-index entry than the one read."""
+
+
 @dataclass
 class Snapshot:
     """The library at one version: descriptor matrices and what ranks need to name rows."""
@@ -157,6 +161,8 @@ class LibraryCache:
         self.entries_read = 0
         self.entries_made = 0
         self.entries_stored = 0
+        # entries read without their model's views, stored again with them
+        self.views_stored = 0
         # partial queries' scan entries cut from the scan's own entry / computed
         self.queries_read = 0
         self.queries_made = 0
@@ -299,10 +305,34 @@ class LibraryCache:
             stored = None
         if stored is not None:
             self.entries_read += 1
+            if not stored.has_views:
+                self._store_views(store, cloud_id, stored)
             return stored
         e = self._make_entry(store, cloud_id)
         self.entries_made += 1
         return e
+
+    def _store_views(self, store: ArtifactStore, cloud_id: str, entry: IndexEntry) -> None:
+        """A stored entry written before entries carried their model's views
+        (:meth:`hks.part_index.IndexEntry.views`, which the coarse check and the
+        ranking read of every shortlisted model: ~35 ms CPU a model, the most of a
+        query's checks): made now, once, and the entry stored again with them,
+        write-through as :meth:`_make_entry`, so that no query and no later process
+        makes them.  Not stored (logged) when the pinned results set holds another
+        entry (a re-analysis meanwhile, whose worker stored its own views)."""
+        entry.views()
+
+        def make() -> np.ndarray:
+            pinned = decode_part_index(store.open_array(cloud_id, Artifact.PART_INDEX))
+            if pinned is None or not np.array_equal(pinned.sample, entry.sample):
+                raise _Replaced(cloud_id)
+            return entry.as_record()
+
+        try:
+            if store.add_to_results(cloud_id, Artifact.PART_INDEX, make):
+                self.views_stored += 1
+        except (OSError, CloudGone, ArtifactMissing, _Replaced) as err:
+            log.warning("views of the part-index entry of %s not stored: %r", cloud_id, err)
 
     def _make_entry(self, store: ArtifactStore, cloud_id: str) -> IndexEntry:
         """Make the cloud's entry and store it write-through: the store pins the
