@@ -303,11 +303,16 @@ class IndexEntry:
         The fields' shapes follow the entry (keypoints, radii, sample size), so
         the dtype is the entry's own; :meth:`from_record` reads any of them.  The
         model's :meth:`views` go with it (computed here when not at hand: ~35 ms),
-        bit-packed, with the visibility constants they were made with."""
+        bit-packed, with the visibility constants they were made with (left out
+        when Open3D cannot make them: the query makes them, as it did before
+        entries carried them)."""
         steps = sorted(self.descriptors)
         p = self.keypoints.shape[0]
         d = self.descriptors[steps[0]].shape[1] if steps else DESCRIPTOR_SIZE
-        views = np.packbits(self.views(), axis=1)
+        try:
+            views: np.ndarray | None = np.packbits(self.views(), axis=1)
+        except RuntimeError:  # Open3D's hull refused the sample: the entry without them
+            views = None
         rec = np.zeros(
             1,
             dtype=[
@@ -319,10 +324,16 @@ class IndexEntry:
                 ("keypoints", "<f8", (p, 3)),
                 ("descriptors", "<f4", (len(steps), p, d)),
                 ("sample", "<f8", (self.sample.shape[0], 3)),
-                ("view_params", "<f8", (len(VIEW_PARAMS),)),
-                ("view_points", "<i8"),
-                ("views", "u1", views.shape),
-            ],
+            ]
+            + (
+                []
+                if views is None
+                else [
+                    ("view_params", "<f8", (len(VIEW_PARAMS),)),
+                    ("view_points", "<i8"),
+                    ("views", "u1", views.shape),
+                ]
+            ),
         )
         rec["version"] = INDEX_ENTRY_VERSION
         rec["params"] = _entry_params()
@@ -333,9 +344,10 @@ class IndexEntry:
         if steps:
             rec["descriptors"] = np.stack([self.descriptors[k] for k in steps])
         rec["sample"] = self.sample
-        rec["view_params"] = VIEW_PARAMS
-        rec["view_points"] = self.views().shape[1]
-        rec["views"] = views
+        if views is not None:
+            rec["view_params"] = VIEW_PARAMS
+            rec["view_points"] = self.views().shape[1]
+            rec["views"] = views
         return rec
 
     @classmethod

@@ -151,7 +151,9 @@ VOTED = 24
 #: top-1: more wrong variants registered) at twice the cost
 VERIFIED = 4
 #: of the voted, checked coarsely before registering (:func:`coarse_check`, about
-#: 0.02 s each once a model's visibility is cached): bench/vote_recall.py, 42
+#: 0.01 s CPU each with the model's views read from its index entry, 0.02 s
+#: before the coarse poses kept the scan's side and 0.05 s more where a model's
+#: views were made in the query): bench/vote_recall.py, 42
 #: single views at 1,000 clouds: the right part among the 4 registered for 19 by
 #: votes, 24 checking the first 12, 25 checking all 24 (at twice the check's cost)
 CHECKED = 12

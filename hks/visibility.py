@@ -27,8 +27,10 @@ that the scan does not have.
 :func:`two_sided_distance` combines the two sides as one RMS (see there).  The
 directions are fixed and HPR and KD-trees are deterministic: the same scan,
 model and pose give the same score bit for bit.  What a model shows from each
-direction does not depend on the scan or the pose and is kept for the last
-VISIBILITY_CACHE models (HPR is nearly all of the ~50 ms a model costs).
+direction does not depend on the scan or the pose (:func:`model_views`): the
+worker stores it with the model's part-index entry, and it is kept for the last
+VISIBILITY_CACHE models otherwise (HPR is nearly all of the ~50 ms a model costs
+without it).
 """
 
 from __future__ import annotations

@@ -320,7 +320,11 @@ class LibraryCache:
         write-through as :meth:`_make_entry`, so that no query and no later process
         makes them.  Not stored (logged) when the pinned results set holds another
         entry (a re-analysis meanwhile, whose worker stored its own views)."""
-        entry.views()
+        try:
+            entry.views()
+        except RuntimeError as err:  # Open3D refused the sample: left to the queries
+            log.warning("views of the part-index entry of %s not made: %r", cloud_id, err)
+            return
 
         def make() -> np.ndarray:
             pinned = decode_part_index(store.open_array(cloud_id, Artifact.PART_INDEX))

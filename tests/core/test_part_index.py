@@ -137,6 +137,58 @@ def test_votes_are_deterministic_and_independent_of_insertion_order(models):
     np.testing.assert_array_equal(pa.translation, pb.translation)
 
 
+def _fresh(e: IndexEntry) -> IndexEntry:
+    """The same entry without anything computed on it (views, KD-trees, draws)."""
+    return IndexEntry(e.keypoints, e.descriptors, e.diameter, e.sample, e.sample_spacing)
+
+
+def _same_poses(a, b) -> bool:
+    return len(a) == len(b) and all(
+        p.overlap == q.overlap
+        and np.array_equal(p.rotation, q.rotation)
+        and np.array_equal(p.translation, q.translation)
+        for p, q in zip(a, b, strict=True)
+    )
+
+
+def test_coarse_poses_are_the_same_with_the_entries_caches_warm_or_cold(models):
+    # a query posed on several models reuses its draws, a model posed for several
+    # queries its descriptor KD-tree: the poses are those of fresh entries
+    entries = {f: _model(p) for f, p in models.items()}
+    for k, own in enumerate(("gear", "flange")):
+        q = _query(plane_cut(models[own], 0.3, seed=k))
+        posed = 0
+        for f in ("gear", "flange", "hex_nut", own):
+            warm = coarse_poses(q, entries[f])  # empty where f lacks the scan's radius
+            posed += bool(warm)
+            assert _same_poses(warm, coarse_poses(_fresh(q), _fresh(entries[f]))), f
+        assert coarse_poses(q, entries[own]) and posed >= 3, (own, posed)
+
+
+def test_an_entry_keeps_its_views_through_its_record_and_reads_old_records(models):
+    from numpy.lib import recfunctions
+
+    from hks.visibility import model_views
+
+    entry = _model(models["flange"])
+    assert not entry.has_views
+    rec = entry.as_record()  # makes them
+    assert entry.has_views
+    back = IndexEntry.from_record(rec)
+    assert back.has_views and np.array_equal(back.views(), model_views(entry.sample))
+    assert back.views().dtype == bool and not back.views().flags.writeable
+    assert back.as_record().tobytes() == rec.tobytes()
+    # a record written before entries carried views: read, the views made on use
+    old = recfunctions.drop_fields(rec, ["view_params", "view_points", "views"], usemask=False)
+    legacy = IndexEntry.from_record(old)
+    assert not legacy.has_views
+    assert np.array_equal(legacy.views(), back.views()) and legacy.has_views
+    # views made with other visibility constants are not read
+    other = rec.copy()
+    other["view_params"][0, 0] += 1
+    assert not IndexEntry.from_record(other).has_views
+
+
 def test_an_index_built_on_a_previous_one_votes_as_a_fresh_one(models):
     entries = {f: _model(p) for f, p in models.items()}
     q = _query(plane_cut(models["hex_nut"], 0.3, seed=2))

@@ -15,8 +15,10 @@ from hks.feature_sets import FeatureSet, features_of
 from hks.part_index import PartIndex, model_entry
 from hks.partial import identify, match_distance, rank_partial_poses
 from hks.visibility import (
+    VISIBILITY_POINTS,
     _hidden_point_removal,
     _visible_from,
+    model_views,
     two_sided_distance,
     view_candidates,
     visible_surface,
@@ -90,6 +92,36 @@ def test_what_a_model_shows_is_kept_and_the_same(surfaces):
     assert np.array_equal(first, _hidden_point_removal(model, dirs))
     assert not first.flags.writeable
     assert first.sum(axis=1).min() > 0 and first.sum(axis=1).max() < model.shape[0]
+
+
+def _fields(v) -> tuple:
+    return (v.directions.tobytes(), v.visible, v.coverage, v.unseen, v.rms)
+
+
+@pytest.mark.parametrize("name", ["bracket", "open box"])
+def test_given_views_and_the_unseen_only_check_change_nothing(surfaces, name):
+    s = surfaces[name]
+    model = s[farthest_point_sample(s, 1024)]
+    views = model_views(model)
+    assert views.shape == (view_candidates().shape[0], VISIBILITY_POINTS)
+    assert np.array_equal(
+        views, _hidden_point_removal(model[:VISIBILITY_POINTS], view_candidates())
+    )
+    # a single view and two merged ones (the second direction's scoring too)
+    scans = [
+        _view(s, [0.6, -0.5, 0.6], 1),
+        np.vstack([_view(s, [0, 0, 1], 1), _view(s, [0, 0, -1], 2)]),
+    ]
+    for scan in scans:
+        full = visible_surface(scan, model, gate=0.12, unit=0.05)
+        assert math.isfinite(full.rms)
+        assert _fields(visible_surface(scan, model, gate=0.12, unit=0.05, views=views)) == _fields(
+            full
+        )
+        only = visible_surface(scan, model, gate=0.12, unit=0.05, rms=False)
+        assert _fields(only)[:4] == _fields(full)[:4] and math.isnan(only.rms)
+    with pytest.raises(ValueError, match="views of shape"):
+        visible_surface(scans[0], model, gate=0.12, views=views[:, :100])
 
 
 def test_a_complete_scan_leaves_no_visible_surface_unexplained(surfaces):
@@ -185,3 +217,38 @@ def test_registering_in_threads_gives_the_same_answer_bit_for_bit(surfaces, libr
             assert np.array_equal(ra.rotation, rb.rotation)
             assert np.array_equal(ra.translation, rb.translation)
             assert ra.support_residual == rb.support_residual
+
+
+def test_views_read_with_the_entries_give_the_answer_of_views_made_now(surfaces, library):
+    """identify's coarse check and ranking read each model's views from its index
+    entry (stored with it by the worker): the same hits, poses and visibilities as
+    entries whose views are made during the query, with no view kept anywhere."""
+    from hks import visibility
+    from hks.part_index import IndexEntry
+
+    f = _scan(surfaces, "bracket", (0.6, -0.5, 0.6))
+    keys = sorted(library)
+    stored = {k: IndexEntry.from_record(model_entry(library[k]).as_record()) for k in keys}
+    assert all(e.has_views for e in stored.values())
+    runs = []
+    for entries in (stored, {k: model_entry(library[k]) for k in keys}):
+        visibility._visibility_cache.clear()
+        runs.append(identify(f, PartIndex(entries), library.__getitem__, verified=3))
+        if entries is stored:  # no hidden point removal ran: every view was read
+            assert not visibility._visibility_cache
+    assert [h.key for h in runs[0]] == [h.key for h in runs[1]]
+    assert [(h.distance, h.coarse_score) for h in runs[0]] == [
+        (h.distance, h.coarse_score) for h in runs[1]
+    ]
+    for a, b in zip(runs[0], runs[1], strict=True):
+        assert (a.registration is None) == (b.registration is None)
+        if a.registration is not None and b.registration is not None:
+            assert np.array_equal(a.registration.rotation, b.registration.rotation)
+            assert np.array_equal(a.registration.translation, b.registration.translation)
+        assert (a.visibility is None) == (b.visibility is None)
+        if a.visibility is not None and b.visibility is not None:
+            assert np.array_equal(a.visibility.directions, b.visibility.directions)
+            assert (a.visibility.unseen, a.visibility.rms) == (
+                b.visibility.unseen,
+                b.visibility.rms,
+            )

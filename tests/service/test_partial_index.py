@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from numpy.lib.recfunctions import drop_fields
 from service_testkit import MAX_UPLOAD, Env, ply_bytes, wait_job
 
 from jobs.artifacts import Artifact
@@ -26,7 +27,7 @@ from synthetic.scanner import apply, random_pose
 from synthetic.scans import plane_cut
 
 PARAMS = {"n_eigenpairs": 40, "n_scales": 24}
-KEYS = {"north": "k-north-ix", "south": "k-south-ix", "west": "k-west-ix"}
+KEYS = {"north": "k-north-ix", "south": "k-south-ix", "west": "k-west-ix", "east": "k-east-ix"}
 ENTRIES = ",".join(f"{who}-ix:{hash_key(k)}:{who}-ix:station" for who, k in KEYS.items())
 
 
@@ -177,3 +178,38 @@ def test_the_index_reads_the_entries_the_worker_stored_and_makes_missing_ones_al
         index = LibraryCache().part_index(state.store, view)
         assert sorted(index.keys) == sorted([bracket, scan]), index.keys
         assert not (store.clouds / flange).exists()
+
+
+@pytest.mark.slow
+def test_entries_stored_without_their_views_get_them_once_and_answer_the_same(
+    tc: TestClient, env: Env
+) -> None:
+    """A library analysed before index entries carried their model's views (what
+    the coarse check and the ranking read of each shortlisted model): a new API
+    process makes the views, answers the same, bit for bit, and stores them with
+    the entry, the worker's own bytes; the next process reads them."""
+    bracket = _analyse(tc, env, "east", _part("l_bracket", 1), "e-bracket")
+    flange = _analyse(tc, env, "east", _part("flange", 2), "e-flange")
+    scan = _analyse(tc, env, "east", plane_cut(_part("l_bracket", 3), 0.3, seed=4), "e-scan")
+    store = DirectoryStore(env.data_dir)
+    stored = {cid: store.array_path(cid, Artifact.PART_INDEX) for cid in (bracket, flange)}
+    first = _similar(tc, "east", scan)
+    assert first[0]["cloud_id"] == bracket and first[0]["pose"] is not None, first
+    assert _library(tc).views_stored == 0  # the worker stored them
+
+    worker_made = {cid: p.read_bytes() for cid, p in stored.items()}
+    for p in stored.values():
+        rec = np.load(p)
+        assert "views" in (rec.dtype.names or ())
+        legacy = drop_fields(rec, ["view_params", "view_points", "views"], usemask=False)
+        np.save(p, legacy, allow_pickle=False)
+    with TestClient(create_app(_settings(env))) as fresh:
+        assert _similar(fresh, "east", scan) == first
+        lib = _library(fresh)
+        assert (lib.entries_read, lib.entries_made, lib.views_stored) == (2, 0, 2)
+    for cid in (bracket, flange):
+        assert stored[cid].read_bytes() == worker_made[cid], cid
+
+    with TestClient(create_app(_settings(env))) as later:
+        assert _similar(later, "east", scan) == first
+        assert (_library(later).entries_read, _library(later).views_stored) == (2, 0)
