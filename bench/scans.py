@@ -41,8 +41,12 @@ then the lowest inlier RMSE, wins).
 
 Printed per query kind and method: top-1, rotation error (median, p95, share
 <= 2 degrees) and translation error (median, % of the diagonal) of the correct
-hits, and p50 / p95 query time (service: the ``similar`` request; upload to
-``succeeded`` is printed separately).  The baseline's time grows linearly with
+hits, and p50 / p95 query time (service: the ``similar`` request, and the CPU
+the API process spent on it, all its threads, which a shared machine's load
+changes much less than the wall time; upload to ``succeeded`` is printed
+separately).  ``--dump FILE`` writes every query's results: two runs of the
+same seed on copies of the same state give the same bytes when the code's
+answers are the same.  The baseline's time grows linearly with
 the library: its time at 1,000 clouds is extrapolated from this library's size.
 """
 

@@ -18,7 +18,9 @@ analysed points) is read from the store, where the worker's analysis put it
 that or by another version of the core, and then stored in the cloud's results
 (``ArtifactStore.add_to_results``): made once, read by every later process and
 replica.  It is kept while the cloud is in the
-library; an index is built per snapshot and tenant from those entries, reusing
+library (with the model's views, :func:`hks.visibility.model_views`, which the
+worker stores in the entry and this cache adds, once, to an entry stored
+before entries carried them); an index is built per snapshot and tenant from those entries, reusing
 the previous index's KD-trees of the radii that no added or deleted cloud
 touches.
 """
