@@ -254,10 +254,8 @@ class IndexEntry:
     sample_spacing: float
     _tree: list[cKDTree] = field(default_factory=list, repr=False, compare=False)
     _width: list[float] = field(default_factory=list, repr=False, compare=False)
-    # step -> KD-tree of the descriptors (a model's, matched by every query that
-    # shortlists it) / the query side of :func:`coarse_poses` (a scan's, the same
-    # for every model it is posed on)
-    _descriptor_trees: dict[int, cKDTree] = field(default_factory=dict, repr=False, compare=False)
+    # step -> the query side of :func:`coarse_poses` (a scan's, the same for every
+    # model it is posed on)
     _draws: dict[int, _Draws] = field(default_factory=dict, repr=False, compare=False)
     _views: list[np.ndarray] = field(default_factory=list, repr=False, compare=False)
 
@@ -266,13 +264,6 @@ class IndexEntry:
         if not self._tree:
             self._tree.append(cKDTree(self.sample))
         return self._tree[0]
-
-    def descriptor_tree(self, step: int) -> cKDTree:
-        """KD-tree of the descriptors at a radius (built once; KeyError without them)."""
-        got = self._descriptor_trees.get(step)
-        if got is None:
-            got = self._descriptor_trees.setdefault(step, cKDTree(self.descriptors[step]))
-        return got
 
     def views(self) -> np.ndarray:
         """:func:`hks.visibility.model_views` of the sample (computed once, or read
@@ -661,9 +652,9 @@ def coarse_poses(query: IndexEntry, model: IndexEntry, n: int = 8) -> list[Coars
     and was registered 19 degrees off; the 5th-8th starts cost ~10 % more
     registration time.
 
-    The scan's side (its draws and edge lengths) is computed once per query entry
-    and the model's descriptor KD-tree once per model entry: a query poses 12
-    models (:data:`hks.partial.CHECKED`), 15.6 -> 7 ms CPU each, the same poses.
+    The scan's side (its draws and their edge lengths) is computed once per query
+    entry, and a model's edges only for the draws still standing: a query poses 12
+    models (:data:`hks.partial.CHECKED`), 12 -> 7 ms CPU each, the same poses.
 
     Returns
     -------
@@ -679,7 +670,8 @@ def coarse_poses(query: IndexEntry, model: IndexEntry, n: int = 8) -> list[Coars
     M = model.descriptors.get(step)
     if M is None or Q.shape[0] < 3 or M.shape[0] < 3:
         return []
-    _, nb = model.descriptor_tree(step).query(Q, k=2)
+    # (a model's descriptor tree is not kept: 0.06 ms to build, 69 kB to keep)
+    _, nb = cKDTree(M).query(Q, k=2)
     cj = np.asarray(nb).ravel()
     draws = _draws(query, step)
     pa, pb = draws.pa, model.keypoints[cj]

@@ -138,7 +138,7 @@ def test_votes_are_deterministic_and_independent_of_insertion_order(models):
 
 
 def _fresh(e: IndexEntry) -> IndexEntry:
-    """The same entry without anything computed on it (views, KD-trees, draws)."""
+    """The same entry without anything computed on it (views, KD-tree, draws)."""
     return IndexEntry(e.keypoints, e.descriptors, e.diameter, e.sample, e.sample_spacing)
 
 
@@ -152,8 +152,8 @@ def _same_poses(a, b) -> bool:
 
 
 def test_coarse_poses_are_the_same_with_the_entries_caches_warm_or_cold(models):
-    # a query posed on several models reuses its draws, a model posed for several
-    # queries its descriptor KD-tree: the poses are those of fresh entries
+    # a query posed on several models reuses its draws (and a model posed twice):
+    # the poses are those of fresh entries
     entries = {f: _model(p) for f, p in models.items()}
     for k, own in enumerate(("gear", "flange")):
         q = _query(plane_cut(models[own], 0.3, seed=k))
