@@ -46,6 +46,7 @@ from scipy.spatial.distance import cdist
 
 from .errors import HKSError
 from .feature_sets import FeatureSet
+from .visibility import VIEW_PARAMS, model_views
 
 #: keypoints described per library cloud: the first of its stored farthest-point
 #: sample
@@ -253,12 +254,29 @@ class IndexEntry:
     sample_spacing: float
     _tree: list[cKDTree] = field(default_factory=list, repr=False, compare=False)
     _width: list[float] = field(default_factory=list, repr=False, compare=False)
+    # step -> the query side of :func:`coarse_poses` (a scan's, the same for every
+    # model it is posed on)
+    _draws: dict[int, _Draws] = field(default_factory=dict, repr=False, compare=False)
+    _views: list[np.ndarray] = field(default_factory=list, repr=False, compare=False)
 
     def tree(self) -> cKDTree:
         """KD-tree of the sample (built once)."""
         if not self._tree:
             self._tree.append(cKDTree(self.sample))
         return self._tree[0]
+
+    def views(self) -> np.ndarray:
+        """:func:`hks.visibility.model_views` of the sample (computed once, or read
+        with the stored record): what the coarse check and the ranking of a
+        registered model (:mod:`hks.visibility`) need of the model."""
+        if not self._views:
+            self._views.append(model_views(self.sample))
+        return self._views[0]
+
+    @property
+    def has_views(self) -> bool:
+        """Whether :meth:`views` is at hand (computed, or read with the record)."""
+        return bool(self._views)
 
     def width(self, trim: float = 0.0) -> float:
         """:func:`width` of the sample (the untrimmed one computed once: a model's;
@@ -274,10 +292,18 @@ class IndexEntry:
         stores (a plain ``.npy``, the same bytes for the same entry).
 
         The fields' shapes follow the entry (keypoints, radii, sample size), so
-        the dtype is the entry's own; :meth:`from_record` reads any of them."""
+        the dtype is the entry's own; :meth:`from_record` reads any of them.  The
+        model's :meth:`views` go with it (computed here when not at hand: ~35 ms),
+        bit-packed, with the visibility constants they were made with (left out
+        when Open3D cannot make them: the query makes them, as it did before
+        entries carried them)."""
         steps = sorted(self.descriptors)
         p = self.keypoints.shape[0]
         d = self.descriptors[steps[0]].shape[1] if steps else DESCRIPTOR_SIZE
+        try:
+            views: np.ndarray | None = np.packbits(self.views(), axis=1)
+        except RuntimeError:  # Open3D's hull refused the sample: the entry without them
+            views = None
         rec = np.zeros(
             1,
             dtype=[
@@ -289,7 +315,16 @@ class IndexEntry:
                 ("keypoints", "<f8", (p, 3)),
                 ("descriptors", "<f4", (len(steps), p, d)),
                 ("sample", "<f8", (self.sample.shape[0], 3)),
-            ],
+            ]
+            + (
+                []
+                if views is None
+                else [
+                    ("view_params", "<f8", (len(VIEW_PARAMS),)),
+                    ("view_points", "<i8"),
+                    ("views", "u1", views.shape),
+                ]
+            ),
         )
         rec["version"] = INDEX_ENTRY_VERSION
         rec["params"] = _entry_params()
@@ -300,6 +335,10 @@ class IndexEntry:
         if steps:
             rec["descriptors"] = np.stack([self.descriptors[k] for k in steps])
         rec["sample"] = self.sample
+        if views is not None:
+            rec["view_params"] = VIEW_PARAMS
+            rec["view_points"] = self.views().shape[1]
+            rec["views"] = views
         return rec
 
     @classmethod
@@ -323,13 +362,21 @@ class IndexEntry:
         r = rec[0]
         steps = [int(k) for k in r["steps"]]
         desc = np.array(r["descriptors"], dtype=np.float32)
-        return cls(
+        entry = cls(
             keypoints=np.array(r["keypoints"], dtype=np.float64),
             descriptors={k: desc[i] for i, k in enumerate(steps)},
             diameter=float(r["diameter"]),
             sample=np.array(r["sample"], dtype=np.float64),
             sample_spacing=float(r["sample_spacing"]),
         )
+        # the views: absent from a record written before they were stored, and
+        # ignored when made with other visibility constants (made again on use)
+        if "views" in names and np.array_equal(np.asarray(r["view_params"]), VIEW_PARAMS):
+            n = int(r["view_points"])
+            views = np.unpackbits(np.asarray(r["views"]), axis=1, count=n).astype(bool)
+            views.flags.writeable = False
+            entry._views.append(views)
+        return entry
 
 
 def _entry_params() -> np.ndarray:
@@ -560,6 +607,36 @@ class CoarsePose:
     overlap: float
 
 
+@dataclass(frozen=True)
+class _Draws:
+    """The scan's side of :func:`coarse_poses`, the same for every model it is posed
+    on: its keypoints twice (each with its two descriptor matches), and the drawn
+    triplets whose three scan edges are longer than the minimum, in draw order,
+    with those edges' lengths (``la[:, e]``: edge ``(u, v)``, ``(v, w)``, ``(u, w)``
+    for ``e`` = 0, 1, 2)."""
+
+    pa: np.ndarray
+    tri: np.ndarray
+    la: np.ndarray
+
+
+def _draws(query: IndexEntry, step: int) -> _Draws:
+    got = query._draws.get(step)
+    if got is not None:
+        return got
+    n = query.descriptors[step].shape[0]
+    pa = query.keypoints[np.repeat(np.arange(n), 2)]
+    rng = np.random.default_rng(RANSAC_SEED)
+    tri = rng.integers(0, 2 * n, size=(RANSAC_TRIALS, 3))
+    # match m's scan point is keypoint m // 2: the distances of the keypoints once
+    # (cdist's value of a pair of points does not depend on the other rows)
+    D = cdist(query.keypoints[:n], query.keypoints[:n])
+    h = tri // 2
+    la = np.stack([D[h[:, 0], h[:, 1]], D[h[:, 1], h[:, 2]], D[h[:, 0], h[:, 2]]], axis=1)
+    long = np.flatnonzero((la > 3.0 * query.sample_spacing).all(axis=1))
+    return query._draws.setdefault(step, _Draws(pa, tri[long], la[long]))
+
+
 def coarse_poses(query: IndexEntry, model: IndexEntry, n: int = 8) -> list[CoarsePose]:
     """RANSAC over triplets of descriptor matches between a scan and one model.
 
@@ -575,6 +652,10 @@ def coarse_poses(query: IndexEntry, model: IndexEntry, n: int = 8) -> list[Coars
     and was registered 19 degrees off; the 5th-8th starts cost ~10 % more
     registration time.
 
+    The scan's side (its draws and their edge lengths) is computed once per query
+    entry, and a model's edges only for the draws still standing: a query poses 12
+    models (:data:`hks.partial.CHECKED`), 12 -> 7 ms CPU each, the same poses.
+
     Returns
     -------
     list of CoarsePose
@@ -589,35 +670,34 @@ def coarse_poses(query: IndexEntry, model: IndexEntry, n: int = 8) -> list[Coars
     M = model.descriptors.get(step)
     if M is None or Q.shape[0] < 3 or M.shape[0] < 3:
         return []
+    # (a model's descriptor tree is not kept: 0.06 ms to build, 69 kB to keep)
     _, nb = cKDTree(M).query(Q, k=2)
-    ci = np.repeat(np.arange(Q.shape[0]), 2)
     cj = np.asarray(nb).ravel()
-    pa, pb = query.keypoints[ci], model.keypoints[cj]
-    # which pairs of matches keep their distance (an edge of a rigid triplet): once
-    # for all pairs, so that a drawn triplet costs three lookups and many can be
-    # drawn (3,000 left a two-view scan of an ABC part with 5 agreeing triplets,
-    # none near its pose: the registration ended 75 degrees off)
-    la, lb = cdist(pa, pa), cdist(pb, pb)
-    min_edge = 3.0 * query.sample_spacing
-    agree = (np.abs(la - lb) <= 0.1 * np.maximum(la, lb)) & (la > min_edge)
-    rng = np.random.default_rng(RANSAC_SEED)
-    tri = rng.integers(0, ci.shape[0], size=(RANSAC_TRIALS, 3))
-    u, v, w = tri[:, 0], tri[:, 1], tri[:, 2]
-    ok = np.flatnonzero(agree[u, v] & agree[v, w] & agree[u, w])[:RANSAC_HYPOTHESES]
-    if ok.shape[0] == 0:
+    draws = _draws(query, step)
+    pa, pb = draws.pa, model.keypoints[cj]
+    # which drawn triplets keep their edges' lengths (a rigid triplet), edge by edge
+    # on the ones still standing (3,000 draws left a two-view scan of an ABC part
+    # with 5 agreeing triplets, none near its pose: the registration ended 75
+    # degrees off); the scan edges' minimum length was checked by _draws
+    Dm = cdist(model.keypoints, model.keypoints)
+    live = np.arange(draws.tri.shape[0])
+    for e, (a, b) in enumerate(((0, 1), (1, 2), (0, 2))):
+        la = draws.la[live, e]
+        lb = Dm[cj[draws.tri[live, a]], cj[draws.tri[live, b]]]
+        live = live[np.abs(la - lb) <= 0.1 * np.maximum(la, lb)]
+    tri = draws.tri[live[:RANSAC_HYPOTHESES]]
+    if tri.shape[0] == 0:
         return []
-    A, B = pa[tri[ok]], pb[tri[ok]]
+    A, B = pa[tri], pb[tri]
     R, t = _kabsch(A, B)
     gate = 2.0 * max(model.sample_spacing, query.sample_spacing)
     # descriptor-match inliers rank the hypotheses cheaply; the best few are scored
-    # by how many scan keypoints land on the model's surface
+    # by how many scan keypoints land on the model's surface (one KD-tree query)
     X = np.einsum("hij,nj->hni", R, pa) + t[:, None]
     inl = (np.linalg.norm(X - pb[None], axis=2) < gate).sum(axis=1)
-    best = np.argsort(-inl, kind="stable")[:16]
-    tree = model.tree()
-    scored = []
-    for h in best.tolist():
-        d, _ = tree.query(query.keypoints @ R[h].T + t[h])
-        scored.append((-float(np.mean(d < gate)), h))
-    scored.sort()
+    best = np.argsort(-inl, kind="stable")[:16].tolist()
+    kp = query.keypoints
+    d, _ = model.tree().query(np.concatenate([kp @ R[h].T + t[h] for h in best]))
+    on = np.mean(d.reshape(len(best), kp.shape[0]) < gate, axis=1)
+    scored = sorted((-float(on[i]), h) for i, h in enumerate(best))
     return [CoarsePose(R[h], t[h], -ov) for ov, h in scored[: max(int(n), 0)]]

@@ -151,7 +151,9 @@ VOTED = 24
 #: top-1: more wrong variants registered) at twice the cost
 VERIFIED = 4
 #: of the voted, checked coarsely before registering (:func:`coarse_check`, about
-#: 0.02 s each once a model's visibility is cached): bench/vote_recall.py, 42
+#: 0.01 s CPU each with the model's views read from its index entry, 0.02 s
+#: before the coarse poses kept the scan's side and 0.05 s more where a model's
+#: views were made in the query): bench/vote_recall.py, 42
 #: single views at 1,000 clouds: the right part among the 4 registered for 19 by
 #: votes, 24 checking the first 12, 25 checking all 24 (at twice the check's cost)
 CHECKED = 12
@@ -204,7 +206,9 @@ def coarse_check(query: IndexEntry, model: IndexEntry, votes: float) -> CoarseCh
     X = query.sample @ best.rotation.T + best.translation
     unit = _positive(query.sample_spacing, 1.0)
     gate = 2.0 * max(_positive(model.sample_spacing, unit), unit)
-    unseen = visible_surface(X, model.sample, gate, unit=unit).unseen
+    unseen = visible_surface(
+        X, model.sample, gate, unit=unit, rms=False, views=model.views()
+    ).unseen
     return CoarseCheck(poses, best.overlap, unseen, votes * best.overlap * (1.0 - unseen))
 
 
@@ -233,18 +237,22 @@ class Identification:
 
 
 def model_visibility(
-    partial: FeatureSet, full: FeatureSet, registration: Registration
+    partial: FeatureSet,
+    full: FeatureSet,
+    registration: Registration,
+    views: np.ndarray | None = None,
 ) -> Visibility | None:
     """:func:`hks.visibility.visible_surface` of a model under a registration: the
     scan's sample moved by the pose, the gate and unit of the support residual
     (two of the coarser sample spacing; the scan's sample spacing).  None when no
-    pose was found."""
+    pose was found.  ``views``: the model's :func:`hks.visibility.model_views`
+    when the caller has them (its index entry)."""
     if not math.isfinite(registration.support_residual) or partial.sample.shape[0] == 0:
         return None
     sp_full = _positive(full.sample_spacing, 1.0)
     unit = _positive(partial.sample_spacing, sp_full)
     X = partial.sample @ registration.rotation.T + registration.translation
-    return visible_surface(X, full.sample, 2.0 * max(sp_full, unit), unit=unit)
+    return visible_surface(X, full.sample, 2.0 * max(sp_full, unit), unit=unit, views=views)
 
 
 def match_distance(
@@ -337,7 +345,13 @@ def identify(
         # L-bracket: support residual 0.97 at the minimum, 0.16 after the
         # search, against 0.15 on a longer bracket; tests/core/test_visibility.py)
         reg = search_around(partial, model, register(partial, model, starts=starts))
-        vis = model_visibility(partial, model, reg)
+        # the entry's views, which the coarse check read, when the entry was made
+        # from this feature set (its sample: always, for the worker's entries)
+        entry = index.entry(key)
+        same = entry.sample.shape == model.sample.shape and np.array_equal(
+            entry.sample, model.sample
+        )
+        vis = model_visibility(partial, model, reg, entry.views() if same else None)
         return Identification(key, v, reg, vis, checks[i].score)
 
     posed = order[: max(int(verified), 0)]

@@ -18,7 +18,9 @@ analysed points) is read from the store, where the worker's analysis put it
 that or by another version of the core, and then stored in the cloud's results
 (``ArtifactStore.add_to_results``): made once, read by every later process and
 replica.  It is kept while the cloud is in the
-library; an index is built per snapshot and tenant from those entries, reusing
+library (with the model's views, :func:`hks.visibility.model_views`, which the
+worker stores in the entry and this cache adds, once, to an entry stored
+before entries carried them); an index is built per snapshot and tenant from those entries, reusing
 the previous index's KD-trees of the radii that no added or deleted cloud
 touches.
 """
@@ -51,6 +53,10 @@ class FeaturesUnavailable(Exception):
     def __init__(self, cloud_id: str) -> None:
         super().__init__(cloud_id)
         self.cloud_id = cloud_id
+
+
+class _Replaced(Exception):
+    """The cloud's results set holds another part-index entry than the one read."""
 
 
 @dataclass
@@ -157,6 +163,8 @@ class LibraryCache:
         self.entries_read = 0
         self.entries_made = 0
         self.entries_stored = 0
+        # entries read without their model's views, stored again with them
+        self.views_stored = 0
         # partial queries' scan entries cut from the scan's own entry / computed
         self.queries_read = 0
         self.queries_made = 0
@@ -299,10 +307,38 @@ class LibraryCache:
             stored = None
         if stored is not None:
             self.entries_read += 1
+            if not stored.has_views:
+                self._store_views(store, cloud_id, stored)
             return stored
         e = self._make_entry(store, cloud_id)
         self.entries_made += 1
         return e
+
+    def _store_views(self, store: ArtifactStore, cloud_id: str, entry: IndexEntry) -> None:
+        """A stored entry written before entries carried their model's views
+        (:meth:`hks.part_index.IndexEntry.views`, which the coarse check and the
+        ranking read of every shortlisted model: ~35 ms CPU a model, the most of a
+        query's checks): made now, once, and the entry stored again with them,
+        write-through as :meth:`_make_entry`, so that no query and no later process
+        makes them.  Not stored (logged) when the pinned results set holds another
+        entry (a re-analysis meanwhile, whose worker stored its own views)."""
+        try:
+            entry.views()
+        except RuntimeError as err:  # Open3D refused the sample: left to the queries
+            log.warning("views of the part-index entry of %s not made: %r", cloud_id, err)
+            return
+
+        def make() -> np.ndarray:
+            pinned = decode_part_index(store.open_array(cloud_id, Artifact.PART_INDEX))
+            if pinned is None or not np.array_equal(pinned.sample, entry.sample):
+                raise _Replaced(cloud_id)
+            return entry.as_record()
+
+        try:
+            if store.add_to_results(cloud_id, Artifact.PART_INDEX, make):
+                self.views_stored += 1
+        except (OSError, CloudGone, ArtifactMissing, _Replaced) as err:
+            log.warning("views of the part-index entry of %s not stored: %r", cloud_id, err)
 
     def _make_entry(self, store: ArtifactStore, cloud_id: str) -> IndexEntry:
         """Make the cloud's entry and store it write-through: the store pins the
