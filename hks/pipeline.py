@@ -42,8 +42,7 @@ from .mesh import DEFAULT_MESH_VERTICES, TriangleMesh, clean_mesh, refine_mesh, 
 from .neighbors import local_frames
 from .reduced_basis import (
     CENTRES_PER_EIGENPAIR,
-    operator_parts,
-    partition_of_unity_basis,
+    operator_basis,
     reduced_basis_centres,
     reduced_basis_support,
 )
@@ -326,13 +325,13 @@ def _analyze(
     if n_centres is None:
         basis = None
     elif p.eigensolver == "reduced" and op.points is not None:  # forced: no fallback
-        basis = partition_of_unity_basis(
+        basis = operator_basis(
             op.points,
             op.areas,
+            op.L,
+            op.sheet_graph,
             n_centres=n_centres,
             support=reduced_basis_support(n_centres, p.n_eigenpairs),
-            graph=op.sheet_graph,
-            parts=operator_parts(op.L),
         )
     spec = laplacian_spectrum(
         op, n_eigenpairs=p.n_eigenpairs, seed=p.seed, basis=basis, n_centres=n_centres

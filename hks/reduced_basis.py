@@ -296,6 +296,102 @@ def _basis_along_surface(
 FOLD_SPREAD = 0.25
 
 
+# The operator finds walls up to its kernel's reach (about 4 sample spacings,
+# hks.surface_graph.walls_at_reach) and then hands over its surface graph.  A
+# support is wider: 1.5 centre spacings is 6.7 sample spacings at 20k points
+# and 1000 centres, 15 at 100k.  A wall between the two is invisible to the
+# operator (it needs no graph: no pair of its kernel crosses it) but a ball in
+# 3-D holds both faces: plate 4.5 spacings thick at 100k points, 14.3 % mean
+# error on 30 eigenvalues in the straight-line basis, 1.3 % along the surface,
+# 1.2 % exact (docs/accuracy.md, "Walls thinner than a support").
+#: supports narrower than this many sample spacings are not probed: the
+#: operator's own wall tests cover walls that thin
+STRADDLE_MIN_SPACINGS = 5.0
+#: neighbours of the graph the supports then follow (those the operator couples)
+BASIS_GRAPH_NEIGHBORS = 8
+#: the first farthest-point centres whose straight-line supports are probed
+STRADDLE_PROBES = 200
+#: a probe straddles when this fraction of the points in its ball is not
+#: surface-connected to it
+STRADDLE_MISSED = 0.1
+#: the basis follows the surface when this fraction of the probes straddles
+STRADDLE_FRACTION = 0.02
+
+
+def operator_basis(
+    points: np.ndarray,
+    areas: np.ndarray,
+    L: sparse.spmatrix,
+    sheet_graph: sparse.csr_matrix | None,
+    *,
+    n_centres: int,
+    support: float,
+) -> sparse.csr_matrix:
+    """The reduced basis of an operator: :func:`partition_of_unity_basis` with the
+    operator's surface graph when it has one; else along the graph of its
+    couplings (:func:`coupling_graph`) when straight-line supports would
+    straddle two sheets (:func:`straddling_fraction`), else in straight lines,
+    part by part (:func:`operator_parts`).  What :func:`hks.laplacian_spectrum`
+    and the pipeline solve in."""
+    if sheet_graph is not None:
+        return partition_of_unity_basis(
+            points, areas, n_centres=n_centres, support=support, graph=sheet_graph
+        )
+    n = points.shape[0]
+    m = int(min(n_centres, n))
+    rho = support * math.sqrt(float(areas.sum()) / max(m, 1))
+    if m >= 4 and rho > STRADDLE_MIN_SPACINGS * math.sqrt(float(areas.mean())):
+        graph = coupling_graph(points, L)
+        if straddling_fraction(points, graph, rho) > STRADDLE_FRACTION:
+            return partition_of_unity_basis(
+                points, areas, n_centres=m, support=support, graph=graph
+            )
+    return partition_of_unity_basis(
+        points, areas, n_centres=m, support=support, parts=operator_parts(L)
+    )
+
+
+def coupling_graph(
+    points: np.ndarray, L: sparse.spmatrix, k: int = BASIS_GRAPH_NEIGHBORS
+) -> sparse.csr_matrix:
+    """Symmetric graph (edge lengths) of each point's ``k`` nearest that ``L`` couples.
+
+    Where the operator found no wall, its kernel pairs are the surface's (a
+    pair across a wall would have shown as one), so its nearest coupled
+    neighbours join a point to its own sheet; a nearest neighbour the
+    operator does not couple (an isolated point's, across a gap) is left out.
+    """
+    n = points.shape[0]
+    k = min(k, n - 1)
+    dist, nb = cKDTree(points).query(points, k=k + 1, workers=-1)
+    K = sparse.csr_matrix(
+        (dist[:, 1:].ravel(), nb[:, 1:].ravel(), np.arange(0, n * k + 1, k)), shape=(n, n)
+    )
+    K = K.multiply(sparse.csr_matrix(L) != 0).tocsr()
+    K = K.maximum(K.T).tocsr()
+    K.eliminate_zeros()
+    K.sort_indices()
+    return K
+
+
+def straddling_fraction(points: np.ndarray, graph: sparse.csr_matrix, rho: float) -> float:
+    """Fraction of probe supports (radius ``rho``) that hold another sheet.
+
+    The first :data:`STRADDLE_PROBES` farthest points (the first centres the
+    basis would take) each count the points of their ball in 3-D and those
+    of it the surface reaches (:func:`hks.surface_graph.surface_balls`); a
+    probe straddles when more than :data:`STRADDLE_MISSED` of its ball is
+    not reached.  On a smooth sheet (the sphere) and across creases every
+    point is; on the faces of a wall thinner than ``rho`` the other face is
+    not (plate 4.5 spacings thick, 100k points: 72 % of the probes).
+    """
+    probes = farthest_point_sample(points, min(STRADDLE_PROBES, points.shape[0]))
+    indptr, _, _ = surface_balls(graph, points, probes, rho)
+    ball = cKDTree(points).query_ball_point(points[probes], rho, return_length=True)
+    missed = 1.0 - np.diff(indptr) / np.maximum(ball, 1)
+    return float(np.mean(missed > STRADDLE_MISSED))
+
+
 # When the eigensolve uses the reduced basis, and with how many centres.
 # Sphere, 100 eigenpairs, same run: at 100k points 1000 centres gave 0.034 % mean /
 # 0.081 % max error on the first 24 eigenvalues with a 3.5 s solve, 2000 centres

@@ -29,8 +29,7 @@ from .determinism import deterministic_blas
 from .errors import HKSError, SolverError
 from .laplacian import LaplacianOperator
 from .reduced_basis import (
-    operator_parts,
-    partition_of_unity_basis,
+    operator_basis,
     reduced_basis_centres,
     reduced_basis_support,
 )
@@ -306,14 +305,7 @@ def _auto_basis(
     if m is None:
         return None
     support = reduced_basis_support(m, n_eigenpairs)
-    return partition_of_unity_basis(
-        op.points,
-        op.areas,
-        n_centres=m,
-        support=support,
-        graph=op.sheet_graph,
-        parts=operator_parts(op.L),
-    )
+    return operator_basis(op.points, op.areas, op.L, op.sheet_graph, n_centres=m, support=support)
 
 
 _SOLVER_ORDER = {

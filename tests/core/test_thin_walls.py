@@ -27,7 +27,7 @@ pytest.importorskip("manifold3d")
 pytest.importorskip("robust_laplacian")
 
 import hks
-from hks import surface_graph
+from hks import reduced_basis, surface_graph
 from hks.farthest_points import farthest_point_sample_on_graph
 from hks.laplacian import DEFAULT_KERNEL_RADIUS
 from hks.neighbors import local_frames, radius_graph
@@ -343,6 +343,53 @@ def test_the_reduced_basis_follows_the_faces_of_a_wall() -> None:
     )
     assert np.max(np.abs(along - exact) / exact) <= 0.03, np.round(along / exact - 1, 3)
     assert np.max(np.abs(straight - exact) / exact) > 0.1  # what it fixes (measured 0.24)
+
+
+@pytest.mark.slow
+def test_supports_wider_than_a_wall_the_operator_does_not_see_follow_the_surface() -> None:
+    """Plate 4.5 spacings thick, 20k points, 200 centres (14 sample spacings).
+
+    No pair of the operator's kernel crosses the wall (no surface graph), but
+    each straight-line support holds both faces.  Measured against the exact
+    solve of the same operator on the first 30 eigenvalues: 5.2 % mean /
+    17.0 % max in straight lines, 1.7 % / 4.0 % along the coupling graph
+    (bench/accuracy.py at 100k points, 1000 centres: 14.3 % -> 1.3 %).
+    """
+    n, k, centres = 20_000, 40, 200
+    op = hks.estimate_operator(_sample(_part(cm.plate_with_holes, 4.5, n), n, seed=4))
+    assert op.sheet_graph is None
+
+    def first(vals: np.ndarray) -> np.ndarray:
+        v = np.sort(vals)
+        return v[v > 1e-6 * v[-1]][:30]
+
+    exact = first(hks.laplacian_spectrum(op, basis=None, n_eigenpairs=k).eigenvalues)
+    auto = first(hks.laplacian_spectrum(op, n_eigenpairs=k, n_centres=centres).eigenvalues)
+    straight = first(
+        hks.laplacian_spectrum(
+            op.L,
+            op.M,
+            basis=partition_of_unity_basis(op.points, op.areas, n_centres=centres),
+            n_eigenpairs=k,
+        ).eigenvalues
+    )
+    err = np.abs(auto - exact) / exact
+    assert err.mean() <= 0.025 and err.max() <= 0.06, np.round(auto / exact - 1, 3)
+    assert np.max(np.abs(straight - exact) / exact) > 0.1  # what it fixes (measured 0.17)
+
+
+def test_a_smooth_sheet_keeps_the_straight_line_basis() -> None:
+    """No probe of the sphere's supports straddles: its basis is the straight-line one."""
+    pts = sphere(20_000, seed=3)
+    op = hks.estimate_operator(pts)
+    m = 1000
+    rho = 1.5 * math.sqrt(float(op.areas.sum()) / m)
+    assert rho > reduced_basis.STRADDLE_MIN_SPACINGS * op.spacing  # the probes run
+    graph = reduced_basis.coupling_graph(op.points, op.L)
+    assert reduced_basis.straddling_fraction(op.points, graph, rho) == 0.0
+    U = reduced_basis.operator_basis(op.points, op.areas, op.L, None, n_centres=m, support=1.5)
+    V = partition_of_unity_basis(op.points, op.areas, n_centres=m, support=1.5)
+    assert (U != V).nnz == 0
 
 
 @pytest.mark.slow
