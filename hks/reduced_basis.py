@@ -307,8 +307,10 @@ FOLD_SPREAD = 0.25
 #: supports narrower than this many sample spacings are not probed: the
 #: operator's own wall tests cover walls that thin
 STRADDLE_MIN_SPACINGS = 5.0
-#: neighbours of the graph the supports then follow (those the operator couples)
-BASIS_GRAPH_NEIGHBORS = 8
+#: neighbours of the graph the supports then follow (those the operator couples):
+#: with 8 the graph's detours left 2 of 200 probes of the sphere (20k points)
+#: missing 15-18 % of their balls, with 12 at most 0.7 %
+BASIS_GRAPH_NEIGHBORS = 12
 #: the first farthest-point centres whose straight-line supports are probed
 STRADDLE_PROBES = 200
 #: a probe straddles when this fraction of the points in its ball is not
