@@ -369,7 +369,7 @@ def coupling_graph(
     """
     n = points.shape[0]
     k = min(k, n - 1)
-    dist, nb = cKDTree(points).query(points, k=k + 1, workers=-1)
+    dist, nb = cKDTree(points).query(points, k=k + 1, workers=query_workers())
     K = sparse.csr_matrix(
         (dist[:, 1:].ravel(), nb[:, 1:].ravel(), np.arange(0, n * k + 1, k)), shape=(n, n)
     )
@@ -393,7 +393,9 @@ def straddling_fraction(points: np.ndarray, graph: sparse.csr_matrix, rho: float
     """
     probes = farthest_point_sample(points, min(STRADDLE_PROBES, points.shape[0]))
     indptr, _, _ = surface_balls(graph, points, probes, rho)
-    ball = cKDTree(points).query_ball_point(points[probes], rho, return_length=True)
+    ball = cKDTree(points).query_ball_point(
+        points[probes], rho, return_length=True, workers=query_workers()
+    )
     missed = 1.0 - np.diff(indptr) / np.maximum(ball, 1)
     return float(np.mean(missed > STRADDLE_MISSED))
 
