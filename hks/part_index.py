@@ -80,6 +80,9 @@ WIDTH_DIRECTIONS = 256
 #: 19; 0.0625: 14 / 18 (near the nearest-only vote).  A broad kernel lets every
 #: variant whose descriptors are nearly as close collect nearly a full vote.
 VOTE_SHARPNESS = 0.25
+#: rows of the stacked descriptors a product of the vote takes at most (~64 MB of
+#: similarities against 256 scan keypoints; 4,096 rows a product were 2-3x slower)
+VOTE_CHUNK_ROWS = 65536
 #: triplets drawn; a triplet's edges are checked by lookups in a table of the pairs
 #: of matches that agree, so drawing is cheap: a pair of matches agrees for only
 #: 8-28 % of pairs, and 3,000 draws left 1-12 agreeing triplets on 24 of the 28
@@ -515,6 +518,7 @@ class PartIndex:
         q_width = query.width(WIDTH_TRIM) - query.sample_spacing
         allowed = (
             (self.diameters[owners] * CONTAINMENT_SLACK >= query.diameter)
+            & (np.diff(np.append(starts, D.shape[0])) > 0)
             & (self.widths[owners] * CONTAINMENT_SLACK >= q_width)
             & np.array([self.keys[i] not in ex for i in owners.tolist()], dtype=bool)
         )
@@ -523,19 +527,36 @@ class PartIndex:
         owners = owners[allowed]
         keep = np.flatnonzero(allowed)
         # unit rows (or zero ones): |q - d|^2 = |q|^2 + |d|^2 - 2 q.d, and the best
-        # match in a cloud is its largest q.d where both are unit
-        best = np.empty((Q.shape[0], owners.shape[0]), dtype=np.float32)
-        chunk = 256  # clouds a product (~16 MB of similarities)
+        # match in a cloud is its largest q.d where both are unit.  Mutual: a cloud's
+        # descriptor is a match only for the scan keypoint it is nearest to, so that
+        # one descriptor cannot vote for its cloud for many keypoints (the hubs of
+        # VOTE_SHARPNESS's comment)
+        best = np.full((owners.shape[0], Q.shape[0]), -np.inf, dtype=np.float32)
+        nearest = np.full(Q.shape[0], -np.inf, dtype=np.float32)
         ends = np.append(starts[1:], D.shape[0])
-        for c0 in range(0, keep.shape[0], chunk):
-            cols = keep[c0 : c0 + chunk]
-            rows = np.concatenate([np.arange(starts[c], ends[c]) for c in cols.tolist()])
-            S = Q @ D[rows].T
-            seg = np.cumsum(np.append(0, ends[cols[:-1]] - starts[cols[:-1]]))
-            best[:, c0 : c0 + cols.shape[0]] = np.maximum.reduceat(S, seg, axis=1)
+        sizes = ends[keep] - starts[keep]
+        c0 = 0
+        while c0 < keep.shape[0]:
+            # a run of consecutive allowed clouds is a slice of D (no copy); a
+            # descriptor a row (its best keypoint is a contiguous argmax)
+            c1 = c0 + 1
+            while (
+                c1 < keep.shape[0]
+                and keep[c1] == keep[c1 - 1] + 1
+                and ends[keep[c1]] - starts[keep[c0]] <= VOTE_CHUNK_ROWS
+            ):
+                c1 += 1
+            S = D[int(starts[keep[c0]]) : int(ends[keep[c1 - 1]])] @ Q.T
+            np.maximum(nearest, S.max(axis=0), out=nearest)
+            kp = S.argmax(axis=1)  # ties: the first keypoint
+            cloud = np.repeat(np.arange(c0, c1), sizes[c0:c1])
+            np.maximum.at(best, (cloud, kp), S[np.arange(S.shape[0]), kp])
+            c0 = c1
+        best = best.T
         qn = np.einsum("ij,ij->i", Q, Q)[:, None]
         dist = np.sqrt(np.maximum(qn + 1.0 - 2.0 * best, 0.0))
-        d1 = dist.min(axis=1, keepdims=True)
+        # d_1: the keypoint's nearest descriptor in any allowed cloud, mutual or not
+        d1 = np.sqrt(np.maximum(qn + 1.0 - 2.0 * nearest[:, None], 0.0))
         h = max(VOTE_SHARPNESS * float(np.median(d1)), 1e-6)
         np.add.at(v, owners, np.exp(-(((dist - d1) / h) ** 2)).sum(axis=0))
         return v
