@@ -18,7 +18,9 @@ shared index):
    its part's meets its part at a radius both have.
 2. **Voting** (:meth:`PartIndex.shortlist`): every scan keypoint finds its
    nearest descriptor in each library cloud described at its radius (one matrix
-   product over all of them: a KD-tree in 33 dimensions was 10-50x slower) and
+   product over all of them: a KD-tree in 33 dimensions was 10-50x slower), among
+   the cloud's descriptors that have it as *their* nearest keypoint (mutual: one
+   descriptor near many of a scan's alike keypoints is a hub, not evidence), and
    votes for the clouds where it is nearest, little for those only nearly as
    near (:data:`VOTE_SHARPNESS`: a same-family variant is nearly as near to every
    keypoint); clouds that cannot hold the scan get none: a piece is never longer
@@ -79,6 +81,9 @@ WIDTH_DIRECTIONS = 256
 #: best-voted for 12 and in the 24 for 15; 0.5: 13 / 18; 0.25: 14 / 19; 0.125: 14 /
 #: 19; 0.0625: 14 / 18 (near the nearest-only vote).  A broad kernel lets every
 #: variant whose descriptors are nearly as close collect nearly a full vote.
+#: With the mutual matches of :meth:`PartIndex.votes` (bench/vote_recall.py, 42
+#: single views, 1,000 clouds: the right part among the 4 best-voted for 27, 19
+#: without) 0.125 put it there for 28, 0.5 for 26, 1.0 for 16.
 VOTE_SHARPNESS = 0.25
 #: rows of the stacked descriptors a product of the vote takes at most (~64 MB of
 #: similarities against 256 scan keypoints; 4,096 rows a product were 2-3x slower)
@@ -492,12 +497,19 @@ class PartIndex:
         """Votes of the scan's keypoints for every cloud (in ``keys`` order).
 
         Each keypoint finds, in every cloud described at the scan's radius, its
-        nearest descriptor (exact: one matrix product against all of them, ~0.1 s
-        for 1,000 clouds); it votes 1 for the cloud where that is nearest, and
-        ``exp(-((d - d_1) / h)^2)`` for a cloud whose best is ``d`` (``d_1`` its
-        best anywhere, ``h`` VOTE_SHARPNESS times the median ``d_1``): a flat
-        face's keypoint is about as near to every cloud and adds about the same to
-        all.  Clouds that cannot hold the scan get none: a smaller :func:`diameter`
+        nearest descriptor among those whose own nearest keypoint it is (exact: one
+        matrix product against all of them); it votes
+        ``exp(-((d - d_1) / h)^2)`` for a cloud whose best such is at ``d`` (``d_1``
+        its nearest descriptor anywhere, mutual or not, ``h`` VOTE_SHARPNESS times
+        the median ``d_1``), 1 where it is that nearest, nothing to a cloud where
+        no descriptor has it as nearest keypoint: a flat face's keypoint is about
+        as near to every cloud and adds about the same to all, and a descriptor
+        that is the nearest of many alike keypoints (a scan's flat faces) counts
+        for one of them only.  Measured by bench/vote_recall.py (42 single views,
+        1,000 clouds): one descriptor of a thin gear variant was the nearest of 84
+        of a flange view's 256 keypoints, and that gear voted first for gear,
+        flange and slotted-plate views; the right part among the 4 best-voted for
+        19 of the 42 before, 27 mutual.  Clouds that cannot hold the scan get none: a smaller :func:`diameter`
         or a smaller :func:`width` (the scan's trimmed, WIDTH_TRIM; both with
         CONTAINMENT_SLACK, the width also with one scan sample spacing of noise);
         nor do those in ``exclude``."""

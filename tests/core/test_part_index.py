@@ -227,6 +227,43 @@ def test_the_cloud_nearest_for_most_keypoints_outranks_one_nearly_as_near_to_all
     assert [k for k, _ in index.shortlist(entry(Q), 2)] == ["part", "variant"]
 
 
+def test_one_descriptor_nearest_to_many_keypoints_does_not_outvote_the_part():
+    """A hub: at 1,000 clouds one descriptor of a thin gear variant was the nearest
+    of 84 of a flange view's 256 keypoints (flat faces' keypoints are all alike),
+    nearer than the flange's own (0.22 against 0.48), and the gear was voted first
+    for gear, flange and slotted-plate views alike (bench/vote_recall.py).  Here
+    40 of 64 keypoints are alike, and the hub's one descriptor is nearer to each of
+    them than the part's own; the part is nearest for the other 24.  A descriptor
+    matches only the keypoint it is nearest to, so the hub gets about one
+    keypoint's vote (40 before: it outvoted the part)."""
+    rng = np.random.default_rng(3)
+
+    def unit(x: np.ndarray) -> np.ndarray:
+        return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+    centre = unit(rng.standard_normal(DESCRIPTOR_SIZE))
+    alike = np.stack([_near(centre, 0.1, rng) for _ in range(40)])
+    distinct = unit(rng.standard_normal((24, DESCRIPTOR_SIZE)))
+    Q = np.vstack([alike, distinct])
+    part = np.stack([_near(q, 0.2 if i < 40 else 0.05, rng) for i, q in enumerate(Q)])
+    hub = np.vstack([centre[None], unit(rng.standard_normal((63, DESCRIPTOR_SIZE)))])
+    cloud = rng.standard_normal((200, 3))
+
+    def entry(desc: np.ndarray) -> IndexEntry:
+        return IndexEntry(
+            keypoints=cloud[: desc.shape[0]],
+            descriptors={0: desc.astype(np.float32)},
+            diameter=diameter(cloud),
+            sample=cloud,
+            sample_spacing=0.1,
+        )
+
+    index = PartIndex({"part": entry(part), "hub": entry(hub)})
+    v = dict(zip(index.keys, index.votes(entry(Q)), strict=True))
+    assert v["part"] > 20.0 and v["hub"] < 2.0, v
+    assert [k for k, _ in index.shortlist(entry(Q), 2)][0] == "part"
+
+
 def test_width_is_a_plates_thickness_in_any_pose(models):
     plate = models["slotted_plate"]
     axes = np.linalg.eigh(np.cov(plate.T))[1]
@@ -266,14 +303,17 @@ def test_a_few_flying_points_do_not_make_a_scan_wider_than_its_part(models):
     assert index.votes(q)[0] > 0.0
 
 
-def test_the_coarse_check_registers_the_part_a_hub_outvoted():
+def test_the_coarse_check_prefers_the_part_to_a_hub_at_equal_votes():
     """A single view of an L-bracket against six families, each complete (4,000
     points) and as two sparse variants (1,000 points, every dimension redrawn by up
-    to 30 %): the complete flange collects more votes (its faces and edges are as
-    near to the bracket's keypoints), but the view does not lie on it under any
-    coarse pose, and the bracket explains all of its own visible surface.
-    identify registers the best by the check (verified=0 here: the order alone, no
-    registration), so the bracket is the one registered with verified=1."""
+    to 30 %): the complete flange collected more votes when a cloud's descriptor
+    could match any number of keypoints (its faces and edges are as near to the
+    bracket's), and the mutual vote puts the bracket first.  The check must prefer
+    the bracket by itself, with the votes equal: the view does not lie on the
+    flange under any coarse pose, and the bracket explains all of its own visible
+    surface.  identify registers the best by the check (verified=0 here: the
+    order alone, no registration), so the bracket is the one registered with
+    verified=1."""
     from hks.partial import coarse_check, identify
 
     lib = {}
@@ -289,8 +329,8 @@ def test_the_coarse_check_registers_the_part_a_hub_outvoted():
     scan = _sampled(view)
     q = query_entry(scan, view)
     short = index.shortlist(q, 6)
-    assert short[0][0] == "flange" and "l_bracket" in [k for k, _ in short]  # the premise
-    checks = {k: coarse_check(q, index.entry(k), v) for k, v in short}
+    assert short[0][0] == "l_bracket" and "flange" in [k for k, _ in short]
+    checks = {k: coarse_check(q, index.entry(k), 1.0) for k, _ in short}
     assert checks["l_bracket"].score > checks["flange"].score
     assert checks["flange"].overlap < checks["l_bracket"].overlap
     hits = identify(scan, index, lambda k: pytest.fail(f"registered {k}"), points=view, verified=0)
