@@ -509,10 +509,10 @@ class PartIndex:
         1,000 clouds): one descriptor of a thin gear variant was the nearest of 84
         of a flange view's 256 keypoints, and that gear voted first for gear,
         flange and slotted-plate views; the right part among the 4 best-voted for
-        19 of the 42 before, 27 mutual.  Clouds that cannot hold the scan get none: a smaller :func:`diameter`
-        or a smaller :func:`width` (the scan's trimmed, WIDTH_TRIM; both with
-        CONTAINMENT_SLACK, the width also with one scan sample spacing of noise);
-        nor do those in ``exclude``."""
+        19 of the 42 before, 27 mutual.  Clouds that cannot hold the scan get
+        none: a smaller :func:`diameter` or a smaller :func:`width` (the scan's
+        trimmed, WIDTH_TRIM; both with CONTAINMENT_SLACK, the width also with one
+        scan sample spacing of noise); nor do those in ``exclude``."""
         v = np.zeros(len(self.keys))
         if not self.keys or not query.descriptors:
             return v

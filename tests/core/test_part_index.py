@@ -261,7 +261,7 @@ def test_one_descriptor_nearest_to_many_keypoints_does_not_outvote_the_part():
     index = PartIndex({"part": entry(part), "hub": entry(hub)})
     v = dict(zip(index.keys, index.votes(entry(Q)), strict=True))
     assert v["part"] > 20.0 and v["hub"] < 2.0, v
-    assert [k for k, _ in index.shortlist(entry(Q), 2)][0] == "part"
+    assert [k for k, _ in index.shortlist(entry(Q), 2)] == ["part", "hub"]
 
 
 def test_width_is_a_plates_thickness_in_any_pose(models):
