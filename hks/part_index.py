@@ -543,28 +543,35 @@ class PartIndex:
         # descriptor is a match only for the scan keypoint it is nearest to, so that
         # one descriptor cannot vote for its cloud for many keypoints (the hubs of
         # VOTE_SHARPNESS's comment)
-        best = np.full((owners.shape[0], Q.shape[0]), -np.inf, dtype=np.float32)
-        nearest = np.full(Q.shape[0], -np.inf, dtype=np.float32)
+        n = len(self._by_step[step])
         ends = np.append(starts[1:], D.shape[0])
-        sizes = ends[keep] - starts[keep]
-        c0 = 0
-        while c0 < keep.shape[0]:
-            # a run of consecutive allowed clouds is a slice of D (no copy); a
-            # descriptor a row (its best keypoint is a contiguous argmax)
+        sizes = ends - starts
+        best = np.full((n, Q.shape[0]), -np.inf, dtype=np.float32)
+        nearest = np.full(Q.shape[0], -np.inf, dtype=np.float32)
+        QT = np.ascontiguousarray(Q.T)
+        c0 = int(keep[0])
+        while c0 < n:
+            # a slice of D (no copy) of about VOTE_CHUNK_ROWS rows from an allowed
+            # cloud on, the clouds between allowed ones with it: a descriptor's
+            # nearest keypoint is its own, whichever clouds vote, and large products
+            # are faster than one for each run of allowed clouds
             c1 = c0 + 1
-            while (
-                c1 < keep.shape[0]
-                and keep[c1] == keep[c1 - 1] + 1
-                and ends[keep[c1]] - starts[keep[c0]] <= VOTE_CHUNK_ROWS
-            ):
+            while c1 < n and ends[c1] - starts[c0] <= VOTE_CHUNK_ROWS:
                 c1 += 1
-            S = D[int(starts[keep[c0]]) : int(ends[keep[c1 - 1]])] @ Q.T
-            np.maximum(nearest, S.max(axis=0), out=nearest)
-            kp = S.argmax(axis=1)  # ties: the first keypoint
+            r0 = int(starts[c0])
+            S = D[r0 : int(ends[c1 - 1])] @ QT  # a descriptor a row
             cloud = np.repeat(np.arange(c0, c1), sizes[c0:c1])
-            np.maximum.at(best, (cloud, kp), S[np.arange(S.shape[0]), kp])
-            c0 = c1
-        best = best.T
+            mine = allowed[cloud]
+            # d_1 over the allowed clouds' rows only (the excluded scan itself would
+            # be every keypoint's exact match): their runs, slices of S
+            edges = np.flatnonzero(np.diff(np.concatenate([[0], mine.view(np.int8), [0]])))
+            for a, b in zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True):
+                np.maximum(nearest, S[a:b].max(axis=0), out=nearest)
+            kp = S.argmax(axis=1)  # ties: the first keypoint
+            np.maximum.at(best, (cloud[mine], kp[mine]), S[np.flatnonzero(mine), kp[mine]])
+            later = np.flatnonzero(allowed[c1:])
+            c0 = c1 + int(later[0]) if later.shape[0] else n
+        best = best[keep].T
         qn = np.einsum("ij,ij->i", Q, Q)[:, None]
         dist = np.sqrt(np.maximum(qn + 1.0 - 2.0 * best, 0.0))
         # d_1: the keypoint's nearest descriptor in any allowed cloud, mutual or not
