@@ -18,7 +18,9 @@ shared index):
    its part's meets its part at a radius both have.
 2. **Voting** (:meth:`PartIndex.shortlist`): every scan keypoint finds its
    nearest descriptor in each library cloud described at its radius (one matrix
-   product over all of them: a KD-tree in 33 dimensions was 10-50x slower) and
+   product over all of them: a KD-tree in 33 dimensions was 10-50x slower), among
+   the cloud's descriptors that have it as *their* nearest keypoint (mutual: one
+   descriptor near many of a scan's alike keypoints is a hub, not evidence), and
    votes for the clouds where it is nearest, little for those only nearly as
    near (:data:`VOTE_SHARPNESS`: a same-family variant is nearly as near to every
    keypoint); clouds that cannot hold the scan get none: a piece is never longer
@@ -80,7 +82,13 @@ WIDTH_DIRECTIONS = 256
 #: best-voted for 12 and in the 24 for 15; 0.5: 13 / 18; 0.25: 14 / 19; 0.125: 14 /
 #: 19; 0.0625: 14 / 18 (near the nearest-only vote).  A broad kernel lets every
 #: variant whose descriptors are nearly as close collect nearly a full vote.
+#: With the mutual matches of :meth:`PartIndex.votes` (bench/vote_recall.py, 42
+#: single views, 1,000 clouds: the right part among the 4 best-voted for 27, 19
+#: without) 0.125 put it there for 28, 0.5 for 26, 1.0 for 16.
 VOTE_SHARPNESS = 0.25
+#: rows of the stacked descriptors a product of the vote takes at most (~64 MB of
+#: similarities against 256 scan keypoints; 4,096 rows a product were 2-3x slower)
+VOTE_CHUNK_ROWS = 65536
 #: triplets drawn; a triplet's edges are checked by lookups in a table of the pairs
 #: of matches that agree, so drawing is cheap: a pair of matches agrees for only
 #: 8-28 % of pairs, and 3,000 draws left 1-12 agreeing triplets on 24 of the 28
@@ -536,15 +544,22 @@ class PartIndex:
         """Votes of the scan's keypoints for every cloud (in ``keys`` order).
 
         Each keypoint finds, in every cloud described at the scan's radius, its
-        nearest descriptor (exact: one matrix product against all of them, ~0.1 s
-        for 1,000 clouds); it votes 1 for the cloud where that is nearest, and
-        ``exp(-((d - d_1) / h)^2)`` for a cloud whose best is ``d`` (``d_1`` its
-        best anywhere, ``h`` VOTE_SHARPNESS times the median ``d_1``): a flat
-        face's keypoint is about as near to every cloud and adds about the same to
-        all.  Clouds that cannot hold the scan get none: a smaller :func:`diameter`
-        or a smaller :func:`width` (the scan's trimmed, WIDTH_TRIM; both with
-        CONTAINMENT_SLACK, the width also with one scan sample spacing of noise);
-        nor do those in ``exclude``."""
+        nearest descriptor among those whose own nearest keypoint it is (exact: one
+        matrix product against all of them); it votes
+        ``exp(-((d - d_1) / h)^2)`` for a cloud whose best such is at ``d`` (``d_1``
+        its nearest descriptor anywhere, mutual or not, ``h`` VOTE_SHARPNESS times
+        the median ``d_1``), 1 where it is that nearest, nothing to a cloud where
+        no descriptor has it as nearest keypoint: a flat face's keypoint is about
+        as near to every cloud and adds about the same to all, and a descriptor
+        that is the nearest of many alike keypoints (a scan's flat faces) counts
+        for one of them only.  Measured by bench/vote_recall.py (42 single views,
+        1,000 clouds): one descriptor of a thin gear variant was the nearest of 84
+        of a flange view's 256 keypoints, and that gear voted first for gear,
+        flange and slotted-plate views; the right part among the 4 best-voted for
+        19 of the 42 before, 27 mutual.  Clouds that cannot hold the scan get
+        none: a smaller :func:`diameter` or a smaller :func:`width` (the scan's
+        trimmed, WIDTH_TRIM; both with CONTAINMENT_SLACK, the width also with one
+        scan sample spacing of noise); nor do those in ``exclude``."""
         v = np.zeros(len(self.keys))
         if not self.keys or not query.descriptors:
             return v
@@ -562,6 +577,7 @@ class PartIndex:
         q_width = query.width(WIDTH_TRIM) - query.sample_spacing
         allowed = (
             (self.diameters[owners] * CONTAINMENT_SLACK >= query.diameter)
+            & (np.diff(np.append(starts, D.shape[0])) > 0)
             & (self.widths[owners] * CONTAINMENT_SLACK >= q_width)
             & np.array([self.keys[i] not in ex for i in owners.tolist()], dtype=bool)
         )
@@ -570,19 +586,43 @@ class PartIndex:
         owners = owners[allowed]
         keep = np.flatnonzero(allowed)
         # unit rows (or zero ones): |q - d|^2 = |q|^2 + |d|^2 - 2 q.d, and the best
-        # match in a cloud is its largest q.d where both are unit
-        best = np.empty((Q.shape[0], owners.shape[0]), dtype=np.float32)
-        chunk = 256  # clouds a product (~16 MB of similarities)
+        # match in a cloud is its largest q.d where both are unit.  Mutual: a cloud's
+        # descriptor is a match only for the scan keypoint it is nearest to, so that
+        # one descriptor cannot vote for its cloud for many keypoints (the hubs of
+        # VOTE_SHARPNESS's comment)
+        n = len(self._by_step[step])
         ends = np.append(starts[1:], D.shape[0])
-        for c0 in range(0, keep.shape[0], chunk):
-            cols = keep[c0 : c0 + chunk]
-            rows = np.concatenate([np.arange(starts[c], ends[c]) for c in cols.tolist()])
-            S = Q @ D[rows].T
-            seg = np.cumsum(np.append(0, ends[cols[:-1]] - starts[cols[:-1]]))
-            best[:, c0 : c0 + cols.shape[0]] = np.maximum.reduceat(S, seg, axis=1)
+        sizes = ends - starts
+        best = np.full((n, Q.shape[0]), -np.inf, dtype=np.float32)
+        nearest = np.full(Q.shape[0], -np.inf, dtype=np.float32)
+        QT = np.ascontiguousarray(Q.T)
+        c0 = int(keep[0])
+        while c0 < n:
+            # a slice of D (no copy) of about VOTE_CHUNK_ROWS rows from an allowed
+            # cloud on, the clouds between allowed ones with it: a descriptor's
+            # nearest keypoint is its own, whichever clouds vote, and large products
+            # are faster than one for each run of allowed clouds
+            c1 = c0 + 1
+            while c1 < n and ends[c1] - starts[c0] <= VOTE_CHUNK_ROWS:
+                c1 += 1
+            r0 = int(starts[c0])
+            S = D[r0 : int(ends[c1 - 1])] @ QT  # a descriptor a row
+            cloud = np.repeat(np.arange(c0, c1), sizes[c0:c1])
+            mine = allowed[cloud]
+            # d_1 over the allowed clouds' rows only (the excluded scan itself would
+            # be every keypoint's exact match): their runs, slices of S
+            edges = np.flatnonzero(np.diff(np.concatenate([[0], mine.view(np.int8), [0]])))
+            for a, b in zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True):
+                np.maximum(nearest, S[a:b].max(axis=0), out=nearest)
+            kp = S.argmax(axis=1)  # ties: the first keypoint
+            np.maximum.at(best, (cloud[mine], kp[mine]), S[np.flatnonzero(mine), kp[mine]])
+            later = np.flatnonzero(allowed[c1:])
+            c0 = c1 + int(later[0]) if later.shape[0] else n
+        best = best[keep].T
         qn = np.einsum("ij,ij->i", Q, Q)[:, None]
         dist = np.sqrt(np.maximum(qn + 1.0 - 2.0 * best, 0.0))
-        d1 = dist.min(axis=1, keepdims=True)
+        # d_1: the keypoint's nearest descriptor in any allowed cloud, mutual or not
+        d1 = np.sqrt(np.maximum(qn + 1.0 - 2.0 * nearest[:, None], 0.0))
         h = max(VOTE_SHARPNESS * float(np.median(d1)), 1e-6)
         np.add.at(v, owners, np.exp(-(((dist - d1) / h) ** 2)).sum(axis=0))
         return v
