@@ -154,8 +154,9 @@ VERIFIED = 4
 #: 0.01 s CPU each with the model's views read from its index entry, 0.02 s
 #: before the coarse poses kept the scan's side and 0.05 s more where a model's
 #: views were made in the query): bench/vote_recall.py, 42
-#: single views at 1,000 clouds: the right part among the 4 registered for 19 by
-#: votes, 24 checking the first 12, 25 checking all 24 (at twice the check's cost)
+#: single views at 1,000 clouds: the right part among the 4 registered for 27 by
+#: the mutual vote, 29 checking the first 12, 32 checking all 24 (19 / 24 / 25
+#: with the vote before it, README "The mutual vote since")
 CHECKED = 12
 #: threads registering the verified clouds of one query (each cloud's numbers are its
 #: own: the hits and poses do not depend on it; 28 queries at 1,000 clouds under load
@@ -193,7 +194,9 @@ def coarse_check(query: IndexEntry, model: IndexEntry, votes: float) -> CoarseCh
     ``bench/vote_recall.py`` (42 single views of the 14 judged parts against the
     1,000-cloud library of ``bench/scans.py``): the right part among the 4
     registered for 19 by votes, 25 by this score (first 9 -> 13; among the 24
-    voted for 35 either way); at 14 clouds 42 of 42 both ways.  The l-bracket's
+    voted for 35 either way); at 14 clouds 42 of 42 both ways.  With the
+    mutual vote (:meth:`hks.part_index.PartIndex.votes`) 27 by votes, 29
+    checking the first 12, 32 checking all 24 (first 19 / 22 / 23).  The l-bracket's
     three views lose 1-2 places each to its variants (a coarse pose is a few
     sample spacings off, and a longer variant explains a view nearly as well
     under it).
