@@ -609,11 +609,19 @@ def _layer_planes(points: np.ndarray, frames: LocalFrames, rows: np.ndarray) -> 
     nb = frames.neighbors[todo]
     d = points[nb] - points[todo][:, None, :]  # (m, k, 3)
     cand = np.concatenate([frames.normals[todo][:, None, :], frames.normals[nb]], axis=1)
-    z = np.abs(np.einsum("mkj,mcj->mck", d, cand))  # (m, candidate, neighbour)
+    zs = np.einsum("mkj,mcj->mck", d, cand)  # (m, candidate, neighbour), signed
+    z = np.abs(zs)
     tau = gap_threshold(frames.distances)[todo]
     inl = z <= tau[:, None, None]
     count = inl.sum(axis=2)
     sq = np.where(inl, z * z, 0.0).sum(axis=2)
+    # a candidate whose off-plane points form no parallel second layer is no
+    # face of the wall: a plane tilted through both layers can hold as many
+    # inliers as the own layer (washer 2 spacings thick, 20k points: 56 graph
+    # edges between the faces more than 5 spacings from a rim, each with an
+    # end whose patch had no clear plane).  Where some candidate shows the
+    # layer, only those compete
+    count = np.where(_shows_a_layer(frames, nb, cand, zs, tau), count + nb.shape[1] + 1, count)
     # most inliers, then the tighter plane (argmin: the lower candidate on ties)
     best = np.argmin(np.where(count == count.max(axis=1, keepdims=True), sq, np.inf), axis=1)
     pick = np.arange(todo.size)
@@ -630,6 +638,21 @@ def _layer_planes(points: np.ndarray, frames: LocalFrames, rows: np.ndarray) -> 
     par = np.abs(np.einsum("mkj,mj->mk", frames.normals[nb], normal)) > PARALLEL_COS
     take[todo] &= np.isfinite(_second_layer(np.einsum("mkj,mj->mk", d, normal), tau, par))
     return _merge(frames, layered, take)
+
+
+def _shows_a_layer(
+    frames: LocalFrames, nb: np.ndarray, cand: np.ndarray, zs: np.ndarray, tau: np.ndarray
+) -> np.ndarray:
+    """Per row and candidate normal, whether the patch off that plane is a second layer.
+
+    ``nb`` (m, k) the rows' neighbours, ``cand`` (m, c, 3) the candidate
+    normals, ``zs`` (m, c, k) the neighbours' signed offsets from each
+    candidate plane, ``tau`` (m,) the gap: :func:`_second_layer` per candidate.
+    """
+    m, c, k = zs.shape
+    par = np.abs(np.einsum("mkj,mcj->mck", frames.normals[nb], cand)) > PARALLEL_COS
+    layer = _second_layer(zs.reshape(m * c, k), np.repeat(tau, c), par.reshape(m * c, k))
+    return np.isfinite(layer).reshape(m, c)
 
 
 def _second_layer(z: np.ndarray, tau: np.ndarray, parallel: np.ndarray) -> np.ndarray:
