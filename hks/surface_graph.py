@@ -652,7 +652,14 @@ def _shows_a_layer(
     m, c, k = zs.shape
     par = np.abs(np.einsum("mkj,mcj->mck", frames.normals[nb], cand)) > PARALLEL_COS
     layer = _second_layer(zs.reshape(m * c, k), np.repeat(tau, c), par.reshape(m * c, k))
-    return np.isfinite(layer).reshape(m, c)
+    layer = layer.reshape(m, c)
+    # and nothing off the plane on the other side: a point on a rim face
+    # sees, through a plane parallel to the wall, the faces above and below
+    # it (plate 3 spacings thick, 20k points: 4.59 % mean error, area 1.020
+    # with that plane taken at the rim)
+    t = tau[:, None, None]
+    opposite = np.where(layer > 0, (zs < -t).sum(axis=2), (zs > t).sum(axis=2))
+    return np.isfinite(layer) & (opposite < MIN_LAYER)
 
 
 def _second_layer(z: np.ndarray, tau: np.ndarray, parallel: np.ndarray) -> np.ndarray:
