@@ -453,3 +453,40 @@ def test_a_washer_two_spacings_thick_keeps_its_faces_apart() -> None:
     off = L.row != L.col
     across = off & (face[L.row] != face[L.col]) & (face[L.row] < 2) & (face[L.col] < 2)
     assert np.abs(L.data[across]).sum() <= 0.045 * np.abs(L.data[off]).sum()
+
+
+@pytest.mark.slow
+def test_a_washer_two_spacings_thick_has_no_graph_edge_across_its_faces_away_from_the_rims() -> None:
+    """Away from the rims the surface graph keeps to each face of a 2-spacing wall.
+
+    A row whose patch has no clear plane tries the normals of its patch as
+    planes through the point (``surface_graph._layer_planes``); a plane tilted
+    through both layers could hold as many neighbours as the own layer and
+    win, the row kept its bad frame, and graph edges straight across the
+    wall (2 spacings long) joined the faces in the middle of the washer,
+    where the kernel's surface test then let pairs across through.  Now a
+    candidate that shows the other face as a parallel layer, with nothing
+    off the plane on its other side, wins.  Measured at 8k points, seed 3,
+    main before: 14 graph edges between the flat faces with both ends more
+    than 4 spacings from a rim, L weight across there 0.090 % of the
+    off-diagonal, mean error on the first 30 eigenvalues 4.40 % (first 10
+    1.64 %); after: 0, 0.000 %, 2.81 % (1.29 %).  (Washer at 20k points,
+    bench/accuracy.py: 5.59 -> 2.33 %.)
+    """
+    n, seed = 8000, 3
+    mesh = _part(cm.washer, 2.0, n)
+    ref = cm.fem_eigenvalues(cm.refine_to_length(mesh, 0.012), 30)
+    pts, normals = cm.sample_on_mesh(mesh, n, seed=seed)
+    face = np.where(normals[:, 2] > 0.9, 0, np.where(normals[:, 2] < -0.9, 1, 2))
+    flat = face < 2
+    from_rim = np.zeros(n)
+    from_rim[flat] = cKDTree(pts[~flat]).query(pts[flat])[0] * math.sqrt(n)
+    op = hks.estimate_operator(pts @ random_rotation(seed).T)
+    assert op.sheet_graph is not None
+    g = sparse.triu(op.sheet_graph).tocoo()
+    across = flat[g.row] & flat[g.col] & (face[g.row] != face[g.col])
+    far = across & (np.minimum(from_rim[g.row], from_rim[g.col]) > 4.0)
+    assert far.sum() == 0, (int(far.sum()), int(across.sum()))
+    vals = hks.laplacian_spectrum(op, n_eigenpairs=100).eigenvalues
+    rel = np.abs(vals[vals > 1e-6 * vals[-1]][:30] - ref) / ref
+    assert rel.mean() <= 0.035, np.round(rel, 3)
