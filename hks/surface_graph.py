@@ -594,14 +594,21 @@ def _layer_planes(points: np.ndarray, frames: LocalFrames, rows: np.ndarray) -> 
     the neighbours kept mixes both: no clear plane (planarity above
     ``FLAT_PLANARITY``), a normal tilted anywhere.  The own layer is the
     plane through the point that holds most neighbours: each normal of the
-    point and of its neighbours is a candidate plane, the one with most
-    neighbours within the gap (``gap_threshold``) of it wins (ties: the
-    smaller sum of squared offsets, then the lower candidate), and its
-    inliers are refitted.  A row keeps the new frame only when that plane is
+    point and of its neighbours is a candidate plane; those that show the
+    other face as a layer on one side and nothing on the other
+    (:func:`_shows_a_layer`) go first, then the one with most neighbours
+    within the gap (``gap_threshold``) of it wins (ties: the smaller sum of
+    squared offsets, then the lower candidate), and its inliers are
+    refitted.  A row keeps the new frame only when that plane is
     clear and the rest of its patch is the other face, a parallel layer
     (:func:`_second_layer`); elsewhere nothing changes.  Washer 2 spacings
     thick, 20k points: 8.6 % of the points of its flat faces had a normal
     more than 20 degrees off, 3-4 % after (the rest next to the rim).
+    Without the layer going first a plane tilted through both layers won on
+    inliers in the middle of the faces too, the row kept its bad frame and
+    graph edges straight across the wall joined the faces there (20k
+    points: 56 edges with both ends over 5 spacings from a rim, 2 with it;
+    washer 5.59 -> 2.33 % mean error on 30 eigenvalues, docs/accuracy.md).
     """
     todo = np.flatnonzero(rows & ~(frames.planarity < FLAT_PLANARITY))
     if todo.size == 0:

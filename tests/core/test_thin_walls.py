@@ -456,7 +456,7 @@ def test_a_washer_two_spacings_thick_keeps_its_faces_apart() -> None:
 
 
 @pytest.mark.slow
-def test_a_washer_two_spacings_thick_has_no_graph_edge_across_its_faces_away_from_the_rims() -> None:
+def test_a_washer_two_spacings_thick_has_no_graph_edge_across_away_from_the_rims() -> None:
     """Away from the rims the surface graph keeps to each face of a 2-spacing wall.
 
     A row whose patch has no clear plane tries the normals of its patch as
