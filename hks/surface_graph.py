@@ -586,7 +586,9 @@ def _refit(points: np.ndarray, frames: LocalFrames, use_nb: np.ndarray) -> Local
     )
 
 
-def _layer_planes(points: np.ndarray, frames: LocalFrames, rows: np.ndarray) -> LocalFrames:
+def _layer_planes(
+    points: np.ndarray, frames: LocalFrames, rows: np.ndarray, seen: np.ndarray | None = None
+) -> LocalFrames:
     """On the ``rows`` (bool) without a clear plane, the plane of the layer that holds the point.
 
     On a wall about two spacings thick the 24-neighbour patch is a slab of
@@ -626,12 +628,24 @@ def _layer_planes(points: np.ndarray, frames: LocalFrames, rows: np.ndarray) -> 
     # face of the wall: a plane tilted through both layers can hold as many
     # inliers as the own layer (washer 2 spacings thick, 20k points: 56 graph
     # edges between the faces more than 5 spacings from a rim, each with an
-    # end whose patch had no clear plane).  Where some candidate shows the
-    # layer, only those compete
-    count = np.where(_shows_a_layer(frames, nb, cand, zs, tau), count + nb.shape[1] + 1, count)
-    # most inliers, then the tighter plane (argmin: the lower candidate on ties)
-    best = np.argmin(np.where(count == count.max(axis=1, keepdims=True), sq, np.inf), axis=1)
+    # end whose patch had no clear plane).  So where the plane with most
+    # inliers shows no layer, those that do compete (where it shows one the
+    # row keeps it: ribbed plate, 20k points, seed 3, first 10 eigenvalues
+    # 5.4 % off when those rows changed too)
+    has_layer, clean_layer = _shows_a_layer(frames, nb, cand, zs, tau)
+    best = _most_inliers(count, sq)
     pick = np.arange(todo.size)
+    retry = ~has_layer[pick, best] & clean_layer.any(axis=1)
+    if seen is not None:
+        # only amid the points that see the other face (:func:`find_walls`;
+        # half the patch at least): the rings around a few seen points are
+        # beside a wall's rims and creases (ribbed plate, 20k points, seed
+        # 3: 25 points seen, 1189 walled, first 10 eigenvalues 5.4 % off
+        # with the retry on all of them); the row itself may be unseen, its
+        # frame is what is wrong (washer: 5.58 % with the retry on the seen
+        # rows alone)
+        retry &= 2 * seen[nb].sum(axis=1) >= nb.shape[1]
+    best[retry] = _most_inliers(np.where(clean_layer, count, -1), sq)[retry]
     use = np.zeros(frames.neighbors.shape, dtype=np.bool_)
     use[todo] = inl[pick, best]
     layered = _refit(points, frames, use)
@@ -647,14 +661,20 @@ def _layer_planes(points: np.ndarray, frames: LocalFrames, rows: np.ndarray) -> 
     return _merge(frames, layered, take)
 
 
+# the layer preference of :func:`_shows_a_layer` holds for a second layer at
+# most this many gaps off (about 2.5 spacings; a wall 2 spacings thick: 3.5)
+THIN_LAYER = 4.5
+
+
 def _shows_a_layer(
     frames: LocalFrames, nb: np.ndarray, cand: np.ndarray, zs: np.ndarray, tau: np.ndarray
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray]:
     """Per row and candidate normal, whether the patch off that plane is a second layer.
 
     ``nb`` (m, k) the rows' neighbours, ``cand`` (m, c, 3) the candidate
     normals, ``zs`` (m, c, k) the neighbours' signed offsets from each
-    candidate plane, ``tau`` (m,) the gap: :func:`_second_layer` per candidate.
+    candidate plane, ``tau`` (m,) the gap: :func:`_second_layer` per
+    candidate, and the same with nothing off the plane on the other side.
     """
     m, c, k = zs.shape
     par = np.abs(np.einsum("mkj,mcj->mck", frames.normals[nb], cand)) > PARALLEL_COS
@@ -666,7 +686,24 @@ def _shows_a_layer(
     # with that plane taken at the rim)
     t = tau[:, None, None]
     opposite = np.where(layer > 0, (zs < -t).sum(axis=2), (zs > t).sum(axis=2))
-    return np.isfinite(layer) & (opposite < MIN_LAYER)
+    # and the two layers are the whole patch but for a few: at a crease
+    # (a rib's base) the points of the other face spread off the plane
+    # (ribbed plate, 20k points, seed 3: first 10 eigenvalues 5.4 % off
+    # without this)
+    with np.errstate(invalid="ignore"):
+        on_two = (np.abs(zs) <= t).sum(axis=2) + (np.abs(zs - layer[:, :, None]) <= t).sum(axis=2)
+    # and only for walls about 2 spacings thick (the offset about 3.5 gaps):
+    # a 3-spacing wall has its own clear planes (and the ribbed plate, 20k
+    # points, seed 3, went 5.4 % off on its first 10 eigenvalues without
+    # this bound)
+    thin = np.abs(layer) <= THIN_LAYER * tau[:, None]
+    clean = (opposite < MIN_LAYER) & (on_two > k - MIN_LAYER) & thin
+    return np.isfinite(layer), np.isfinite(layer) & clean
+
+
+def _most_inliers(count: np.ndarray, sq: np.ndarray) -> np.ndarray:
+    """Per row, the candidate with most inliers, then the tighter plane (then the lower one)."""
+    return np.argmin(np.where(count == count.max(axis=1, keepdims=True), sq, np.inf), axis=1)
 
 
 def _second_layer(z: np.ndarray, tau: np.ndarray, parallel: np.ndarray) -> np.ndarray:
@@ -943,7 +980,7 @@ def same_sheet(points: np.ndarray, frames: LocalFrames, *, everywhere: bool = Fa
     # once more with the better normals: the split sharpens
     other = other_sheet(points, own) & walled[:, None]
     own = _merge(frames, _refit(points, frames, ~other), walled)
-    layered = _layer_planes(points, own, walled)
+    layered = _layer_planes(points, own, walled, seen)
     if layered is not own:
         own = layered
         other = other_sheet(points, own) & walled[:, None]
@@ -957,9 +994,11 @@ def same_sheet(points: np.ndarray, frames: LocalFrames, *, everywhere: bool = Fa
         frames.distances[rows].ravel(),
         sources=rows,
     ).reshape(m, k)
-    final = _layer_planes(points, _merge(frames, _refit(points, frames, valid), walled), walled)
+    refit = _merge(frames, _refit(points, frames, valid), walled)
+    final = _layer_planes(points, refit, walled, seen)
     valid[rows] &= ~other_sheet(points, final)[rows]
-    final = _layer_planes(points, _merge(frames, _refit(points, frames, valid), walled), walled)
+    refit = _merge(frames, _refit(points, frames, valid), walled)
+    final = _layer_planes(points, refit, walled, seen)
     layer = layer_offsets(points, final, walled)
     valid[rows] &= ~_in_a_layer(points, final, layer)[rows]
     return Sheets(final, valid, seen, walled, graph, layer=layer)
