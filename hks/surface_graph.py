@@ -596,21 +596,22 @@ def _layer_planes(
     the neighbours kept mixes both: no clear plane (planarity above
     ``FLAT_PLANARITY``), a normal tilted anywhere.  The own layer is the
     plane through the point that holds most neighbours: each normal of the
-    point and of its neighbours is a candidate plane; those that show the
-    other face as a layer on one side and nothing on the other
-    (:func:`_shows_a_layer`) go first, then the one with most neighbours
-    within the gap (``gap_threshold``) of it wins (ties: the smaller sum of
-    squared offsets, then the lower candidate), and its inliers are
-    refitted.  A row keeps the new frame only when that plane is
+    point and of its neighbours is a candidate plane, the one with most
+    neighbours within the gap (``gap_threshold``) of it wins (ties: the
+    smaller sum of squared offsets, then the lower candidate), and its
+    inliers are refitted.  Where that plane shows no second layer and half
+    the patch or more is ``seen`` (:func:`find_walls`), the candidates that
+    show a thin one filling the patch (:func:`_shows_a_layer`) compete
+    instead.  A row keeps the new frame only when that plane is
     clear and the rest of its patch is the other face, a parallel layer
     (:func:`_second_layer`); elsewhere nothing changes.  Washer 2 spacings
     thick, 20k points: 8.6 % of the points of its flat faces had a normal
     more than 20 degrees off, 3-4 % after (the rest next to the rim).
-    Without the layer going first a plane tilted through both layers won on
+    Without that second round a plane tilted through both layers won on
     inliers in the middle of the faces too, the row kept its bad frame and
     graph edges straight across the wall joined the faces there (20k
-    points: 56 edges with both ends over 5 spacings from a rim, 2 with it;
-    washer 5.59 -> 2.33 % mean error on 30 eigenvalues, docs/accuracy.md).
+    points: 56 edges with both ends over 5 spacings from a rim; washer
+    5.59 -> 2.43 % mean error on 30 eigenvalues, docs/accuracy.md).
     """
     todo = np.flatnonzero(rows & ~(frames.planarity < FLAT_PLANARITY))
     if todo.size == 0:
@@ -629,9 +630,8 @@ def _layer_planes(
     # inliers as the own layer (washer 2 spacings thick, 20k points: 56 graph
     # edges between the faces more than 5 spacings from a rim, each with an
     # end whose patch had no clear plane).  So where the plane with most
-    # inliers shows no layer, those that do compete (where it shows one the
-    # row keeps it: ribbed plate, 20k points, seed 3, first 10 eigenvalues
-    # 5.4 % off when those rows changed too)
+    # inliers shows no layer (the rows the old rule left with a bad frame),
+    # those that do compete; a row whose best plane shows one keeps it
     has_layer, clean_layer = _shows_a_layer(frames, nb, cand, zs, tau)
     best = _most_inliers(count, sq)
     pick = np.arange(todo.size)
@@ -686,16 +686,16 @@ def _shows_a_layer(
     # with that plane taken at the rim)
     t = tau[:, None, None]
     opposite = np.where(layer > 0, (zs < -t).sum(axis=2), (zs > t).sum(axis=2))
-    # and the two layers are the whole patch but for a few: at a crease
-    # (a rib's base) the points of the other face spread off the plane
-    # (ribbed plate, 20k points, seed 3: first 10 eigenvalues 5.4 % off
-    # without this)
+    # and the two layers are the whole patch but for a few, as in the
+    # middle of a slab (beside a rim or a crease the other face's points
+    # spread off the plane; a limit, not measured to matter: the ribbed
+    # plate of tests/core/test_creases.py needed the seen-patch condition
+    # of _layer_planes)
     with np.errstate(invalid="ignore"):
         on_two = (np.abs(zs) <= t).sum(axis=2) + (np.abs(zs - layer[:, :, None]) <= t).sum(axis=2)
     # and only for walls about 2 spacings thick (the offset about 3.5 gaps):
-    # a 3-spacing wall has its own clear planes (and the ribbed plate, 20k
-    # points, seed 3, went 5.4 % off on its first 10 eigenvalues without
-    # this bound)
+    # a 3-spacing wall has its own clear planes (a limit too, not measured
+    # to matter)
     thin = np.abs(layer) <= THIN_LAYER * tau[:, None]
     clean = (opposite < MIN_LAYER) & (on_two > k - MIN_LAYER) & thin
     return np.isfinite(layer), np.isfinite(layer) & clean
