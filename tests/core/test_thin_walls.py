@@ -27,7 +27,7 @@ pytest.importorskip("manifold3d")
 pytest.importorskip("robust_laplacian")
 
 import hks
-from hks import surface_graph
+from hks import reduced_basis, surface_graph
 from hks.farthest_points import farthest_point_sample_on_graph
 from hks.laplacian import DEFAULT_KERNEL_RADIUS
 from hks.neighbors import local_frames, radius_graph
@@ -205,6 +205,28 @@ def test_a_wall_beyond_the_knn_patch_keeps_its_area_in_the_grown_stars(seed: int
     assert abs(op.total_area - 1.0) <= 0.01, op.total_area
 
 
+@pytest.mark.parametrize("seed", [1, 2])
+@pytest.mark.parametrize(
+    ("build", "spacings"), [(cm.pipe, 5.0), (cm.plate_with_holes, 4.5)], ids=["pipe", "plate"]
+)
+def test_a_wall_a_grown_patch_barely_reaches_keeps_its_area(
+    build: Callable[[float], cm.Mesh], spacings: float, seed: int
+) -> None:
+    """Walls 4.5-5 spacings thick (8k points): a cap of the other face in a grown star.
+
+    The grown patch (96 neighbours, 5.5 spacings across) holds only the
+    part of the other face right under the centre, often fewer points
+    than half a kNN patch, which the layer test asked of a sheet; those
+    points projected into the star and cut it.  Measured (seeds 1, 2):
+    pipe 5 spacings 0.945 / 0.942 before, 0.998 / 0.997 after; plate with
+    holes 4.5 spacings 0.977 / 0.974 before, 0.992 / 0.993 after.
+    """
+    n = 8_000
+    mesh = _part(build, spacings, n)
+    op = hks.estimate_operator(_sample(mesh, n, seed=seed))
+    assert abs(op.total_area - 1.0) <= 0.01, op.total_area
+
+
 def _corrugated_sheet_and_a_wall(n: int, seed: int) -> tuple[np.ndarray, float, int]:
     """A sheet folded 16 times by 45 degrees, and apart from it a wall 2.5 spacings thick.
 
@@ -343,6 +365,53 @@ def test_the_reduced_basis_follows_the_faces_of_a_wall() -> None:
     )
     assert np.max(np.abs(along - exact) / exact) <= 0.03, np.round(along / exact - 1, 3)
     assert np.max(np.abs(straight - exact) / exact) > 0.1  # what it fixes (measured 0.24)
+
+
+@pytest.mark.slow
+def test_supports_wider_than_a_wall_the_operator_does_not_see_follow_the_surface() -> None:
+    """Plate 4.5 spacings thick, 20k points, 200 centres (14 sample spacings).
+
+    No pair of the operator's kernel crosses the wall (no surface graph), but
+    each straight-line support holds both faces.  Measured against the exact
+    solve of the same operator on the first 30 eigenvalues: 5.2 % mean /
+    17.0 % max in straight lines, 1.7 % / 4.0 % along the coupling graph
+    (bench/accuracy.py at 100k points, 1000 centres: 14.3 % -> 1.3 %).
+    """
+    n, k, centres = 20_000, 40, 200
+    op = hks.estimate_operator(_sample(_part(cm.plate_with_holes, 4.5, n), n, seed=4))
+    assert op.sheet_graph is None
+
+    def first(vals: np.ndarray) -> np.ndarray:
+        v = np.sort(vals)
+        return v[v > 1e-6 * v[-1]][:30]
+
+    exact = first(hks.laplacian_spectrum(op, basis=None, n_eigenpairs=k).eigenvalues)
+    auto = first(hks.laplacian_spectrum(op, n_eigenpairs=k, n_centres=centres).eigenvalues)
+    straight = first(
+        hks.laplacian_spectrum(
+            op.L,
+            op.M,
+            basis=partition_of_unity_basis(op.points, op.areas, n_centres=centres),
+            n_eigenpairs=k,
+        ).eigenvalues
+    )
+    err = np.abs(auto - exact) / exact
+    assert err.mean() <= 0.025 and err.max() <= 0.06, np.round(auto / exact - 1, 3)
+    assert np.max(np.abs(straight - exact) / exact) > 0.1  # what it fixes (measured 0.17)
+
+
+def test_a_smooth_sheet_keeps_the_straight_line_basis() -> None:
+    """No probe of the sphere's supports straddles: its basis is the straight-line one."""
+    pts = sphere(20_000, seed=3)
+    op = hks.estimate_operator(pts)
+    m = 1000
+    rho = 1.5 * math.sqrt(float(op.areas.sum()) / m)
+    assert rho > reduced_basis.STRADDLE_MIN_SPACINGS * op.spacing  # the probes run
+    graph = reduced_basis.coupling_graph(op.points, op.L)
+    assert reduced_basis.straddling_fraction(op.points, graph, rho) == 0.0
+    U = reduced_basis.operator_basis(op.points, op.areas, op.L, None, n_centres=m, support=1.5)
+    V = partition_of_unity_basis(op.points, op.areas, n_centres=m, support=1.5)
+    assert (U != V).nnz == 0
 
 
 @pytest.mark.slow
