@@ -586,7 +586,9 @@ def _refit(points: np.ndarray, frames: LocalFrames, use_nb: np.ndarray) -> Local
     )
 
 
-def _layer_planes(points: np.ndarray, frames: LocalFrames, rows: np.ndarray) -> LocalFrames:
+def _layer_planes(
+    points: np.ndarray, frames: LocalFrames, rows: np.ndarray, seen: np.ndarray | None = None
+) -> LocalFrames:
     """On the ``rows`` (bool) without a clear plane, the plane of the layer that holds the point.
 
     On a wall about two spacings thick the 24-neighbour patch is a slab of
@@ -597,11 +599,19 @@ def _layer_planes(points: np.ndarray, frames: LocalFrames, rows: np.ndarray) -> 
     point and of its neighbours is a candidate plane, the one with most
     neighbours within the gap (``gap_threshold``) of it wins (ties: the
     smaller sum of squared offsets, then the lower candidate), and its
-    inliers are refitted.  A row keeps the new frame only when that plane is
+    inliers are refitted.  Where that plane shows no second layer and half
+    the patch or more is ``seen`` (:func:`find_walls`), the candidates that
+    show a thin one filling the patch (:func:`_shows_a_layer`) compete
+    instead.  A row keeps the new frame only when that plane is
     clear and the rest of its patch is the other face, a parallel layer
     (:func:`_second_layer`); elsewhere nothing changes.  Washer 2 spacings
     thick, 20k points: 8.6 % of the points of its flat faces had a normal
     more than 20 degrees off, 3-4 % after (the rest next to the rim).
+    Without that second round a plane tilted through both layers won on
+    inliers in the middle of the faces too, the row kept its bad frame and
+    graph edges straight across the wall joined the faces there (20k
+    points: 56 edges with both ends over 5 spacings from a rim; washer
+    5.59 -> 2.43 % mean error on 30 eigenvalues, docs/accuracy.md).
     """
     todo = np.flatnonzero(rows & ~(frames.planarity < FLAT_PLANARITY))
     if todo.size == 0:
@@ -609,14 +619,33 @@ def _layer_planes(points: np.ndarray, frames: LocalFrames, rows: np.ndarray) -> 
     nb = frames.neighbors[todo]
     d = points[nb] - points[todo][:, None, :]  # (m, k, 3)
     cand = np.concatenate([frames.normals[todo][:, None, :], frames.normals[nb]], axis=1)
-    z = np.abs(np.einsum("mkj,mcj->mck", d, cand))  # (m, candidate, neighbour)
+    zs = np.einsum("mkj,mcj->mck", d, cand)  # (m, candidate, neighbour), signed
+    z = np.abs(zs)
     tau = gap_threshold(frames.distances)[todo]
     inl = z <= tau[:, None, None]
     count = inl.sum(axis=2)
     sq = np.where(inl, z * z, 0.0).sum(axis=2)
-    # most inliers, then the tighter plane (argmin: the lower candidate on ties)
-    best = np.argmin(np.where(count == count.max(axis=1, keepdims=True), sq, np.inf), axis=1)
+    # a candidate whose off-plane points form no parallel second layer is no
+    # face of the wall: a plane tilted through both layers can hold as many
+    # inliers as the own layer (washer 2 spacings thick, 20k points: 56 graph
+    # edges between the faces more than 5 spacings from a rim, each with an
+    # end whose patch had no clear plane).  So where the plane with most
+    # inliers shows no layer (the rows the old rule left with a bad frame),
+    # those that do compete; a row whose best plane shows one keeps it
+    has_layer, clean_layer = _shows_a_layer(frames, nb, cand, zs, tau)
+    best = _most_inliers(count, sq)
     pick = np.arange(todo.size)
+    retry = ~has_layer[pick, best] & clean_layer.any(axis=1)
+    if seen is not None:
+        # only amid the points that see the other face (:func:`find_walls`;
+        # half the patch at least): the rings around a few seen points are
+        # beside a wall's rims and creases (ribbed plate, 20k points, seed
+        # 3: 25 points seen, 1189 walled, first 10 eigenvalues 5.4 % off
+        # with the retry on all of them); the row itself may be unseen, its
+        # frame is what is wrong (washer: 5.58 % with the retry on the seen
+        # rows alone)
+        retry &= 2 * seen[nb].sum(axis=1) >= nb.shape[1]
+    best[retry] = _most_inliers(np.where(clean_layer, count, -1), sq)[retry]
     use = np.zeros(frames.neighbors.shape, dtype=np.bool_)
     use[todo] = inl[pick, best]
     layered = _refit(points, frames, use)
@@ -630,6 +659,51 @@ def _layer_planes(points: np.ndarray, frames: LocalFrames, rows: np.ndarray) -> 
     par = np.abs(np.einsum("mkj,mj->mk", frames.normals[nb], normal)) > PARALLEL_COS
     take[todo] &= np.isfinite(_second_layer(np.einsum("mkj,mj->mk", d, normal), tau, par))
     return _merge(frames, layered, take)
+
+
+# the layer preference of :func:`_shows_a_layer` holds for a second layer at
+# most this many gaps off (about 2.5 spacings; a wall 2 spacings thick: 3.5)
+THIN_LAYER = 4.5
+
+
+def _shows_a_layer(
+    frames: LocalFrames, nb: np.ndarray, cand: np.ndarray, zs: np.ndarray, tau: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per row and candidate normal, whether the patch off that plane is a second layer.
+
+    ``nb`` (m, k) the rows' neighbours, ``cand`` (m, c, 3) the candidate
+    normals, ``zs`` (m, c, k) the neighbours' signed offsets from each
+    candidate plane, ``tau`` (m,) the gap: :func:`_second_layer` per
+    candidate, and the same with nothing off the plane on the other side.
+    """
+    m, c, k = zs.shape
+    par = np.abs(np.einsum("mkj,mcj->mck", frames.normals[nb], cand)) > PARALLEL_COS
+    layer = _second_layer(zs.reshape(m * c, k), np.repeat(tau, c), par.reshape(m * c, k))
+    layer = layer.reshape(m, c)
+    # and nothing off the plane on the other side: a point on a rim face
+    # sees, through a plane parallel to the wall, the faces above and below
+    # it (plate 3 spacings thick, 20k points: 4.59 % mean error, area 1.020
+    # with that plane taken at the rim)
+    t = tau[:, None, None]
+    opposite = np.where(layer > 0, (zs < -t).sum(axis=2), (zs > t).sum(axis=2))
+    # and the two layers are the whole patch but for a few, as in the
+    # middle of a slab (beside a rim or a crease the other face's points
+    # spread off the plane; a limit, not measured to matter: the ribbed
+    # plate of tests/core/test_creases.py needed the seen-patch condition
+    # of _layer_planes)
+    with np.errstate(invalid="ignore"):
+        on_two = (np.abs(zs) <= t).sum(axis=2) + (np.abs(zs - layer[:, :, None]) <= t).sum(axis=2)
+    # and only for walls about 2 spacings thick (the offset about 3.5 gaps):
+    # a 3-spacing wall has its own clear planes (a limit too, not measured
+    # to matter)
+    thin = np.abs(layer) <= THIN_LAYER * tau[:, None]
+    clean = (opposite < MIN_LAYER) & (on_two > k - MIN_LAYER) & thin
+    return np.isfinite(layer), np.isfinite(layer) & clean
+
+
+def _most_inliers(count: np.ndarray, sq: np.ndarray) -> np.ndarray:
+    """Per row, the candidate with most inliers, then the tighter plane (then the lower one)."""
+    return np.argmin(np.where(count == count.max(axis=1, keepdims=True), sq, np.inf), axis=1)
 
 
 def _second_layer(z: np.ndarray, tau: np.ndarray, parallel: np.ndarray) -> np.ndarray:
@@ -906,7 +980,7 @@ def same_sheet(points: np.ndarray, frames: LocalFrames, *, everywhere: bool = Fa
     # once more with the better normals: the split sharpens
     other = other_sheet(points, own) & walled[:, None]
     own = _merge(frames, _refit(points, frames, ~other), walled)
-    layered = _layer_planes(points, own, walled)
+    layered = _layer_planes(points, own, walled, seen)
     if layered is not own:
         own = layered
         other = other_sheet(points, own) & walled[:, None]
@@ -920,9 +994,11 @@ def same_sheet(points: np.ndarray, frames: LocalFrames, *, everywhere: bool = Fa
         frames.distances[rows].ravel(),
         sources=rows,
     ).reshape(m, k)
-    final = _layer_planes(points, _merge(frames, _refit(points, frames, valid), walled), walled)
+    refit = _merge(frames, _refit(points, frames, valid), walled)
+    final = _layer_planes(points, refit, walled, seen)
     valid[rows] &= ~other_sheet(points, final)[rows]
-    final = _layer_planes(points, _merge(frames, _refit(points, frames, valid), walled), walled)
+    refit = _merge(frames, _refit(points, frames, valid), walled)
+    final = _layer_planes(points, refit, walled, seen)
     layer = layer_offsets(points, final, walled)
     valid[rows] &= ~_in_a_layer(points, final, layer)[rows]
     return Sheets(final, valid, seen, walled, graph, layer=layer)
