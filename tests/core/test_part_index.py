@@ -250,6 +250,17 @@ def _near(q: np.ndarray, distance: float, rng: np.random.Generator) -> np.ndarra
     return math.cos(theta) * q + math.sin(theta) * n
 
 
+def _entry(desc: np.ndarray, cloud: np.ndarray) -> IndexEntry:
+    """An index entry of ``desc`` on the first points of ``cloud`` as keypoints."""
+    return IndexEntry(
+        keypoints=cloud[: desc.shape[0]],
+        descriptors={0: desc.astype(np.float32)},
+        diameter=diameter(cloud),
+        sample=cloud,
+        sample_spacing=0.1,
+    )
+
+
 def test_the_cloud_nearest_for_most_keypoints_outranks_one_nearly_as_near_to_all():
     """A same-family variant is nearly as near to every keypoint of a scan as its
     part is (bench/scans.py's 1,000-cloud library: the right part 10th-60th for a
@@ -264,19 +275,10 @@ def test_the_cloud_nearest_for_most_keypoints_outranks_one_nearly_as_near_to_all
     variant = np.stack([_near(q, 1.5 * best if i < 24 else best, rng) for i, q in enumerate(Q)])
     cloud = rng.standard_normal((200, 3))
 
-    def entry(desc: np.ndarray) -> IndexEntry:
-        return IndexEntry(
-            keypoints=cloud[:40],
-            descriptors={0: desc.astype(np.float32)},
-            diameter=diameter(cloud),
-            sample=cloud,
-            sample_spacing=0.1,
-        )
-
-    index = PartIndex({"part": entry(part), "variant": entry(variant)})
-    v = dict(zip(index.keys, index.votes(entry(Q)), strict=True))
+    index = PartIndex({"part": _entry(part, cloud), "variant": _entry(variant, cloud)})
+    v = dict(zip(index.keys, index.votes(_entry(Q, cloud)), strict=True))
     assert v["part"] > v["variant"] > 0, v
-    assert [k for k, _ in index.shortlist(entry(Q), 2)] == ["part", "variant"]
+    assert [k for k, _ in index.shortlist(_entry(Q, cloud), 2)] == ["part", "variant"]
 
 
 def test_one_descriptor_nearest_to_many_keypoints_does_not_outvote_the_part():
@@ -301,19 +303,10 @@ def test_one_descriptor_nearest_to_many_keypoints_does_not_outvote_the_part():
     hub = np.vstack([centre[None], unit(rng.standard_normal((63, DESCRIPTOR_SIZE)))])
     cloud = rng.standard_normal((200, 3))
 
-    def entry(desc: np.ndarray) -> IndexEntry:
-        return IndexEntry(
-            keypoints=cloud[: desc.shape[0]],
-            descriptors={0: desc.astype(np.float32)},
-            diameter=diameter(cloud),
-            sample=cloud,
-            sample_spacing=0.1,
-        )
-
-    index = PartIndex({"part": entry(part), "hub": entry(hub)})
-    v = dict(zip(index.keys, index.votes(entry(Q)), strict=True))
+    index = PartIndex({"part": _entry(part, cloud), "hub": _entry(hub, cloud)})
+    v = dict(zip(index.keys, index.votes(_entry(Q, cloud)), strict=True))
     assert v["part"] > 20.0 and v["hub"] < 2.0, v
-    assert [k for k, _ in index.shortlist(entry(Q), 2)] == ["part", "hub"]
+    assert [k for k, _ in index.shortlist(_entry(Q, cloud), 2)] == ["part", "hub"]
 
 
 def test_width_is_a_plates_thickness_in_any_pose(models):
