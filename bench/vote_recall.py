@@ -34,7 +34,7 @@ from bench import scans as bench_scans
 from hks import analyze_file
 from hks.feature_sets import FeatureSet
 from hks.io import write_ply
-from hks.part_index import query_entry
+from hks.part_index import PartIndex, query_entry
 from hks.partial import CHECKED, VERIFIED, VOTED, identify
 from hks.shape_analysis import analyse_shape
 from jobs.artifacts import decode_feature_set, encode_feature_set
@@ -70,20 +70,17 @@ def _scans(state: Path, views: int, seed: int) -> list[tuple[str, Path]]:
     return made
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--state", type=Path, required=True, help="a bench/scans.py --state DIR")
-    ap.add_argument("--views", type=int, default=3, help="single views of each judged part")
-    ap.add_argument("--seed", type=int, default=7)
-    ap.add_argument("--parts-only", action="store_true", help="the judged parts alone")
-    args = ap.parse_args()
-    lib = np.load(args.state / "bench-library.npz")
+def library_index(state: Path, parts_only: bool) -> tuple[PartIndex, dict[str, str]]:
+    """The part index of the library ``bench/scans.py`` filled into ``state`` (as the
+    API reads it) and the judged parts' cloud ids by name; ``parts_only``: only the
+    judged parts' clouds (the 14-cloud library)."""
+    lib = np.load(state / "bench-library.npz")
     part_id = {str(n): str(i) for n, i in zip(lib["names"], lib["ids"], strict=True)}
-    store = DirectoryStore(args.state / "data")
+    store = DirectoryStore(state / "data")
     ids = (
         sorted(part_id.values())
-        if args.parts_only
-        else sorted(p.name for p in (args.state / "data" / "clouds").iterdir())
+        if parts_only
+        else sorted(p.name for p in (state / "data" / "clouds").iterdir())
     )
     view = Snapshot(
         version=1,
@@ -102,6 +99,17 @@ def main() -> int:
         f"index of {len(index)} clouds: {time.perf_counter() - t0:.1f} s "
         f"(entries read {cache.entries_read}, made and stored {cache.entries_stored})"
     )
+    return index, part_id
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--state", type=Path, required=True, help="a bench/scans.py --state DIR")
+    ap.add_argument("--views", type=int, default=3, help="single views of each judged part")
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--parts-only", action="store_true", help="the judged parts alone")
+    args = ap.parse_args()
+    index, part_id = library_index(args.state, args.parts_only)
     places: dict[str, list[int]] = {
         "vote": [],
         f"coarse check of the first {CHECKED} (the service's)": [],
