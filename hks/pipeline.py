@@ -164,15 +164,18 @@ def use_reduced_basis(n_points: int, params: AnalysisParams) -> bool:
     return _basis_centres(n_points, params) is not None
 
 
-def _basis_centres(n_points: int, params: AnalysisParams) -> int | None:
-    """Centres of the reduced basis (``eigensolver``: auto, exact or reduced), or None."""
+def _basis_centres(n_points: int, params: AnalysisParams, *, walled: bool = False) -> int | None:
+    """Centres of the reduced basis (``eigensolver``: auto, exact or reduced), or None.
+
+    ``walled``: the operator found a wall (more centres on a large cloud,
+    :func:`hks.reduced_basis.reduced_basis_centres`)."""
     if params.eigensolver == "exact":
         return None
     if params.eigensolver == "reduced":
         return params.n_centres or CENTRES_PER_EIGENPAIR * params.n_eigenpairs
     if params.eigensolver != "auto":
         raise HKSError(f"unknown eigensolver {params.eigensolver!r}; use auto, exact or reduced")
-    return reduced_basis_centres(n_points, params.n_eigenpairs, params.n_centres)
+    return reduced_basis_centres(n_points, params.n_eigenpairs, params.n_centres, walled=walled)
 
 
 def _noop(stage: str, fraction: float) -> None:
@@ -318,7 +321,7 @@ def _analyze(
     """Eigensolve, HKS and diagnostics of ``op`` on ``cloud`` (points or mesh vertices)."""
     progress("eigensolve", _STAGE_START["eigensolve"])
     t1 = time.perf_counter()
-    n_centres = _basis_centres(cloud.points.shape[0], p)
+    n_centres = _basis_centres(cloud.points.shape[0], p, walled=op.sheet_graph is not None)
     # "auto" is laplacian_spectrum(op)'s own path (the README's): the reduced
     # basis by the same rule, the exact solve when its result is not sane
     basis: sparse.csr_matrix | str | None = "auto"

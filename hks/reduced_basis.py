@@ -441,14 +441,29 @@ def reduced_basis_support(n_centres: int, n_eigenpairs: int) -> float:
     return DEFAULT_SUPPORT
 
 
+# On a cloud with a wall (the operator found one: ``sheet_graph`` is set) the
+# basis gets at least one centre per WALLED_POINTS_PER_CENTRE points.  A wall's
+# thickness is counted in sample spacings, while the centre spacing in sample
+# spacings grows as sqrt(points per centre): 4.5 at 20k points and 1000 centres,
+# 10 at 100k.  The wider the supports against the wall, the more modes that
+# differ between its two faces the basis misses at a rim.  Washer 2 spacings
+# thick, 100k points (issue #12, bench points, 30 eigenvalues): 1000 centres
+# 2.45 % mean error, 2000 centres 1.95 %, the exact solve of the same operator
+# 1.47 % (reduced solves 26 s / 44 s, exact 61 s, loaded machine).  Below 50k
+# points the rule gives fewer centres than CENTRES_PER_EIGENPAIR: the 20k
+# counts (and results) are unchanged.
+WALLED_POINTS_PER_CENTRE = 50
+
+
 def reduced_basis_centres(
-    n_points: int, n_eigenpairs: int, n_centres: int | None = None
+    n_points: int, n_eigenpairs: int, n_centres: int | None = None, *, walled: bool = False
 ) -> int | None:
     """Centres of the reduced basis the eigensolve uses, or None for the exact solve.
 
     With ``n_centres`` given: that many, if there are at least
     ``REDUCED_MIN_POINTS_PER_CENTRE`` points per centre.  Otherwise
-    ``CENTRES_PER_EIGENPAIR`` per eigenpair for large clouds, fewer (one per
+    ``CENTRES_PER_EIGENPAIR`` per eigenpair for large clouds (on a ``walled``
+    cloud at least one per ``WALLED_POINTS_PER_CENTRE`` points), fewer (one per
     ``POINTS_PER_SMALL_CENTRE`` points, at least ``MIN_CENTRES_PER_EIGENPAIR``
     per eigenpair) for clouds of a few thousand points and many eigenpairs.
     """
@@ -456,6 +471,8 @@ def reduced_basis_centres(
         return n_centres if n_points >= REDUCED_MIN_POINTS_PER_CENTRE * n_centres else None
     full = CENTRES_PER_EIGENPAIR * n_eigenpairs
     if n_points >= REDUCED_MIN_POINTS_PER_CENTRE * full:
+        if walled:
+            return max(full, n_points // WALLED_POINTS_PER_CENTRE)
         return full
     small = n_points // POINTS_PER_SMALL_CENTRE
     if (

@@ -155,8 +155,9 @@ def laplacian_spectrum(
         :func:`hks.analyze_points` runs.  ``None``: always the exact solve.
     n_centres : int, optional
         With ``"auto"``: solve in a basis of this many centres, whatever the
-        cloud's size (default: the pipeline's rule, 10 per eigenpair, fewer for a
-        few thousand points, none below).
+        cloud's size (default: the pipeline's rule, 10 per eigenpair, more on a
+        large cloud whose operator found a wall, fewer for a few thousand
+        points, none below).
 
     BLAS runs single-threaded inside (:mod:`hks.determinism`): the same input
     gives the same bits whatever the machine's or the caller's thread settings.
@@ -301,7 +302,9 @@ def _auto_basis(
     """The pipeline's reduced basis for ``op``, or None when the exact solve is used."""
     if op.points is None:
         return None
-    m = n_centres or reduced_basis_centres(op.points.shape[0], n_eigenpairs)
+    m = n_centres or reduced_basis_centres(
+        op.points.shape[0], n_eigenpairs, walled=op.sheet_graph is not None
+    )
     if m is None:
         return None
     support = reduced_basis_support(m, n_eigenpairs)

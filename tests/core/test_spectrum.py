@@ -7,7 +7,7 @@ import pytest
 from scipy import sparse
 
 from hks import AnalysisParams, analyze_points, estimate_operator, laplacian_spectrum
-from hks.reduced_basis import partition_of_unity_basis
+from hks.reduced_basis import partition_of_unity_basis, reduced_basis_centres
 from synthetic import shapes
 from synthetic.shapes import SPHERE_EIGENVALUES
 
@@ -72,6 +72,19 @@ def test_reduced_basis_close_to_exact():
     gram = red.eigenvectors.T @ (red.eigenvectors * red.mass[:, None])
     assert np.abs(gram - np.eye(30)).max() < 1e-8
     assert red.diagnostics.solver.startswith("reduced[1800]")
+
+
+def test_a_large_walled_cloud_gets_more_centres():
+    # one per 50 points where the operator found a wall (issue #12: washer 2
+    # spacings thick at 100k points), the usual 10 per eigenpair elsewhere
+    assert reduced_basis_centres(100_000, 100, walled=True) == 2000
+    assert reduced_basis_centres(100_000, 100) == 1000
+    # up to 50k points a walled cloud keeps the count (and results) it had
+    assert reduced_basis_centres(20_000, 100, walled=True) == 1000
+    assert reduced_basis_centres(20_000, 100) == 1000
+    # an explicit count and the small-cloud rule ignore it
+    assert reduced_basis_centres(100_000, 100, 1500, walled=True) == 1500
+    assert reduced_basis_centres(5_000, 100, walled=True) == reduced_basis_centres(5_000, 100)
 
 
 def test_two_disjoint_spheres_have_two_zero_eigenvalues():
