@@ -442,17 +442,28 @@ def reduced_basis_support(n_centres: int, n_eigenpairs: int) -> float:
 
 
 # On a cloud with a wall (the operator found one: ``sheet_graph`` is set) the
-# basis gets at least one centre per WALLED_POINTS_PER_CENTRE points.  A wall's
-# thickness is counted in sample spacings, while the centre spacing in sample
-# spacings grows as sqrt(points per centre): 4.5 at 20k points and 1000 centres,
-# 10 at 100k.  The wider the supports against the wall, the more modes that
-# differ between its two faces the basis misses at a rim.  Washer 2 spacings
-# thick, 100k points (issue #12, bench points, 30 eigenvalues): 1000 centres
-# 2.45 % mean error, 2000 centres 1.95 %, the exact solve of the same operator
-# 1.47 % (reduced solves 26 s / 44 s, exact 61 s, loaded machine).  Below 50k
-# points the rule gives fewer centres than CENTRES_PER_EIGENPAIR: the 20k
-# counts (and results) are unchanged.
-WALLED_POINTS_PER_CENTRE = 50
+# basis gets at least one centre per WALLED_POINTS_PER_CENTRE points, up to
+# WALLED_MAX_CENTRES_PER_EIGENPAIR per eigenpair.  A wall's thickness is counted
+# in sample spacings, while the centre spacing in sample spacings grows as
+# sqrt(points per centre): 4.5 at 20k points and 1000 centres, 10 at 100k.  The
+# wider the supports against the wall, the more of the modes that differ
+# between its two faces the basis misses at a rim.  Walls 2 spacings thick,
+# 100k points (issue #12, the bench's points, mean error on 30 eigenvalues,
+# reduced solve's seconds on a loaded machine; docs/accuracy.md, "Walls of 2
+# spacings at 100k points: more centres"):
+#
+#   centres   washer            plate
+#   1000      2.45 %  (26 s)    2.87 %  (18 s)
+#   2000      1.95 %  (44 s)    2.20 %  (17 s)
+#   3000      1.75 %  (37 s)    1.96 %  (40 s)
+#   4000      1.68 %  (38 s)    1.88 %  (41 s)
+#   exact     1.47 %  (61 s)    1.71 %  (48 s)
+#
+# Below 33k points the rule gives fewer centres than CENTRES_PER_EIGENPAIR per
+# eigenpair: the 20k counts (and results) are unchanged.  The cap keeps the
+# reduced problem of a walled million-point cloud at the size measured here.
+WALLED_POINTS_PER_CENTRE = 33
+WALLED_MAX_CENTRES_PER_EIGENPAIR = 40
 
 
 def reduced_basis_centres(
@@ -463,7 +474,8 @@ def reduced_basis_centres(
     With ``n_centres`` given: that many, if there are at least
     ``REDUCED_MIN_POINTS_PER_CENTRE`` points per centre.  Otherwise
     ``CENTRES_PER_EIGENPAIR`` per eigenpair for large clouds (on a ``walled``
-    cloud at least one per ``WALLED_POINTS_PER_CENTRE`` points), fewer (one per
+    cloud at least one per ``WALLED_POINTS_PER_CENTRE`` points, at most
+    ``WALLED_MAX_CENTRES_PER_EIGENPAIR`` per eigenpair), fewer (one per
     ``POINTS_PER_SMALL_CENTRE`` points, at least ``MIN_CENTRES_PER_EIGENPAIR``
     per eigenpair) for clouds of a few thousand points and many eigenpairs.
     """
@@ -472,7 +484,11 @@ def reduced_basis_centres(
     full = CENTRES_PER_EIGENPAIR * n_eigenpairs
     if n_points >= REDUCED_MIN_POINTS_PER_CENTRE * full:
         if walled:
-            return max(full, n_points // WALLED_POINTS_PER_CENTRE)
+            walled_m = min(
+                n_points // WALLED_POINTS_PER_CENTRE,
+                WALLED_MAX_CENTRES_PER_EIGENPAIR * n_eigenpairs,
+            )
+            return max(full, walled_m)
         return full
     small = n_points // POINTS_PER_SMALL_CENTRE
     if (

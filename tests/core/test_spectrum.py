@@ -75,11 +75,13 @@ def test_reduced_basis_close_to_exact():
 
 
 def test_a_large_walled_cloud_gets_more_centres():
-    # one per 50 points where the operator found a wall (issue #12: washer 2
+    # one per 33 points where the operator found a wall (issue #12: walls 2
     # spacings thick at 100k points), the usual 10 per eigenpair elsewhere
-    assert reduced_basis_centres(100_000, 100, walled=True) == 2000
+    assert reduced_basis_centres(100_000, 100, walled=True) == 3030
     assert reduced_basis_centres(100_000, 100) == 1000
-    # up to 50k points a walled cloud keeps the count (and results) it had
+    # at most 40 per eigenpair (a million points)
+    assert reduced_basis_centres(1_000_000, 100, walled=True) == 4000
+    # below 33k points a walled cloud keeps the count (and results) it had
     assert reduced_basis_centres(20_000, 100, walled=True) == 1000
     assert reduced_basis_centres(20_000, 100) == 1000
     # an explicit count and the small-cloud rule ignore it
