@@ -441,14 +441,41 @@ def reduced_basis_support(n_centres: int, n_eigenpairs: int) -> float:
     return DEFAULT_SUPPORT
 
 
+# On a cloud with a wall (the operator found one: ``sheet_graph`` is set) the
+# basis gets at least one centre per WALLED_POINTS_PER_CENTRE points, up to
+# WALLED_MAX_CENTRES_PER_EIGENPAIR per eigenpair.  A wall's thickness is counted
+# in sample spacings, while the centre spacing in sample spacings grows as
+# sqrt(points per centre): 4.5 at 20k points and 1000 centres, 10 at 100k.  The
+# wider the supports against the wall, the more of the modes that differ
+# between its two faces the basis misses at a rim.  Walls 2 spacings thick,
+# 100k points (issue #12, the bench's points, mean error on 30 eigenvalues,
+# reduced solve's seconds on a loaded machine; docs/accuracy.md, "Walls of 2
+# spacings at 100k points: more centres"):
+#
+#   centres   washer            plate
+#   1000      2.45 %  (26 s)    2.87 %  (18 s)
+#   2000      1.95 %  (44 s)    2.20 %  (17 s)
+#   3000      1.75 %  (37 s)    1.96 %  (40 s)
+#   4000      1.68 %  (38 s)    1.88 %  (41 s)
+#   exact     1.47 %  (61 s)    1.71 %  (48 s)
+#
+# Below 33k points the rule gives fewer centres than CENTRES_PER_EIGENPAIR per
+# eigenpair: the 20k counts (and results) are unchanged.  The cap keeps the
+# reduced problem of a walled million-point cloud at the size measured here.
+WALLED_POINTS_PER_CENTRE = 33
+WALLED_MAX_CENTRES_PER_EIGENPAIR = 40
+
+
 def reduced_basis_centres(
-    n_points: int, n_eigenpairs: int, n_centres: int | None = None
+    n_points: int, n_eigenpairs: int, n_centres: int | None = None, *, walled: bool = False
 ) -> int | None:
     """Centres of the reduced basis the eigensolve uses, or None for the exact solve.
 
     With ``n_centres`` given: that many, if there are at least
     ``REDUCED_MIN_POINTS_PER_CENTRE`` points per centre.  Otherwise
-    ``CENTRES_PER_EIGENPAIR`` per eigenpair for large clouds, fewer (one per
+    ``CENTRES_PER_EIGENPAIR`` per eigenpair for large clouds (on a ``walled``
+    cloud at least one per ``WALLED_POINTS_PER_CENTRE`` points, at most
+    ``WALLED_MAX_CENTRES_PER_EIGENPAIR`` per eigenpair), fewer (one per
     ``POINTS_PER_SMALL_CENTRE`` points, at least ``MIN_CENTRES_PER_EIGENPAIR``
     per eigenpair) for clouds of a few thousand points and many eigenpairs.
     """
@@ -456,6 +483,12 @@ def reduced_basis_centres(
         return n_centres if n_points >= REDUCED_MIN_POINTS_PER_CENTRE * n_centres else None
     full = CENTRES_PER_EIGENPAIR * n_eigenpairs
     if n_points >= REDUCED_MIN_POINTS_PER_CENTRE * full:
+        if walled:
+            walled_m = min(
+                n_points // WALLED_POINTS_PER_CENTRE,
+                WALLED_MAX_CENTRES_PER_EIGENPAIR * n_eigenpairs,
+            )
+            return max(full, walled_m)
         return full
     small = n_points // POINTS_PER_SMALL_CENTRE
     if (
