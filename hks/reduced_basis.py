@@ -347,8 +347,9 @@ def operator_basis(
     m = int(min(n_centres, n))
     rho = support * math.sqrt(float(areas.sum()) / max(m, 1))
     if m >= 4 and rho > STRADDLE_MIN_SPACINGS * math.sqrt(float(areas.mean())):
-        graph = coupling_graph(points, L)
-        if straddling_fraction(points, graph, rho) > STRADDLE_FRACTION:
+        tree = cKDTree(points)  # one tree for the graph and the probes' balls
+        graph = coupling_graph(points, L, tree=tree)
+        if straddling_fraction(points, graph, rho, tree=tree) > STRADDLE_FRACTION:
             return partition_of_unity_basis(
                 points, areas, n_centres=m, support=support, graph=graph
             )
@@ -358,7 +359,11 @@ def operator_basis(
 
 
 def coupling_graph(
-    points: np.ndarray, L: sparse.spmatrix, k: int = BASIS_GRAPH_NEIGHBORS
+    points: np.ndarray,
+    L: sparse.spmatrix,
+    k: int = BASIS_GRAPH_NEIGHBORS,
+    *,
+    tree: cKDTree | None = None,
 ) -> sparse.csr_matrix:
     """Symmetric graph (edge lengths) of each point's ``k`` nearest that ``L`` couples.
 
@@ -369,7 +374,8 @@ def coupling_graph(
     """
     n = points.shape[0]
     k = min(k, n - 1)
-    dist, nb = cKDTree(points).query(points, k=k + 1, workers=query_workers())
+    tree = cKDTree(points) if tree is None else tree
+    dist, nb = tree.query(points, k=k + 1, workers=query_workers())
     K = sparse.csr_matrix(
         (dist[:, 1:].ravel(), nb[:, 1:].ravel(), np.arange(0, n * k + 1, k)), shape=(n, n)
     )
@@ -380,7 +386,9 @@ def coupling_graph(
     return K
 
 
-def straddling_fraction(points: np.ndarray, graph: sparse.csr_matrix, rho: float) -> float:
+def straddling_fraction(
+    points: np.ndarray, graph: sparse.csr_matrix, rho: float, *, tree: cKDTree | None = None
+) -> float:
     """Fraction of probe supports (radius ``rho``) that hold another sheet.
 
     The first :data:`STRADDLE_PROBES` farthest points (the first centres the
@@ -393,9 +401,8 @@ def straddling_fraction(points: np.ndarray, graph: sparse.csr_matrix, rho: float
     """
     probes = farthest_point_sample(points, min(STRADDLE_PROBES, points.shape[0]))
     indptr, _, _ = surface_balls(graph, points, probes, rho)
-    ball = cKDTree(points).query_ball_point(
-        points[probes], rho, return_length=True, workers=query_workers()
-    )
+    tree = cKDTree(points) if tree is None else tree
+    ball = tree.query_ball_point(points[probes], rho, return_length=True, workers=query_workers())
     missed = 1.0 - np.diff(indptr) / np.maximum(ball, 1)
     return float(np.mean(missed > STRADDLE_MISSED))
 
