@@ -137,7 +137,14 @@ def _stl_surface(path: Path, n: int, rng: np.random.Generator) -> np.ndarray:
     return a[tri] + u[:, None] * (b[tri] - a[tri]) + v[:, None] * (c[tri] - a[tri])
 
 
-def _parts(quick: bool, rng: np.random.Generator) -> list[Part]:
+#: ``--unseen``: exact CAD models of six more families (:mod:`synthetic.cad_meshes`,
+#: made for issue 12's accuracy bench after identification was tuned: no constant of
+#: the query path was chosen on them).  Not the ``csg`` families of the same names:
+#: other shapes (a straight pipe, a bent channel, a flange with a hub, ...).
+UNSEEN = ("pipe", "slotted_plate", "channel", "stepped_shaft", "flange", "gear")
+
+
+def _parts(quick: bool, rng: np.random.Generator, unseen: bool = False) -> list[Part]:
     out = []
     for fam in csg.FAMILIES:
         s = csg.sample_part(csg.part(fam, 0), DENSE, seed=1, pose=False)
@@ -147,6 +154,12 @@ def _parts(quick: bool, rng: np.random.Generator) -> list[Part]:
         for p in sorted(found[0].glob("*.stl")):
             s = _stl_surface(p, DENSE, rng)
             out.append(Part(p.stem, s, sc.diagonal(s)))
+    if unseen:
+        from synthetic import cad_meshes
+
+        for k, fam in enumerate(UNSEEN):
+            s, _ = cad_meshes.sample_on_mesh(getattr(cad_meshes, fam)(), DENSE, seed=100 + k)
+            out.append(Part(f"cad-{fam}", s, sc.diagonal(s)))
     return out
 
 
@@ -377,6 +390,12 @@ def main() -> int:
     ap.add_argument("--no-baseline", action="store_true")
     ap.add_argument("--parts", type=int, default=0, help="only the first N parts (0: all)")
     ap.add_argument(
+        "--unseen",
+        action="store_true",
+        help="also the six exact CAD families of synthetic.cad_meshes (UNSEEN), after the "
+        "others: parts no constant of the query path was tuned on",
+    )
+    ap.add_argument(
         "--query-every",
         type=int,
         default=1,
@@ -412,7 +431,7 @@ def main() -> int:
     )
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
-    parts = _parts(args.quick, rng)
+    parts = _parts(args.quick, rng, args.unseen)
     if args.parts:
         parts = parts[: args.parts]
     n_single = 1 if args.quick else args.views
