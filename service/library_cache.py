@@ -18,11 +18,15 @@ analysed points) is read from the store, where the worker's analysis put it
 that or by another version of the core, and then stored in the cloud's results
 (``ArtifactStore.add_to_results``): made once, read by every later process and
 replica.  It is kept while the cloud is in the
-library (with the model's views, :func:`hks.visibility.model_views`, which the
-worker stores in the entry and this cache adds, once, to an entry stored
-before entries carried them); an index is built per snapshot and tenant from those entries, reusing
-the previous index's KD-trees of the radii that no added or deleted cloud
-touches.
+library, with the model's views (:func:`hks.visibility.model_views`), which the
+worker stores in the entry.  An entry stored before entries carried them is
+upgraded lazily: it joins the index as it is (the vote needs the descriptors
+only), a query makes the views of the few models it checks
+(:meth:`hks.part_index.IndexEntry.views`, in place, so every later query of
+this process finds them), and :meth:`LibraryCache.store_views` stores those
+entries again with them; an index is built per snapshot and tenant from those
+entries, reusing the previous index's KD-trees of the radii that no added or
+deleted cloud touches.
 """
 
 from __future__ import annotations
@@ -163,7 +167,13 @@ class LibraryCache:
         self.entries_read = 0
         self.entries_made = 0
         self.entries_stored = 0
-        # entries read without their model's views, stored again with them
+        # entries read without their model's views (stored before entries carried
+        # them), by cloud, until a query has made the views and store_views has
+        # stored them: the first query on an old library must not make the views
+        # of every model it indexes (~35 ms each: 286 s for 1,000 clouds under load)
+        self._without_views: dict[str, IndexEntry] = {}
+        self._views_lock = threading.Lock()
+        # of those, stored again with the views a query made
         self.views_stored = 0
         # partial queries' scan entries cut from the scan's own entry / computed
         self.queries_read = 0
@@ -181,6 +191,10 @@ class LibraryCache:
             self._snap = snap
             self._features = {k: f for k, f in self._features.items() if k in snap.index}
             self._index_entries = {k: e for k, e in self._index_entries.items() if k in snap.index}
+            with self._views_lock:
+                self._without_views = {
+                    k: e for k, e in self._without_views.items() if k in snap.index
+                }
             return snap
 
     def _build(self, data: library.LibraryData) -> Snapshot:
@@ -278,7 +292,8 @@ class LibraryCache:
                 own = None
             if own is not None:
                 with self._index_lock:  # an index of a later view reads it from here
-                    self._index_entries.setdefault(cloud_id, own)
+                    own = self._index_entries.setdefault(cloud_id, own)
+                self._note_without_views(cloud_id, own)
         q = query_entry_of(own) if own is not None else None
         if q is not None:
             self.queries_read += 1
@@ -291,7 +306,9 @@ class LibraryCache:
         cloud analysed before the worker stored entries, or by another version of
         the core: the same entry either way (both are ``model_entry`` of the stored
         feature set and points), and stored in the cloud's results so that no
-        process makes it again (:meth:`_make_entry`).
+        process makes it again (:meth:`_make_entry`).  A stored entry without its
+        model's views is returned as it is: the views of the few a query checks
+        are made then, and stored by :meth:`store_views`.
 
         Raises
         ------
@@ -307,26 +324,51 @@ class LibraryCache:
             stored = None
         if stored is not None:
             self.entries_read += 1
-            if not stored.has_views:
-                self._store_views(store, cloud_id, stored)
+            self._note_without_views(cloud_id, stored)
             return stored
         e = self._make_entry(store, cloud_id)
         self.entries_made += 1
         return e
 
-    def _store_views(self, store: ArtifactStore, cloud_id: str, entry: IndexEntry) -> None:
-        """A stored entry written before entries carried their model's views
-        (:meth:`hks.part_index.IndexEntry.views`, which the coarse check and the
-        ranking read of every shortlisted model: ~35 ms CPU a model, the most of a
-        query's checks): made now, once, and the entry stored again with them,
-        write-through as :meth:`_make_entry`, so that no query and no later process
-        makes them.  Not stored (logged) when the pinned results set holds another
-        entry (a re-analysis meanwhile, whose worker stored its own views)."""
-        try:
-            entry.views()
-        except RuntimeError as err:  # Open3D refused the sample: left to the queries
-            log.warning("views of the part-index entry of %s not made: %r", cloud_id, err)
-            return
+    @property
+    def entries_without_views(self) -> int:
+        """Entries read without their model's views whose views no query has made
+        (or whose storing is still to come): what is left of an old library's
+        upgrade."""
+        with self._views_lock:
+            return len(self._without_views)
+
+    def _note_without_views(self, cloud_id: str, entry: IndexEntry) -> None:
+        """Remember an entry read from the store without its model's views, for
+        :meth:`store_views` once a query has made them."""
+        if not entry.has_views:
+            with self._views_lock:
+                self._without_views.setdefault(cloud_id, entry)
+
+    def store_views(self, store: ArtifactStore) -> int:
+        """Store again, with their views, the entries read without them whose views
+        a query has made since (:meth:`hks.part_index.IndexEntry.views`: the coarse
+        check and the ranking of the models a partial query checks, ~35 ms CPU a
+        model): after each partial query, so an old library is upgraded a few
+        entries a query, each entry once, and no later process makes them again.
+        Returns how many were stored.
+
+        Each entry is taken out of the pending ones under a lock, so two threads of
+        this process never store the same one; two processes (replicas) that both
+        made an entry's views write the same bytes (the views are a function of
+        the sample), renamed over the same file.  See :meth:`_store_views`."""
+        with self._views_lock:
+            ready = [(c, e) for c, e in self._without_views.items() if e.has_views]
+            for c, _ in ready:
+                del self._without_views[c]
+        return sum(self._store_views(store, c, e) for c, e in ready)
+
+    def _store_views(self, store: ArtifactStore, cloud_id: str, entry: IndexEntry) -> bool:
+        """A stored entry written before entries carried their model's views, whose
+        views a query has made: stored again with them, write-through as
+        :meth:`_make_entry`.  Not stored (logged) when the pinned results set holds
+        another entry (a re-analysis meanwhile, whose worker stored its own
+        views), nor when the cloud is gone or the volume refuses the file."""
 
         def make() -> np.ndarray:
             pinned = decode_part_index(store.open_array(cloud_id, Artifact.PART_INDEX))
@@ -337,8 +379,10 @@ class LibraryCache:
         try:
             if store.add_to_results(cloud_id, Artifact.PART_INDEX, make):
                 self.views_stored += 1
+                return True
         except (OSError, CloudGone, ArtifactMissing, _Replaced) as err:
             log.warning("views of the part-index entry of %s not stored: %r", cloud_id, err)
+        return False
 
     def _make_entry(self, store: ArtifactStore, cloud_id: str) -> IndexEntry:
         """Make the cloud's entry and store it write-through: the store pins the

@@ -112,6 +112,9 @@ def get_similar(
             exclude=(cloud_id,),
             query=lib.query_entry(state.store, cloud_id, q),
         )[:limit]
+        # the views this query made of the models it checked, of entries stored
+        # without them (an old library, upgraded a few entries a query)
+        lib.store_views(state.store)
         ranked = [(snap.index[h.key], h.distance) for h in hits]
         scan = ready_cloud(state, cloud_id)
         for rank, h in enumerate(hits):

@@ -252,3 +252,25 @@ def test_views_read_with_the_entries_give_the_answer_of_views_made_now(surfaces,
                 b.visibility.unseen,
                 b.visibility.rms,
             )
+
+
+def test_identify_reads_the_views_of_the_checked_models_only(surfaces, library):
+    """The vote reads the descriptors alone; the views (what an old library's entries
+    lack, ~35 ms each to make) are made only for the models the coarse check poses,
+    so the API upgrades an old library a few entries a query
+    (``service.library_cache.LibraryCache.store_views``)."""
+    from hks.part_index import IndexEntry, query_entry
+    from hks.partial import VOTED
+
+    f = _scan(surfaces, "bracket", (0.6, -0.5, 0.6))
+    made = {k: model_entry(library[k]) for k in sorted(library)}
+    for checked in (1, 2):
+        # each run with entries of its own, without views (as read from an old record)
+        entries = {k: IndexEntry.from_record(e.as_record()) for k, e in made.items()}
+        for e in entries.values():
+            e._views.clear()
+        index = PartIndex(entries)
+        short = [k for k, _ in index.shortlist(query_entry(f), VOTED)]
+        assert len(short) > checked, short  # some shortlisted models are not checked
+        identify(f, index, library.__getitem__, verified=1, checked=checked)
+        assert {k for k, e in entries.items() if e.has_views} == set(short[:checked])

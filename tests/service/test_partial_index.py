@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -181,35 +182,81 @@ def test_the_index_reads_the_entries_the_worker_stored_and_makes_missing_ones_al
 
 
 @pytest.mark.slow
-def test_entries_stored_without_their_views_get_them_once_and_answer_the_same(
+def test_entries_stored_without_their_views_get_them_lazily_once_and_answer_the_same(
     tc: TestClient, env: Env
 ) -> None:
     """A library analysed before index entries carried their model's views (what
-    the coarse check and the ranking read of each shortlisted model): a new API
-    process makes the views, answers the same, bit for bit, and stores them with
-    the entry, the worker's own bytes; the next process reads them."""
+    the coarse check and the ranking read of each checked model): a new API
+    process indexes the entries as they are, makes the views of the models its
+    query checks only, answers the same, bit for bit, and stores those entries
+    with them, the worker's own bytes; two processes at once store the same bytes;
+    the next process reads them; a re-analysis meanwhile keeps its own entry."""
     bracket = _analyse(tc, env, "east", _part("l_bracket", 1), "e-bracket")
     flange = _analyse(tc, env, "east", _part("flange", 2), "e-flange")
+    # a part too small to hold the scan: indexed, never voted for, so never checked
+    small = _analyse(tc, env, "east", _part("hex_nut", 6) * 0.2, "e-small")
     scan = _analyse(tc, env, "east", plane_cut(_part("l_bracket", 3), 0.3, seed=4), "e-scan")
     store = DirectoryStore(env.data_dir)
-    stored = {cid: store.array_path(cid, Artifact.PART_INDEX) for cid in (bracket, flange)}
+    clouds = (bracket, flange, small, scan)
+    stored = {cid: store.array_path(cid, Artifact.PART_INDEX) for cid in clouds}
     first = _similar(tc, "east", scan)
     assert first[0]["cloud_id"] == bracket and first[0]["pose"] is not None, first
     assert _library(tc).views_stored == 0  # the worker stored them
+    # every listed hit was shortlisted and, with so few, checked (hks.partial.CHECKED);
+    # the small part is not among them (nor, here, the flange: no vote)
+    checked = {h["cloud_id"] for h in first}
+    assert bracket in checked and small not in checked, first
+    unchecked = len(clouds) - len(checked)  # the scan's own entry among them
 
     worker_made = {cid: p.read_bytes() for cid, p in stored.items()}
-    for p in stored.values():
+    legacy: dict[str, bytes] = {}
+    for cid, p in stored.items():
         rec = np.load(p)
         assert "views" in (rec.dtype.names or ())
-        legacy = drop_fields(rec, ["view_params", "view_points", "views"], usemask=False)
-        np.save(p, legacy, allow_pickle=False)
-    with TestClient(create_app(_settings(env))) as fresh:
-        assert _similar(fresh, "east", scan) == first
-        lib = _library(fresh)
-        assert (lib.entries_read, lib.entries_made, lib.views_stored) == (2, 0, 2)
-    for cid in (bracket, flange):
-        assert stored[cid].read_bytes() == worker_made[cid], cid
+        old = drop_fields(rec, ["view_params", "view_points", "views"], usemask=False)
+        np.save(p, old, allow_pickle=False)
+        legacy[cid] = p.read_bytes()
+    # two API processes (replicas) meet the old library at once
+    with (
+        TestClient(create_app(_settings(env))) as one,
+        TestClient(create_app(_settings(env))) as two,
+        ThreadPoolExecutor(2) as pool,
+    ):
+        answers = list(pool.map(lambda c: _similar(c, "east", scan), (one, two)))
+        assert answers == [first, first]
+        for c in (one, two):
+            lib = _library(c)
+            assert (lib.entries_read, lib.entries_made) == (3, 0)
+            # the views of the checked models only: made in the query, stored after it
+            assert lib.views_stored == len(checked)
+            # left without: the unchecked models and the scan (its entry read for
+            # its query descriptors only, no model of this query)
+            assert lib.entries_without_views == unchecked
+        # the next query of the process: nothing made or stored again
+        assert _similar(one, "east", scan) == first
+        lib = _library(one)
+        assert (lib.views_stored, lib.entries_without_views) == (len(checked), unchecked)
+    for cid in clouds:
+        want = worker_made[cid] if cid in checked else legacy[cid]
+        assert stored[cid].read_bytes() == want, cid
+    assert not [p for p in store.clouds.rglob(".*") if p.name.endswith(".tmp")]
 
     with TestClient(create_app(_settings(env))) as later:
         assert _similar(later, "east", scan) == first
-        assert (_library(later).entries_read, _library(later).views_stored) == (2, 0)
+        lib = _library(later)
+        assert (lib.entries_read, lib.views_stored, lib.entries_without_views) == (3, 0, unchecked)
+
+        # a re-analysis of the bracket stored another entry (its own views) while
+        # this process held the old one without views: the views a query then made
+        # of the old one are not stored over the new entry
+        stored[bracket].write_bytes(legacy[bracket])
+        state = later.app.state.hks  # type: ignore[attr-defined]
+        cache = LibraryCache()
+        snap = cache.snapshot(state.redis)
+        index = cache.part_index(state.store, snap.view(snap.tenants[snap.index[scan]]))
+        assert cache.entries_without_views == unchecked + 1
+        stored[bracket].write_bytes(worker_made[small])  # another cloud's sample
+        index.entry(bracket).views()  # a query checked it
+        assert cache.store_views(state.store) == 0
+        assert stored[bracket].read_bytes() == worker_made[small]
+        assert cache.entries_without_views == unchecked
