@@ -86,9 +86,13 @@ WIDTH_DIRECTIONS = 256
 #: single views, 1,000 clouds: the right part among the 4 best-voted for 27, 19
 #: without) 0.125 put it there for 28, 0.5 for 26, 1.0 for 16.
 VOTE_SHARPNESS = 0.25
-#: rows of the stacked descriptors a product of the vote takes at most (~64 MB of
-#: similarities against 256 scan keypoints; 4,096 rows a product were 2-3x slower)
-VOTE_CHUNK_ROWS = 65536
+#: rows of the stacked descriptors a product of the vote takes at most (4 MB of
+#: similarities against 256 scan keypoints, which the argmax and max that follow read
+#: while they are in cache).  Measured on 12 scans of bench/query_profile.py at 1,000
+#: clouds, one BLAS thread, least of 3 runs: 1,024-32,768 rows within 10 % of each
+#: other; 0.02-0.07 s a vote against 0.10-0.40 s for 65,536-row slices taking the
+#: clouds between allowed ones with them (the same votes, bit for bit)
+VOTE_CHUNK_ROWS = 4096
 #: triplets drawn; a triplet's edges are checked by lookups in a table of the pairs
 #: of matches that agree, so drawing is cheap: a pair of matches agrees for only
 #: 8-28 % of pairs, and 3,000 draws left 1-12 agreeing triplets on 24 of the 28
@@ -583,42 +587,33 @@ class PartIndex:
         )
         if not allowed.any():
             return v
-        owners = owners[allowed]
         keep = np.flatnonzero(allowed)
+        owners = owners[keep]
         # unit rows (or zero ones): |q - d|^2 = |q|^2 + |d|^2 - 2 q.d, and the best
         # match in a cloud is its largest q.d where both are unit.  Mutual: a cloud's
         # descriptor is a match only for the scan keypoint it is nearest to, so that
         # one descriptor cannot vote for its cloud for many keypoints (the hubs of
         # VOTE_SHARPNESS's comment)
-        n = len(self._by_step[step])
         ends = np.append(starts[1:], D.shape[0])
-        sizes = ends - starts
-        best = np.full((n, Q.shape[0]), -np.inf, dtype=np.float32)
+        best = np.full((keep.shape[0], Q.shape[0]), -np.inf, dtype=np.float32)
         nearest = np.full(Q.shape[0], -np.inf, dtype=np.float32)
         QT = np.ascontiguousarray(Q.T)
-        c0 = int(keep[0])
-        while c0 < n:
-            # a slice of D (no copy) of about VOTE_CHUNK_ROWS rows from an allowed
-            # cloud on, the clouds between allowed ones with it: a descriptor's
-            # nearest keypoint is its own, whichever clouds vote, and large products
-            # are faster than one for each run of allowed clouds
-            c1 = c0 + 1
-            while c1 < n and ends[c1] - starts[c0] <= VOTE_CHUNK_ROWS:
-                c1 += 1
-            r0 = int(starts[c0])
-            S = D[r0 : int(ends[c1 - 1])] @ QT  # a descriptor a row
-            cloud = np.repeat(np.arange(c0, c1), sizes[c0:c1])
-            mine = allowed[cloud]
-            # d_1 over the allowed clouds' rows only (the excluded scan itself would
-            # be every keypoint's exact match): their runs, slices of S
-            edges = np.flatnonzero(np.diff(np.concatenate([[0], mine.view(np.int8), [0]])))
-            for a, b in zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True):
-                np.maximum(nearest, S[a:b].max(axis=0), out=nearest)
-            kp = S.argmax(axis=1)  # ties: the first keypoint
-            np.maximum.at(best, (cloud[mine], kp[mine]), S[np.flatnonzero(mine), kp[mine]])
-            later = np.flatnonzero(allowed[c1:])
-            c0 = c1 + int(later[0]) if later.shape[0] else n
-        best = best[keep].T
+        # the allowed clouds' rows only, run by run of consecutive allowed clouds (a
+        # slice of D: no copy), in products of at most VOTE_CHUNK_ROWS rows; a row's
+        # similarities do not depend on the rows multiplied with it (the same bits
+        # in any slice)
+        for run in np.split(np.arange(keep.shape[0]), np.flatnonzero(np.diff(keep) != 1) + 1):
+            r0, r1 = int(starts[keep[run[0]]]), int(ends[keep[run[-1]]])
+            cloud = np.repeat(run, ends[keep[run]] - starts[keep[run]])  # a row's, in best
+            for a in range(r0, r1, VOTE_CHUNK_ROWS):
+                b = min(a + VOTE_CHUNK_ROWS, r1)
+                S = D[a:b] @ QT  # a descriptor a row
+                # d_1 over the allowed clouds only (the excluded scan itself would be
+                # every keypoint's exact match)
+                np.maximum(nearest, S.max(axis=0), out=nearest)
+                kp = S.argmax(axis=1)  # ties: the first keypoint
+                np.maximum.at(best, (cloud[a - r0 : b - r0], kp), S[np.arange(b - a), kp])
+        best = best.T
         qn = np.einsum("ij,ij->i", Q, Q)[:, None]
         dist = np.sqrt(np.maximum(qn + 1.0 - 2.0 * best, 0.0))
         # d_1: the keypoint's nearest descriptor in any allowed cloud, mutual or not

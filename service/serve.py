@@ -6,6 +6,14 @@ request line and the headers while they arrive (uvicorn's httptools protocol
 keeps a URL or a header block of any size in memory; h11's bound,
 ``h11_max_incomplete_event_size``, is set too for when httptools is missing).
 ``service.run.api_command`` starts the API this way.
+
+BLAS runs single-threaded in the API process (:func:`single_blas_thread`): its
+parallelism is the requests (``HEAVY_QUERY_WORKERS``) and the registrations of a
+partial query (``hks.partial.VERIFY_THREADS``).  OpenBLAS' own threads on top of
+those spin on cores that other threads need: the vote of a partial query at 1,000
+clouds (one 175k x 33 by 33 x 256 product) cost 0.16 s CPU with 2 BLAS threads,
+0.06-0.1 s with one, on a 2-core machine; the answers are the same bits (a
+product's entries do not depend on how OpenBLAS splits the rows).
 """
 
 from __future__ import annotations
@@ -13,6 +21,8 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import os
+import sys
 from typing import Any
 
 import uvicorn
@@ -88,7 +98,22 @@ def config_kwargs() -> dict[str, Any]:
     return {"http": bounded_protocol(), "h11_max_incomplete_event_size": MAX_HEADER_BYTES}
 
 
+#: the thread variables of the BLAS libraries numpy and scipy may load
+BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
+
+
+def single_blas_thread() -> None:
+    """One BLAS thread for this process unless the environment says otherwise; only
+    before numpy is loaded (OpenBLAS sizes its pool once, at load)."""
+    if "numpy" in sys.modules:
+        log.warning("numpy already loaded: BLAS keeps its own thread count")
+        return
+    for var in BLAS_THREAD_VARS:
+        os.environ.setdefault(var, "1")
+
+
 def main(argv: list[str] | None = None) -> None:
+    single_blas_thread()
     ap = argparse.ArgumentParser(prog="python -m service.serve")
     ap.add_argument("--factory", metavar="MODULE:CALLABLE", default="service.app:app_from_env")
     ap.add_argument("--host", default="127.0.0.1")
