@@ -16,6 +16,7 @@ from hks.part_index import (
     CONTAINMENT_SLACK,
     DESCRIPTOR_SIZE,
     INDEX_KEYPOINTS,
+    VOTE_SHARPNESS,
     IndexEntry,
     PartIndex,
     coarse_poses,
@@ -383,3 +384,59 @@ def test_the_coarse_check_prefers_the_part_to_a_hub_at_equal_votes():
     assert [h.coarse_score for h in hits] == sorted((h.coarse_score for h in hits), reverse=True)
     again = identify(scan, index, lambda k: pytest.fail(f"registered {k}"), points=view, verified=0)
     assert [(h.key, h.coarse_score) for h in hits] == [(h.key, h.coarse_score) for h in again]
+
+
+def _mutual_votes(index: PartIndex, query: IndexEntry, allowed: list[str]) -> np.ndarray:
+    """The vote as :meth:`PartIndex.votes` defines it, computed cloud by cloud: a
+    descriptor matches only the keypoint it is nearest to; a keypoint votes
+    ``exp(-((d - d_1) / h)^2)`` for each allowed cloud with a match of it."""
+    step, Q = next(iter(query.descriptors.items()))
+    S = {k: index.entry(k).descriptors[step] @ Q.T for k in allowed}
+    nearest = np.max(np.vstack([s for s in S.values() if s.shape[0]]), axis=0)
+    qn = np.einsum("ij,ij->i", Q, Q)
+    d1 = np.sqrt(np.maximum(qn + 1.0 - 2.0 * nearest, 0.0))
+    h = max(VOTE_SHARPNESS * float(np.median(d1)), 1e-6)
+    v = np.zeros(len(index.keys))
+    for k, s in S.items():
+        best = np.full(Q.shape[0], -np.inf, dtype=np.float32)
+        if s.shape[0]:
+            kp = s.argmax(axis=1)
+            np.maximum.at(best, kp, s[np.arange(s.shape[0]), kp])
+        dist = np.sqrt(np.maximum(qn + 1.0 - 2.0 * best, 0.0))
+        v[index.keys.index(k)] = np.exp(-(((dist - d1) / h) ** 2)).sum()
+    return v
+
+
+def test_the_vote_does_not_depend_on_how_its_product_is_cut(monkeypatch):
+    """The vote multiplies the allowed clouds' rows in products of at most
+    VOTE_CHUNK_ROWS rows (runs of consecutive allowed clouds, cut inside a cloud
+    when longer): the votes are the same bits whatever the cut, and those of the
+    definition computed cloud by cloud.  Clouds of 0-40 descriptors, some left out
+    (``exclude``) so that the allowed ones form several runs."""
+    from hks import part_index
+
+    rng = np.random.default_rng(11)
+
+    def unit(x: np.ndarray) -> np.ndarray:
+        return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+    cloud = rng.standard_normal((200, 3))
+    sizes = [17, 40, 0, 3, 25, 1, 33, 12, 40, 8]
+    entries = {
+        f"c{i}": _entry(unit(rng.random((n, DESCRIPTOR_SIZE))), cloud) for i, n in enumerate(sizes)
+    }
+    entries["c2"] = _entry(np.zeros((0, DESCRIPTOR_SIZE)), cloud)
+    index = PartIndex(entries)
+    Q = unit(rng.random((30, DESCRIPTOR_SIZE))).astype(np.float32)
+    query = _entry(Q, cloud)
+    exclude = ("c1", "c5", "c6")
+    votes = {}
+    for rows in (1, 5, 16, 39, 4096):
+        monkeypatch.setattr(part_index, "VOTE_CHUNK_ROWS", rows)
+        votes[rows] = index.votes(query, exclude)
+    for rows, v in votes.items():
+        assert np.array_equal(v, votes[4096]), rows
+    allowed = [k for k in index.keys if k not in exclude and k != "c2"]
+    assert np.allclose(votes[4096], _mutual_votes(index, query, allowed), rtol=1e-6, atol=1e-9)
+    assert all(votes[4096][index.keys.index(k)] == 0.0 for k in (*exclude, "c2"))
+    assert all(votes[4096][index.keys.index(k)] > 0.0 for k in allowed)
