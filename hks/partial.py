@@ -146,18 +146,25 @@ VOTED = 24
 #: 0.15 s with the search around its pose (0.22 s before the ICP stepped its poses
 #: together; 1,000 clouds, bench/scans.py's 28 queries, a busy 2-core machine).
 #: The vote ranked the right part within the first 4 for 28 of 28 single views of
-#: the 14 parts of bench/scans.py.  At 1,000 clouds 8 did no better (the part
-#: among the registered for the same 18 of 28 queries; table scans 0.57 -> 0.43
-#: top-1: more wrong variants registered) at twice the cost
-VERIFIED = 4
+#: the 14 parts of bench/scans.py.  At 1,000 clouds (issue 14, every voted cloud
+#: registered once and the policies replayed on those registrations: the 28 queries
+#: of ``bench/scans.py --quick --points 2500 --query-every 2`` and the 42 single
+#: views of bench/vote_recall.py, README "Candidate counts"), with all 24 checked:
+#: the right part first for 23 / 25 of them with 4 registered, 23 / 27 with 5,
+#: 24 / 27 with 6, 23 / 27 with 8 (an l-bracket variant then registered, and
+#: ranked above the bracket's metre scan)
+VERIFIED = 6
 #: of the voted, checked coarsely before registering (:func:`coarse_check`, about
 #: 0.01 s CPU each with the model's views read from its index entry, 0.02 s
 #: before the coarse poses kept the scan's side and 0.05 s more where a model's
-#: views were made in the query): bench/vote_recall.py, 42
-#: single views at 1,000 clouds: the right part among the 4 registered for 27 by
-#: the mutual vote, 29 checking the first 12, 32 checking all 24 (19 / 24 / 25
-#: with the vote before it, README "The mutual vote since")
-CHECKED = 12
+#: views were made in the query): all of them.  At 1,000 clouds the right part was
+#: voted 13th-23rd for a gear single view, a gear metre scan and a slotted plate's
+#: table scan (~125 variants of each family outvote it: the vote is local shape);
+#: checking only the first 12 (before issue 14's candidate counts) never registered
+#: it.  Replayed on the same registrations (see VERIFIED), 4 registered: the first
+#: 12 checked put the part first for 21 of the 28 bench/scans.py queries and 24 of
+#: the 42 bench/vote_recall.py views, all 24 checked 23 and 25
+CHECKED = VOTED
 #: threads registering the verified clouds of one query (each cloud's numbers are its
 #: own: the hits and poses do not depend on it; 28 queries at 1,000 clouds under load
 #: 11-16: wall p50 / p95 4.2 / 7.9 s in one thread, 3.4 / 5.9 s in two)

@@ -12,7 +12,7 @@ import pytest
 from hks import analyze_points
 from hks.farthest_points import farthest_point_sample
 from hks.feature_sets import FeatureSet, features_of
-from hks.part_index import PartIndex, model_entry
+from hks.part_index import PartIndex, model_entry, query_entry
 from hks.partial import identify, match_distance, rank_partial_poses
 from hks.visibility import (
     VISIBILITY_POINTS,
@@ -252,3 +252,47 @@ def test_views_read_with_the_entries_give_the_answer_of_views_made_now(surfaces,
                 b.visibility.unseen,
                 b.visibility.rms,
             )
+
+
+def test_a_part_voted_below_a_dozen_variants_of_it_is_registered_and_wins(monkeypatch):
+    """At 1,000 clouds a dozen variants of a scanned part's family (every dimension
+    redrawn by up to 30 %) outvote the part itself: the vote is local shape only
+    (bench/scans.py: a gear single view's own part voted 13th, a slotted plate's
+    table scan 18th).  identify checks every voted cloud coarsely
+    (hks.partial.CHECKED) and registers the best 6 by that check
+    (hks.partial.VERIFIED), so the part, 13th by votes, is registered and ranked
+    first.  The vote is given (twelve variant entries, three variants four times
+    each, one vote more than the part): the candidate counts are under test.
+    With the counts before issue 14's (the first 12 checked, 4 registered) the part
+    was never registered and a variant came first (measured: the bracket 0.57,
+    the best variant 1.18; before, a variant first at 1.34)."""
+    import hks.partial as partial
+
+    fam = "l_bracket"
+    rng = np.random.default_rng(3)
+    points = {fam: csg.sample_part(csg.part(fam, 0), 2000, seed=1, pose=False)}
+    for k in (1, 2, 3):
+        points[f"v{k}"] = csg.sample_part(csg.part(fam, k, jitter=0.3), 1500, seed=k, pose=False)
+    fsets = {k: features_of(analyze_points(p)) for k, p in points.items()}
+    surface = csg.sample_part(csg.part(fam, 0), 30_000, seed=2, pose=False)
+    view = sc.single_view(surface, sc.random_direction(rng), rng)
+    view = view[rng.permutation(view.shape[0])[:2000]]
+    scan = features_of(analyze_points(view))
+    library = {fam: fsets[fam]} | {f"v{k}{c}": fsets[f"v{k}"] for k in (1, 2, 3) for c in "abcd"}
+    index = PartIndex(
+        {k: model_entry(f, points[k[:2] if k != fam else fam]) for k, f in library.items()}
+    )
+    votes = np.array([13.0 if k == fam else 14.0 for k in index.keys])
+    monkeypatch.setattr(index, "votes", lambda query, exclude=(): votes)
+    assert partial.CHECKED >= 13 and partial.VERIFIED >= 1
+
+    hits = identify(scan, index, library.__getitem__, points=view)
+    assert [k for k, _ in index.shortlist(query_entry(scan, view), 24)].index(fam) == 12
+    assert hits[0].key == fam and hits[0].registration is not None
+    registered = [h for h in hits if h.registration is not None]
+    assert len(registered) == min(partial.VERIFIED, len(hits))
+    assert all(h.distance > hits[0].distance for h in registered[1:])
+    # the counts before: the part unchecked, never registered, a variant first
+    before = identify(scan, index, library.__getitem__, points=view, checked=12, verified=4)
+    assert before[0].key != fam
+    assert next(h for h in before if h.key == fam).registration is None
