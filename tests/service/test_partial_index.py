@@ -54,21 +54,30 @@ def _library(c: TestClient) -> LibraryCache:
 
 
 def _analyse(c: TestClient, env: Env, who: str, pts: np.ndarray, name: str) -> str:
-    h = {"X-API-Key": KEYS[who]}
-    r = c.post(
-        "/v1/clouds",
-        files={"file": (f"{name}.ply", ply_bytes(pts))},
-        data={"params": json.dumps(PARAMS), "name": name},
-        headers=h,
-    )
-    assert r.status_code == 202, r.text
-    c.headers.update(h)
-    try:
-        job, _ = wait_job(c, r.json()["job_id"], timeout=300, poll=0.2, env=env)
-    finally:
-        c.headers.pop("X-API-Key", None)
-    assert job["status"] == "succeeded", f"{name}: {job}\n{env.worker_log()}"
-    return str(r.json()["cloud_id"])
+    return _analyse_all(c, env, [(who, pts, name)])[0]
+
+
+def _analyse_all(c: TestClient, env: Env, clouds: list[tuple[str, np.ndarray, str]]) -> list[str]:
+    """Upload every ``(tenant, points, name)`` first, then wait for each: the two
+    workers analyse them side by side; their cloud ids, in order."""
+    started = []
+    for who, pts, name in clouds:
+        r = c.post(
+            "/v1/clouds",
+            files={"file": (f"{name}.ply", ply_bytes(pts))},
+            data={"params": json.dumps(PARAMS), "name": name},
+            headers={"X-API-Key": KEYS[who]},
+        )
+        assert r.status_code == 202, r.text
+        started.append((who, name, r.json()))
+    for who, name, body in started:
+        c.headers.update({"X-API-Key": KEYS[who]})
+        try:
+            job, _ = wait_job(c, body["job_id"], timeout=300, poll=0.2, env=env)
+        finally:
+            c.headers.pop("X-API-Key", None)
+        assert job["status"] == "succeeded", f"{name}: {job}\n{env.worker_log()}"
+    return [str(body["cloud_id"]) for _, _, body in started]
 
 
 def _similar(c: TestClient, who: str, cloud_id: str) -> list[dict[str, Any]]:
@@ -89,12 +98,18 @@ def _part(family: str, seed: int) -> np.ndarray:
 
 @pytest.mark.slow
 def test_index_follows_adds_deletes_and_tenants(tc: TestClient, env: Env) -> None:
-    bracket = _analyse(tc, env, "north", _part("l_bracket", 1), "bracket")
-    flange = _analyse(tc, env, "north", _part("flange", 2), "flange")
-    # the same bracket in another tenant's library: never a hit for north
-    other = _analyse(tc, env, "south", _part("l_bracket", 1), "south-bracket")
     scan_pts = plane_cut(_part("l_bracket", 3), 0.3, seed=4)
-    scan = _analyse(tc, env, "north", scan_pts, "scan")
+    bracket, flange, other, scan = _analyse_all(
+        tc,
+        env,
+        [
+            ("north", _part("l_bracket", 1), "bracket"),
+            ("north", _part("flange", 2), "flange"),
+            # the same bracket in another tenant's library: never a hit for north
+            ("south", _part("l_bracket", 1), "south-bracket"),
+            ("north", scan_pts, "scan"),
+        ],
+    )
 
     first = _similar(tc, "north", scan)
     ids = [h["cloud_id"] for h in first]
@@ -128,9 +143,15 @@ def test_the_index_reads_the_entries_the_worker_stored_and_makes_missing_ones_al
     tc: TestClient, env: Env
 ) -> None:
     # its own tenant: the other test's clouds are not in this library
-    bracket = _analyse(tc, env, "west", _part("l_bracket", 1), "w-bracket")
-    flange = _analyse(tc, env, "west", _part("flange", 2), "w-flange")
-    scan = _analyse(tc, env, "west", plane_cut(_part("l_bracket", 3), 0.3, seed=4), "w-scan")
+    bracket, flange, scan = _analyse_all(
+        tc,
+        env,
+        [
+            ("west", _part("l_bracket", 1), "w-bracket"),
+            ("west", _part("flange", 2), "w-flange"),
+            ("west", plane_cut(_part("l_bracket", 3), 0.3, seed=4), "w-scan"),
+        ],
+    )
     store = DirectoryStore(env.data_dir)
     stored = {cid: store.array_path(cid, Artifact.PART_INDEX) for cid in (bracket, flange, scan)}
     assert all(p.is_file() for p in stored.values()), stored
@@ -188,9 +209,15 @@ def test_entries_stored_without_their_views_get_them_once_and_answer_the_same(
     the coarse check and the ranking read of each shortlisted model): a new API
     process makes the views, answers the same, bit for bit, and stores them with
     the entry, the worker's own bytes; the next process reads them."""
-    bracket = _analyse(tc, env, "east", _part("l_bracket", 1), "e-bracket")
-    flange = _analyse(tc, env, "east", _part("flange", 2), "e-flange")
-    scan = _analyse(tc, env, "east", plane_cut(_part("l_bracket", 3), 0.3, seed=4), "e-scan")
+    bracket, flange, scan = _analyse_all(
+        tc,
+        env,
+        [
+            ("east", _part("l_bracket", 1), "e-bracket"),
+            ("east", _part("flange", 2), "e-flange"),
+            ("east", plane_cut(_part("l_bracket", 3), 0.3, seed=4), "e-scan"),
+        ],
+    )
     store = DirectoryStore(env.data_dir)
     stored = {cid: store.array_path(cid, Artifact.PART_INDEX) for cid in (bracket, flange)}
     first = _similar(tc, "east", scan)

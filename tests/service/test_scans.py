@@ -14,7 +14,15 @@ from typing import Any
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from service_testkit import Env, analyse, assert_problem, ply_bytes, upload, wait_job
+from service_testkit import (
+    Env,
+    analyse,
+    analyse_all,
+    assert_problem,
+    ply_bytes,
+    upload,
+    wait_job,
+)
 
 from synthetic import csg
 from synthetic.scanner import add_islands, add_table, random_direction, single_view
@@ -41,17 +49,28 @@ def _every_result(client: TestClient, cloud_id: str) -> dict[str, Any]:
     return summary
 
 
+@pytest.fixture(scope="module")
+def repro_uploads(client: TestClient) -> dict[str, dict[str, Any]]:
+    """Both repro scans uploaded at once (their ``POST /v1/clouds`` answers, by file
+    name): the two workers analyse them side by side, each test waits for its own."""
+    started = {}
+    for name in REPRO:
+        data = (DATA / name).read_bytes()
+        r = upload(client, data, filename=name, params={})  # the defaults, as the user had
+        assert r.status_code == 202, r.text
+        started[name] = r.json()
+    return started
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", REPRO)
 def test_single_view_repro_scans_succeed_with_every_result(
-    client: TestClient, env: Env, name: str
+    client: TestClient, env: Env, repro_uploads: dict[str, dict[str, Any]], name: str
 ) -> None:
-    data = (DATA / name).read_bytes()
-    r = upload(client, data, filename=name, params={})  # the defaults, as the user had
-    assert r.status_code == 202, r.text
-    job, _ = wait_job(client, r.json()["job_id"], timeout=300, env=env)
+    body = repro_uploads[name]
+    job, _ = wait_job(client, body["job_id"], timeout=300, env=env)
     assert job["status"] == "succeeded", f"{job}\n{env.worker_log()}"
-    summary = _every_result(client, r.json()["cloud_id"])
+    summary = _every_result(client, body["cloud_id"])
     analysis = summary["extra"]["analysis"]
     assert analysis["unavailable"] == {}, analysis
     assert analysis["has_descriptor"] and analysis["n_features"] > 0
@@ -122,9 +141,16 @@ def test_partial_similar_gives_the_pose_of_the_scan_on_the_part(
     diag = float(np.linalg.norm(np.ptp(canon, axis=0)))
     T_lib, T_scan = random_pose(rng, 3.0), random_pose(rng, 3.0)
     params = {"n_eigenpairs": 40, "n_scales": 24}
-    lib = analyse(client, apply(T_lib, canon), env=env, params=params, name="bracket-model")
     scan_pts = csg.sample_part(csg.part("l_bracket", 0), 3000, seed=9, pose=False)
-    scan = analyse(client, apply(T_scan, plane_cut(scan_pts, 0.3, seed=2)), env=env, params=params)
+    lib, scan = analyse_all(
+        client,
+        [
+            (apply(T_lib, canon), "bracket-model"),
+            (apply(T_scan, plane_cut(scan_pts, 0.3, seed=2)), None),
+        ],
+        env=env,
+        params=params,
+    )
     assert lib.job["status"] == scan.job["status"] == "succeeded"
     r = client.get(f"/v1/clouds/{scan.cloud_id}/similar", params={"mode": "partial"})
     assert r.status_code == 200, r.text
@@ -163,12 +189,14 @@ def test_a_scan_of_two_parts_is_split_into_two_clouds_each_like_its_part(
     from synthetic.scanner import apply, random_pose
 
     rng = np.random.default_rng(24)
-    library = {}
+    models = []
     for family, seed in (("l_bracket", 31), ("hex_nut", 32), ("flange", 33)):
         model = csg.sample_part(csg.part(family, 0), 3000, seed=seed, pose=False)
-        f = analyse(
-            client, apply(random_pose(rng), model), env=env, params=SPLIT_PARAMS, name=family
-        )
+        models.append((apply(random_pose(rng), model), family))
+    library = {}
+    for f, (_, family) in zip(
+        analyse_all(client, models, env=env, params=SPLIT_PARAMS), models, strict=True
+    ):
         assert f.job["status"] == "succeeded", f"{f.job}\n{env.worker_log()}"
         library[f.cloud_id] = family
     scan, n_bracket, n_nut = _two_parts_scan()

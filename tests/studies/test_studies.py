@@ -6,6 +6,9 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -18,28 +21,65 @@ ROOT = Path(__file__).resolve().parents[2]
 MAX_PNG_BYTES = 300_000
 
 
-def _run(script: str, out: Path) -> dict:
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "studies" / script), "--quick", "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=ROOT,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return json.loads((out / script.replace(".py", ".json")).read_text())
+STUDIES = ("figure1.py", "estimators.py")
+TIMEOUT_S = 120  # each, from its start
+
+
+@dataclass
+class Started:
+    """A study's process (started by :func:`studies`) and where it writes."""
+
+    proc: subprocess.Popen[bytes]
+    out: Path
+    log: Path
+    t0: float
 
 
 @pytest.fixture(scope="module")
-def figure1(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
-    out = tmp_path_factory.mktemp("figure1")
-    return out, _run("figure1.py", out)
+def studies(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Started]]:
+    """Both studies started at once, as their command lines: each is one process, so
+    they run side by side on two cores (one after the other, they cost the sum)."""
+    logs = tmp_path_factory.mktemp("studies-logs")
+    started = {}
+    for script in STUDIES:
+        out = tmp_path_factory.mktemp(script.removesuffix(".py"))
+        log = logs / f"{script}.log"
+        with open(log, "wb") as f:  # a file, not a pipe: no study waits for its reader
+            proc = subprocess.Popen(
+                [sys.executable, str(ROOT / "studies" / script), "--quick", "--out", str(out)],
+                stdout=f,
+                stderr=subprocess.STDOUT,
+                cwd=ROOT,
+            )
+        started[script] = Started(proc, out, log, time.monotonic())
+    try:
+        yield started
+    finally:
+        for s in started.values():  # one a failed test did not wait for
+            if s.proc.poll() is None:
+                s.proc.kill()
+                s.proc.wait()
+
+
+def _result(s: Started, script: str) -> dict:
+    try:
+        s.proc.wait(max(0.0, s.t0 + TIMEOUT_S - time.monotonic()))
+    except subprocess.TimeoutExpired:
+        s.proc.kill()
+        s.proc.wait()
+        raise AssertionError(f"{script} ran over {TIMEOUT_S} s") from None
+    assert s.proc.returncode == 0, s.log.read_text(errors="replace")[-3000:]
+    return json.loads((s.out / script.replace(".py", ".json")).read_text())
 
 
 @pytest.fixture(scope="module")
-def estimators(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
-    out = tmp_path_factory.mktemp("estimators")
-    return out, _run("estimators.py", out)
+def figure1(studies: dict[str, Started]) -> tuple[Path, dict]:
+    return studies["figure1.py"].out, _result(studies["figure1.py"], "figure1.py")
+
+
+@pytest.fixture(scope="module")
+def estimators(studies: dict[str, Started]) -> tuple[Path, dict]:
+    return studies["estimators.py"].out, _result(studies["estimators.py"], "estimators.py")
 
 
 def test_figure1_outputs(figure1: tuple[Path, dict]) -> None:

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
-from service_testkit import FAST_PARAMS, analyse
+from service_testkit import FAST_PARAMS, analyse, analyse_all
 
 from synthetic import scans, shapes
 from synthetic.meshes import bracket, sample_mesh
@@ -102,8 +102,9 @@ def match(client, env) -> tuple[str, str]:  # type: ignore[no-untyped-def]
     scan = pts[seen] @ scans.random_rotation(6).T + [30.0, -4.0, 9.0]
     params = {"n_eigenpairs": 40, "n_scales": 24}
     ids = []
-    for name, p in (("bracket", ref), ("bracket view", scan)):
-        f = analyse(client, p, env=env, params=params, name=name)
+    for f in analyse_all(
+        client, [(ref, "bracket"), (scan, "bracket view")], env=env, params=params
+    ):
         assert f.job["status"] == "succeeded", f.job
         ids.append(f.cloud_id)
     return ids[0], ids[1]
