@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 APT_PACKAGES := libusb-1.0-0 libgl1 libgomp1 libsuitesparse-dev redis-server chromium
 
-.PHONY: setup system-deps test test-fast run bench lint fmt clean
+.PHONY: setup system-deps test test-slow test-all run bench lint fmt clean
 
 setup: system-deps $(STAMP)
 
@@ -30,11 +30,18 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q -e ".[dev]"
 	@touch $(STAMP)
 
+# `make test` leaves out the tests marked slow (the 100k accuracy, the service
+# killed and restarted, the soak, the README walkthrough: more than half of the
+# suite's time), to stay well under 15 minutes on 2 cores; CI (.ci/run) runs
+# them too, with test-slow.  test-all: every test in one run.
 test: setup
-	$(BIN)/python -m pytest -q
-
-test-fast: setup
 	$(BIN)/python -m pytest -q -m "not slow"
+
+test-slow: setup
+	$(BIN)/python -m pytest -q -m slow
+
+test-all: setup
+	$(BIN)/python -m pytest -q
 
 run: setup
 	$(BIN)/python -m service.run
