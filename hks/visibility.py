@@ -42,6 +42,7 @@ from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.sparse import csr_matrix
 from scipy.spatial import cKDTree
 
 from .neighbors import neighborhood_pca
@@ -61,6 +62,9 @@ SECOND_VIEW_GAIN = 0.05
 #: (as :func:`synthetic.scanner.visible`: far away, near-orthographic)
 HPR_RADIUS = 300.0
 CAMERA_DISTANCE = 3.0
+#: the least weight of an unexplained visible model point (its cosine of incidence;
+#: :func:`synthetic.scanner.single_view` keeps 5 % of a surface seen edge-on)
+MIN_INCIDENCE = 0.05
 
 
 @dataclass(frozen=True)
@@ -200,7 +204,8 @@ def visible_surface(
     stree = cKDTree(S)
     dm, jm = stree.query(M)  # each model point's nearest scan point
     explained = dm <= gate
-    ds, js = cKDTree(M).query(S)  # each scan point's nearest model point
+    mtree = cKDTree(M)
+    ds, _ = mtree.query(S)  # each scan point's nearest model point
     on = ds <= gate
     n_on = max(int(on.sum()), 1)
     dirs = view_candidates()
@@ -210,8 +215,21 @@ def visible_surface(
         raise ValueError(f"views of shape {views.shape}, the model shows {M.shape[0]} points")
     else:
         V = views
-    # a scan point is seen from a direction when the model point it lies on is
-    seen = V[:, js] & on[None]
+    # a scan point is seen from a direction when a model point within the gate of
+    # it is, not only its nearest: hidden point removal on a 512-point sample
+    # keeps one face of a wall thinner than the gate and drops points of the
+    # other at random (a flange's 0.06 plate, two scan spacings: the nearest
+    # model point of 89 % of a view's points was "hidden" from within 13 degrees
+    # of the true direction, and a direction 130 degrees off won, leaving 9 % of
+    # what it sees unexplained)
+    pairs = mtree.query_ball_point(S, gate)  # (not a sparse distance matrix: it drops 0)
+    counts = np.fromiter((len(p) for p in pairs), dtype=np.int64, count=S.shape[0])
+    cols = np.fromiter((j for p in pairs for j in p), dtype=np.int64, count=int(counts.sum()))
+    near = csr_matrix(
+        (np.ones(cols.size), (np.repeat(np.arange(S.shape[0]), counts), cols)),
+        shape=(S.shape[0], M.shape[0]),
+    )
+    seen = ((near @ V.T.astype(np.float64)).T > 0) & on[None]
 
     def scores(vis: np.ndarray, sees: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Score, coverage and miss of each row (a direction, or a union of them):
@@ -251,14 +269,38 @@ def visible_surface(
     normals = neighborhood_pca(S, nb)[1][:, :, 0]
     j = jm[idx]
     plane = np.abs(np.einsum("ij,ij->i", normals[j], M[idx] - S[j]))
-    err = np.where(explained[idx], plane, gate)
+    # an unexplained point counts the gate times the chance the scanner sampled
+    # near it (see _incidence)
+    err2 = np.where(
+        explained[idx], plane**2, _incidence(M, idx, V[chosen][:, idx], dirs[chosen]) * gate**2
+    )
     return Visibility(
         directions=dirs[chosen],
         visible=int(idx.size),
         coverage=best[1],
         unseen=best[2],
-        rms=float(np.sqrt(np.mean(err**2))) / unit,
+        rms=float(np.sqrt(np.mean(err2))) / unit,
     )
+
+
+def _incidence(
+    model: np.ndarray, idx: np.ndarray, seen: np.ndarray, directions: np.ndarray
+) -> np.ndarray:
+    """The cosine of incidence at each visible model point ``idx``: of the chosen
+    direction(s) that see it (``seen``), the largest, at least MIN_INCIDENCE.
+
+    A scanner samples a surface with a density that falls with that cosine
+    (:func:`synthetic.scanner.single_view` keeps that share of the points), and
+    the direction found lies up to ~20 degrees from the true one: a face it sees
+    at a grazing angle the scan may have sampled sparsely or not at all (issue
+    14: a box's side face at cosine 0.38 from the direction found, the scan
+    without it).  Faces seen square on, where a larger variant shows what the
+    scan lacks, count nearly in full."""
+    k = min(12, model.shape[0] - 1)
+    _, nb = cKDTree(model).query(model[idx], k=k + 1)
+    normals = neighborhood_pca(model, nb)[1][:, :, 0]
+    cos = np.abs(normals @ directions.T).T  # (directions, visible points)
+    return np.maximum(np.where(seen, cos, 0.0).max(axis=0), MIN_INCIDENCE)
 
 
 def two_sided_distance(support_residual: float, visibility: Visibility | None) -> float:
