@@ -14,15 +14,19 @@ that the scan does not have.
    directions (a Fibonacci sphere), the model sample's points visible from far
    along it (Katz's hidden point removal, Open3D's, as :mod:`synthetic.scanner`
    makes views) are found; a direction is scored by the fraction of the scan it
-   sees (scan points near a visible model point) minus the fraction of what it
-   sees that the scan misses.  The best one is kept, and a second one joins it
+   sees (scan points within the gate of a visible model point: not only of
+   their nearest one, which hidden point removal on 512 points drops at random
+   where a wall is thinner than the gate) minus the fraction of what it sees
+   that the scan misses.  The best one is kept, and a second one joins it
    when their union scores higher (a scan merged from two views).  A complete
    scan explains every model point, whatever the directions.
 2. **Unexplained visible surface.**  The visible model points farther than the
    gate from every scan point, and the RMS over all visible model points of
    their point-to-plane distance to the scan (the scan's PCA normals), an
-   unexplained one counting the gate: :attr:`Visibility.rms`, in the units of
-   the support residual.
+   unexplained one counting the gate times its cosine of incidence (a scanner
+   samples a grazing face sparsely, and the direction found lies up to ~20
+   degrees from the true one): :attr:`Visibility.rms`, in the units of the
+   support residual.
 
 :func:`two_sided_distance` combines the two sides as one RMS (see there).  The
 directions are fixed and HPR and KD-trees are deterministic: the same scan,
@@ -42,7 +46,6 @@ from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import csr_matrix
 from scipy.spatial import cKDTree
 
 from .neighbors import neighborhood_pca
@@ -65,6 +68,9 @@ CAMERA_DISTANCE = 3.0
 #: the least weight of an unexplained visible model point (its cosine of incidence;
 #: :func:`synthetic.scanner.single_view` keeps 5 % of a surface seen edge-on)
 MIN_INCIDENCE = 0.05
+#: a scan point is seen from a direction when one of its this many nearest model
+#: points within the gate is (a gate of two sample spacings holds ~12 of them)
+NEAR_MODEL_POINTS = 16
 
 
 @dataclass(frozen=True)
@@ -84,7 +90,8 @@ class Visibility:
         the unexplained visible surface.
     rms : float
         RMS over the visible model points of the point-to-plane distance to the
-        scan, an unexplained point counting the gate, in the caller's unit.
+        scan, an unexplained point counting the gate times its cosine of
+        incidence (at least MIN_INCIDENCE), in the caller's unit.
     """
 
     directions: np.ndarray
@@ -204,8 +211,11 @@ def visible_surface(
     stree = cKDTree(S)
     dm, jm = stree.query(M)  # each model point's nearest scan point
     explained = dm <= gate
-    mtree = cKDTree(M)
-    ds, _ = mtree.query(S)  # each scan point's nearest model point
+    # each scan point's NEAR_MODEL_POINTS nearest model points within the gate
+    # (the first: its nearest); a missing one is index M.shape[0]
+    dn, jn = cKDTree(M).query(S, k=min(NEAR_MODEL_POINTS, M.shape[0]), distance_upper_bound=gate)
+    dn, jn = dn.reshape(S.shape[0], -1), jn.reshape(S.shape[0], -1)
+    ds = dn[:, 0]
     on = ds <= gate
     n_on = max(int(on.sum()), 1)
     dirs = view_candidates()
@@ -222,14 +232,8 @@ def visible_surface(
     # model point of 89 % of a view's points was "hidden" from within 13 degrees
     # of the true direction, and a direction 130 degrees off won, leaving 9 % of
     # what it sees unexplained)
-    pairs = mtree.query_ball_point(S, gate)  # (not a sparse distance matrix: it drops 0)
-    counts = np.fromiter((len(p) for p in pairs), dtype=np.int64, count=S.shape[0])
-    cols = np.fromiter((j for p in pairs for j in p), dtype=np.int64, count=int(counts.sum()))
-    near = csr_matrix(
-        (np.ones(cols.size), (np.repeat(np.arange(S.shape[0]), counts), cols)),
-        shape=(S.shape[0], M.shape[0]),
-    )
-    seen = ((near @ V.T.astype(np.float64)).T > 0) & on[None]
+    padded = np.concatenate([V, np.zeros((V.shape[0], 1), dtype=bool)], axis=1)
+    seen = padded[:, jn].any(axis=2) & on[None]
 
     def scores(vis: np.ndarray, sees: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Score, coverage and miss of each row (a direction, or a union of them):
@@ -308,7 +312,8 @@ def two_sided_distance(support_residual: float, visibility: Visibility | None) -
 
     ``sqrt((support_residual^2 + visibility.rms^2) / 2)``: the scan on the model
     (every scan point, an off-model one counting the gate) and the visible model
-    in the scan (every visible model point, an unexplained one counting the gate),
+    in the scan (every visible model point, an unexplained one counting the gate
+    times its cosine of incidence),
     each side weighted equally, both in scan sample spacings.  A right model
     scores about its noise on both sides; a larger variant of it scores as well on
     the first and loses on the second.  Without a visibility (no pose), the
