@@ -14,19 +14,15 @@ that the scan does not have.
    directions (a Fibonacci sphere), the model sample's points visible from far
    along it (Katz's hidden point removal, Open3D's, as :mod:`synthetic.scanner`
    makes views) are found; a direction is scored by the fraction of the scan it
-   sees (scan points within the gate of a visible model point: not only of
-   their nearest one, which hidden point removal on 512 points drops at random
-   where a wall is thinner than the gate) minus the fraction of what it sees
-   that the scan misses.  The best one is kept, and a second one joins it
+   sees (scan points near a visible model point) minus the fraction of what it
+   sees that the scan misses.  The best one is kept, and a second one joins it
    when their union scores higher (a scan merged from two views).  A complete
    scan explains every model point, whatever the directions.
 2. **Unexplained visible surface.**  The visible model points farther than the
    gate from every scan point, and the RMS over all visible model points of
    their point-to-plane distance to the scan (the scan's PCA normals), an
-   unexplained one counting the gate times its cosine of incidence (a scanner
-   samples a grazing face sparsely, and the direction found lies up to ~20
-   degrees from the true one): :attr:`Visibility.rms`, in the units of the
-   support residual.
+   unexplained one counting the gate: :attr:`Visibility.rms`, in the units of
+   the support residual.
 
 :func:`two_sided_distance` combines the two sides as one RMS (see there).  The
 directions are fixed and HPR and KD-trees are deterministic: the same scan,
@@ -65,12 +61,6 @@ SECOND_VIEW_GAIN = 0.05
 #: (as :func:`synthetic.scanner.visible`: far away, near-orthographic)
 HPR_RADIUS = 300.0
 CAMERA_DISTANCE = 3.0
-#: the least weight of an unexplained visible model point (its cosine of incidence;
-#: :func:`synthetic.scanner.single_view` keeps 5 % of a surface seen edge-on)
-MIN_INCIDENCE = 0.05
-#: a scan point is seen from a direction when one of its this many nearest model
-#: points within the gate is (a gate of two sample spacings holds ~12 of them)
-NEAR_MODEL_POINTS = 16
 
 
 @dataclass(frozen=True)
@@ -90,8 +80,7 @@ class Visibility:
         the unexplained visible surface.
     rms : float
         RMS over the visible model points of the point-to-plane distance to the
-        scan, an unexplained point counting the gate times its cosine of
-        incidence (at least MIN_INCIDENCE), in the caller's unit.
+        scan, an unexplained point counting the gate, in the caller's unit.
     """
 
     directions: np.ndarray
@@ -211,11 +200,7 @@ def visible_surface(
     stree = cKDTree(S)
     dm, jm = stree.query(M)  # each model point's nearest scan point
     explained = dm <= gate
-    # each scan point's NEAR_MODEL_POINTS nearest model points within the gate
-    # (the first: its nearest); a missing one is index M.shape[0]
-    dn, jn = cKDTree(M).query(S, k=min(NEAR_MODEL_POINTS, M.shape[0]), distance_upper_bound=gate)
-    dn, jn = dn.reshape(S.shape[0], -1), jn.reshape(S.shape[0], -1)
-    ds = dn[:, 0]
+    ds, js = cKDTree(M).query(S)  # each scan point's nearest model point
     on = ds <= gate
     n_on = max(int(on.sum()), 1)
     dirs = view_candidates()
@@ -225,15 +210,8 @@ def visible_surface(
         raise ValueError(f"views of shape {views.shape}, the model shows {M.shape[0]} points")
     else:
         V = views
-    # a scan point is seen from a direction when a model point within the gate of
-    # it is, not only its nearest: hidden point removal on a 512-point sample
-    # keeps one face of a wall thinner than the gate and drops points of the
-    # other at random (a flange's 0.06 plate, two scan spacings: the nearest
-    # model point of 89 % of a view's points was "hidden" from within 13 degrees
-    # of the true direction, and a direction 130 degrees off won, leaving 9 % of
-    # what it sees unexplained)
-    padded = np.concatenate([V, np.zeros((V.shape[0], 1), dtype=bool)], axis=1)
-    seen = padded[:, jn].any(axis=2) & on[None]
+    # a scan point is seen from a direction when the model point it lies on is
+    seen = V[:, js] & on[None]
 
     def scores(vis: np.ndarray, sees: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Score, coverage and miss of each row (a direction, or a union of them):
@@ -273,38 +251,14 @@ def visible_surface(
     normals = neighborhood_pca(S, nb)[1][:, :, 0]
     j = jm[idx]
     plane = np.abs(np.einsum("ij,ij->i", normals[j], M[idx] - S[j]))
-    # an unexplained point counts the gate times the chance the scanner sampled
-    # near it (see _incidence)
-    err2 = np.where(
-        explained[idx], plane**2, _incidence(M, idx, V[chosen][:, idx], dirs[chosen]) * gate**2
-    )
+    err = np.where(explained[idx], plane, gate)
     return Visibility(
         directions=dirs[chosen],
         visible=int(idx.size),
         coverage=best[1],
         unseen=best[2],
-        rms=float(np.sqrt(np.mean(err2))) / unit,
+        rms=float(np.sqrt(np.mean(err**2))) / unit,
     )
-
-
-def _incidence(
-    model: np.ndarray, idx: np.ndarray, seen: np.ndarray, directions: np.ndarray
-) -> np.ndarray:
-    """The cosine of incidence at each visible model point ``idx``: of the chosen
-    direction(s) that see it (``seen``), the largest, at least MIN_INCIDENCE.
-
-    A scanner samples a surface with a density that falls with that cosine
-    (:func:`synthetic.scanner.single_view` keeps that share of the points), and
-    the direction found lies up to ~20 degrees from the true one: a face it sees
-    at a grazing angle the scan may have sampled sparsely or not at all (issue
-    14: a box's side face at cosine 0.38 from the direction found, the scan
-    without it).  Faces seen square on, where a larger variant shows what the
-    scan lacks, count nearly in full."""
-    k = min(12, model.shape[0] - 1)
-    _, nb = cKDTree(model).query(model[idx], k=k + 1)
-    normals = neighborhood_pca(model, nb)[1][:, :, 0]
-    cos = np.abs(normals @ directions.T).T  # (directions, visible points)
-    return np.maximum(np.where(seen, cos, 0.0).max(axis=0), MIN_INCIDENCE)
 
 
 def two_sided_distance(support_residual: float, visibility: Visibility | None) -> float:
@@ -312,8 +266,7 @@ def two_sided_distance(support_residual: float, visibility: Visibility | None) -
 
     ``sqrt((support_residual^2 + visibility.rms^2) / 2)``: the scan on the model
     (every scan point, an off-model one counting the gate) and the visible model
-    in the scan (every visible model point, an unexplained one counting the gate
-    times its cosine of incidence),
+    in the scan (every visible model point, an unexplained one counting the gate),
     each side weighted equally, both in scan sample spacings.  A right model
     scores about its noise on both sides; a larger variant of it scores as well on
     the first and loses on the second.  Without a visibility (no pose), the

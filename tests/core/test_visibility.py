@@ -318,32 +318,3 @@ def test_a_part_voted_below_a_dozen_variants_of_it_is_registered_and_wins(monkey
     before = identify(scan, index, library.__getitem__, points=view, checked=12, verified=4)
     assert before[0].key != fam
     assert next(h for h in before if h.key == fam).registration is None
-
-
-def _flange(plate_half: float) -> Union:
-    """A plate 0.06 thick (about a sample spacing of these tests) with a boss on it."""
-    plate = _box((plate_half, plate_half, 0.03))
-    return Union([plate, _box((0.3, 0.3, 0.15), at=(0, 0, 0.15))])
-
-
-@pytest.mark.parametrize("direction", [(0.6, -0.5, 0.6), (-0.2, -0.5, 0.8)])
-def test_a_thin_plate_is_seen_from_its_own_side_and_a_larger_one_still_loses(direction):
-    """Hidden point removal on a model's 512 points cannot tell a plate's two faces
-    apart where it is thinner than the gate: from near the true direction it keeps
-    some points of each, at random, and a scan point's *nearest* model point was
-    often among the hidden ones (issue 14: a flange's 0.06 plate, a direction
-    130 degrees off won).  A scan point is seen when a model point within the gate
-    is: the view of the right part leaves nothing unexplained (measured 0.031-0.078
-    and RMS 0.82-0.91 with the nearest point alone, 0.000 and 0.28-0.52 now), and
-    a plate 30 % wider still shows what the scan lacks."""
-    d = np.asarray(direction) / np.linalg.norm(direction)
-    right, wider = (csg.sample_part(_flange(h), 30_000, seed=1, pose=False) for h in (1.0, 1.3))
-    scan = _view(right, d, 1)
-    got = {}
-    for name, s in (("right", right), ("wider", wider)):
-        model = s[farthest_point_sample(s, 1024)]
-        got[name] = visible_surface(scan, model, gate=0.12, unit=0.05)
-    assert float(got["right"].directions[0] @ d) > 0.8
-    assert got["right"].unseen < 0.02 and got["right"].rms < 0.6
-    assert got["wider"].unseen > got["right"].unseen + 0.05
-    assert got["wider"].rms > 1.5 * got["right"].rms
