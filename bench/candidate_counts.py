@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import pickle
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -39,17 +38,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench import scans as bench_scans
 from bench import vote_recall
-from hks import analyze_file
-from hks.io import write_ply
 from hks.part_index import query_entry
 from hks.partial import VOTED, coarse_check, match_distance
 from hks.registration import register, search_around
-from hks.shape_analysis import analyse_shape
-from jobs.artifacts import decode_feature_set, encode_feature_set
+from jobs.artifacts import decode_feature_set
 from jobs.store import DirectoryStore
 from service.library_cache import load_features
 from synthetic import scanner as sc
-from worker.params import to_core
 
 #: (checked, registered) replayed; (12, 4) were identify's counts before issue 14
 POLICIES = [(12, 4), (16, 4), (24, 4), (24, 5), (24, 6), (24, 8)]
@@ -77,16 +72,7 @@ def _bench_scans(state: Path) -> list[tuple[str, Path]]:
                 if kind == "table+1%":
                     params["remove_support_plane"] = True
                 pts = sc.apply(Tq, canon) / (1000.0 if kind == "metres" else 1.0)
-                with tempfile.NamedTemporaryFile(suffix=".ply") as f:
-                    write_ply(f.name, pts)
-                    result = analyze_file(f.name, to_core(params))
-                fs = analyse_shape(result, result.signature).feature_set
-                assert fs is not None
-                np.savez(
-                    path,
-                    features=encode_feature_set(fs),
-                    points=np.ascontiguousarray(result.cloud.points, dtype=np.float64),
-                )
+                vote_recall.save_analysed_scan(path, pts, params)
             made.append((part.name, path))
     return made
 

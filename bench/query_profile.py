@@ -32,7 +32,6 @@ import io
 import json
 import pstats
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -41,18 +40,15 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench import scans as bench_scans
-from bench.vote_recall import library_index
-from hks import analyze_file, partial
+from bench.vote_recall import library_index, save_analysed_scan
+from hks import partial
 from hks.feature_sets import FeatureSet
-from hks.io import write_ply
 from hks.part_index import model_entry, query_entry_of
 from hks.partial import Identification, identify
-from hks.shape_analysis import analyse_shape
-from jobs.artifacts import decode_feature_set, encode_feature_set
+from jobs.artifacts import decode_feature_set
 from jobs.store import DirectoryStore
 from service.library_cache import LibraryCache
 from synthetic import scanner as sc
-from worker.params import to_core
 
 #: functions whose cumulative time is printed (``--profile``): the stages of a query
 STAGES = (
@@ -89,16 +85,7 @@ def _scans(state: Path, per_kind: int, seed: int) -> list[tuple[str, Path]]:
             if kind == "table+1%":
                 params["remove_support_plane"] = True
             if not path.exists():
-                with tempfile.NamedTemporaryFile(suffix=".ply") as f:
-                    write_ply(f.name, pts / 1000.0 if kind == "metres" else pts)
-                    result = analyze_file(f.name, to_core(params))
-                fs = analyse_shape(result, result.signature).feature_set
-                assert fs is not None
-                np.savez(
-                    path,
-                    features=encode_feature_set(fs),
-                    points=np.ascontiguousarray(result.cloud.points, dtype=np.float64),
-                )
+                save_analysed_scan(path, pts / 1000.0 if kind == "metres" else pts, params)
             made.append((kind, path))
     return made
 

@@ -56,18 +56,25 @@ def _scans(state: Path, views: int, seed: int) -> list[tuple[str, Path]]:
             T = sc.random_pose(rng, scale=2.0 * part.diag)
             pts = sc.apply(T, bench_scans._query(part, "single", 2500, rng))
             if not path.exists():
-                with tempfile.NamedTemporaryFile(suffix=".ply") as f:
-                    write_ply(f.name, pts)
-                    result = analyze_file(f.name, to_core({"units": "mm"}))
-                fs = analyse_shape(result, result.signature).feature_set
-                assert fs is not None
-                np.savez(
-                    path,
-                    features=encode_feature_set(fs),
-                    points=np.ascontiguousarray(result.cloud.points, dtype=np.float64),
-                )
+                save_analysed_scan(path, pts, {"units": "mm"})
             made.append((part.name, path))
     return made
+
+
+def save_analysed_scan(path: Path, points: np.ndarray, params: dict[str, object]) -> None:
+    """Analyse a scan as the worker does (default parameters but ``params``) and save
+    its feature set and analysed points to ``path`` (``.npz``), for the benches that
+    query a filled state in-process."""
+    with tempfile.NamedTemporaryFile(suffix=".ply") as f:
+        write_ply(f.name, points)
+        result = analyze_file(f.name, to_core(params))
+    fs = analyse_shape(result, result.signature).feature_set
+    assert fs is not None
+    np.savez(
+        path,
+        features=encode_feature_set(fs),
+        points=np.ascontiguousarray(result.cloud.points, dtype=np.float64),
+    )
 
 
 def library_index(state: Path, parts_only: bool) -> tuple[PartIndex, dict[str, str]]:
